@@ -1,0 +1,72 @@
+"""Recorded-frame folders: `color/NNNNNN.png`, `depth/NNNNNN.png` (16-bit), `intrinsics.json`."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from .frames import RGBD, Intrinsics
+
+
+class RecordedFrames:
+    """Random access to a recorded-frame folder; frames load lazily."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+        meta_path = self.root / "intrinsics.json"
+        if not meta_path.is_file():
+            raise FileNotFoundError(f"{meta_path} not found: a recorded-frame folder needs intrinsics.json")
+        meta = json.loads(meta_path.read_text())
+        missing = [k for k in ("fx", "fy", "cx", "cy", "depth_scale") if k not in meta]
+        if missing:
+            raise ValueError(f"{meta_path} lacks {missing}")
+        self.intrinsics = Intrinsics(float(meta["fx"]), float(meta["fy"]), float(meta["cx"]), float(meta["cy"]))
+        self.depth_scale = float(meta["depth_scale"])
+        self.capture_times: dict[int, float] = {
+            int(Path(f.get("color", f"{i:06d}")).stem): float(f["capture_time"])
+            for i, f in enumerate(meta.get("frames", []))
+            if "capture_time" in f
+        }
+        self.indices = sorted(int(p.stem) for p in (self.root / "color").glob("*.png"))
+        if not self.indices:
+            raise ValueError(f"no colour frames in {self.root / 'color'}")
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __iter__(self) -> Iterator[RGBD]:
+        for index in self.indices:
+            yield self.frame(index)
+
+    def color_path(self, index: int) -> Path:
+        return self.root / "color" / f"{index:06d}.png"
+
+    def depth_path(self, index: int) -> Path:
+        return self.root / "depth" / f"{index:06d}.png"
+
+    def frame(self, index: int) -> RGBD:
+        """Frame `index` (the number in its file name)."""
+        color_path, depth_path = self.color_path(index), self.depth_path(index)
+        for path in (color_path, depth_path):
+            if not path.is_file():
+                raise FileNotFoundError(f"{path} not found (frames available: {self.indices[0]}..{self.indices[-1]})")
+        with Image.open(color_path) as img:
+            color = np.asarray(img.convert("RGB"))
+        with Image.open(depth_path) as img:
+            depth = np.asarray(img)
+        if depth.dtype != np.uint16:
+            # PIL opens some 16-bit PNGs as int32 mode "I"; the values still fit.
+            if depth.min() < 0 or depth.max() > 65535:
+                raise ValueError(f"{depth_path} is not a 16-bit depth image")
+            depth = depth.astype(np.uint16)
+        return RGBD(
+            color=color,
+            depth=depth,
+            intrinsics=self.intrinsics,
+            depth_scale=self.depth_scale,
+            capture_time=self.capture_times.get(index, 0.0),
+        )

@@ -1,0 +1,133 @@
+"""Official RISE checkpoints: a bare state_dict saved with `torch.save`.
+
+Loading is strict. The official loader uses `strict=False`, which turns any naming mismatch
+into silently random weights; here every missing, unexpected or mis-shaped entry is an error
+that names the entries.
+"""
+
+from __future__ import annotations
+
+import pickle  # only for the exception type torch.load raises on refused content
+import re
+from collections.abc import Mapping
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from .config import RiseConfig
+from .policy import RISE
+
+StateDict = dict[str, torch.Tensor]
+_ENCODER = "sparse_encoder.cloud_encoder."
+_UNET = "action_decoder.model."
+
+
+class CheckpointError(ValueError):
+    """The file is not a RISE checkpoint this model can load exactly."""
+
+
+def read_state_dict(path: str | Path) -> StateDict:
+    """torch.load with weights_only=True; strips a DDP `module.` prefix."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path} does not exist")
+    try:
+        loaded = torch.load(path, map_location="cpu", weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, OSError) as exc:
+        raise CheckpointError(f"{path} is not a weights-only torch checkpoint: {exc}") from exc
+    if not isinstance(loaded, Mapping) or not all(isinstance(v, torch.Tensor) for v in loaded.values()):
+        raise CheckpointError(f"{path} does not hold a bare state_dict (a mapping of names to tensors)")
+    return strip_module_prefix(dict(loaded))
+
+
+def strip_module_prefix(state_dict: StateDict) -> StateDict:
+    if state_dict and all(k.startswith("module.") for k in state_dict):
+        return {k[len("module.") :]: v for k, v in state_dict.items()}
+    return state_dict
+
+
+def _count_layers(state_dict: StateDict, prefix: str) -> int:
+    pattern = re.compile(re.escape(prefix) + r"(\d+)\.")
+    indices = {int(m.group(1)) for k in state_dict if (m := pattern.match(k))}
+    return max(indices) + 1 if indices else 0
+
+
+def _shape(state_dict: StateDict, key: str) -> tuple[int, ...]:
+    if key not in state_dict:
+        raise CheckpointError(f"checkpoint lacks {key!r}; it does not look like a RISE state_dict")
+    return tuple(state_dict[key].shape)
+
+
+def infer_config(state_dict: StateDict, **overrides: Any) -> RiseConfig:
+    """Architecture sizes read off tensor shapes; heads, horizon etc. keep the official defaults."""
+    sd = state_dict
+    conv1 = _shape(sd, _ENCODER + "conv1.kernel")
+    planes = tuple(_shape(sd, f"{_ENCODER}layer{i}.0.conv1.kernel")[2] for i in range(1, 5))
+    down_dims = []
+    while f"{_UNET}down_modules.{len(down_dims)}.0.blocks.0.block.0.weight" in sd:
+        down_dims.append(_shape(sd, f"{_UNET}down_modules.{len(down_dims)}.0.blocks.0.block.0.weight")[0])
+    unet_conv = _shape(sd, f"{_UNET}down_modules.0.0.blocks.0.block.0.weight")
+    inferred: dict[str, Any] = {
+        "input_dim": conv1[1],
+        "encoder_init_dim": conv1[2],
+        "encoder_planes": planes,
+        "obs_feature_dim": _shape(sd, _ENCODER + "final.kernel")[1],
+        "hidden_dim": _shape(sd, "readout_embed.weight")[1],
+        "dim_feedforward": _shape(sd, "transformer.encoder.layers.0.linear1.weight")[0],
+        "num_encoder_layers": _count_layers(sd, "transformer.encoder.layers."),
+        "num_decoder_layers": _count_layers(sd, "transformer.decoder.layers."),
+        "action_dim": _shape(sd, f"{_UNET}final_conv.1.weight")[0],
+        "diffusion_step_embed_dim": _shape(sd, f"{_UNET}diffusion_step_encoder.3.weight")[0],
+        "down_dims": tuple(down_dims),
+        "unet_kernel_size": unet_conv[2],
+    }
+    clash = {k for k in overrides if k in inferred and overrides[k] != inferred[k]}
+    if clash:
+        raise CheckpointError(
+            "these settings contradict the checkpoint's tensor shapes: "
+            + ", ".join(f"{k}={overrides[k]} (checkpoint: {inferred[k]})" for k in sorted(clash))
+        )
+    try:
+        return replace(RiseConfig(), **{**inferred, **overrides})
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"checkpoint implies an invalid RISE configuration: {exc}") from exc
+
+
+def load_strict(model: RISE, state_dict: StateDict) -> None:
+    """load_state_dict(strict=True) with an error that lists every offending key."""
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(state_dict))
+    unexpected = sorted(set(state_dict) - set(expected))
+    mismatched = sorted(
+        f"{k}: checkpoint {tuple(state_dict[k].shape)}, model {tuple(expected[k].shape)}"
+        for k in set(expected) & set(state_dict)
+        if state_dict[k].shape != expected[k].shape
+    )
+    problems = []
+    if missing:
+        problems.append(f"{len(missing)} missing key(s): {', '.join(missing)}")
+    if unexpected:
+        problems.append(f"{len(unexpected)} unexpected key(s): {', '.join(unexpected)}")
+    if mismatched:
+        problems.append(f"{len(mismatched)} shape mismatch(es): {'; '.join(mismatched)}")
+    if problems:
+        raise CheckpointError("checkpoint does not match the RISE architecture: " + " | ".join(problems))
+    model.load_state_dict(state_dict, strict=True)
+
+
+def build_policy(state_dict: StateDict, **overrides: Any) -> RISE:
+    """A RISE model in eval mode with the checkpoint's weights, sizes inferred from shapes."""
+    model = RISE(infer_config(state_dict, **overrides))
+    load_strict(model, state_dict)
+    return model.eval()
+
+
+def load_policy(path: str | Path, **overrides: Any) -> RISE:
+    return build_policy(read_state_dict(path), **overrides)
+
+
+def save_checkpoint(model: RISE, path: str | Path) -> None:
+    """Save in the official format: the bare state_dict, no prefix."""
+    torch.save(model.state_dict(), Path(path))

@@ -1,0 +1,108 @@
+"""RISE's sparse point-cloud encoder: ResNet14 on sparse voxels, then tokens.
+
+Module names mirror the official `policy/tokenizer.py` and `policy/minkowski/resnet.py`
+so that `state_dict()` keys are identical (`sparse_encoder.cloud_encoder.layer1.0.conv1.kernel`, ...).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from .positional import SparsePositionalEncoding
+from .sparse import SparseBatchNorm, SparseConv3d, SparsePool3d, SparseReLU, SparseTensor
+
+
+class BasicBlock(nn.Module):
+    """Two k3 convs with batch norm; the residual branch is a 1x1 strided conv + BN."""
+
+    def __init__(self, inplanes: int, planes: int, stride: int, bn_momentum: float = 0.1):
+        super().__init__()
+        self.conv1 = SparseConv3d(inplanes, planes, kernel_size=3, stride=stride)
+        self.norm1 = SparseBatchNorm(planes, momentum=bn_momentum)
+        self.conv2 = SparseConv3d(planes, planes, kernel_size=3, stride=1)
+        self.norm2 = SparseBatchNorm(planes, momentum=bn_momentum)
+        self.relu = SparseReLU()
+        self.downsample = nn.Sequential(
+            SparseConv3d(inplanes, planes, kernel_size=1, stride=stride),
+            SparseBatchNorm(planes, momentum=bn_momentum),
+        )
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        out = self.relu(self.norm1(self.conv1(x)))
+        out = self.norm2(self.conv2(out))
+        residual = self.downsample(x)
+        return out.with_feats(torch.relu(out.feats + residual.feats))
+
+
+class ResNet14(nn.Module):
+    """Stem conv + sum pool + four stride-2 BasicBlocks + a 1x1 conv with bias (overall stride 32)."""
+
+    def __init__(self, in_channels: int, out_channels: int, init_dim: int, planes: tuple[int, int, int, int]):
+        super().__init__()
+        self.conv1 = SparseConv3d(in_channels, init_dim, kernel_size=3, stride=1)
+        self.bn1 = SparseBatchNorm(init_dim, momentum=0.02)
+        self.relu = SparseReLU()
+        self.pool = SparsePool3d(kernel_size=2, stride=2, mode="sum")
+        widths = (init_dim, *planes)
+        self.layer1 = nn.Sequential(BasicBlock(widths[0], widths[1], stride=2))
+        self.layer2 = nn.Sequential(BasicBlock(widths[1], widths[2], stride=2))
+        self.layer3 = nn.Sequential(BasicBlock(widths[2], widths[3], stride=2))
+        self.layer4 = nn.Sequential(BasicBlock(widths[3], widths[4], stride=2))
+        self.final = SparseConv3d(widths[4], out_channels, kernel_size=1, stride=1, bias=True)
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        x = self.pool(self.relu(self.bn1(self.conv1(x))))
+        x = self.layer4(self.layer3(self.layer2(self.layer1(x))))
+        return self.final(x)
+
+
+@dataclass(frozen=True)
+class Tokens:
+    """The encoder's output for a batch: padded tokens, their positional encodings and mask."""
+
+    tokens: torch.Tensor  # [B, T, C]
+    pos: torch.Tensor  # [B, T, C]
+    padding_mask: torch.Tensor  # [B, T] bool, True = padding
+    num_tokens: torch.Tensor  # [B] int64, unmasked tokens per sample
+    num_cells: torch.Tensor  # [B] int64, encoder output cells per sample before truncation
+
+
+class Sparse3DEncoder(nn.Module):
+    """Cloud -> at most `max_num_token` tokens per sample, zero-padded, with a padding mask."""
+
+    def __init__(
+        self,
+        input_dim: int,
+        output_dim: int,
+        max_num_token: int = 100,
+        init_dim: int = 64,
+        planes: tuple[int, int, int, int] = (64, 128, 256, 512),
+    ):
+        super().__init__()
+        self.max_num_token = max_num_token
+        self.cloud_encoder = ResNet14(input_dim, output_dim, init_dim, planes)
+        self.position_embedding = SparsePositionalEncoding(output_dim)
+
+    def forward(self, cloud: SparseTensor, batch_size: int) -> Tokens:
+        out = self.cloud_encoder(cloud)
+        coords, feats = out.coords, out.feats
+        batch = coords[:, 0]
+        counts = torch.bincount(batch, minlength=batch_size)
+        if counts.numel() > batch_size:
+            raise ValueError(f"sparse tensor has batch indices beyond batch_size={batch_size}")
+        # Output rows are grouped by sample (lexicographic coordinate order), so each
+        # sample's first rows are a contiguous slice; its rank inside the slice is the slot.
+        starts = torch.cumsum(counts, 0) - counts
+        rank = torch.arange(len(batch), device=batch.device) - starts[batch]
+        keep = rank < self.max_num_token
+        width = feats.shape[1]
+        tokens = feats.new_zeros(batch_size, self.max_num_token, width)
+        pos = feats.new_zeros(batch_size, self.max_num_token, width)
+        tokens[batch[keep], rank[keep]] = feats[keep]
+        pos[batch[keep], rank[keep]] = self.position_embedding(coords[keep, 1:])
+        num_tokens = counts.clamp(max=self.max_num_token)
+        padding_mask = torch.arange(self.max_num_token, device=batch.device).unsqueeze(0) >= num_tokens.unsqueeze(1)
+        return Tokens(tokens=tokens, pos=pos, padding_mask=padding_mask, num_tokens=num_tokens, num_cells=counts)

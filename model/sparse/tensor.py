@@ -1,0 +1,38 @@
+"""The sparse tensor value passed between sparse layers."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .coords import CoordinateManager
+
+
+@dataclass(frozen=True)
+class SparseTensor:
+    """Features on a sparse voxel set at one tensor stride (MinkowskiEngine's SparseTensor).
+
+    `coords` rows are (batch, x, y, z) in input-voxel units, so at tensor stride s every
+    spatial coordinate is a multiple of s. All tensors of one forward pass share `manager`.
+    """
+
+    feats: torch.Tensor
+    stride: int
+    manager: CoordinateManager
+
+    @classmethod
+    def from_unique(cls, coords: torch.Tensor, feats: torch.Tensor) -> SparseTensor:
+        """Wrap unique coordinates [N, 4] (no duplicates) and their features [N, C]."""
+        if coords.ndim != 2 or coords.shape[1] != 4:
+            raise ValueError(f"coords must be [N, 4] (batch, x, y, z), got {tuple(coords.shape)}")
+        if feats.ndim != 2 or feats.shape[0] != coords.shape[0]:
+            raise ValueError(f"feats must be [N, C] with N = {coords.shape[0]}, got {tuple(feats.shape)}")
+        return cls(feats=feats, stride=1, manager=CoordinateManager(coords))
+
+    @property
+    def coords(self) -> torch.Tensor:
+        return self.manager.coordinates(self.stride).coords
+
+    def with_feats(self, feats: torch.Tensor, stride: int | None = None) -> SparseTensor:
+        return SparseTensor(feats=feats, stride=self.stride if stride is None else stride, manager=self.manager)

@@ -1,0 +1,67 @@
+"""Shared fixtures: the read-only reference data in ../shared and the golden weights."""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def shared_dir() -> Path:
+    """RISE_SHARED_DIR, else the `shared/` folder beside the checkout."""
+    candidates = [os.environ.get("RISE_SHARED_DIR"), REPO.parent / "shared", REPO / "shared"]
+    for candidate in candidates:
+        if candidate and (Path(candidate) / "data").is_dir():
+            return Path(candidate)
+    pytest.skip("reference data not found: set RISE_SHARED_DIR to the shared/ folder")
+
+
+@pytest.fixture(scope="session")
+def shared() -> Path:
+    return shared_dir()
+
+
+@pytest.fixture(scope="session")
+def frames_dir(shared: Path) -> Path:
+    return shared / "data" / "rgbd" / "anygrasp_tracking_1280x720"
+
+
+@pytest.fixture(scope="session")
+def golden(shared: Path):
+    import numpy as np
+
+    return dict(np.load(shared / "data" / "official-golden" / "anygrasp_tracking_1280x720_0.npz"))
+
+
+@pytest.fixture(scope="session")
+def golden_state_dict(shared: Path):
+    """The deterministic official-layout weights that produced the golden outputs."""
+    import json
+
+    folder = shared / "data" / "official-golden"
+    spec = importlib.util.spec_from_file_location("make_weights", folder / "make_weights.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    entries = json.loads((folder / "keys_default.json").read_text())
+    state_dict, _ = module.make_state_dict(entries)
+    return state_dict
+
+
+@pytest.fixture(scope="session")
+def golden_ckpt(golden_state_dict, tmp_path_factory) -> Path:
+    import torch
+
+    path = tmp_path_factory.mktemp("ckpt") / "golden.ckpt"
+    torch.save(golden_state_dict, path)
+    return path
+
+
+@pytest.fixture(scope="session")
+def golden_policy(golden_state_dict):
+    from rise_serve.model.checkpoint import build_policy
+
+    return build_policy(dict(golden_state_dict))
