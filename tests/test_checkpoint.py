@@ -1,0 +1,122 @@
+"""Checkpoint format: official keys and shapes, strict loading, clear errors."""
+
+from __future__ import annotations
+
+import re
+from collections import OrderedDict
+
+import pytest
+import torch
+
+from rise_serve.model.checkpoint import CheckpointError, build_policy, infer_config, load_policy, save_checkpoint
+from rise_serve.model.config import RiseConfig
+from rise_serve.model.policy import RISE
+
+
+def appendix_a_state_dict(shared) -> OrderedDict:
+    """Zero tensors with every key and shape listed in the reference's Appendix A table."""
+    text = (shared / "docs" / "rise-reference.md").read_text()
+    rows = re.findall(r"^\| (\d+) \| `([^`]+)` \| \[([\d, ]*)\][^|]*\|", text, flags=re.M)
+    state_dict = OrderedDict()
+    for _, key, shape in rows:
+        dims = [int(d) for d in shape.split(",") if d.strip()]
+        dtype = torch.int64 if key.endswith("num_batches_tracked") else torch.float32
+        state_dict[key] = torch.zeros(dims, dtype=dtype)
+    return state_dict
+
+
+def test_appendix_a_table_loads_strictly(shared):
+    state_dict = appendix_a_state_dict(shared)
+    assert len(state_dict) == 250
+    model = build_policy(state_dict)
+    assert list(model.state_dict()) == list(state_dict), "state_dict() order must match the official order"
+    params = sum(p.numel() for p in model.parameters())
+    assert params == 51_001_738  # the parameter total the official scripts print
+
+
+def test_official_key_list_matches(shared):
+    import json
+
+    entries = json.loads((shared / "data" / "official-golden" / "keys_default.json").read_text())
+    ours = RISE().state_dict()
+    assert [e[0] for e in entries] == list(ours)
+    for key, shape, dtype, *_ in entries:
+        assert list(ours[key].shape) == list(shape), key
+        assert str(ours[key].dtype).replace("torch.", "") == dtype.replace("torch.", ""), key
+
+
+def test_save_and_reload_roundtrip(golden_policy, tmp_path):
+    path = tmp_path / "ours.ckpt"
+    save_checkpoint(golden_policy, path)
+    raw = torch.load(path, weights_only=True)
+    assert not any(k.startswith("module.") for k in raw)
+    reloaded = load_policy(path)
+    for key, value in golden_policy.state_dict().items():
+        assert torch.equal(reloaded.state_dict()[key], value), key
+
+
+def test_module_prefix_is_accepted(golden_state_dict, tmp_path):
+    path = tmp_path / "ddp.ckpt"
+    torch.save({"module." + k: v for k, v in golden_state_dict.items()}, path)
+    model = load_policy(path)
+    key = "readout_embed.weight"
+    assert torch.equal(model.state_dict()[key], golden_state_dict[key])
+
+
+def test_missing_and_unexpected_keys_are_named(golden_state_dict):
+    broken = dict(golden_state_dict)
+    del broken["transformer.decoder.norm.weight"]
+    broken["transformer.decoder.norm.gamma"] = torch.zeros(512)
+    with pytest.raises(CheckpointError) as err:
+        build_policy(broken)
+    message = str(err.value)
+    assert "transformer.decoder.norm.weight" in message and "missing" in message
+    assert "transformer.decoder.norm.gamma" in message and "unexpected" in message
+
+
+def test_dropped_dummy_variable_is_an_error(golden_state_dict):
+    broken = {k: v for k, v in golden_state_dict.items() if "_dummy_variable" not in k}
+    with pytest.raises(CheckpointError, match="_dummy_variable"):
+        build_policy(broken)
+
+
+def test_shape_mismatch_is_named(golden_state_dict):
+    broken = dict(golden_state_dict)
+    broken["transformer.encoder.layers.0.norm1.bias"] = torch.zeros(256)
+    with pytest.raises(CheckpointError, match=r"encoder\.layers\.0\.norm1\.bias"):
+        build_policy(broken)
+
+
+def test_not_a_state_dict(tmp_path):
+    path = tmp_path / "junk.ckpt"
+    path.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError):
+        load_policy(path)
+    torch.save({"epoch": 3, "state": [1, 2]}, tmp_path / "dict.ckpt")
+    with pytest.raises(CheckpointError, match="bare state_dict"):
+        load_policy(tmp_path / "dict.ckpt")
+
+
+class Payload:
+    """Any class: a weights-only load must refuse to construct it."""
+
+
+def test_pickled_objects_are_refused(tmp_path):
+    path = tmp_path / "evil.ckpt"
+    torch.save({"x": Payload()}, path)
+    with pytest.raises(CheckpointError, match="weights-only"):
+        load_policy(path)
+
+
+def test_sizes_are_inferred_from_shapes():
+    small = RiseConfig(
+        obs_feature_dim=384, hidden_dim=384, dim_feedforward=512, num_encoder_layers=2, down_dims=(128, 256)
+    )
+    state_dict = RISE(small).state_dict()
+    inferred = infer_config(state_dict)
+    for name in ("obs_feature_dim", "hidden_dim", "dim_feedforward", "num_encoder_layers", "down_dims"):
+        assert getattr(inferred, name) == getattr(small, name), name
+    model = build_policy(state_dict, nheads=4)
+    assert model.config.nheads == 4
+    with pytest.raises(CheckpointError, match="contradict"):
+        build_policy(state_dict, hidden_dim=512, obs_feature_dim=512)

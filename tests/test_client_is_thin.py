@@ -1,0 +1,23 @@
+"""The robot-side client must import without torch, onnxruntime or open3d."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+CHECK = """
+import importlib, pkgutil, sys
+import rise_serve.client as client
+for info in pkgutil.walk_packages(client.__path__, "rise_serve.client."):
+    importlib.import_module(info.name)
+heavy = sorted(m for m in ("torch", "onnxruntime", "open3d", "onnx") if m in sys.modules)
+print("loaded:", len([m for m in sys.modules if m.startswith("rise_serve.client")]))
+print("heavy:", heavy)
+"""
+
+
+def test_client_imports_without_heavy_dependencies():
+    result = subprocess.run([sys.executable, "-c", CHECK], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert "heavy: []" in result.stdout, result.stdout
+    assert int(result.stdout.split("loaded:")[1].split()[0]) >= 3

@@ -1,0 +1,110 @@
+"""rise-infer and the eager pipeline on real frames: finite, deterministic, batch-invariant."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from rise_serve.client.frames import RGBD
+from rise_serve.client.recorded import RecordedFrames
+from rise_serve.model.config import ProcessingConfig, processing_preset
+from rise_serve.model.inference import EagerPipeline, noise_from_seed
+from rise_serve.model.policy import EmptyCloudError
+
+
+def run_cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "rise_serve.model.infer_cli", *args], capture_output=True, text=True, timeout=300
+    )
+
+
+@pytest.fixture(scope="module")
+def pipeline(golden_policy):
+    return EagerPipeline(golden_policy, ProcessingConfig())
+
+
+def test_cli_reproduces_the_official_actions(golden_ckpt, frames_dir, golden, tmp_path):
+    out = tmp_path / "chunk.npz"
+    # the golden noise is numpy default_rng(1000), which is what --seed uses
+    result = run_cli("--ckpt", str(golden_ckpt), "--frames", str(frames_dir), "--index", "0", "--seed", "1000",
+                     "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    for stage in ("preprocess", "encoder", "transformer", "diffusion"):
+        assert stage in result.stdout
+    saved = np.load(out)
+    assert saved["actions"].shape == (20, 10) and saved["actions"].dtype == np.float32
+    np.testing.assert_allclose(saved["actions_normalized"], golden["actions_normalized"][0], atol=1e-4, rtol=0)
+    np.testing.assert_allclose(saved["actions"], golden["actions_camera"], atol=1e-4, rtol=0)
+    assert int(saved["num_tokens"]) == int(golden["num_tokens"])
+
+
+def test_cli_cloud_input_and_noise_file(golden_ckpt, frames_dir, golden, tmp_path, pipeline):
+    from rise_serve.model.preprocess import rgbd_to_points
+
+    frame = RecordedFrames(frames_dir).frame(0)
+    points = rgbd_to_points(frame, ProcessingConfig())
+    cloud = np.concatenate([np.asarray(points.points), np.asarray(points.colors)], 1).astype(np.float32)
+    np.save(tmp_path / "cloud.npy", cloud)
+    np.save(tmp_path / "noise.npy", golden["noise"])
+    out = tmp_path / "chunk.npz"
+    result = run_cli("--ckpt", str(golden_ckpt), "--cloud", str(tmp_path / "cloud.npy"),
+                     "--noise", str(tmp_path / "noise.npy"), "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    # float32 xyz input differs from open3d's float64 points, so compare loosely with the official result
+    np.testing.assert_allclose(np.load(out)["actions_normalized"], golden["actions_normalized"][0], atol=5e-3)
+
+
+def test_cli_reports_a_bad_checkpoint(tmp_path, frames_dir):
+    bad = tmp_path / "bad.ckpt"
+    bad.write_bytes(b"nope")
+    result = run_cli("--ckpt", str(bad), "--frames", str(frames_dir), "--out", str(tmp_path / "o.npz"))
+    assert result.returncode == 2
+    assert "weights-only" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_real_frames_give_finite_deterministic_actions(pipeline, frames_dir):
+    frames = RecordedFrames(frames_dir)
+    noise = noise_from_seed(7, 20, 10)[None]
+    for index in frames.indices[::10]:
+        cloud = pipeline.prepare(frames.frame(index))
+        first = pipeline.run([cloud], noise).chunks[0]
+        again = pipeline.run([pipeline.prepare(frames.frame(index))], noise).chunks[0]
+        assert np.isfinite(first.actions).all()
+        assert np.abs(first.actions_normalized).max() <= 1.0
+        assert np.array_equal(first.actions, again.actions)
+    other = pipeline.run([cloud], noise_from_seed(8, 20, 10)[None]).chunks[0]
+    assert not np.allclose(other.actions, first.actions)
+
+
+def test_batch_equals_single_inference(pipeline, frames_dir):
+    frames = RecordedFrames(frames_dir)
+    clouds = [pipeline.prepare(frames.frame(i)) for i in (0, 15, 29)]
+    noise = np.stack([noise_from_seed(s, 20, 10) for s in (1, 2, 3)])
+    batched = pipeline.run(clouds, noise).chunks
+    assert len({c.num_tokens for c in batched}) > 1, "the test needs samples with different token counts"
+    for i, cloud in enumerate(clouds):
+        single = pipeline.run([cloud], noise[i : i + 1]).chunks[0]
+        assert single.num_tokens == batched[i].num_tokens
+        np.testing.assert_allclose(batched[i].actions_normalized, single.actions_normalized, atol=2e-5, rtol=0)
+
+
+def test_empty_workspace_is_a_clear_error(pipeline, frames_dir):
+    frame = RecordedFrames(frames_dir).frame(0)
+    far = RGBD(color=frame.color, depth=np.full_like(frame.depth, 2500), intrinsics=frame.intrinsics)
+    with pytest.raises(EmptyCloudError, match="workspace"):
+        pipeline.prepare(far)
+
+
+def test_legacy_preset_rescales_translation(golden_policy, frames_dir):
+    frame = RecordedFrames(frames_dir).frame(0)
+    noise = noise_from_seed(3, 20, 10)[None]
+    new = EagerPipeline(golden_policy, ProcessingConfig())
+    old = EagerPipeline(golden_policy, processing_preset("legacy-2024"))
+    a = new.run([new.prepare(frame)], noise).chunks[0]
+    b = old.run([old.prepare(frame)], noise).chunks[0]
+    assert np.array_equal(a.actions_normalized, b.actions_normalized)
+    # x: (a+1)/2 * 1.0 - 0.5 versus (a+1)/2 * 0.7 - 0.35, i.e. exactly 0.7 times
+    np.testing.assert_allclose(b.actions[:, 0], a.actions[:, 0] * 0.7, atol=1e-6)
