@@ -12,7 +12,6 @@ import time
 from pathlib import Path
 
 import torch
-
 from common import default_frames, golden_checkpoint, median
 from rise_serve.client.recorded import RecordedFrames
 from rise_serve.model.checkpoint import load_policy
@@ -43,9 +42,13 @@ def main() -> None:
             total = (time.perf_counter() - start) * 1e3
             if run == 0:
                 continue  # warm-up
-            for name, value in (("preprocess", prep), ("encoder", out.times.encoder),
-                                ("transformer", out.times.transformer), ("diffusion", out.times.diffusion),
-                                ("total", total)):
+            for name, value in (
+                ("preprocess", prep),
+                ("encoder", out.times.encoder),
+                ("transformer", out.times.transformer),
+                ("diffusion", out.times.diffusion),
+                ("total", total),
+            ):
                 rows[name].append(value)
         cells = " | ".join(f"{median(rows[k]):.1f}" for k in rows)
         print(f"| {threads} | {cells} |", flush=True)

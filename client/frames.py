@@ -53,7 +53,9 @@ class RGBD:
                 f"depth {self.depth.shape} and color {self.color.shape[:2]} sizes differ: align depth to colour"
             )
         if not (isinstance(self.depth_scale, int | float) and math.isfinite(self.depth_scale) and self.depth_scale > 0):
-            raise ValueError(f"depth_scale must be a positive finite number of metres per unit, got {self.depth_scale!r}")
+            raise ValueError(
+                f"depth_scale must be a positive finite number of metres per unit, got {self.depth_scale!r}"
+            )
         if not math.isfinite(self.capture_time):
             raise ValueError("capture_time must be finite")
 

@@ -46,22 +46,48 @@ def matrix_to_quaternion(matrix: np.ndarray) -> np.ndarray:
     m = np.asarray(matrix, dtype=np.float64)
     m00, m11, m22 = m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]
     # 4 * q_i^2 for i = w, x, y, z; the largest one gives a stable division.
-    squares = np.stack(
-        [1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], axis=-1
-    )
+    squares = np.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], axis=-1)
     best = np.argmax(squares, axis=-1)
     root = np.sqrt(np.maximum(np.take_along_axis(squares, best[..., None], -1)[..., 0], 1e-300))
     s = 2.0 * root  # = 4 * q_best
     candidates = np.stack(
         [
-            np.stack([root / 2, (m[..., 2, 1] - m[..., 1, 2]) / s, (m[..., 0, 2] - m[..., 2, 0]) / s,
-                      (m[..., 1, 0] - m[..., 0, 1]) / s], -1),
-            np.stack([(m[..., 2, 1] - m[..., 1, 2]) / s, root / 2, (m[..., 0, 1] + m[..., 1, 0]) / s,
-                      (m[..., 0, 2] + m[..., 2, 0]) / s], -1),
-            np.stack([(m[..., 0, 2] - m[..., 2, 0]) / s, (m[..., 0, 1] + m[..., 1, 0]) / s, root / 2,
-                      (m[..., 1, 2] + m[..., 2, 1]) / s], -1),
-            np.stack([(m[..., 1, 0] - m[..., 0, 1]) / s, (m[..., 0, 2] + m[..., 2, 0]) / s,
-                      (m[..., 1, 2] + m[..., 2, 1]) / s, root / 2], -1),
+            np.stack(
+                [
+                    root / 2,
+                    (m[..., 2, 1] - m[..., 1, 2]) / s,
+                    (m[..., 0, 2] - m[..., 2, 0]) / s,
+                    (m[..., 1, 0] - m[..., 0, 1]) / s,
+                ],
+                -1,
+            ),
+            np.stack(
+                [
+                    (m[..., 2, 1] - m[..., 1, 2]) / s,
+                    root / 2,
+                    (m[..., 0, 1] + m[..., 1, 0]) / s,
+                    (m[..., 0, 2] + m[..., 2, 0]) / s,
+                ],
+                -1,
+            ),
+            np.stack(
+                [
+                    (m[..., 0, 2] - m[..., 2, 0]) / s,
+                    (m[..., 0, 1] + m[..., 1, 0]) / s,
+                    root / 2,
+                    (m[..., 1, 2] + m[..., 2, 1]) / s,
+                ],
+                -1,
+            ),
+            np.stack(
+                [
+                    (m[..., 1, 0] - m[..., 0, 1]) / s,
+                    (m[..., 0, 2] + m[..., 2, 0]) / s,
+                    (m[..., 1, 2] + m[..., 2, 1]) / s,
+                    root / 2,
+                ],
+                -1,
+            ),
         ],
         axis=-2,
     )

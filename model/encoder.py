@@ -6,13 +6,19 @@ so that `state_dict()` keys are identical (`sparse_encoder.cloud_encoder.layer1.
 
 from __future__ import annotations
 
+import logging
+from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import nn
 
 from .positional import SparsePositionalEncoding
 from .sparse import SparseBatchNorm, SparseConv3d, SparsePool3d, SparseReLU, SparseTensor
+from .sparse.me_order import me_token_order
+
+log = logging.getLogger(__name__)
 
 
 class BasicBlock(nn.Module):
@@ -70,6 +76,18 @@ class Tokens:
     num_cells: torch.Tensor  # [B] int64, encoder output cells per sample before truncation
 
 
+def require_tokens(tokens: Tokens) -> Tokens:
+    """Refuse samples without tokens: attention over an all-masked key set returns NaN."""
+    empty = (tokens.num_tokens == 0).nonzero().flatten().tolist()
+    if empty:
+        raise EmptyCloudError(f"samples {empty} have no points in the workspace")
+    return tokens
+
+
+class EmptyCloudError(ValueError):
+    """No points survive the workspace crop, so there is nothing to condition on."""
+
+
 class Sparse3DEncoder(nn.Module):
     """Cloud -> at most `max_num_token` tokens per sample, zero-padded, with a padding mask."""
 
@@ -86,23 +104,54 @@ class Sparse3DEncoder(nn.Module):
         self.cloud_encoder = ResNet14(input_dim, output_dim, init_dim, planes)
         self.position_embedding = SparsePositionalEncoding(output_dim)
 
-    def forward(self, cloud: SparseTensor, batch_size: int) -> Tokens:
+    def forward(
+        self, cloud: SparseTensor, batch_size: int, source_coords: Sequence[np.ndarray] | None = None
+    ) -> Tokens:
+        """Tokens for `batch_size` samples.
+
+        source_coords: each sample's voxel coordinates [N_i, 3] as fed to the official network
+        (before duplicate removal, official row order). A sample with more than `max_num_token`
+        cells keeps the cells MinkowskiEngine would keep: the first ones in ME's hash-table row
+        order, replayed by `sparse.me_order`. Without it, such a sample keeps the
+        lexicographically first cells, which is not the official choice.
+        """
         out = self.cloud_encoder(cloud)
         coords, feats = out.coords, out.feats
         batch = coords[:, 0]
         counts = torch.bincount(batch, minlength=batch_size)
         if counts.numel() > batch_size:
             raise ValueError(f"sparse tensor has batch indices beyond batch_size={batch_size}")
-        # Output rows are grouped by sample (lexicographic coordinate order), so each
-        # sample's first rows are a contiguous slice; its rank inside the slice is the slot.
+        # Output rows are grouped by sample (lexicographic coordinate order), so a row's rank
+        # inside its sample's slice is its default slot.
         starts = torch.cumsum(counts, 0) - counts
-        rank = torch.arange(len(batch), device=batch.device) - starts[batch]
-        keep = rank < self.max_num_token
+        slot = torch.arange(len(batch), device=batch.device) - starts[batch]
+        for b in (counts > self.max_num_token).nonzero().flatten().tolist():
+            if source_coords is None:
+                log.warning(
+                    "sample %d has %d cells > %d tokens and no source coordinates: keeping the "
+                    "lexicographically first cells, not the official ones",
+                    b,
+                    int(counts[b]),
+                    self.max_num_token,
+                )
+                continue
+            rows = slice(int(starts[b]), int(starts[b] + counts[b]))
+            slot[rows] = _official_slots(coords[rows, 1:], source_coords[b], self.max_num_token)
+        keep = (slot >= 0) & (slot < self.max_num_token)
         width = feats.shape[1]
         tokens = feats.new_zeros(batch_size, self.max_num_token, width)
         pos = feats.new_zeros(batch_size, self.max_num_token, width)
-        tokens[batch[keep], rank[keep]] = feats[keep]
-        pos[batch[keep], rank[keep]] = self.position_embedding(coords[keep, 1:])
+        tokens[batch[keep], slot[keep]] = feats[keep]
+        pos[batch[keep], slot[keep]] = self.position_embedding(coords[keep, 1:])
         num_tokens = counts.clamp(max=self.max_num_token)
         padding_mask = torch.arange(self.max_num_token, device=batch.device).unsqueeze(0) >= num_tokens.unsqueeze(1)
         return Tokens(tokens=tokens, pos=pos, padding_mask=padding_mask, num_tokens=num_tokens, num_cells=counts)
+
+
+def _official_slots(cells: torch.Tensor, source: np.ndarray, limit: int) -> torch.Tensor:
+    """Slot of each stride-32 cell in ME's row order for this sample alone; -1 beyond `limit`."""
+    source = np.asarray(source)
+    with_batch = np.concatenate([np.zeros((len(source), 1), dtype=np.int32), source.astype(np.int32)], axis=1)
+    official = me_token_order(with_batch)[:limit, 1:]
+    rank = {tuple(c): i for i, c in enumerate(official.tolist())}
+    return torch.tensor([rank.get(tuple(c), -1) for c in cells.tolist()], dtype=torch.int64, device=cells.device)

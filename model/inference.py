@@ -125,7 +125,7 @@ class EagerPipeline:
         noise = check_noise(noise, len(clouds), self.config)
         watch = Stopwatch()
         with watch.stage("encoder"):
-            tokens = self.policy.encode(collate(clouds, self.device), len(clouds))
+            tokens = self.policy.encode(collate(clouds, self.device), len(clouds), [c.coords for c in clouds])
         with watch.stage("transformer"):
             readout = self.policy.readout(tokens)
         with watch.stage("diffusion"):

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
+import numpy as np
 import torch
 from torch import nn
 
 from .config import RiseConfig
 from .diffusion import DiffusionUNetPolicy
-from .encoder import Sparse3DEncoder, Tokens
+from .encoder import EmptyCloudError, Sparse3DEncoder, Tokens, require_tokens
 from .sparse import SparseTensor
 from .transformer import Transformer
 
@@ -45,21 +48,23 @@ class RISE(nn.Module):
         )
         self.readout_embed = nn.Embedding(1, config.hidden_dim)
 
-    def encode(self, cloud: SparseTensor, batch_size: int) -> Tokens:
-        tokens = self.sparse_encoder(cloud, batch_size)
-        empty = (tokens.num_tokens == 0).nonzero().flatten().tolist()
-        if empty:
-            # An all-masked sample makes attention return NaN; refuse instead.
-            raise EmptyCloudError(f"samples {empty} have no points in the workspace")
-        return tokens
+    def encode(self, cloud: SparseTensor, batch_size: int, source_coords: Sequence[np.ndarray] | None = None) -> Tokens:
+        """See `Sparse3DEncoder.forward` for `source_coords` (needed for official token choice)."""
+        return require_tokens(self.sparse_encoder(cloud, batch_size, source_coords))
 
     def readout(self, tokens: Tokens) -> torch.Tensor:
         return self.transformer(tokens.tokens, tokens.pos, tokens.padding_mask, self.readout_embed.weight)
 
-    def forward(self, cloud: SparseTensor, batch_size: int, noise: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self,
+        cloud: SparseTensor,
+        batch_size: int,
+        noise: torch.Tensor,
+        source_coords: Sequence[np.ndarray] | None = None,
+    ) -> torch.Tensor:
         """Normalised action chunks [B, T, A] (camera frame, all values in [-1, 1])."""
-        return self.action_decoder.predict_action(self.readout(self.encode(cloud, batch_size)), noise)
+        tokens = self.encode(cloud, batch_size, source_coords)
+        return self.action_decoder.predict_action(self.readout(tokens), noise)
 
 
-class EmptyCloudError(ValueError):
-    """No points survive the workspace crop, so there is nothing to condition on."""
+__all__ = ["RISE", "EmptyCloudError"]

@@ -6,6 +6,7 @@ match: `down_modules.0.0.blocks.0.block.0.weight`, `cond_encoder.1.weight`, ...
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import torch
@@ -99,7 +100,7 @@ class ConditionalUnet1D(nn.Module):
     ):
         super().__init__()
         all_dims = [input_dim, *down_dims]
-        in_out = list(zip(all_dims[:-1], all_dims[1:], strict=True))
+        in_out = list(itertools.pairwise(all_dims))
         cond_dim = diffusion_step_embed_dim + global_cond_dim
         dsed = diffusion_step_embed_dim
 

@@ -20,6 +20,25 @@ def shared_dir() -> Path:
     pytest.skip("reference data not found: set RISE_SHARED_DIR to the shared/ folder")
 
 
+@pytest.fixture(scope="session", autouse=True)
+def isolated_export_cache(tmp_path_factory) -> Path:
+    """Every test (and every process a test starts) exports into a private cache."""
+    path = tmp_path_factory.mktemp("export-cache")
+    os.environ["RISE_SERVE_CACHE"] = str(path)
+    return path
+
+
+@pytest.fixture(scope="session")
+def golden_bundle(golden_ckpt, isolated_export_cache):
+    """The golden checkpoint exported once with default settings, into the session's cache.
+
+    Processes started by tests (rise-infer, rise-serve) find it there instead of exporting again.
+    """
+    from rise_serve.export.cache import resolve_bundle
+
+    return resolve_bundle(golden_ckpt, cache=isolated_export_cache)
+
+
 @pytest.fixture(scope="session")
 def shared() -> Path:
     return shared_dir()

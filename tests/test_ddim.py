@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import pytest
 import torch
-
 from rise_serve.model.ddim import DDIMSchedule
 
 diffusers = pytest.importorskip("diffusers")
@@ -32,7 +31,9 @@ def test_timesteps_match(steps):
 
 def test_reference_values_from_the_specification():
     # rise-reference §1.5: alpha-bar at t = 0, 5, 50, 95 (derived by hand there).
-    alphas = torch.cumprod(1 - diffusers.DDIMScheduler(num_train_timesteps=100, beta_schedule="squaredcos_cap_v2").betas, 0)
+    alphas = torch.cumprod(
+        1 - diffusers.DDIMScheduler(num_train_timesteps=100, beta_schedule="squaredcos_cap_v2").betas, 0
+    )
     ours = DDIMSchedule.official(100, 20)
     for t, expected in ((95, 0.003881), (50, 0.47827), (5, 0.98897)):
         index = ours.timesteps.index(t)

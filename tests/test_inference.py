@@ -7,7 +7,6 @@ import sys
 
 import numpy as np
 import pytest
-
 from rise_serve.client.frames import RGBD
 from rise_serve.client.recorded import RecordedFrames
 from rise_serve.model.config import ProcessingConfig, processing_preset
@@ -17,7 +16,7 @@ from rise_serve.model.policy import EmptyCloudError
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "rise_serve.model.infer_cli", *args], capture_output=True, text=True, timeout=300
+        [sys.executable, "-m", "rise_serve.export.infer_cli", *args], capture_output=True, text=True, timeout=300
     )
 
 
@@ -26,11 +25,24 @@ def pipeline(golden_policy):
     return EagerPipeline(golden_policy, ProcessingConfig())
 
 
-def test_cli_reproduces_the_official_actions(golden_ckpt, frames_dir, golden, tmp_path):
+@pytest.mark.parametrize("engine", ["eager", "onnx"])
+def test_cli_reproduces_the_official_actions(golden_ckpt, golden_bundle, frames_dir, golden, tmp_path, engine):
     out = tmp_path / "chunk.npz"
     # the golden noise is numpy default_rng(1000), which is what --seed uses
-    result = run_cli("--ckpt", str(golden_ckpt), "--frames", str(frames_dir), "--index", "0", "--seed", "1000",
-                     "--out", str(out))
+    result = run_cli(
+        "--ckpt",
+        str(golden_ckpt),
+        "--engine",
+        engine,
+        "--frames",
+        str(frames_dir),
+        "--index",
+        "0",
+        "--seed",
+        "1000",
+        "--out",
+        str(out),
+    )
     assert result.returncode == 0, result.stderr
     for stage in ("preprocess", "encoder", "transformer", "diffusion"):
         assert stage in result.stdout
@@ -50,8 +62,18 @@ def test_cli_cloud_input_and_noise_file(golden_ckpt, frames_dir, golden, tmp_pat
     np.save(tmp_path / "cloud.npy", cloud)
     np.save(tmp_path / "noise.npy", golden["noise"])
     out = tmp_path / "chunk.npz"
-    result = run_cli("--ckpt", str(golden_ckpt), "--cloud", str(tmp_path / "cloud.npy"),
-                     "--noise", str(tmp_path / "noise.npy"), "--out", str(out))
+    result = run_cli(
+        "--ckpt",
+        str(golden_ckpt),
+        "--engine",
+        "eager",
+        "--cloud",
+        str(tmp_path / "cloud.npy"),
+        "--noise",
+        str(tmp_path / "noise.npy"),
+        "--out",
+        str(out),
+    )
     assert result.returncode == 0, result.stderr
     # float32 xyz input differs from open3d's float64 points, so compare loosely with the official result
     np.testing.assert_allclose(np.load(out)["actions_normalized"], golden["actions_normalized"][0], atol=5e-3)
@@ -60,7 +82,9 @@ def test_cli_cloud_input_and_noise_file(golden_ckpt, frames_dir, golden, tmp_pat
 def test_cli_reports_a_bad_checkpoint(tmp_path, frames_dir):
     bad = tmp_path / "bad.ckpt"
     bad.write_bytes(b"nope")
-    result = run_cli("--ckpt", str(bad), "--frames", str(frames_dir), "--out", str(tmp_path / "o.npz"))
+    result = run_cli(
+        "--ckpt", str(bad), "--engine", "eager", "--frames", str(frames_dir), "--out", str(tmp_path / "o.npz")
+    )
     assert result.returncode == 2
     assert "weights-only" in result.stderr and "Traceback" not in result.stderr
 

@@ -31,7 +31,12 @@ def pack_keys(coords: torch.Tensor) -> torch.Tensor:
     """(batch, x, y, z) rows -> one int64 key each; ascending keys = lexicographic rows."""
     c = coords.to(torch.int64)
     shifted = c[:, 1:] + _COORD_OFFSET
-    return (c[:, 0] << (3 * _COORD_BITS)) | (shifted[:, 0] << (2 * _COORD_BITS)) | (shifted[:, 1] << _COORD_BITS) | shifted[:, 2]
+    return (
+        (c[:, 0] << (3 * _COORD_BITS))
+        | (shifted[:, 0] << (2 * _COORD_BITS))
+        | (shifted[:, 1] << _COORD_BITS)
+        | shifted[:, 2]
+    )
 
 
 def unpack_keys(keys: torch.Tensor) -> torch.Tensor:

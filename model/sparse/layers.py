@@ -8,6 +8,7 @@ and batch norm wraps a `torch.nn.BatchNorm1d` named `bn`.
 from __future__ import annotations
 
 import math
+from typing import ClassVar
 
 import torch
 from torch import nn
@@ -61,7 +62,7 @@ class SparsePool3d(nn.Module):
     Avg divides by the number of input voxels present in the window, as ME does.
     """
 
-    _REDUCE = {"sum": "sum", "avg": "mean", "max": "amax"}
+    _REDUCE: ClassVar[dict[str, str]] = {"sum": "sum", "avg": "mean", "max": "amax"}
 
     def __init__(self, kernel_size: int, stride: int, mode: str = "sum"):
         super().__init__()
@@ -81,7 +82,9 @@ class SparsePool3d(nn.Module):
         out_rows = torch.arange(kmap.num_out, device=x.feats.device).unsqueeze(1).expand_as(present)[present]
         index = out_rows.unsqueeze(1).expand(-1, x.feats.shape[1])
         out = x.feats.new_zeros(kmap.num_out, x.feats.shape[1])
-        out = out.scatter_reduce(0, index, x.feats[kmap.neighbours[present]], self._REDUCE[self.mode], include_self=False)
+        out = out.scatter_reduce(
+            0, index, x.feats[kmap.neighbours[present]], self._REDUCE[self.mode], include_self=False
+        )
         return x.with_feats(out, out_stride)
 
 

@@ -11,10 +11,14 @@ import numpy as np
 import torch
 
 from ..client.recorded import RecordedFrames
-from .checkpoint import CheckpointError, load_policy
-from .config import processing_preset
-from .inference import EagerPipeline, noise_from_seed
-from .policy import EmptyCloudError
+from ..model.checkpoint import CheckpointError, load_policy
+from ..model.config import processing_preset
+from ..model.inference import EagerPipeline, Pipeline, noise_from_seed
+from ..model.policy import EmptyCloudError
+from .bundle import BundleError, is_bundle
+from .cache import resolve_bundle
+from .exporter import ExportError, ExportSettings
+from .runtime import OnnxPipeline, RuntimeOptions
 
 DESCRIPTION = """\
 Run a RISE checkpoint on one RGB-D frame (or a point cloud) and write the action chunk.
@@ -23,6 +27,10 @@ The output .npz holds `actions` [T, 10] (camera frame: xyz metres, rot6d = first
 the rotation matrix, gripper width metres), `actions_normalized` [T, 10] (the raw policy
 output in [-1, 1]) and `num_tokens`. With the same weights, frame and initial noise the
 result equals the official RISE implementation's.
+
+--ckpt takes a checkpoint or a bundle made by rise-export. By default the exported ONNX
+pipeline runs; a checkpoint is exported on first use and cached (see --engine and
+$RISE_SERVE_CACHE). --engine eager runs the PyTorch model directly (checkpoints only).
 """
 
 EPILOG = """\
@@ -36,7 +44,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="rise-infer", description=DESCRIPTION, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument("--ckpt", required=True, type=Path, help="official RISE checkpoint (a bare state_dict)")
+    p.add_argument("--ckpt", required=True, type=Path, help="official RISE checkpoint, or a bundle directory")
+    p.add_argument(
+        "--engine",
+        choices=("onnx", "eager"),
+        default="onnx",
+        help="onnx: exported bundle (default); eager: the PyTorch model (reference)",
+    )
     source = p.add_mutually_exclusive_group(required=True)
     source.add_argument("--frames", type=Path, help="recorded-frame folder (color/, depth/, intrinsics.json)")
     source.add_argument("--cloud", type=Path, help="float32 [N, 6] .npy: camera-frame xyz metres + rgb in [0, 1]")
@@ -51,7 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--nheads", type=int, help="attention heads, if the checkpoint was not trained with 8")
     p.add_argument("--num-action", type=int, help="action horizon, if the checkpoint was not trained with 20")
-    p.add_argument("--threads", type=int, default=torch.get_num_threads(), help="torch CPU threads")
+    p.add_argument("--threads", type=int, default=0, help="CPU threads for torch and ONNX Runtime (0 = all cores)")
     p.add_argument("--out", required=True, type=Path, help="output .npz")
     return p
 
@@ -65,13 +79,24 @@ def load_noise(path: Path, horizon: int, action_dim: int) -> np.ndarray:
     return noise
 
 
+def build_pipeline(args: argparse.Namespace) -> Pipeline:
+    preset = "legacy-2024" if args.legacy_ranges else "official"
+    if args.engine == "eager":
+        if is_bundle(args.ckpt):
+            raise ValueError("--engine eager needs the checkpoint itself, not a bundle")
+        if args.threads:
+            torch.set_num_threads(args.threads)
+        overrides = {k: v for k, v in (("nheads", args.nheads), ("num_action", args.num_action)) if v is not None}
+        return EagerPipeline(load_policy(args.ckpt, **overrides), processing_preset(preset))
+    settings = ExportSettings(preset=preset, nheads=args.nheads, num_action=args.num_action)
+    bundle = resolve_bundle(args.ckpt, settings, progress=sys.stderr.isatty())
+    return OnnxPipeline(bundle, RuntimeOptions(threads=args.threads))
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    torch.set_num_threads(args.threads)
-    overrides = {k: v for k, v in (("nheads", args.nheads), ("num_action", args.num_action)) if v is not None}
     try:
-        policy = load_policy(args.ckpt, **overrides)
-        pipeline = EagerPipeline(policy, processing_preset("legacy-2024" if args.legacy_ranges else "official"))
+        pipeline = build_pipeline(args)
         config = pipeline.config
         if args.noise is not None:
             noise = load_noise(args.noise, config.num_action, config.action_dim)
@@ -87,17 +112,20 @@ def main(argv: list[str] | None = None) -> int:
         cloud = pipeline.prepare(source)
         preprocess_ms = (time.perf_counter() - start) * 1e3
         out = pipeline.run([cloud], noise[None])
-    except (CheckpointError, EmptyCloudError, FileNotFoundError, ValueError) as exc:
+    except (CheckpointError, BundleError, ExportError, EmptyCloudError, FileNotFoundError, ValueError) as exc:
         print(f"rise-infer: error: {exc}", file=sys.stderr)
         return 2
     chunk = out.chunks[0]
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(
-        args.out, actions=chunk.actions, actions_normalized=chunk.actions_normalized, num_tokens=chunk.num_tokens
-    )
+    np.savez(args.out, actions=chunk.actions, actions_normalized=chunk.actions_normalized, num_tokens=chunk.num_tokens)
     times = out.times
-    rows = [("preprocess", preprocess_ms), ("encoder", times.encoder), ("transformer", times.transformer),
-            ("diffusion", times.diffusion), ("total", preprocess_ms + times.total())]
+    rows = [
+        ("preprocess", preprocess_ms),
+        ("encoder", times.encoder),
+        ("transformer", times.transformer),
+        ("diffusion", times.diffusion),
+        ("total", preprocess_ms + times.total()),
+    ]
     print(f"{len(cloud)} points, {chunk.num_tokens} tokens -> {args.out}")
     print(f"{'stage':<12} {'ms':>8}")
     for name, ms in rows:

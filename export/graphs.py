@@ -1,0 +1,43 @@
+"""The exportable pieces of RISE: small nn.Modules with plain tensor inputs and outputs."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from ..model.diffusion import DDIMSampler
+from ..model.policy import RISE
+
+
+class TransformerGraph(nn.Module):
+    """(tokens [B, N, C], pos [B, N, C], padding_mask [B, N] bool) -> readout [B, C]."""
+
+    def __init__(self, policy: RISE):
+        super().__init__()
+        self.transformer = policy.transformer
+        self.register_buffer("query", policy.readout_embed.weight.detach().clone())
+
+    def forward(self, tokens: torch.Tensor, pos: torch.Tensor, padding_mask: torch.Tensor) -> torch.Tensor:
+        return self.transformer(tokens, pos, padding_mask, self.query)
+
+
+class UnetStepGraph(nn.Module):
+    """(sample [B, T, A], timestep [1] int64, readout [B, C]) -> predicted noise [B, T, A]."""
+
+    def __init__(self, policy: RISE):
+        super().__init__()
+        self.unet = policy.action_decoder.model
+
+    def forward(self, sample: torch.Tensor, timestep: torch.Tensor, readout: torch.Tensor) -> torch.Tensor:
+        return self.unet(sample, timestep, readout)
+
+
+class SamplerGraph(nn.Module):
+    """(readout [B, C], noise [B, T, A]) -> normalised actions [B, T, A]: every DDIM step in one graph."""
+
+    def __init__(self, policy: RISE, num_inference_steps: int | None = None):
+        super().__init__()
+        self.sampler: DDIMSampler = policy.action_decoder.sampler(num_inference_steps)
+
+    def forward(self, readout: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        return self.sampler(readout, noise)

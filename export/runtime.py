@@ -1,0 +1,148 @@
+"""The serving pipeline: sparse encoder in PyTorch, transformer and diffusion in ONNX Runtime.
+
+A batch of B frames is one encoder call and one call per ONNX model.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from ..client.frames import RGBD
+from ..model.batching import collate
+from ..model.ddim import DDIMSchedule
+from ..model.encoder import Sparse3DEncoder, require_tokens
+from ..model.inference import BatchOutput, Chunk, StageTimes, Stopwatch, check_noise, prepare_checked
+from ..model.postprocess import unnormalize_actions
+from ..model.preprocess import Cloud
+from .bundle import DIFFUSION_FILES, ENCODER_FILE, TRANSFORMER_FILE, Bundle, BundleError
+
+_PROVIDERS = {
+    "cpu": "CPUExecutionProvider",
+    "cuda": "CUDAExecutionProvider",
+    "tensorrt": "TensorrtExecutionProvider",
+}
+
+
+def _help(text: str, default: Any) -> Any:
+    return field(default=default, metadata={"help": text})
+
+
+@dataclass(frozen=True)
+class RuntimeOptions:
+    """How the pipeline uses the hardware."""
+
+    device: str = _help("'cpu' or 'cuda' (the encoder's torch device and the default ONNX provider)", "cpu")
+    threads: int = _help("CPU threads for torch and ONNX Runtime; 0 = one per core", 0)
+    providers: tuple[str, ...] = _help(
+        "ONNX Runtime providers in priority order: cpu, cuda, tensorrt; empty = chosen from the device", ()
+    )
+
+    def __post_init__(self) -> None:
+        if self.device not in ("cpu", "cuda"):
+            raise ValueError(f"device must be 'cpu' or 'cuda', got {self.device!r}")
+        if self.threads < 0:
+            raise ValueError("threads must be >= 0")
+        unknown = [p for p in self.providers if p not in _PROVIDERS]
+        if unknown:
+            raise ValueError(f"unknown providers {unknown}; choose from {sorted(_PROVIDERS)}")
+
+    def resolved_threads(self) -> int:
+        return self.threads or os.cpu_count() or 1
+
+    def ort_providers(self) -> list[str]:
+        import onnxruntime as ort
+
+        wanted = list(self.providers) or (["cuda", "cpu"] if self.device == "cuda" else ["cpu"])
+        available = set(ort.get_available_providers())
+        missing = [p for p in wanted if _PROVIDERS[p] not in available]
+        if missing:
+            raise RuntimeError(
+                f"ONNX Runtime providers {missing} are not available here (available: {sorted(available)}); "
+                "install onnxruntime-gpu for cuda/tensorrt or run with --device cpu"
+            )
+        names = [_PROVIDERS[p] for p in wanted]
+        return names if "CPUExecutionProvider" in names else [*names, "CPUExecutionProvider"]
+
+
+def _session(path, options: RuntimeOptions):
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = options.resolved_threads()
+    so.inter_op_num_threads = 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    return ort.InferenceSession(str(path), so, providers=options.ort_providers())
+
+
+class OnnxPipeline:
+    """Bundle-backed pipeline implementing `rise_serve.model.inference.Pipeline`."""
+
+    def __init__(self, bundle: Bundle, options: RuntimeOptions | None = None):
+        self.options = options or RuntimeOptions()
+        self.bundle = bundle
+        self.config = bundle.config
+        self.processing = bundle.processing
+        self.model_id = bundle.model_id
+        self.device = torch.device(self.options.device)
+        torch.set_num_threads(self.options.resolved_threads())
+        self.encoder = self._load_encoder()
+        self.transformer = _session(bundle.path(TRANSFORMER_FILE), self.options)
+        self.design = bundle.diffusion_design
+        self.diffusion = _session(bundle.path(DIFFUSION_FILES[self.design]), self.options)
+        self.schedule = DDIMSchedule.official(self.config.num_train_timesteps, self.config.num_inference_steps)
+
+    def _load_encoder(self) -> Sparse3DEncoder:
+        c = self.config
+        encoder = Sparse3DEncoder(c.input_dim, c.obs_feature_dim, c.max_num_token, c.encoder_init_dim, c.encoder_planes)
+        state = torch.load(self.bundle.path(ENCODER_FILE), map_location="cpu", weights_only=True)
+        try:
+            encoder.load_state_dict(state, strict=True)
+        except RuntimeError as exc:
+            raise BundleError(
+                f"{self.bundle.path(ENCODER_FILE)} does not fit the manifest's configuration: {exc}"
+            ) from exc
+        return encoder.eval().to(self.device)
+
+    def prepare(self, frame: RGBD | np.ndarray) -> Cloud:
+        return prepare_checked(frame, self.processing)
+
+    def run(self, clouds: Sequence[Cloud], noise: np.ndarray) -> BatchOutput:
+        noise = check_noise(noise, len(clouds), self.config)
+        watch = Stopwatch()
+        with watch.stage("encoder"), torch.inference_mode():
+            sparse = collate(clouds, self.device)
+            tokens = require_tokens(self.encoder(sparse, len(clouds), [c.coords for c in clouds]))
+            # Padding slots are masked out of attention; dropping the all-padding tail saves
+            # most of the transformer's work (a frame has ~10-60 of the 100 slots filled).
+            used = int(tokens.num_tokens.max())
+            token_np = tokens.tokens[:, :used].cpu().numpy()
+            pos_np = tokens.pos[:, :used].cpu().numpy()
+            mask_np = tokens.padding_mask[:, :used].cpu().numpy()
+        with watch.stage("transformer"):
+            readout = self.transformer.run(None, {"tokens": token_np, "pos": pos_np, "padding_mask": mask_np})[0]
+        with watch.stage("diffusion"):
+            normalized = self._sample(readout, noise)
+        actions = unnormalize_actions(normalized, self.processing)
+        counts = tokens.num_tokens.tolist()
+        chunks = tuple(
+            Chunk(actions=actions[i], actions_normalized=normalized[i], num_tokens=int(counts[i]))
+            for i in range(len(clouds))
+        )
+        return BatchOutput(chunks=chunks, times=StageTimes(**watch.ms))
+
+    def _sample(self, readout: np.ndarray, noise: np.ndarray) -> np.ndarray:
+        if self.design == "unrolled":
+            return self.diffusion.run(None, {"readout": readout, "noise": noise})[0]
+        sample = torch.from_numpy(noise.copy())
+        for index, t in enumerate(self.schedule.timesteps):
+            feed = {"sample": sample.numpy(), "timestep": np.array([t], dtype=np.int64), "readout": readout}
+            eps = torch.from_numpy(self.diffusion.run(None, feed)[0])
+            sample = self.schedule.step(index, sample, eps)
+        return sample.numpy()

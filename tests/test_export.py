@@ -1,0 +1,201 @@
+"""rise-export bundles and the ONNX pipeline: parity, verification, caching, real batching."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from rise_serve.client.recorded import RecordedFrames
+from rise_serve.export.bundle import BUNDLE_FORMAT_VERSION, BundleError, load_bundle, sha256_file
+from rise_serve.export.cache import cache_key, resolve_bundle
+from rise_serve.export.exporter import ExportSettings, export_bundle
+from rise_serve.export.runtime import OnnxPipeline
+from rise_serve.model.config import ProcessingConfig
+from rise_serve.model.inference import EagerPipeline, noise_from_seed
+
+
+@pytest.fixture(scope="module")
+def onnx_pipeline(golden_bundle):
+    return OnnxPipeline(golden_bundle)
+
+
+def test_manifest_describes_the_model(golden_bundle, golden_ckpt):
+    m = golden_bundle.manifest
+    assert m["format_version"] == BUNDLE_FORMAT_VERSION
+    assert m["model"]["config"]["num_action"] == 20 and m["model"]["horizon"] == 20
+    assert m["model"]["action_layout"][:3] == ["x", "y", "z"] and m["model"]["action_layout"][-1] == "width"
+    assert m["model"]["processing"]["workspace_min"] == [-0.5, -0.5, 0.0]
+    assert m["model"]["processing"]["trans_max"] == [0.5, 0.5, 1.0]
+    assert m["diffusion"]["timesteps"] == list(range(95, -1, -5))
+    assert m["source"]["checkpoint_sha256"] == sha256_file(golden_ckpt)
+    for name, entry in m["files"].items():
+        assert entry["sha256"] == sha256_file(golden_bundle.root / name)
+    assert {"torch", "onnx", "onnxruntime"} <= set(m["export"]["versions"])
+    assert m["export"]["opset"] == 17
+    assert m["parity"]["max_abs_diff_normalized"] <= m["parity"]["tolerance"] == 1e-4
+    assert len(m["parity"]["cases"]) >= 3
+
+
+def test_unrolled_graph_shares_weights(golden_bundle):
+    # 20 U-Net evaluations in one graph must not store 20 copies of its 19.6 M parameters.
+    size = (golden_bundle.root / "diffusion.onnx").stat().st_size
+    assert size < 2 * 19_575_818 * 4
+
+
+def test_golden_frame_through_the_bundle(onnx_pipeline, frames_dir, golden):
+    frame = RecordedFrames(frames_dir).frame(0)
+    chunk = onnx_pipeline.run([onnx_pipeline.prepare(frame)], golden["noise"]).chunks[0]
+    np.testing.assert_allclose(chunk.actions_normalized, golden["actions_normalized"][0], atol=1e-4, rtol=0)
+
+
+def test_parity_with_eager_on_every_real_frame(onnx_pipeline, golden_policy, frames_dir):
+    eager = EagerPipeline(golden_policy, ProcessingConfig())
+    frames = RecordedFrames(frames_dir)
+    clouds = [eager.prepare(frames.frame(i)) for i in frames.indices]
+    noise = np.stack([noise_from_seed(i, 20, 10) for i in frames.indices])
+    worst = 0.0
+    for start in range(0, len(clouds), 6):
+        rows = slice(start, start + 6)
+        a = eager.run(clouds[rows], noise[rows]).chunks
+        b = onnx_pipeline.run(clouds[rows], noise[rows]).chunks
+        for x, y in zip(a, b, strict=True):
+            assert x.num_tokens == y.num_tokens
+            worst = max(worst, float(np.abs(x.actions_normalized - y.actions_normalized).max()))
+    assert worst <= 1e-4
+
+
+def test_step_design_matches_unrolled(golden_ckpt, golden_bundle, tmp_path, frames_dir):
+    step = export_bundle(golden_ckpt, tmp_path / "step.rise", ExportSettings(design="step"))
+    assert step.diffusion_design == "step" and (step.root / "unet.onnx").exists()
+    frame = RecordedFrames(frames_dir).frame(5)
+    a, b = OnnxPipeline(step), OnnxPipeline(golden_bundle)
+    noise = noise_from_seed(5, 20, 10)[None]
+    x = a.run([a.prepare(frame)], noise).chunks[0]
+    y = b.run([b.prepare(frame)], noise).chunks[0]
+    np.testing.assert_allclose(x.actions_normalized, y.actions_normalized, atol=1e-4, rtol=0)
+
+
+class CountingSession:
+    """Wraps a real ONNX Runtime session and counts its calls."""
+
+    def __init__(self, session):
+        self.session, self.calls = session, 0
+
+    def run(self, *args, **kwargs):
+        self.calls += 1
+        return self.session.run(*args, **kwargs)
+
+
+def test_a_batch_is_one_call_per_model(golden_bundle, frames_dir):
+    pipeline = OnnxPipeline(golden_bundle)
+    pipeline.transformer = CountingSession(pipeline.transformer)
+    pipeline.diffusion = CountingSession(pipeline.diffusion)
+    encoder_calls = []
+    pipeline.encoder.register_forward_hook(lambda *_: encoder_calls.append(1))
+    frames = RecordedFrames(frames_dir)
+    clouds = [pipeline.prepare(frames.frame(i)) for i in (0, 10, 20, 29)]
+    out = pipeline.run(clouds, np.stack([noise_from_seed(i, 20, 10) for i in range(4)]))
+    assert len(out.chunks) == 4
+    assert (len(encoder_calls), pipeline.transformer.calls, pipeline.diffusion.calls) == (1, 1, 1)
+
+
+def copy_bundle(bundle, tmp_path):
+    target = tmp_path / "copy.rise"
+    shutil.copytree(bundle.root, target)
+    return target
+
+
+def test_corrupt_file_is_refused(golden_bundle, tmp_path):
+    target = copy_bundle(golden_bundle, tmp_path)
+    data = bytearray((target / "transformer.onnx").read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    (target / "transformer.onnx").write_bytes(bytes(data))
+    with pytest.raises(BundleError, match=r"transformer\.onnx is corrupt"):
+        load_bundle(target)
+
+
+def test_missing_file_is_refused(golden_bundle, tmp_path):
+    target = copy_bundle(golden_bundle, tmp_path)
+    (target / "encoder.pt").unlink()
+    with pytest.raises(BundleError, match="missing"):
+        load_bundle(target)
+
+
+def test_other_format_version_is_refused(golden_bundle, tmp_path):
+    target = copy_bundle(golden_bundle, tmp_path)
+    manifest = json.loads((target / "manifest.json").read_text())
+    manifest["format_version"] = BUNDLE_FORMAT_VERSION + 1
+    (target / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(BundleError, match="format version"):
+        load_bundle(target)
+
+
+def test_bundle_from_another_checkpoint_is_refused(golden_bundle):
+    with pytest.raises(BundleError, match="exported from checkpoint"):
+        load_bundle(golden_bundle.root, expect_checkpoint_sha256="0" * 64)
+
+
+def test_second_start_uses_the_cache(golden_ckpt, golden_bundle, isolated_export_cache):
+    # golden_bundle came from resolve_bundle on this cache: asking again must not export again
+    created = golden_bundle.manifest["export"]["created"]
+    mtime = (golden_bundle.root / "diffusion.onnx").stat().st_mtime_ns
+    second = resolve_bundle(golden_ckpt, cache=isolated_export_cache)
+    assert second.root == golden_bundle.root
+    assert second.root.parent == isolated_export_cache
+    assert second.manifest["export"]["created"] == created
+    assert (second.root / "diffusion.onnx").stat().st_mtime_ns == mtime
+
+
+def test_cache_key_covers_checkpoint_and_settings():
+    base = cache_key("a" * 64, ExportSettings())
+    assert cache_key("a" * 64, ExportSettings()) == base
+    assert cache_key("b" * 64, ExportSettings()) != base
+    for changed in (
+        ExportSettings(preset="legacy-2024"),
+        ExportSettings(steps=10),
+        ExportSettings(opset=16),
+        ExportSettings(design="step"),
+    ):
+        assert cache_key("a" * 64, changed) != base
+
+
+def test_a_damaged_cache_entry_is_exported_again(golden_ckpt, golden_bundle, tmp_path):
+    cache = tmp_path / "cache"
+    entry = cache / golden_bundle.root.name
+    shutil.copytree(golden_bundle.root, entry)
+    (entry / "encoder.pt").write_bytes(b"damaged")
+    again = resolve_bundle(golden_ckpt, cache=cache)
+    assert again.root == entry
+    assert sha256_file(entry / "encoder.pt") == golden_bundle.manifest["files"]["encoder.pt"]["sha256"]
+
+
+def test_export_cli(golden_ckpt, tmp_path):
+    out = tmp_path / "cli.rise"
+    result = subprocess.run(
+        [sys.executable, "-m", "rise_serve.export.cli", "--ckpt", str(golden_ckpt), "--out", str(out), "--quiet"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert result.returncode == 0, result.stderr
+    assert "parity" in result.stdout
+    assert load_bundle(out).manifest["parity"]["max_abs_diff_normalized"] <= 1e-4
+    bad = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "rise_serve.export.cli",
+            "--ckpt",
+            str(tmp_path / "none.ckpt"),
+            "--out",
+            str(tmp_path / "x.rise"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert bad.returncode == 2 and "does not exist" in bad.stderr
