@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import torch
+
 from common import default_frames, golden_checkpoint, median
 from rise_serve.client.recorded import RecordedFrames
 from rise_serve.model.checkpoint import load_policy

@@ -7,6 +7,7 @@ from torch import nn
 
 from ..model.diffusion import DDIMSampler
 from ..model.policy import RISE
+from .fused_sampler import FusedSampler
 
 
 class TransformerGraph(nn.Module):
@@ -33,11 +34,18 @@ class UnetStepGraph(nn.Module):
 
 
 class SamplerGraph(nn.Module):
-    """(readout [B, C], noise [B, T, A]) -> normalised actions [B, T, A]: every DDIM step in one graph."""
+    """(readout [B, C], noise [B, T, A]) -> normalised actions [B, T, A]: every DDIM step in one graph.
 
-    def __init__(self, policy: RISE, num_inference_steps: int | None = None):
+    `fused` uses the rewrite in `fused_sampler` (same arithmetic, conditioning hoisted out
+    of the loop); `fused=False` traces the model's own sampler, for comparison.
+    """
+
+    def __init__(self, policy: RISE, fused: bool = True):
         super().__init__()
-        self.sampler: DDIMSampler = policy.action_decoder.sampler(num_inference_steps)
+        decoder = policy.action_decoder
+        self.sampler: nn.Module = (
+            FusedSampler(decoder.model, decoder.schedule) if fused else DDIMSampler(decoder.model, decoder.schedule)
+        )
 
     def forward(self, readout: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         return self.sampler(readout, noise)

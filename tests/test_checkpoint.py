@@ -7,6 +7,7 @@ from collections import OrderedDict
 
 import pytest
 import torch
+
 from rise_serve.model.checkpoint import CheckpointError, build_policy, infer_config, load_policy, save_checkpoint
 from rise_serve.model.config import RiseConfig
 from rise_serve.model.policy import RISE

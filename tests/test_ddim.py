@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+
 from rise_serve.model.ddim import DDIMSchedule
 
 diffusers = pytest.importorskip("diffusers")

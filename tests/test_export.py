@@ -9,6 +9,7 @@ import sys
 
 import numpy as np
 import pytest
+
 from rise_serve.client.recorded import RecordedFrames
 from rise_serve.export.bundle import BUNDLE_FORMAT_VERSION, BundleError, load_bundle, sha256_file
 from rise_serve.export.cache import cache_key, resolve_bundle

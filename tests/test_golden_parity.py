@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+
 from rise_serve.client.recorded import RecordedFrames
 from rise_serve.model.batching import collate
 from rise_serve.model.config import ProcessingConfig

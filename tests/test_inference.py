@@ -7,6 +7,7 @@ import sys
 
 import numpy as np
 import pytest
+
 from rise_serve.client.frames import RGBD
 from rise_serve.client.recorded import RecordedFrames
 from rise_serve.model.config import ProcessingConfig, processing_preset

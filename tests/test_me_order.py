@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from rise_serve.model.sparse import me_order
 
 STRIDED_FILES = [

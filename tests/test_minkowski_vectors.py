@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+
 from rise_serve.model.sparse import (
     SparseBatchNorm,
     SparseConv3d,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from rise_serve.client.rotation import (
     matrix_to_quaternion,
     matrix_to_rot6d,
