@@ -1,0 +1,60 @@
+"""Typed request/response calls over a transport: frame in, action chunk (or error) out."""
+
+from __future__ import annotations
+
+import itertools
+import os
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .frames import RGBD
+from .protocol import (
+    ErrorReply,
+    InferReply,
+    InferRequest,
+    ModelMetadata,
+    decode_metadata,
+    decode_reply,
+    encode_request,
+)
+from .transport import Transport
+
+
+@dataclass(frozen=True)
+class Result:
+    """One round trip: the server's reply and how long the whole call took on this side."""
+
+    reply: InferReply | ErrorReply
+    round_trip_ms: float
+    request_id: str
+
+
+class PolicyClient:
+    """Synchronous calls; thread-safe when the transport is (both shipped transports are)."""
+
+    def __init__(self, transport: Transport, robot_id: str, color_encoding: str = "raw",
+                 depth_encoding: str = "raw", timeout: float = 5.0):
+        self.transport, self.robot_id, self.timeout = transport, robot_id, timeout
+        self.color_encoding, self.depth_encoding = color_encoding, depth_encoding
+        self._ids = itertools.count()
+        self._prefix = f"{robot_id}-{os.getpid()}-{int(time.time() * 1e3) % 100000}"
+
+    def next_request_id(self) -> str:
+        return f"{self._prefix}-{next(self._ids)}"
+
+    def infer(self, frame: RGBD, seed: int | None = None, noise: np.ndarray | None = None,
+              deadline_ms: float | None = None) -> Result:
+        request = InferRequest(request_id=self.next_request_id(), robot_id=self.robot_id, frame=frame, seed=seed,
+                               noise=noise, deadline_ms=deadline_ms)
+        start = time.perf_counter()
+        payload = encode_request(request, self.color_encoding, self.depth_encoding)
+        reply = decode_reply(self.transport.infer(payload, self.timeout))
+        return Result(reply=reply, round_trip_ms=(time.perf_counter() - start) * 1e3, request_id=request.request_id)
+
+    def metadata(self) -> ModelMetadata:
+        return decode_metadata(self.transport.metadata(self.timeout))
+
+    def close(self) -> None:
+        self.transport.close()

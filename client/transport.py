@@ -1,0 +1,101 @@
+"""Byte transports to a rise-serve server: HTTP (httpx) and Zenoh (queries).
+
+A transport moves encoded messages; `PolicyClient` (policy_client.py) encodes and decodes.
+Network failures raise `TransportError`; a server's structured error is a normal reply.
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import Protocol
+
+import httpx
+
+from .protocol import CONTENT_TYPE
+
+
+class TransportError(ConnectionError):
+    """The server could not be reached or did not answer in time."""
+
+
+class Transport(Protocol):
+    def infer(self, payload: bytes, timeout: float) -> bytes: ...
+
+    def metadata(self, timeout: float) -> bytes: ...
+
+    def close(self) -> None: ...
+
+
+class HttpTransport:
+    """POST /v1/infer and GET /v1/metadata on one keep-alive connection pool."""
+
+    def __init__(self, url: str, token: str | None = None):
+        headers = {"content-type": CONTENT_TYPE, "accept": CONTENT_TYPE}
+        if token:
+            headers["authorization"] = f"Bearer {token}"
+        self.url = url.rstrip("/")
+        self._client = httpx.Client(base_url=self.url, headers=headers)
+
+    def infer(self, payload: bytes, timeout: float) -> bytes:
+        return self._call("POST", "/v1/infer", payload, timeout)
+
+    def metadata(self, timeout: float) -> bytes:
+        return self._call("GET", "/v1/metadata", None, timeout)
+
+    def _call(self, method: str, path: str, payload: bytes | None, timeout: float) -> bytes:
+        try:
+            response = self._client.request(method, path, content=payload, timeout=timeout)
+        except httpx.HTTPError as exc:
+            raise TransportError(f"{self.url}{path}: {type(exc).__name__}: {exc}") from exc
+        if response.headers.get("content-type", "").split(";")[0] != CONTENT_TYPE:
+            raise TransportError(f"{self.url}{path}: HTTP {response.status_code} without a msgpack body")
+        return response.content
+
+    def close(self) -> None:
+        self._client.close()
+
+
+class ZenohTransport:
+    """Queries <prefix>/infer and <prefix>/metadata; the token rides as the query attachment."""
+
+    def __init__(self, prefix: str, connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",), token: str | None = None,
+                 mode: str = "client", session=None):
+        import zenoh
+
+        from .zenoh_config import zenoh_config
+
+        self.prefix = prefix.rstrip("/")
+        self._owns_session = session is None
+        self._session = session or zenoh.open(zenoh_config(mode, connect=connect))
+        self._token = token.encode() if token else None
+        self._lock = threading.Lock()
+
+    def infer(self, payload: bytes, timeout: float) -> bytes:
+        return self._query(f"{self.prefix}/infer", payload, timeout)
+
+    def metadata(self, timeout: float) -> bytes:
+        return self._query(f"{self.prefix}/metadata", b"", timeout)
+
+    def _query(self, key: str, payload: bytes, timeout: float) -> bytes:
+        import zenoh
+
+        try:
+            replies = self._session.get(key, payload=payload, attachment=self._token, timeout=timeout)
+            for reply in replies:
+                sample = reply.ok if reply.ok is not None else reply.err
+                body = sample.payload.to_bytes()
+                if reply.ok is None and not _looks_like_msgpack_map(body):
+                    # zenoh's own error replies (e.g. "Timeout") are text, not protocol messages
+                    raise TransportError(f"zenoh query {key} failed: {body.decode(errors='replace')}")
+                return body
+        except zenoh.ZError as exc:
+            raise TransportError(f"zenoh query {key} failed: {exc}") from exc
+        raise TransportError(f"no rise-serve replica answered on {key} within {timeout:.1f} s")
+
+    def close(self) -> None:
+        if self._owns_session:
+            self._session.close()
+
+
+def _looks_like_msgpack_map(body: bytes) -> bool:
+    return bool(body) and (0x80 <= body[0] <= 0x8F or body[0] in (0xDE, 0xDF))

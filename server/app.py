@@ -1,0 +1,168 @@
+"""Assembles a running server: bundle -> pipeline -> engine -> service -> HTTP and Zenoh."""
+
+from __future__ import annotations
+
+import importlib.util
+import logging
+import signal
+import threading
+from collections.abc import Callable
+from pathlib import Path
+from types import FrameType
+
+import uvicorn
+
+from ..client.zenoh_config import zenoh_config
+from ..export.cache import cache_root, resolve_bundle
+from ..export.exporter import ExportSettings
+from ..export.parity import synthetic_scene
+from ..export.runtime import OnnxPipeline
+from .config import ServeConfig, parse_host_port
+from .demo import demo_checkpoint
+from .engine import Engine
+from .http_app import create_app
+from .metadata import build_metadata
+from .metrics import ServerMetrics
+from .service import InferenceService
+
+log = logging.getLogger("rise_serve.server")
+
+
+class RiseServer:
+    def __init__(self, config: ServeConfig):
+        self.config = config
+        untrained = config.ckpt is None
+        source = demo_checkpoint(cache_root() / "demo") if untrained else config.ckpt
+        settings = ExportSettings(preset="legacy-2024" if config.legacy_ranges else "official")
+        self.bundle = resolve_bundle(Path(source), settings, progress=True)
+        if untrained:
+            log.warning(
+                "serving the built-in DEMO model: untrained deterministic weights, its actions are "
+                "meaningless; pass --ckpt for a real policy"
+            )
+        self.metrics = ServerMetrics.create(config.engine.max_batch)
+        self.pipeline = OnnxPipeline(self.bundle, config.runtime)
+        self.engine = Engine(self.pipeline, config.engine, self.metrics)
+        metadata = build_metadata(self.bundle, config.model_name, untrained, config.max_payload_bytes)
+        self.service = InferenceService(self.engine, metadata, self.metrics, config.token, config.max_payload_bytes)
+        self.ready = threading.Event()
+        self.stopping = threading.Event()
+        self.zenoh_session = None
+        self.zenoh_server = None
+
+    # ------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        self.engine.start()
+        if self.config.zenoh:
+            import zenoh
+
+            from .zenoh_server import ZenohServer
+
+            c = self.config
+            self.zenoh_session = zenoh.open(
+                zenoh_config(
+                    c.zenoh_mode,
+                    c.zenoh_listen,
+                    c.zenoh_connect,
+                    config_file=str(c.zenoh_config) if c.zenoh_config else None,
+                )
+            )
+            self.zenoh_server = ZenohServer(self.service, self.zenoh_session, c.prefix)
+            log.info(
+                "zenoh %s mode on %s, keys %s/{infer,metadata}",
+                c.zenoh_mode,
+                ", ".join(c.zenoh_listen or c.zenoh_connect),
+                c.prefix,
+            )
+        threading.Thread(target=self._warm_up, name="rise-warmup", daemon=True).start()
+
+    def _warm_up(self) -> None:
+        scenes = [synthetic_scene(seed) for seed in range(min(2, self.config.engine.max_batch))]
+        self.engine.warm_up(scenes)
+        if self.stopping.is_set():
+            return
+        self.ready.set()
+        self.metrics.ready.set(1)
+        if self.zenoh_server is not None:
+            self.zenoh_server.set_ready(True)
+        log.info(
+            "ready: model %s (%s), max batch %d",
+            self.service.metadata.model_name,
+            self.bundle.model_id[:12],
+            self.config.engine.max_batch,
+        )
+
+    def begin_drain(self) -> None:
+        """Stop being ready: withdraw liveliness and refuse new work; admitted work finishes."""
+        if self.stopping.is_set():
+            return
+        self.stopping.set()
+        self.ready.clear()
+        self.metrics.ready.set(0)
+        if self.zenoh_server is not None:
+            self.zenoh_server.set_ready(False)
+        self.engine.stop_accepting()
+        log.info("draining: finishing %d admitted request(s)", self.engine.pending)
+
+    def stop(self) -> None:
+        self.begin_drain()
+        self.engine.shutdown()
+        if self.zenoh_server is not None:
+            self.zenoh_server.close()
+            self.zenoh_session.close()
+        log.info("stopped")
+
+    # ------------------------------------------------------------ main loop
+    def serve_forever(self) -> None:
+        self.start()
+        try:
+            if self.config.http is not None:
+                self._run_http()
+            else:
+                self._wait_for_signal()
+        finally:
+            self.stop()
+
+    def _wait_for_signal(self) -> None:
+        done = threading.Event()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: done.set())
+        done.wait()
+
+    def _run_http(self) -> None:
+        host, port = parse_host_port(self.config.http)
+        app = create_app(self.service, self.ready.is_set, title=f"rise-serve: {self.service.metadata.model_name}")
+        server = _DrainingUvicorn(
+            uvicorn.Config(
+                app,
+                host=host,
+                port=port,
+                log_level="warning",
+                loop=_best("uvloop", "auto"),
+                http=_best("httptools", "auto"),
+                timeout_graceful_shutdown=30,
+            ),
+            on_exit=self.begin_drain,
+        )
+        log.info("http on http://%s:%d (docs at /docs)", host, port)
+        # uvicorn re-raises the stop signal after its own shutdown, through the handler that was
+        # installed before it started: make that one drain, so stop() still runs and exits 0.
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: self.begin_drain())
+        server.run()
+
+
+def _best(module: str, fallback: str) -> str:
+    return module if importlib.util.find_spec(module) else fallback
+
+
+class _DrainingUvicorn(uvicorn.Server):
+    """uvicorn that tells the server to drain as soon as a stop signal arrives."""
+
+    def __init__(self, config: uvicorn.Config, on_exit: Callable[[], None]):
+        super().__init__(config)
+        self._on_exit = on_exit
+
+    def handle_exit(self, sig: int, frame: FrameType | None) -> None:
+        self._on_exit()
+        super().handle_exit(sig, frame)

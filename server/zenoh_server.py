@@ -1,0 +1,81 @@
+"""Zenoh transport: queryables on <prefix>/infer and <prefix>/metadata, a liveliness token while ready.
+
+Every query is answered (a reply or an error reply) and then explicitly finalised, so a
+client's get() never waits for its timeout. The token travels as the query's attachment.
+"""
+
+from __future__ import annotations
+
+import logging
+from concurrent.futures import Future
+
+import zenoh
+
+from .service import InferenceService, Outcome
+
+log = logging.getLogger(__name__)
+
+
+def _payload(query: zenoh.Query) -> bytes:
+    return query.payload.to_bytes() if query.payload is not None else b""
+
+
+def _token(query: zenoh.Query) -> bytes | None:
+    return query.attachment.to_bytes() if query.attachment is not None else None
+
+
+class ZenohServer:
+    def __init__(self, service: InferenceService, session: zenoh.Session, prefix: str):
+        self.service, self.session, self.prefix = service, session, prefix.rstrip("/")
+        self.infer_key = f"{self.prefix}/infer"
+        self.metadata_key = f"{self.prefix}/metadata"
+        self.alive_key = f"{self.prefix}/alive/{session.zid()}"
+        self._queryables = [
+            session.declare_queryable(self.infer_key, self._on_infer),
+            session.declare_queryable(self.metadata_key, self._on_metadata),
+        ]
+        self._alive: zenoh.LivelinessToken | None = None
+
+    def set_ready(self, ready: bool) -> None:
+        """Announce (or withdraw) this replica through a liveliness token."""
+        if ready and self._alive is None:
+            self._alive = self.session.liveliness().declare_token(self.alive_key)
+        elif not ready and self._alive is not None:
+            self._alive.undeclare()
+            self._alive = None
+
+    def close(self) -> None:
+        self.set_ready(False)
+        for queryable in self._queryables:
+            queryable.undeclare()
+        self._queryables = []
+
+    def _on_metadata(self, query: zenoh.Query) -> None:
+        try:
+            self._answer(query, self.metadata_key, self.service.metadata_body(_token(query)))
+        finally:
+            query.drop()
+
+    def _on_infer(self, query: zenoh.Query) -> None:
+        # Runs on a zenoh thread: hand the work to the engine and reply when it is done.
+        try:
+            pending = self.service.infer(_payload(query), _token(query), "zenoh")
+        except BaseException:
+            query.drop()
+            raise
+        pending.add_done_callback(lambda done: self._complete(query, done))
+
+    def _complete(self, query: zenoh.Query, done: Future) -> None:
+        try:
+            self._answer(query, self.infer_key, done.result())
+        except zenoh.ZError as exc:  # the querier may have gone away; nothing else to do
+            log.warning("could not deliver a reply on %s: %s", self.infer_key, exc)
+        finally:
+            query.drop()
+
+    @staticmethod
+    def _answer(query: zenoh.Query, key: str, outcome: Outcome) -> None:
+        if outcome.error is None:
+            query.reply(key, outcome.body)
+        else:
+            query.reply_err(outcome.body)

@@ -1,0 +1,102 @@
+"""Test helpers: free ports and real rise-serve processes on loopback."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class ServerProcess:
+    """`rise-serve` in a subprocess, with its log in a file; a context manager."""
+
+    def __init__(
+        self,
+        ckpt: Path | None,
+        log_dir: Path,
+        *extra: str,
+        http: bool = True,
+        zenoh: bool = True,
+        env: dict[str, str] | None = None,
+    ):
+        self.http_port = free_port() if http else None
+        self.zenoh_port = free_port() if zenoh else None
+        self.log_path = log_dir / f"server-{self.http_port or self.zenoh_port}.log"
+        args = [sys.executable, "-m", "rise_serve.server.cli", "--log-level", "INFO"]
+        if ckpt is not None:
+            args += ["--ckpt", str(ckpt)]
+        args += ["--http", f"127.0.0.1:{self.http_port}"] if http else ["--no-http"]
+        args += ["--zenoh-listen", f"tcp/127.0.0.1:{self.zenoh_port}"] if zenoh else ["--no-zenoh"]
+        self.args = [*args, *extra]
+        self.env = {**os.environ, **(env or {})}
+        self.process: subprocess.Popen | None = None
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.http_port}"
+
+    @property
+    def zenoh_endpoint(self) -> str:
+        return f"tcp/127.0.0.1:{self.zenoh_port}"
+
+    def start(self, wait_ready: bool = True, timeout: float = 300) -> ServerProcess:
+        self._log = open(self.log_path, "w")  # noqa: SIM115  closed in stop()
+        self.process = subprocess.Popen(self.args, stdout=self._log, stderr=subprocess.STDOUT, env=self.env)
+        if wait_ready:
+            self.wait_ready(timeout)
+        return self
+
+    def wait_ready(self, timeout: float = 300) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.process.poll() is not None:
+                raise RuntimeError(f"rise-serve exited with {self.process.returncode}:\n{self.log()}")
+            if self.http_port is None:
+                if "ready: model" in self.log():
+                    return
+            else:
+                try:
+                    if httpx.get(f"{self.url}/readyz", timeout=1).status_code == 200:
+                        return
+                except httpx.HTTPError:
+                    pass
+            time.sleep(0.2)
+        raise TimeoutError(f"rise-serve not ready after {timeout} s:\n{self.log()}")
+
+    def log(self) -> str:
+        return self.log_path.read_text() if self.log_path.exists() else ""
+
+    def stop(self, timeout: float = 60) -> int:
+        if self.process is None or self.process.poll() is not None:
+            return self.process.returncode if self.process else 0
+        self.process.send_signal(signal.SIGTERM)
+        try:
+            return self.process.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+            return self.process.wait()
+        finally:
+            self._log.close()
+
+    def kill(self) -> None:
+        if self.process is not None and self.process.poll() is None:
+            self.process.kill()
+            self.process.wait()
+
+    def __enter__(self) -> ServerProcess:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()

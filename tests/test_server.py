@@ -1,0 +1,310 @@
+"""rise-serve as a real process, over real HTTP and Zenoh on loopback."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import httpx
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+from helpers import ServerProcess
+
+from rise_serve.client.frames import RGBD
+from rise_serve.client.policy_client import PolicyClient
+from rise_serve.client.protocol import (
+    CONTENT_TYPE,
+    ErrorCode,
+    ErrorReply,
+    InferReply,
+    InferRequest,
+    decode_reply,
+    encode_request,
+)
+from rise_serve.client.recorded import RecordedFrames
+from rise_serve.client.transport import HttpTransport, ZenohTransport
+from rise_serve.client.zenoh_config import zenoh_config
+
+TOKEN = "s3cret-token"
+PREFIX = "rise/golden"
+
+
+@pytest.fixture(scope="module")
+def server(golden_ckpt, golden_bundle, tmp_path_factory):
+    # golden_bundle is in the session's export cache, so the server starts without exporting
+    process = ServerProcess(
+        golden_ckpt,
+        tmp_path_factory.mktemp("server"),
+        "--token",
+        TOKEN,
+        "--max-payload-mb",
+        "6",
+        "--queue",
+        "8",
+        "--max-batch",
+        "4",
+        "--max-delay-ms",
+        "150",
+        "--preprocess-threads",
+        "2",
+    )
+    with process:
+        yield process
+
+
+@pytest.fixture(scope="module")
+def frames(frames_dir):
+    return RecordedFrames(frames_dir)
+
+
+def clients(server, token=TOKEN, robot="robot-a"):
+    return {
+        "http": PolicyClient(HttpTransport(server.url, token), robot, timeout=60),
+        "zenoh": PolicyClient(ZenohTransport(PREFIX, (server.zenoh_endpoint,), token), robot, timeout=60),
+    }
+
+
+@pytest.fixture(scope="module")
+def both(server):
+    made = clients(server)
+    yield made
+    for client in made.values():
+        client.close()
+
+
+def raw_call(server, transport: str, payload: bytes, token: str | None = TOKEN) -> ErrorReply | InferReply:
+    t = (
+        HttpTransport(server.url, token)
+        if transport == "http"
+        else ZenohTransport(PREFIX, (server.zenoh_endpoint,), token)
+    )
+    try:
+        return decode_reply(t.infer(payload, 60))
+    finally:
+        t.close()
+
+
+def metric(server, name: str, **labels: str) -> float:
+    text = httpx.get(f"{server.url}/metrics").text
+    total = 0.0
+    for line in text.splitlines():
+        if line.startswith("#"):
+            continue
+        key, _, value = line.rpartition(" ")
+        metric_name, _, label_text = key.partition("{")
+        if metric_name == name and all(f'{k}="{v}"' in label_text for k, v in labels.items()):
+            total += float(value)
+    return total
+
+
+@pytest.mark.parametrize("transport", ["http", "zenoh"])
+def test_actions_equal_rise_infer(server, both, frames, golden_ckpt, tmp_path, transport):
+    out = tmp_path / "cli.npz"
+    cli = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "rise_serve.export.infer_cli",
+            "--ckpt",
+            str(golden_ckpt),
+            "--frames",
+            str(frames.root),
+            "--index",
+            "3",
+            "--seed",
+            "5",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert cli.returncode == 0, cli.stderr
+    result = both[transport].infer(frames.frame(3), seed=5)
+    assert isinstance(result.reply, InferReply), result.reply
+    chunk = result.reply.chunk
+    assert chunk.actions.shape == (20, 10) and chunk.actions.dtype == np.float32
+    assert chunk.layout == ("x", "y", "z", "r00", "r01", "r02", "r10", "r11", "r12", "width")
+    assert chunk.frame == "camera" and chunk.request_id == result.request_id
+    np.testing.assert_allclose(chunk.actions, np.load(out)["actions"], atol=1e-6, rtol=0)
+    t = result.reply.timings
+    assert t.preprocess > 0 and t.encoder > 0 and t.diffusion > 0 and t.batch_size >= 1
+    assert result.round_trip_ms >= t.encoder + t.transformer + t.diffusion
+    assert result.request_id in server.log(), "logs carry request ids"
+
+
+def test_golden_actions_over_the_wire(both, frames, golden):
+    result = both["zenoh"].infer(frames.frame(0), noise=golden["noise"][0])
+    np.testing.assert_allclose(result.reply.chunk.actions, golden["actions_camera"], atol=1e-4, rtol=0)
+
+
+@pytest.mark.parametrize("transport", ["http", "zenoh"])
+def test_metadata(both, golden_bundle, transport):
+    meta = both[transport].metadata()
+    assert meta.model_id == golden_bundle.model_id
+    assert meta.model_name == "golden" and meta.untrained is False
+    assert meta.horizon == 20 and meta.action_dim == 10 and meta.action_frame == "camera"
+    assert meta.processing["workspace_max"] == [0.5, 0.5, 1.0]
+    assert meta.processing["trans_min"] == [-0.5, -0.5, 0.0]
+    assert meta.inputs["depth"]["dtype"] == "uint16"
+    assert meta.protocol_version == 1
+
+
+def test_health_readiness_and_liveliness(server):
+    assert httpx.get(f"{server.url}/healthz").json() == {"status": "alive"}
+    ready = httpx.get(f"{server.url}/readyz")
+    assert ready.status_code == 200 and ready.json()["ready"] is True
+    session = zenoh.open(zenoh_config("client", connect=[server.zenoh_endpoint]))
+    try:
+        alive = [str(r.ok.key_expr) for r in session.liveliness().get(f"{PREFIX}/alive/**", timeout=5) if r.ok]
+    finally:
+        session.close()
+    assert len(alive) == 1 and alive[0].startswith(f"{PREFIX}/alive/")
+    docs = httpx.get(f"{server.url}/openapi.json").json()
+    assert {"/v1/infer", "/v1/metadata", "/healthz", "/readyz", "/metrics"} <= set(docs["paths"])
+    assert CONTENT_TYPE in docs["paths"]["/v1/infer"]["post"]["requestBody"]["content"]
+
+
+def test_metrics_move(server, both, frames):
+    before = metric(server, "rise_requests_total", transport="http", outcome="ok")
+    stage_before = metric(server, "rise_stage_seconds_count", stage="diffusion")
+    both["http"].infer(frames.frame(1), seed=1)
+    assert metric(server, "rise_requests_total", transport="http", outcome="ok") == before + 1
+    assert metric(server, "rise_stage_seconds_count", stage="diffusion") == stage_before + 1
+    assert metric(server, "rise_ready") == 1
+    assert metric(server, "rise_model_info", model_name="golden") == 1
+
+
+def request_bytes(frame: RGBD, **fields) -> bytes:
+    message = msgpack.unpackb(encode_request(InferRequest("bad-1", "robot-bad", frame, seed=0)))
+    message.update(fields)
+    return msgpack.packb(message, use_bin_type=True)
+
+
+def far_frame(frame: RGBD) -> RGBD:
+    return RGBD(color=frame.color, depth=np.full_like(frame.depth, 2800), intrinsics=frame.intrinsics)
+
+
+@pytest.mark.parametrize("transport", ["http", "zenoh"])
+def test_every_error_code_from_a_real_bad_request(server, frames, transport):
+    frame = frames.frame(0)
+    small = RGBD(color=frame.color[::4, ::4].copy(), depth=frame.depth[::4, ::4].copy(), intrinsics=frame.intrinsics)
+    cases = {
+        ErrorCode.BAD_REQUEST: (b"\x93not msgpack", TOKEN),
+        ErrorCode.UNSUPPORTED_VERSION: (request_bytes(small, v=99), TOKEN),
+        ErrorCode.UNAUTHORIZED: (request_bytes(small), "wrong-token"),
+        ErrorCode.PAYLOAD_TOO_LARGE: (b"\0" * (7 << 20), TOKEN),
+        ErrorCode.EMPTY_WORKSPACE: (encode_request(InferRequest("e-1", "robot-bad", far_frame(small), seed=0)), TOKEN),
+        ErrorCode.DEADLINE_EXCEEDED: (
+            encode_request(InferRequest("d-1", "robot-bad", small, seed=0, deadline_ms=0.001)),
+            TOKEN,
+        ),
+        ErrorCode.INTERNAL: (
+            encode_request(InferRequest("n-1", "robot-bad", small, noise=np.full((20, 10), 3e38, np.float32))),
+            TOKEN,
+        ),
+    }
+    for code, (payload, token) in cases.items():
+        reply = raw_call(server, transport, payload, token)
+        assert isinstance(reply, ErrorReply), f"{code}: {reply}"
+        assert reply.code is code, f"expected {code}, got {reply.code}: {reply.message}"
+        assert reply.message, "errors say what to fix"
+    missing = raw_call(server, transport, request_bytes(small), None)
+    assert missing.code is ErrorCode.UNAUTHORIZED and "token" in missing.message
+    # shapes and fields are validated one by one
+    for bad in (
+        {"depth_scale": -1.0},
+        {"intrinsics": [float("nan"), 1.0, 2.0, 3.0]},
+        {"robot_id": ""},
+        {"color": {"encoding": "raw", "dtype": "|u1", "shape": [10, 10, 3], "data": b"12"}},
+        {"noise": {"dtype": "<f4", "shape": [3, 10], "data": b"\0" * 120}},
+    ):
+        reply = raw_call(server, transport, request_bytes(small, **bad))
+        assert reply.code is ErrorCode.BAD_REQUEST, (bad, reply)
+    # and the server keeps serving
+    good = raw_call(server, transport, encode_request(InferRequest("ok-1", "robot-good", small, seed=0)))
+    assert isinstance(good, InferReply)
+
+
+def test_http_status_codes(server, frames):
+    headers = {"authorization": f"Bearer {TOKEN}", "content-type": CONTENT_TYPE}
+    assert httpx.post(f"{server.url}/v1/infer", content=b"junk", headers=headers).status_code == 400
+    assert httpx.post(f"{server.url}/v1/infer", content=b"junk").status_code == 401
+    assert httpx.get(f"{server.url}/v1/metadata").status_code == 401
+    big = httpx.post(f"{server.url}/v1/infer", content=b"\0" * (7 << 20), headers=headers)
+    assert big.status_code == 413 and decode_reply(big.content).code is ErrorCode.PAYLOAD_TOO_LARGE
+
+
+def test_zenoh_queries_never_hang(server):
+    session = zenoh.open(zenoh_config("client", connect=[server.zenoh_endpoint]))
+    try:
+        start = time.monotonic()
+        replies = list(session.get(f"{PREFIX}/infer", payload=b"garbage", attachment=TOKEN.encode(), timeout=30))
+        assert time.monotonic() - start < 10
+        assert len(replies) == 1 and replies[0].err is not None
+    finally:
+        session.close()
+
+
+def test_eight_concurrent_robots_are_batched(server, frames):
+    batches_before = metric(server, "rise_batch_size_count")
+    singles_before = metric(server, "rise_batch_size_bucket", le="1.0")
+    robots = [clients(server, robot=f"robot-{i}")["http" if i % 2 else "zenoh"] for i in range(8)]
+    barrier = threading.Barrier(8)
+
+    def one(i: int):
+        barrier.wait()
+        return robots[i].infer(frames.frame(i), seed=i)
+
+    with ThreadPoolExecutor(8) as pool:
+        results = list(pool.map(one, range(8)))
+    for robot in robots:
+        robot.close()
+    assert all(isinstance(r.reply, InferReply) for r in results), [r.reply for r in results]
+    assert len({r.request_id for r in results}) == 8
+    assert max(r.reply.timings.batch_size for r in results) > 1
+    batches = metric(server, "rise_batch_size_count") - batches_before
+    singles = metric(server, "rise_batch_size_bucket", le="1.0") - singles_before
+    assert batches < 8 and batches - singles >= 1, "some requests must have shared a batch"
+
+
+def test_overload_is_refused_at_once(server, frames):
+    frame = frames.frame(2)
+    payload = encode_request(InferRequest("o-1", "robot-flood", frame, seed=0))
+    barrier = threading.Barrier(16)
+
+    def one(_):
+        barrier.wait()
+        start = time.monotonic()
+        reply = raw_call(server, "http", payload)
+        return reply, time.monotonic() - start
+
+    with ThreadPoolExecutor(16) as pool:
+        results = list(pool.map(one, range(16)))
+    refused = [
+        elapsed for reply, elapsed in results if isinstance(reply, ErrorReply) and reply.code is ErrorCode.OVERLOADED
+    ]
+    served = [r for r, _ in results if isinstance(r, InferReply)]
+    assert refused and served, "a queue of 8 must refuse some of 16 simultaneous requests and serve others"
+    assert min(refused) < 2.0, "refusals do not wait for inference"
+
+
+def test_graceful_shutdown_finishes_in_flight_work(golden_ckpt, golden_bundle, frames, tmp_path):
+    process = ServerProcess(golden_ckpt, tmp_path, "--max-delay-ms", "0").start()
+    client = PolicyClient(HttpTransport(process.url), "robot-last", timeout=60)
+    result = {}
+    worker = threading.Thread(target=lambda: result.setdefault("r", client.infer(frames.frame(4), seed=4)))
+    worker.start()
+    time.sleep(0.15)  # the request is admitted and computing
+    code = process.stop()
+    worker.join(60)
+    client.close()
+    assert code == 0
+    assert isinstance(result["r"].reply, InferReply)
+    assert "draining" in process.log() and "stopped" in process.log()
