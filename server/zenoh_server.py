@@ -1,5 +1,9 @@
 """Zenoh transport: queryables on <prefix>/infer and <prefix>/metadata, a liveliness token while ready.
 
+Each replica also answers on its own keys, <prefix>/replica/<zid>/{infer,metadata}, and
+announces itself with the liveliness token <prefix>/alive/<zid>; a fleet client uses these
+to spread robots over replicas and to notice when one goes away (docs/deploy.md).
+
 Every query is answered (a reply or an error reply) and then explicitly finalised, so a
 client's get() never waits for its timeout. The token travels as the query's attachment.
 """
@@ -27,12 +31,16 @@ def _token(query: zenoh.Query) -> bytes | None:
 class ZenohServer:
     def __init__(self, service: InferenceService, session: zenoh.Session, prefix: str):
         self.service, self.session, self.prefix = service, session, prefix.rstrip("/")
+        self.replica_id = str(session.zid())
         self.infer_key = f"{self.prefix}/infer"
         self.metadata_key = f"{self.prefix}/metadata"
-        self.alive_key = f"{self.prefix}/alive/{session.zid()}"
+        self.alive_key = f"{self.prefix}/alive/{self.replica_id}"
+        replica = f"{self.prefix}/replica/{self.replica_id}"
         self._queryables = [
-            session.declare_queryable(self.infer_key, self._on_infer),
-            session.declare_queryable(self.metadata_key, self._on_metadata),
+            session.declare_queryable(self.infer_key, lambda q: self._on_infer(q, self.infer_key)),
+            session.declare_queryable(self.metadata_key, lambda q: self._on_metadata(q, self.metadata_key)),
+            session.declare_queryable(f"{replica}/infer", lambda q: self._on_infer(q, f"{replica}/infer")),
+            session.declare_queryable(f"{replica}/metadata", lambda q: self._on_metadata(q, f"{replica}/metadata")),
         ]
         self._alive: zenoh.LivelinessToken | None = None
 
@@ -50,26 +58,26 @@ class ZenohServer:
             queryable.undeclare()
         self._queryables = []
 
-    def _on_metadata(self, query: zenoh.Query) -> None:
+    def _on_metadata(self, query: zenoh.Query, key: str) -> None:
         try:
-            self._answer(query, self.metadata_key, self.service.metadata_body(_token(query)))
+            self._answer(query, key, self.service.metadata_body(_token(query)))
         finally:
             query.drop()
 
-    def _on_infer(self, query: zenoh.Query) -> None:
+    def _on_infer(self, query: zenoh.Query, key: str) -> None:
         # Runs on a zenoh thread: hand the work to the engine and reply when it is done.
         try:
             pending = self.service.infer(_payload(query), _token(query), "zenoh")
         except BaseException:
             query.drop()
             raise
-        pending.add_done_callback(lambda done: self._complete(query, done))
+        pending.add_done_callback(lambda done: self._complete(query, key, done))
 
-    def _complete(self, query: zenoh.Query, done: Future) -> None:
+    def _complete(self, query: zenoh.Query, key: str, done: Future) -> None:
         try:
-            self._answer(query, self.infer_key, done.result())
+            self._answer(query, key, done.result())
         except zenoh.ZError as exc:  # the querier may have gone away; nothing else to do
-            log.warning("could not deliver a reply on %s: %s", self.infer_key, exc)
+            log.warning("could not deliver a reply on %s: %s", key, exc)
         finally:
             query.drop()
 
