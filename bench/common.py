@@ -45,3 +45,64 @@ def median(values: list[float]) -> float:
 def percentile(values: list[float], q: float) -> float:
     ordered = sorted(values)
     return ordered[min(len(ordered) - 1, round(q / 100 * (len(ordered) - 1)))]
+
+
+class Server:
+    """A rise-serve process on free loopback ports (for benchmarks)."""
+
+    def __init__(self, ckpt: Path, *extra: str, log: Path = Path("/tmp/rise-bench/server.log")):
+        import socket
+        import subprocess
+        import sys
+
+        def port() -> int:
+            with socket.socket() as s:
+                s.bind(("127.0.0.1", 0))
+                return s.getsockname()[1]
+
+        self.http_port, self.zenoh_port = port(), port()
+        log.parent.mkdir(parents=True, exist_ok=True)
+        self._log = open(log, "w")  # noqa: SIM115  closed in stop()
+        self.process = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "rise_serve.server.cli",
+                "--ckpt",
+                str(ckpt),
+                "--http",
+                f"127.0.0.1:{self.http_port}",
+                "--zenoh-listen",
+                f"tcp/127.0.0.1:{self.zenoh_port}",
+                "--log-level",
+                "WARNING",
+                *extra,
+            ],
+            stdout=self._log,
+            stderr=self._log,
+        )
+        self.url = f"http://127.0.0.1:{self.http_port}"
+        self.zenoh_endpoint = f"tcp/127.0.0.1:{self.zenoh_port}"
+        self._wait_ready()
+
+    def _wait_ready(self, timeout: float = 600) -> None:
+        import time
+
+        import httpx
+
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.process.poll() is not None:
+                raise RuntimeError("rise-serve exited; see /tmp/rise-bench/server.log")
+            try:
+                if httpx.get(f"{self.url}/readyz", timeout=1).status_code == 200:
+                    return
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.3)
+        raise TimeoutError("rise-serve did not become ready")
+
+    def stop(self) -> None:
+        self.process.terminate()
+        self.process.wait(60)
+        self._log.close()

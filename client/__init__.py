@@ -1,1 +1,33 @@
-"""The robot-side half of rise-serve: numpy, msgpack, zenoh and httpx only (no torch)."""
+"""The robot-side half of rise-serve: numpy, msgpack, zenoh and httpx only (no torch).
+
+    from rise_serve.client import RiseClient, ClientConfig, load_calibration
+
+See README.md for a complete control loop.
+"""
+
+from .actions import Command
+from .arm import Arm, FlexivArm, SimulatedArm
+from .calibration import Calibration, load_calibration, load_official_calibration
+from .config import ClientConfig
+from .ensemble import available_modes
+from .frames import RGBD, Intrinsics
+from .recorded import RecordedFrames
+from .rise_client import RiseClient
+from .safety import SafetyConfig
+
+__all__ = [
+    "RGBD",
+    "Arm",
+    "Calibration",
+    "ClientConfig",
+    "Command",
+    "FlexivArm",
+    "Intrinsics",
+    "RecordedFrames",
+    "RiseClient",
+    "SafetyConfig",
+    "SimulatedArm",
+    "available_modes",
+    "load_calibration",
+    "load_official_calibration",
+]

@@ -34,8 +34,14 @@ class Result:
 class PolicyClient:
     """Synchronous calls; thread-safe when the transport is (both shipped transports are)."""
 
-    def __init__(self, transport: Transport, robot_id: str, color_encoding: str = "raw",
-                 depth_encoding: str = "raw", timeout: float = 5.0):
+    def __init__(
+        self,
+        transport: Transport,
+        robot_id: str,
+        color_encoding: str = "raw",
+        depth_encoding: str = "raw",
+        timeout: float = 5.0,
+    ):
         self.transport, self.robot_id, self.timeout = transport, robot_id, timeout
         self.color_encoding, self.depth_encoding = color_encoding, depth_encoding
         self._ids = itertools.count()
@@ -44,10 +50,17 @@ class PolicyClient:
     def next_request_id(self) -> str:
         return f"{self._prefix}-{next(self._ids)}"
 
-    def infer(self, frame: RGBD, seed: int | None = None, noise: np.ndarray | None = None,
-              deadline_ms: float | None = None) -> Result:
-        request = InferRequest(request_id=self.next_request_id(), robot_id=self.robot_id, frame=frame, seed=seed,
-                               noise=noise, deadline_ms=deadline_ms)
+    def infer(
+        self, frame: RGBD, seed: int | None = None, noise: np.ndarray | None = None, deadline_ms: float | None = None
+    ) -> Result:
+        request = InferRequest(
+            request_id=self.next_request_id(),
+            robot_id=self.robot_id,
+            frame=frame,
+            seed=seed,
+            noise=noise,
+            deadline_ms=deadline_ms,
+        )
         start = time.perf_counter()
         payload = encode_request(request, self.color_encoding, self.depth_encoding)
         reply = decode_reply(self.transport.infer(payload, self.timeout))

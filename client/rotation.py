@@ -41,9 +41,31 @@ def orthonormalize(matrix: np.ndarray) -> np.ndarray:
     return u @ vt
 
 
+def _matrix_to_quaternion_one(m: np.ndarray) -> np.ndarray:
+    # Scalar arithmetic: a control loop converts single matrices, where array overhead dominates.
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = m.tolist()
+    trace = m00 + m11 + m22
+    if trace >= max(m00, m11, m22):
+        r = (1.0 + trace) ** 0.5
+        q = (r / 2, (m21 - m12) / (2 * r), (m02 - m20) / (2 * r), (m10 - m01) / (2 * r))
+    elif m00 >= m11 and m00 >= m22:
+        r = (1.0 + m00 - m11 - m22) ** 0.5
+        q = ((m21 - m12) / (2 * r), r / 2, (m01 + m10) / (2 * r), (m02 + m20) / (2 * r))
+    elif m11 >= m22:
+        r = (1.0 - m00 + m11 - m22) ** 0.5
+        q = ((m02 - m20) / (2 * r), (m01 + m10) / (2 * r), r / 2, (m12 + m21) / (2 * r))
+    else:
+        r = (1.0 - m00 - m11 + m22) ** 0.5
+        q = ((m10 - m01) / (2 * r), (m02 + m20) / (2 * r), (m12 + m21) / (2 * r), r / 2)
+    out = np.array(q) / np.linalg.norm(q)
+    return -out if out[0] < 0 else out
+
+
 def matrix_to_quaternion(matrix: np.ndarray) -> np.ndarray:
     """[..., 3, 3] -> [..., 4] (w, x, y, z), w >= 0, choosing the best-conditioned formula."""
     m = np.asarray(matrix, dtype=np.float64)
+    if m.shape == (3, 3):
+        return _matrix_to_quaternion_one(m)
     m00, m11, m22 = m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]
     # 4 * q_i^2 for i = w, x, y, z; the largest one gives a stable division.
     squares = np.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], axis=-1)
@@ -99,6 +121,15 @@ def matrix_to_quaternion(matrix: np.ndarray) -> np.ndarray:
 def quaternion_to_matrix(quaternion: np.ndarray) -> np.ndarray:
     """[..., 4] (w, x, y, z) -> [..., 3, 3]; the quaternion is normalised first."""
     q = _normalize(np.asarray(quaternion, dtype=np.float64))
+    if q.shape == (4,):
+        w, x, y, z = q.tolist()
+        return np.array(
+            [
+                [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+            ]
+        )
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     return np.stack(
         [
@@ -124,3 +155,21 @@ def pose_to_matrix(xyz: np.ndarray, rotation: np.ndarray) -> np.ndarray:
     out[..., :3, 3] = xyz
     out[..., 3, 3] = 1.0
     return out
+
+
+def slerp(a: np.ndarray, b: np.ndarray, fraction: float) -> np.ndarray:
+    """The rotation `fraction` of the way from matrix a to matrix b along the shortest arc."""
+    return quaternion_to_matrix(quaternion_slerp(matrix_to_quaternion(a), matrix_to_quaternion(b), fraction))
+
+
+def quaternion_slerp(qa: np.ndarray, qb: np.ndarray, fraction: float) -> np.ndarray:
+    """Spherical interpolation of unit quaternions (w-first), shortest arc."""
+    dot = float(np.dot(qa, qb))
+    if dot < 0:  # q and -q are the same rotation: take the short way round
+        qb, dot = -qb, -dot
+    if dot > 0.9995:  # nearly identical: linear interpolation is exact enough and stable
+        q = qa + fraction * (qb - qa)
+    else:
+        theta = np.arccos(dot)
+        q = (np.sin((1 - fraction) * theta) * qa + np.sin(fraction * theta) * qb) / np.sin(theta)
+    return q / np.linalg.norm(q)

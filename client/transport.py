@@ -6,7 +6,6 @@ Network failures raise `TransportError`; a server's structured error is a normal
 
 from __future__ import annotations
 
-import threading
 from typing import Protocol
 
 import httpx
@@ -58,17 +57,25 @@ class HttpTransport:
 class ZenohTransport:
     """Queries <prefix>/infer and <prefix>/metadata; the token rides as the query attachment."""
 
-    def __init__(self, prefix: str, connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",), token: str | None = None,
-                 mode: str = "client", session=None):
+    def __init__(
+        self,
+        prefix: str,
+        connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",),
+        token: str | None = None,
+        mode: str = "client",
+        session=None,
+    ):
         import zenoh
 
         from .zenoh_config import zenoh_config
 
         self.prefix = prefix.rstrip("/")
         self._owns_session = session is None
-        self._session = session or zenoh.open(zenoh_config(mode, connect=connect))
+        try:
+            self._session = session or zenoh.open(zenoh_config(mode, connect=connect))
+        except zenoh.ZError as exc:
+            raise TransportError(f"cannot open a zenoh session to {list(connect)}: {exc}") from exc
         self._token = token.encode() if token else None
-        self._lock = threading.Lock()
 
     def infer(self, payload: bytes, timeout: float) -> bytes:
         return self._query(f"{self.prefix}/infer", payload, timeout)

@@ -158,7 +158,7 @@ class Engine:
 
     def _prepare(self, job: _Job) -> None:
         start = time.monotonic()
-        job.prep_wait_ms = (start - job.received) * 1e3
+        job.prep_wait_ms = (start - job.received) * 1e3 - job.decode_ms  # receipt was before decoding
         if job.expired(start):
             job.fail(ErrorCode.DEADLINE_EXCEEDED, f"deadline of {job.request.deadline_ms} ms passed while queued")
             return

@@ -30,10 +30,12 @@ class ServerProcess:
         http: bool = True,
         zenoh: bool = True,
         env: dict[str, str] | None = None,
+        http_port: int | None = None,
+        zenoh_port: int | None = None,
     ):
-        self.http_port = free_port() if http else None
-        self.zenoh_port = free_port() if zenoh else None
-        self.log_path = log_dir / f"server-{self.http_port or self.zenoh_port}.log"
+        self.http_port = (http_port or free_port()) if http else None
+        self.zenoh_port = (zenoh_port or free_port()) if zenoh else None
+        self.log_path = log_dir / f"server-{self.http_port or self.zenoh_port}-{time.monotonic_ns()}.log"
         args = [sys.executable, "-m", "rise_serve.server.cli", "--log-level", "INFO"]
         if ckpt is not None:
             args += ["--ckpt", str(ckpt)]

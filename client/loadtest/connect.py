@@ -1,0 +1,132 @@
+"""Reach the server before loading it: check it answers, learn the model, make the transports.
+
+HTTP gets one client (one keep-alive pool) per simulated robot, as separate robots would
+have. Zenoh shares one session among the robots (a session multiplexes queries; one per robot
+would only add connections), each robot with its own transport on it.
+
+Without --key-prefix, the Zenoh prefix is discovered by querying `rise/*/metadata`: every
+rise-serve with the default prefix (rise/<model-name>) answers there, so one model is found
+without knowing its name; several models on the same network must be told apart with
+--key-prefix.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from ..protocol import ErrorCode, ModelMetadata, ProtocolError, decode_metadata
+from ..transport import HttpTransport, Transport, TransportError, ZenohTransport
+from .config import LoadConfig
+
+DISCOVERY_KEY = "rise/*/metadata"
+
+
+class ConnectError(Exception):
+    """The server cannot be used; the message says what to check."""
+
+
+@dataclass(frozen=True)
+class Target:
+    """A reachable server: its model and a way to make one transport per robot."""
+
+    metadata: ModelMetadata
+    address: str
+    prefix: str | None  # Zenoh only
+    make_transport: Callable[[], Transport]
+    close: Callable[[], None]
+
+    def describe(self) -> dict[str, Any]:
+        m = self.metadata
+        return {
+            "address": self.address,
+            "key_prefix": self.prefix,
+            "model_id": m.model_id,
+            "model_name": m.model_name,
+            "untrained": m.untrained,
+        }
+
+
+def connect(config: LoadConfig) -> Target:
+    if config.transport == "http":
+        return _connect_http(config)
+    return _connect_zenoh(config)
+
+
+def _connect_http(config: LoadConfig) -> Target:
+    def make() -> Transport:
+        return HttpTransport(config.server, config.token)
+
+    probe = make()
+    try:
+        metadata = _metadata(probe, config, f"rise-serve at {config.server}")
+    finally:
+        probe.close()
+    return Target(metadata, config.server, None, make, lambda: None)
+
+
+def _connect_zenoh(config: LoadConfig) -> Target:
+    import zenoh
+
+    from ..zenoh_config import zenoh_config
+
+    try:
+        session = zenoh.open(zenoh_config("client", connect=[config.server]))
+    except zenoh.ZError as exc:
+        raise ConnectError(
+            f"cannot connect to the Zenoh endpoint {config.server} ({exc}): is rise-serve (or a Zenoh router) "
+            "listening there? rise-serve listens on tcp/127.0.0.1:7447 unless --zenoh-listen says otherwise"
+        ) from exc
+    try:
+        prefix = config.key_prefix or _discover_prefix(session, config)
+
+        def make() -> Transport:
+            return ZenohTransport(prefix, session=session, token=config.token)
+
+        metadata = _metadata(make(), config, f"rise-serve on {prefix}/metadata via {config.server}")
+    except BaseException:
+        session.close()
+        raise
+    return Target(metadata, config.server, prefix, make, session.close)
+
+
+def _metadata(transport: Transport, config: LoadConfig, where: str) -> ModelMetadata:
+    try:
+        return decode_metadata(transport.metadata(min(config.timeout, 10.0)))
+    except TransportError as exc:
+        raise ConnectError(f"{where} did not answer ({exc}): is it running and ready? check --server") from exc
+    except ProtocolError as exc:
+        if exc.code is ErrorCode.UNAUTHORIZED:
+            raise ConnectError(f"{where} refused the token: {exc.message}; pass the server's --token") from exc
+        raise ConnectError(f"{where} answered, but not as rise-serve: {exc.message}") from exc
+
+
+def _discover_prefix(session: Any, config: LoadConfig) -> str:
+    import zenoh
+
+    prefixes, refusals = set(), []
+    token = config.token.encode() if config.token else None
+    timeout = min(config.timeout, 5.0)
+    for reply in session.get(DISCOVERY_KEY, attachment=token, target=zenoh.QueryTarget.ALL, timeout=timeout):
+        if reply.ok is not None:
+            prefixes.add(str(reply.ok.key_expr).removesuffix("/metadata"))
+        else:
+            refusals.append(reply.err.payload.to_bytes())
+    if len(prefixes) == 1:
+        return prefixes.pop()
+    if prefixes:
+        found = ", ".join(sorted(prefixes))
+        raise ConnectError(f"several models answer on {DISCOVERY_KEY} ({found}): choose one with --key-prefix")
+    reasons = []
+    for body in refusals:
+        try:
+            decode_metadata(body)
+        except ProtocolError as exc:
+            if exc.code is ErrorCode.UNAUTHORIZED:  # zenoh's own error replies (timeouts) are not worth showing
+                reasons.append(exc.message)
+    hint = f" (the server said: {'; '.join(reasons)}; pass the server's --token)" if reasons else ""
+    raise ConnectError(
+        f"no rise-serve answered on {DISCOVERY_KEY} via {config.server} within {timeout:g} s{hint}; "
+        "if the server uses a custom prefix, pass it with --key-prefix"
+    )

@@ -1,0 +1,81 @@
+"""The progress display: one line rewritten in place on a terminal, a line every few seconds in a log."""
+
+from __future__ import annotations
+
+import sys
+import time
+from typing import TextIO
+
+from .config import LoadConfig
+from .connect import Target
+from .report import RunResult, robots_label
+from .runner import LiveStats, RunPlan
+
+
+class StatusLine:
+    def __init__(self, stream: TextIO = sys.stderr, enabled: bool = True):
+        self.stream, self.enabled = stream, enabled
+        self.tty = stream.isatty()
+        # A terminal can take frequent rewrites; a CI log would drown in them.
+        self.interval_s = 0.25 if self.tty else 5.0
+        self._last = 0.0
+        self._width = 0
+
+    def show(self, text: str, force: bool = False) -> None:
+        now = time.monotonic()
+        if not self.enabled or (not force and now - self._last < self.interval_s):
+            return
+        self._last = now
+        if self.tty:
+            self.stream.write("\r" + text.ljust(self._width))
+            self._width = len(text)
+        else:
+            self.stream.write(text + "\n")
+        self.stream.flush()
+
+    def done(self, text: str) -> None:
+        """Replace the live line with a final one."""
+        if not self.enabled:
+            return
+        prefix = "\r" if self.tty else ""
+        self.stream.write(prefix + text.ljust(self._width if self.tty else 0) + "\n")
+        self.stream.flush()
+        self._width = 0
+
+
+def describe(plan: RunPlan, live: LiveStats) -> str:
+    """`[2 robots @ 5 Hz] measuring 3.1/10 s | sent 31 ok 25 in flight 4 | overloaded 2 | p50 512 p99 933 ms`"""
+    if live.elapsed_s < plan.warmup_s:
+        phase = f"warm-up {live.elapsed_s:4.1f}/{plan.warmup_s:g} s"
+    elif live.elapsed_s < plan.total_s:
+        phase = f"measuring {live.elapsed_s - plan.warmup_s:4.1f}/{plan.duration_s:g} s"
+    else:
+        phase = "waiting for the last replies"
+    parts = [
+        f"[{robots_label(plan.robots)} @ {plan.hz:g} Hz] {phase}",
+        f"sent {live.sent} ok {live.ok} in flight {live.in_flight}",
+    ]
+    if live.errors:
+        parts.append(" ".join(f"{code} {n}" for code, n in sorted(live.errors.items())))
+    if live.recent_p50_ms is not None:
+        parts.append(f"p50 {live.recent_p50_ms:.0f} p99 {live.recent_p99_ms:.0f} ms")
+    return " | ".join(parts)
+
+
+def header_line(config: LoadConfig, target: Target, frames: int) -> str:
+    m = target.metadata
+    where = f"{target.address} ({target.prefix})" if target.prefix else target.address
+    model = f"{m.model_name} {m.model_id[:12]}{' (untrained)' if m.untrained else ''}"
+    return (
+        f"rise-load: {config.transport} {where}, model {model}; {config.hz:g} Hz per robot, "
+        f"{config.duration:g} s measured after {config.warmup:g} s warm-up, {frames} frames"
+    )
+
+
+def run_line(r: RunResult) -> str:
+    lat = r.latency_ms
+    latency = f"p50 {lat.p50:.0f} p99 {lat.p99:.0f} ms" if lat else "no ok reply"
+    return (
+        f"[{robots_label(r.robots)} @ {r.hz:g} Hz] done: sent {r.sent} ok {r.ok} "
+        f"errors {r.sent - r.ok} misses {r.deadline_misses} | {latency} | {r.achieved_rate_hz:.1f} ok/s"
+    )

@@ -1,0 +1,195 @@
+"""Run one robot count: send on the open-loop schedules, record a Sample per request.
+
+One dispatcher thread walks every robot's schedule in time order and, at each intended
+time, hands the send to a thread pool, so a robot's next request goes out on time even while
+earlier ones wait for the server (open loop). The pool is sized for every request that can be
+outstanding until --timeout; if it is ever exhausted a send leaves late, which the latency
+(measured from the intended time) and the send-lag statistics both show.
+"""
+
+from __future__ import annotations
+
+import math
+import secrets
+import threading
+import time
+from collections import Counter, deque
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
+
+from ..protocol import ErrorCode, ErrorReply, InferReply, ProtocolError, decode_reply
+from ..transport import Transport, TransportError
+from .payloads import PayloadTemplate
+from .samples import BAD_REPLY, OK, TIMEOUT, TRANSPORT, Sample
+from .schedule import Due, make_schedules, merged
+from .stats import percentile
+
+MAX_THREADS = 512
+START_LEAD_S = 0.05  # the first request may be due at once; leave time to start the threads
+
+
+@dataclass(frozen=True)
+class RunPlan:
+    robots: int
+    hz: float
+    duration_s: float
+    warmup_s: float = 0.0
+    timeout_s: float = 10.0
+    seed: int = 0
+
+    @property
+    def total_s(self) -> float:
+        return self.warmup_s + self.duration_s
+
+
+def settle(transport: Transport, template: PayloadTemplate, timeout_s: float) -> int:
+    """Wait until the server is idle: done with any work an earlier run abandoned (timed out).
+
+    One request is sent and waited for: the server answers it only after what is queued ahead
+    of it, so a run starts on an idle server instead of inheriting a backlog. Refused as
+    'overloaded', it is retried. Returns how many requests this took (the server counts them).
+    """
+    deadline = time.monotonic() + timeout_s
+    sent, last = 0, "no answer"
+    while (remaining := deadline - time.monotonic()) > 0:
+        sent += 1
+        try:
+            reply = decode_reply(transport.infer(template.payload(f"settle-{sent}", "load-settle"), remaining))
+            if not (isinstance(reply, ErrorReply) and reply.code is ErrorCode.OVERLOADED):
+                return sent
+            last = "overloaded"
+        except TransportError as exc:
+            last = str(exc)
+        time.sleep(min(0.5, max(0.0, deadline - time.monotonic())))
+    raise TransportError(f"the server did not work off its backlog within {timeout_s:g} s (last: {last})")
+
+
+@dataclass(frozen=True)
+class LiveStats:
+    """A snapshot for the progress display."""
+
+    elapsed_s: float
+    sent: int
+    ok: int
+    errors: dict[str, int]
+    in_flight: int
+    recent_p50_ms: float | None  # over the last RECENT ok replies
+    recent_p99_ms: float | None
+
+
+RECENT = 200
+
+
+class LoadRun:
+    """`run = LoadRun(plan, templates, transports); run.start(); ... run.snapshot() ...; samples = run.wait()`"""
+
+    def __init__(
+        self,
+        plan: RunPlan,
+        templates: Sequence[PayloadTemplate],
+        transports: Sequence[Transport],
+        clock: Callable[[], float] = time.monotonic,
+    ):
+        if len(transports) != plan.robots:
+            raise ValueError(f"need one transport per robot: {plan.robots} robots, {len(transports)} transports")
+        if not templates:
+            raise ValueError("no frames to send")
+        self.plan, self.templates, self.transports, self.clock = plan, templates, transports, clock
+        self.schedules = make_schedules(plan.robots, plan.hz, plan.seed)
+        self.run_id = f"load-{secrets.token_hex(3)}"
+        # Robots start at different frames, as robots in different cells would.
+        self._offsets = [r * len(templates) // plan.robots for r in range(plan.robots)]
+        per_robot = math.ceil(plan.hz * plan.timeout_s) + 1
+        self._pool = ThreadPoolExecutor(min(MAX_THREADS, plan.robots * per_robot), thread_name_prefix="rise-load")
+        self._dispatcher = threading.Thread(target=self._dispatch, name="rise-load-dispatch", daemon=True)
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._samples: list[Sample] = []
+        self._futures: list[Future] = []
+        self._sent = 0
+        self._outcomes: Counter[str] = Counter()
+        self._recent: deque[float] = deque(maxlen=RECENT)
+        self._start = 0.0
+
+    # ------------------------------------------------------------ control
+    def start(self) -> None:
+        self._start = self.clock() + START_LEAD_S
+        self._dispatcher.start()
+
+    def stop(self) -> None:
+        """Send nothing more; requests already out still finish (within the timeout)."""
+        self._stop.set()
+
+    def running(self) -> bool:
+        """Still sending, or still waiting for replies."""
+        return self._dispatcher.is_alive() or self.snapshot().in_flight > 0
+
+    def wait(self) -> list[Sample]:
+        """Block until every request has been answered or has timed out; the samples in intended order."""
+        if self._dispatcher.ident is not None:  # started (an interrupt may come before start())
+            self._dispatcher.join()
+        self._pool.shutdown(wait=True)
+        for future in self._futures:
+            future.result()  # a bug in _send surfaces here instead of vanishing in the pool
+        return sorted(self._samples, key=lambda s: (s.intended, s.robot))
+
+    def snapshot(self) -> LiveStats:
+        with self._lock:
+            recent = sorted(self._recent)
+            done = sum(self._outcomes.values())
+            return LiveStats(
+                elapsed_s=max(0.0, self.clock() - self._start),
+                sent=self._sent,
+                ok=self._outcomes[OK],
+                errors={k: v for k, v in self._outcomes.items() if k != OK},
+                in_flight=self._sent - done,
+                recent_p50_ms=percentile(recent, 50) if recent else None,
+                recent_p99_ms=percentile(recent, 99) if recent else None,
+            )
+
+    # ------------------------------------------------------------ threads
+    def _dispatch(self) -> None:
+        for due in merged(self.schedules, self.plan.total_s):
+            delay = self._start + due.time - self.clock()
+            if (delay > 0 and self._stop.wait(delay)) or self._stop.is_set():
+                return
+            with self._lock:
+                self._sent += 1
+                self._futures.append(self._pool.submit(self._send, due))
+
+    def _send(self, due: Due) -> None:
+        robot = due.robot
+        template = self.templates[(self._offsets[robot] + due.seq) % len(self.templates)]
+        payload = template.payload(f"{self.run_id}-r{robot}-{due.seq}", f"load-robot-{robot:03d}")
+        sent = self.clock() - self._start
+        timings, server_ms = None, None
+        try:
+            reply = decode_reply(self.transports[robot].infer(payload, self.plan.timeout_s))
+            if isinstance(reply, InferReply):
+                outcome, timings = OK, reply.timings
+                server_ms = (reply.server_send_time - reply.server_receive_time) * 1e3
+            else:
+                outcome = reply.code.value
+        except TransportError:
+            # Judged by the clock, not the exception type: each transport words its timeouts differently.
+            outcome = TIMEOUT if self.clock() - self._start - sent >= self.plan.timeout_s else TRANSPORT
+        except ProtocolError:
+            outcome = BAD_REPLY
+        done = self.clock() - self._start
+        sample = Sample(
+            robot=robot,
+            seq=due.seq,
+            intended=due.time,
+            sent=sent,
+            done=done,
+            outcome=outcome,
+            timings=timings,
+            server_ms=server_ms,
+            warmup=due.time < self.plan.warmup_s,
+        )
+        with self._lock:
+            self._samples.append(sample)
+            self._outcomes[outcome] += 1
+            if outcome == OK:
+                self._recent.append(sample.latency_ms)

@@ -1,0 +1,83 @@
+"""The last gate before the arm: workspace box, per-tick motion limits, gripper hysteresis, no NaN."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .actions import Command, TimedAction
+from .rotation import rotation_angle, slerp
+
+Vec3 = tuple[float, float, float]
+
+
+def _help(text: str, default: Any) -> Any:
+    return field(default=default, metadata={"help": text})
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """Defaults are the official RISE safe box (base frame) and gripper threshold."""
+
+    workspace_min: Vec3 = _help("base-frame box minimum, metres", (0.2, -0.4, 0.0))
+    workspace_max: Vec3 = _help("base-frame box maximum, metres", (0.8, 0.4, 0.4))
+    margin: float = _help("keep this far inside the box, metres (official SAFE_EPS)", 0.002)
+    max_step_m: float = _help("largest translation per control tick, metres", 0.03)
+    max_step_rad: float = _help("largest rotation per control tick, radians", 0.2)
+    gripper_threshold_m: float = _help("command the gripper only when the width changes by more (official 2 cm)", 0.02)
+    gripper_range: tuple[float, float] = _help("physical gripper width range, metres", (0.0, 0.095))
+    max_action_age_s: float = _help("ignore chunks whose frame is older than this: hold instead", 1.0)
+
+    def __post_init__(self) -> None:
+        lo, hi = np.asarray(self.workspace_min), np.asarray(self.workspace_max)
+        if lo.shape != (3,) or hi.shape != (3,) or not np.all(hi - lo > 2 * self.margin):
+            raise ValueError(f"workspace box {self.workspace_min}..{self.workspace_max} is empty after the margin")
+        for name in ("max_step_m", "max_step_rad", "gripper_threshold_m", "max_action_age_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"SafetyConfig.{name} must be a positive number, got {value}")
+        if not self.gripper_range[0] < self.gripper_range[1]:
+            raise ValueError("gripper_range must be (min, max) with min < max")
+
+
+class SafetyFilter:
+    def __init__(self, config: SafetyConfig):
+        self.config = config
+        self._lo = np.asarray(config.workspace_min) + config.margin
+        self._hi = np.asarray(config.workspace_max) - config.margin
+
+    def apply(self, action: TimedAction, previous: Command | None) -> Command:
+        """A move toward `action` that respects the limits, or a hold if the target is unusable."""
+        if not (
+            np.isfinite(action.position).all() and np.isfinite(action.rotation).all() and math.isfinite(action.width)
+        ):
+            return Command.hold(action.time, "non-finite target from the policy")
+        target = np.clip(action.position, self._lo, self._hi)
+        clipped = not np.array_equal(target, action.position)
+        rotation = action.rotation
+        width = float(np.clip(action.width, *self.config.gripper_range))
+        gripper_changed = True
+        if previous is not None and previous.is_move:
+            step = target - previous.position
+            distance = float(np.linalg.norm(step))
+            if distance > self.config.max_step_m:
+                target = previous.position + step * (self.config.max_step_m / distance)
+                clipped = True
+            angle = float(rotation_angle(previous.rotation, rotation))
+            if angle > self.config.max_step_rad:
+                rotation = slerp(previous.rotation, rotation, self.config.max_step_rad / angle)
+                clipped = True
+            if abs(width - previous.width) <= self.config.gripper_threshold_m:
+                width, gripper_changed = previous.width, False
+        return Command(
+            kind="move",
+            time=action.time,
+            position=target,
+            rotation=rotation,
+            width=width,
+            gripper_changed=gripper_changed,
+            clipped=clipped,
+        )

@@ -1,0 +1,262 @@
+"""Robot-side pieces in isolation: ensembling weights, calibration, late actions, safety, arms."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from rise_serve.client.actions import Command, Prediction, TimedAction, TimedChunk
+from rise_serve.client.arm import FlexivArm, SimulatedArm
+from rise_serve.client.calibration import (
+    OFFICIAL_INHAND_CAM_TCP,
+    Calibration,
+    CalibrationError,
+    invert_rigid,
+    load_calibration,
+    load_official_calibration,
+    tcp_pose_matrix,
+)
+from rise_serve.client.ensemble import available_modes, combine, ensembler
+from rise_serve.client.execution import ChunkBuffer, timed_chunk
+from rise_serve.client.protocol import ActionChunk
+from rise_serve.client.rotation import matrix_to_quaternion, matrix_to_rot6d, quaternion_to_matrix, rotation_angle
+from rise_serve.client.safety import SafetyConfig, SafetyFilter
+
+
+def rot_z(angle: float) -> np.ndarray:
+    return quaternion_to_matrix(np.array([math.cos(angle / 2), 0, 0, math.sin(angle / 2)]))
+
+
+def prediction(age: float, position=(0.0, 0.0, 0.0), rotation=None, width=0.0, arrival=0.0, end=10.0) -> Prediction:
+    return Prediction(
+        position=np.asarray(position, float),
+        rotation=np.eye(3) if rotation is None else rotation,
+        width=width,
+        age_steps=age,
+        capture_time=-age,
+        arrival_time=arrival,
+        end_time=end,
+    )
+
+
+AGES = (8.0, 4.0, 0.0)  # oldest first, as the buffer hands them over
+
+
+def weights(mode: str, **params) -> np.ndarray:
+    return ensembler(mode, **params)([prediction(a) for a in AGES], 0.0)
+
+
+def test_every_required_mode_is_registered():
+    assert {"none", "new", "old", "avg", "rise-act", "act", "hato", "blend"} <= set(available_modes())
+    with pytest.raises(ValueError, match="unknown ensembling mode"):
+        ensembler("nope")
+
+
+@pytest.mark.parametrize(
+    ("mode", "expected"),
+    [
+        ("new", [0, 0, 1]),
+        ("none", [0, 0, 1]),
+        ("old", [1, 0, 0]),
+        ("avg", [1 / 3, 1 / 3, 1 / 3]),
+        # official RISE act: exp(-0.01 * age): newest heaviest
+        ("rise-act", np.exp([-0.08, -0.04, 0.0]) / np.exp([-0.08, -0.04, 0.0]).sum()),
+        # original ACT: exp(-0.01 * i), i = 0 the oldest: oldest heaviest
+        ("act", np.exp([0.0, -0.04, -0.08]) / np.exp([0.0, -0.04, -0.08]).sum()),
+        # HATO: 0.5 ** age
+        ("hato", np.array([1 / 256, 1 / 16, 1.0]) / (1 / 256 + 1 / 16 + 1.0)),
+    ],
+)
+def test_mode_weights_match_hand_computed_values(mode, expected):
+    np.testing.assert_allclose(weights(mode), expected, atol=1e-12)
+
+
+def test_weight_directions():
+    assert weights("rise-act")[2] > weights("rise-act")[0], "rise-act favours the newest chunk"
+    assert weights("act")[0] > weights("act")[2], "original ACT favours the oldest chunk"
+    assert weights("hato")[2] > 0.9
+
+
+def test_blend_cross_fades_over_the_overlap():
+    old = prediction(10.0, position=(0, 0, 0), arrival=-1.0, end=2.0)
+    new = prediction(2.0, position=(1, 0, 0), arrival=1.0, end=4.0)
+    fn = ensembler("blend")
+    for t, expected_new in ((1.0, 0.0), (1.5, 0.5), (2.0, 1.0), (3.0, 1.0)):
+        np.testing.assert_allclose(fn([old, new], t), [1 - expected_new, expected_new])
+        assert combine(fn, [old, new], t).position[0] == pytest.approx(expected_new)
+
+
+def test_rotations_are_averaged_on_so3():
+    a, b = prediction(1.0, rotation=rot_z(0.6)), prediction(0.0, rotation=rot_z(-0.6))
+    action = combine(ensembler("avg"), [a, b], 0.0)
+    assert np.allclose(action.rotation, np.eye(3), atol=1e-12)
+    # averaging the rot6d vectors instead would shrink them: the first row's norm would be cos(0.6)
+    naive = (matrix_to_rot6d(rot_z(0.6)) + matrix_to_rot6d(rot_z(-0.6))) / 2
+    assert np.linalg.norm(naive[:3]) == pytest.approx(math.cos(0.6))
+    c = prediction(0.0, rotation=rot_z(0.9))
+    mixed = combine(ensembler("rise-act"), [a, b, c], 0.0).rotation
+    assert np.allclose(mixed @ mixed.T, np.eye(3), atol=1e-12) and np.linalg.det(mixed) == pytest.approx(1.0)
+
+
+# ------------------------------------------------------------------------- calibration
+
+
+def random_rigid(seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    out = np.eye(4)
+    out[:3, :3] = quaternion_to_matrix(rng.standard_normal(4))
+    out[:3, 3] = rng.uniform(-1, 1, 3)
+    return out
+
+
+def test_directions_round_trip(tmp_path):
+    base_to_camera = random_rigid(0)
+    np.save(tmp_path / "m.npy", base_to_camera)
+    a = load_calibration(tmp_path / "m.npy", "base_to_camera")
+    b = load_calibration(tmp_path / "m.npy", "camera_to_base")
+    assert np.allclose(a.base_from_camera @ base_to_camera, np.eye(4))
+    assert np.allclose(b.base_from_camera, base_to_camera)
+    point_base = np.array([0.4, -0.1, 0.2])
+    point_camera = base_to_camera[:3, :3] @ point_base + base_to_camera[:3, 3]
+    back, _ = a.poses_to_base(point_camera[None], matrix_to_rot6d(np.eye(3))[None])
+    assert np.allclose(back[0], point_base)
+    with pytest.raises(CalibrationError, match="direction"):
+        load_calibration(tmp_path / "m.npy")
+
+
+def test_json_and_yaml_files(tmp_path):
+    matrix = random_rigid(1)
+    (tmp_path / "c.json").write_text(json.dumps({"matrix": matrix.tolist(), "direction": "camera_to_base"}))
+    (tmp_path / "c.yaml").write_text(f"direction: base_to_camera\nmatrix: {json.dumps(matrix.tolist())}\n")
+    assert np.allclose(load_calibration(tmp_path / "c.json").base_from_camera, matrix)
+    assert np.allclose(load_calibration(tmp_path / "c.yaml").base_from_camera, invert_rigid(matrix))
+    with pytest.raises(CalibrationError, match="expected"):
+        load_calibration(tmp_path / "c.json", "base_to_camera")
+    (tmp_path / "bad.json").write_text(json.dumps({"matrix": (2 * np.eye(4)).tolist(), "direction": "camera_to_base"}))
+    with pytest.raises(CalibrationError, match="rigid"):
+        load_calibration(tmp_path / "bad.json")
+
+
+def official_folder(tmp_path, base_to_camera: np.ndarray, serial: str = "750612070851"):
+    """An official calib folder consistent with `base_to_camera` (marker and TCP poses arbitrary)."""
+    marker_in_base = random_rigid(7)
+    tcp_in_base = random_rigid(8)
+    quaternion = matrix_to_quaternion(tcp_in_base[:3, :3])
+    inhand_camera_in_base = tcp_in_base @ invert_rigid(OFFICIAL_INHAND_CAM_TCP)
+    extrinsics = {
+        serial: base_to_camera @ marker_in_base,  # marker pose in the global camera
+        "043322070878": invert_rigid(inhand_camera_in_base) @ marker_in_base,  # marker pose in the in-hand camera
+    }
+    np.save(tmp_path / "extrinsics.npy", extrinsics, allow_pickle=True)  # the official (pickled) layout
+    np.save(tmp_path / "tcp.npy", np.concatenate([tcp_in_base[:3, 3], quaternion]))
+    return serial
+
+
+def test_official_folder_composition(tmp_path):
+    base_to_camera = random_rigid(3)
+    serial = official_folder(tmp_path, base_to_camera)
+    calibration = load_official_calibration(tmp_path, serial)
+    assert np.allclose(calibration.base_from_camera, invert_rigid(base_to_camera), atol=1e-9)
+    with pytest.raises(CalibrationError, match="no extrinsics"):
+        load_official_calibration(tmp_path, "000000000000")
+
+
+class Sneaky:
+    def __reduce__(self):
+        return (print, ("pwned",))
+
+
+def test_official_extrinsics_may_not_run_code(tmp_path):
+    np.save(tmp_path / "extrinsics.npy", np.array({"x": Sneaky()}, dtype=object), allow_pickle=True)
+    np.save(tmp_path / "tcp.npy", np.array([0, 0, 0, 1, 0, 0, 0.0]))
+    with pytest.raises(CalibrationError, match="refusing"):
+        load_official_calibration(tmp_path, "x")
+
+
+def test_actions_to_base_round_trip():
+    calibration = Calibration(base_from_camera=random_rigid(4))
+    rng = np.random.default_rng(5)
+    rotations = quaternion_to_matrix(rng.standard_normal((20, 4)))
+    actions = np.concatenate(
+        [rng.uniform(-0.4, 0.4, (20, 3)), matrix_to_rot6d(rotations), rng.uniform(0, 0.1, (20, 1))], 1
+    )
+    base = calibration.actions_to_base(actions)
+    back = Calibration(base_from_camera=invert_rigid(calibration.base_from_camera)).actions_to_base(base)
+    np.testing.assert_allclose(back, actions, atol=1e-9)
+    assert np.array_equal(base[:, 9], actions[:, 9])
+
+
+def test_tcp_offset_moves_along_the_tool_axis():
+    offset = np.eye(4)
+    offset[2, 3] = 0.1  # 10 cm along the tool z axis
+    calibration = Calibration().with_tcp_offset(offset)
+    position, _ = calibration.poses_to_base(np.zeros((1, 3)), matrix_to_rot6d(np.diag([1.0, -1.0, -1.0]))[None])
+    assert np.allclose(position[0], [0, 0, -0.1])
+
+
+# ------------------------------------------------------------------------- timing and safety
+
+
+def chunk(capture: float, arrival: float, dt: float = 0.1) -> TimedChunk:
+    actions = np.zeros((20, 10), np.float32)
+    actions[:, 0] = np.arange(20) * 0.01
+    actions[:, 3:9] = matrix_to_rot6d(np.eye(3))
+    message = ActionChunk(request_id="r", model_id="m", actions=actions, layout=tuple("x" * 10))
+    return timed_chunk(message, capture, arrival, dt, Calibration())
+
+
+def test_late_actions_are_dropped_on_arrival():
+    buffer = ChunkBuffer()
+    admission = buffer.add(chunk(capture=10.0, arrival=10.55), now=10.55)
+    assert (admission.dropped, admission.kept) == (6, 14)  # due at 10.0 .. 10.5 had passed
+    assert buffer.horizon(10.55) == pytest.approx(1.35)
+    assert buffer.predictions(10.5, oldest_capture=0) == []
+    p = buffer.predictions(10.65, oldest_capture=0)[0]
+    assert p.position[0] == pytest.approx(0.065) and p.age_steps == pytest.approx(6.5)
+    assert buffer.predictions(10.65, oldest_capture=10.1) == [], "too old a frame is ignored"
+    assert buffer.add(chunk(capture=0.0, arrival=5.0), now=5.0).kept == 0
+
+
+def action(position, rotation=None, width=0.05) -> TimedAction:
+    return TimedAction(0.0, np.asarray(position, float), np.eye(3) if rotation is None else rotation, width, 1)
+
+
+def test_safety_box_step_limits_and_gripper():
+    safety = SafetyFilter(SafetyConfig())
+    first = safety.apply(action([1.5, 0.0, 0.2]), None)
+    assert first.is_move and first.clipped and first.position[0] == pytest.approx(0.798)
+    second = safety.apply(action([0.5, 0.3, 0.2], rotation=rot_z(1.0), width=0.06), first)
+    assert np.linalg.norm(second.position - first.position) == pytest.approx(0.03)
+    assert rotation_angle(first.rotation, second.rotation) == pytest.approx(0.2)
+    assert not second.gripper_changed and second.width == first.width, "1 cm is below the 2 cm threshold"
+    third = safety.apply(action(second.position, rotation=second.rotation, width=0.09), second)
+    assert third.gripper_changed and third.width == pytest.approx(0.09)
+    bad = safety.apply(action([np.nan, 0, 0]), third)
+    assert not bad.is_move and "non-finite" in bad.reason
+
+
+def test_simulated_arm_respects_its_speed():
+    arm = SimulatedArm(position=(0.5, 0.0, 0.2), max_speed_m_s=0.1)
+    target = np.array([0.8, 0.0, 0.2])
+    arm.send(Command(kind="move", time=0.0, position=target, rotation=arm.rotation, width=0.0))
+    arm.send(Command(kind="move", time=0.5, position=target, rotation=arm.rotation, width=0.0))
+    assert arm.current_pose()[0][0] == pytest.approx(0.55)
+    assert len(arm.commands) == 2
+    with pytest.raises(ValueError):
+        arm.send(Command.hold(1.0, "test"))
+
+
+def test_flexiv_adapter_emits_the_official_pose_format():
+    poses, widths = [], []
+    arm = FlexivArm(poses.append, widths.append, read_tcp_pose=lambda: [0.5, 0, 0.17, 0, 0, 1, 0])
+    ready = tcp_pose_matrix([0.5, 0, 0.17, 0, 0, 1, 0])
+    arm.send(
+        Command(kind="move", time=0.0, position=ready[:3, 3], rotation=ready[:3, :3], width=0.04, gripper_changed=True)
+    )
+    np.testing.assert_allclose(poses[0], [0.5, 0, 0.17, 0, 0, 1, 0], atol=1e-12)
+    assert widths == [0.04]
+    position, rotation = arm.current_pose()
+    assert np.allclose(rotation, ready[:3, :3]) and np.allclose(position, [0.5, 0, 0.17])

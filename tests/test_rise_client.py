@@ -1,0 +1,218 @@
+"""RiseClient against a real rise-serve process over both transports, with a simulated arm."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+from helpers import ServerProcess
+
+from rise_serve.client.arm import SimulatedArm
+from rise_serve.client.calibration import Calibration
+from rise_serve.client.config import ClientConfig
+from rise_serve.client.frames import RGBD
+from rise_serve.client.recorded import RecordedFrames
+from rise_serve.client.rise_client import RiseClient
+
+PREFIX = "rise/golden"
+# a camera 0.9 m above the table looking straight down, x along the base x axis
+LOOKING_DOWN = np.array([[1.0, 0, 0, 0.5], [0, -1, 0, 0], [0, 0, -1, 0.9], [0, 0, 0, 1]])
+
+
+@pytest.fixture(scope="module")
+def server(golden_ckpt, golden_bundle, tmp_path_factory):
+    with ServerProcess(golden_ckpt, tmp_path_factory.mktemp("client-server"), "--max-delay-ms", "0") as process:
+        yield process
+
+
+@pytest.fixture(scope="module")
+def frames(frames_dir):
+    recorded = RecordedFrames(frames_dir)
+    return [recorded.frame(i) for i in recorded.indices[:6]]
+
+
+def config_for(server, transport: str, **overrides) -> ClientConfig:
+    endpoint = server.url if transport == "http" else server.zenoh_endpoint
+    values = dict(
+        transport=transport,
+        endpoint=endpoint,
+        key_prefix=PREFIX,
+        robot_id=f"robot-{transport}",
+        calibration=Calibration(base_from_camera=LOOKING_DOWN),
+        request_timeout_s=5.0,
+    )
+    values.update(overrides)
+    return ClientConfig(**values)
+
+
+def captured(frame: RGBD, age: float = 0.0) -> RGBD:
+    return RGBD(frame.color, frame.depth, frame.intrinsics, frame.depth_scale, capture_time=time.monotonic() - age)
+
+
+def run_loop(
+    client: RiseClient,
+    frames: list[RGBD],
+    seconds: float,
+    hz: float = 10.0,
+    age: float = 0.0,
+    min_moves: int = 0,
+    max_seconds: float = 60.0,
+):
+    """A control loop at `hz` for `seconds`, extended (up to `max_seconds`) until `min_moves` moves were made.
+
+    Returns (command, step duration) per tick. The extension keeps the test meaningful on a loaded
+    machine, where the first chunk can take a few seconds.
+    """
+    out, period = [], 1.0 / hz
+    start = time.monotonic()
+    tick = moves = 0
+    while True:
+        elapsed = time.monotonic() - start
+        if elapsed >= max_seconds or (elapsed >= seconds and moves >= min_moves):
+            return out
+        t0 = time.monotonic()
+        command = client.step(captured(frames[tick % len(frames)], age))
+        out.append((command, time.monotonic() - t0))
+        moves += command.is_move
+        tick += 1
+        time.sleep(max(0.0, start + tick * period - time.monotonic()))
+
+
+@pytest.mark.parametrize("transport", ["zenoh", "http"])
+def test_commands_flow_at_the_control_rate_while_inference_runs(server, frames, transport):
+    arm = SimulatedArm()
+    with RiseClient(config_for(server, transport), arm=arm) as client:
+        start = time.monotonic()
+        ticks = run_loop(client, frames, seconds=5.0, min_moves=20)
+        elapsed = time.monotonic() - start
+        status = client.status
+    commands = [c for c, _ in ticks]
+    moves = [c for c in commands if c.is_move]
+    assert len(ticks) >= 0.9 * elapsed * 10, "the loop kept its 10 Hz pace"
+    assert commands[0].kind == "hold" and commands[0].reason == "waiting for the first chunk"
+    assert len(moves) >= 20 and len(arm.commands) == len(moves)
+    slowest = max(d for _, d in ticks)
+    assert status.round_trip_ms is not None and slowest * 1e3 < status.round_trip_ms / 2, (
+        "step() must not wait for the network"
+    )
+    for move in moves:
+        assert np.all(move.position >= np.array([0.2, -0.4, 0.0])) and np.all(move.position <= [0.8, 0.4, 0.4])
+        assert np.isfinite(move.position).all() and np.allclose(move.rotation @ move.rotation.T, np.eye(3), atol=1e-9)
+    steps = np.linalg.norm(np.diff([m.position for m in moves], axis=0), axis=1)
+    assert steps.max() <= 0.03 + 1e-9, "per-tick translation limit"
+    assert status.server_timings is not None and status.server_timings.diffusion > 0
+
+
+def test_stale_actions_are_dropped_under_an_injected_delay(server, frames):
+    # frames reach the client 0.8 s after capture (a slow camera pipeline); the round trip adds more
+    with RiseClient(config_for(server, "zenoh")) as client:
+        run_loop(client, frames, seconds=3.0, age=0.8, min_moves=1)
+        status = client.status
+    assert status.round_trip_ms is not None
+    late_s = 0.8 + status.round_trip_ms / 1e3
+    assert int(late_s / 0.1) - 1 <= status.dropped_on_arrival <= int(late_s / 0.1) + 2
+    assert status.dropped_on_arrival >= 9
+
+
+def test_frames_too_old_for_any_action_hold(server, frames):
+    with RiseClient(config_for(server, "zenoh")) as client:
+        ticks = run_loop(client, frames, seconds=2.5, age=2.5)  # every action is due before the reply
+    assert all(not c.is_move for c, _ in ticks)
+
+
+def test_a_server_error_makes_the_client_hold(server, frames):
+    far = RGBD(frames[0].color, np.full_like(frames[0].depth, 2900), frames[0].intrinsics)
+    arm = SimulatedArm()
+    with RiseClient(config_for(server, "http"), arm=arm) as client:
+        ticks = run_loop(client, [far], seconds=2.0)
+    reasons = [c.reason for c, _ in ticks]
+    assert all(c.kind == "hold" for c, _ in ticks) and not arm.commands
+    assert any("empty_workspace" in r for r in reasons)
+
+
+def test_reset_waits_for_a_fresh_chunk(server, frames):
+    with RiseClient(config_for(server, "zenoh")) as client:
+        assert any(c.is_move for c, _ in run_loop(client, frames, seconds=1.0, min_moves=1))
+        client.reset()
+        command = client.step(captured(frames[0]))
+        assert command.kind == "hold" and command.reason == "waiting for the first chunk"
+
+
+def wait_for_moves(phases: dict[str, list], name: str, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if all(any(p == name and c.is_move for p, c, _ in records) for records in phases.values()):
+            return
+        time.sleep(0.2)
+
+
+def test_client_holds_while_the_server_is_down_and_resumes(golden_ckpt, golden_bundle, frames, tmp_path):
+    first = ServerProcess(golden_ckpt, tmp_path, "--max-delay-ms", "0").start()
+    clients = {
+        t: RiseClient(config_for(first, t, backoff_max_s=1.0, request_timeout_s=2.0), arm=SimulatedArm())
+        for t in ("zenoh", "http")
+    }
+    phases: dict[str, list] = {t: [] for t in clients}
+    phase = {"name": "up"}
+    stop = threading.Event()
+
+    def loop(transport: str) -> None:
+        client = clients[transport]
+        tick = 0
+        while not stop.is_set():
+            command = client.step(captured(frames[tick % len(frames)]))
+            phases[transport].append((phase["name"], command, time.monotonic()))
+            tick += 1
+            time.sleep(0.1)
+
+    threads = [threading.Thread(target=loop, args=(t,)) for t in clients]
+    for thread in threads:
+        thread.start()
+    second = None
+    try:
+        wait_for_moves(phases, "up", 40)
+        phase["name"] = "down"
+        first.kill()
+        killed_at = time.monotonic()
+        time.sleep(6)
+        phase["name"] = "restarted"
+        second = ServerProcess(
+            golden_ckpt, tmp_path, "--max-delay-ms", "0", http_port=first.http_port, zenoh_port=first.zenoh_port
+        ).start()
+        wait_for_moves(phases, "restarted", 30)  # backoff + one round trip; generous for a loaded machine
+    finally:
+        stop.set()
+        for thread in threads:
+            thread.join()
+        for client in clients.values():
+            client.close()
+        if second is not None:
+            second.stop()
+    for transport, records in phases.items():
+        up = [c for p, c, _ in records if p == "up"]
+        down = [(c, t) for p, c, t in records if p == "down"]
+        again = [c for p, c, _ in records if p == "restarted"]
+        assert any(c.is_move for c in up), transport
+        # within 4 s of the kill the client holds, and keeps holding while the server is gone
+        late = [c for c, t in down if t > killed_at + 4.0]
+        assert late and all(c.kind == "hold" for c in late), (transport, [c.reason for c in late])
+        assert any("unreachable" in c.reason for c in late), transport
+        assert any(c.is_move for c in again), f"{transport} client did not resume after the restart"
+
+
+def test_every_sent_frame_is_recorded(server, frames, tmp_path):
+    from rise_serve.client.recording import FrameRecorder
+
+    recorder = FrameRecorder(tmp_path / "recorded")
+    with RiseClient(config_for(server, "zenoh"), recorder=recorder) as client:
+        ticks = run_loop(client, frames, seconds=2.0, min_moves=1)
+    recorder.close()
+    recorded = RecordedFrames(tmp_path / "recorded")
+    assert len(recorded) >= 1 and len(recorded) <= len(ticks)
+    first = recorded.frame(recorded.indices[0])
+    assert np.array_equal(first.color, frames[0].color) and np.array_equal(first.depth, frames[0].depth)
+    assert first.capture_time > 0 and first.intrinsics == frames[0].intrinsics
+    times = [recorded.frame(i).capture_time for i in recorded.indices]
+    assert times == sorted(times)
