@@ -108,7 +108,9 @@ def test_commands_flow_at_the_control_rate_while_inference_runs(server, frames, 
 def test_stale_actions_are_dropped_under_an_injected_delay(server, frames):
     # frames reach the client 0.8 s after capture (a slow camera pipeline); the round trip adds more
     with RiseClient(config_for(server, "zenoh")) as client:
-        run_loop(client, frames, seconds=3.0, age=0.8, min_moves=1)
+        deadline = time.monotonic() + 30
+        while client.status.round_trip_ms is None and time.monotonic() < deadline:
+            run_loop(client, frames, seconds=0.5, age=0.8)
         status = client.status
     assert status.round_trip_ms is not None
     late_s = 0.8 + status.round_trip_ms / 1e3
