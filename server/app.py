@@ -69,10 +69,11 @@ class RiseServer:
             )
             self.zenoh_server = ZenohServer(self.service, self.zenoh_session, c.prefix)
             log.info(
-                "zenoh %s mode on %s, keys %s/{infer,metadata}",
+                "zenoh %s mode on %s, keys %s/{infer,metadata}, replica %s",
                 c.zenoh_mode,
                 ", ".join(c.zenoh_listen or c.zenoh_connect),
                 c.prefix,
+                self.zenoh_server.replica_id,
             )
         threading.Thread(target=self._warm_up, name="rise-warmup", daemon=True).start()
 

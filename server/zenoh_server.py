@@ -37,8 +37,11 @@ class ZenohServer:
         self.alive_key = f"{self.prefix}/alive/{self.replica_id}"
         replica = f"{self.prefix}/replica/{self.replica_id}"
         self._queryables = [
-            session.declare_queryable(self.infer_key, lambda q: self._on_infer(q, self.infer_key)),
-            session.declare_queryable(self.metadata_key, lambda q: self._on_metadata(q, self.metadata_key)),
+            # complete=True: a query on the shared key goes to one replica, not to every one of them
+            session.declare_queryable(self.infer_key, lambda q: self._on_infer(q, self.infer_key), complete=True),
+            session.declare_queryable(
+                self.metadata_key, lambda q: self._on_metadata(q, self.metadata_key), complete=True
+            ),
             session.declare_queryable(f"{replica}/infer", lambda q: self._on_infer(q, f"{replica}/infer")),
             session.declare_queryable(f"{replica}/metadata", lambda q: self._on_metadata(q, f"{replica}/metadata")),
         ]

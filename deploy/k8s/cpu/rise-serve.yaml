@@ -1,0 +1,118 @@
+# rise-serve replicas on CPU nodes. Each replica connects to the router in client mode and
+# announces itself with a liveliness token; fleet clients spread robots over the replicas
+# (docs/deploy.md). HTTP clients reach the same pods through the rise-serve Service.
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: rise-serve
+  labels:
+    app.kubernetes.io/name: rise-serve
+    app.kubernetes.io/part-of: rise-serve
+spec:
+  replicas: 2
+  selector:
+    matchLabels:
+      app.kubernetes.io/name: rise-serve
+  # Rolling update: a new pod must be ready (warmed up) before an old one is told to drain.
+  strategy:
+    type: RollingUpdate
+    rollingUpdate:
+      maxSurge: 1
+      maxUnavailable: 0
+  template:
+    metadata:
+      labels:
+        app.kubernetes.io/name: rise-serve
+        app.kubernetes.io/part-of: rise-serve
+      annotations:
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "8000"
+        prometheus.io/path: /metrics
+    spec:
+      # SIGTERM drains (token withdrawn, /readyz 503, admitted requests finish); leave it time.
+      terminationGracePeriodSeconds: 45
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 10001
+        runAsGroup: 10001
+        fsGroup: 10001
+      containers:
+        - name: rise-serve
+          image: rise-serve:cpu
+          args:
+            - "--ckpt"
+            - "/models/model.rise"
+            - "--zenoh-connect"
+            - "tcp/rise-router:7447"
+            - "--key-prefix"
+            - "rise/policy"
+            - "--threads"
+            - "2"
+          env:
+            - name: RISE_SERVE_TOKEN
+              valueFrom:
+                secretKeyRef:
+                  name: rise-serve-token
+                  key: token
+            - name: RISE_SERVE_CACHE
+              value: /var/cache/rise-serve
+            # the root filesystem is read-only; anything that wants a home directory gets /tmp
+            - name: HOME
+              value: /tmp
+          ports:
+            - name: http
+              containerPort: 8000
+          # A raw checkpoint is exported to ONNX before HTTP starts (about a minute on a small
+          # CPU node); the startup probe gives it 5 minutes before liveness applies.
+          startupProbe:
+            httpGet:
+              path: /healthz
+              port: http
+            periodSeconds: 5
+            failureThreshold: 60
+          # /readyz is 503 until warmed up and while draining: no HTTP traffic then.
+          readinessProbe:
+            httpGet:
+              path: /readyz
+              port: http
+            periodSeconds: 5
+            failureThreshold: 2
+          livenessProbe:
+            httpGet:
+              path: /healthz
+              port: http
+            periodSeconds: 10
+            timeoutSeconds: 3
+            failureThreshold: 3
+          resources:
+            requests:
+              cpu: "2"
+              memory: 3Gi
+            limits:
+              cpu: "4"
+              memory: 6Gi
+          securityContext:
+            allowPrivilegeEscalation: false
+            readOnlyRootFilesystem: true
+            capabilities:
+              drop: ["ALL"]
+          volumeMounts:
+            - name: models
+              mountPath: /models
+              readOnly: true
+            - name: cache
+              mountPath: /var/cache/rise-serve
+            - name: tmp
+              mountPath: /tmp
+      volumes:
+        - name: models
+          persistentVolumeClaim:
+            claimName: rise-models
+            readOnly: true
+        # Per pod: a rise-export bundle in /models needs no cache; a raw checkpoint is exported here.
+        - name: cache
+          emptyDir:
+            sizeLimit: 4Gi
+        - name: tmp
+          emptyDir:
+            sizeLimit: 1Gi

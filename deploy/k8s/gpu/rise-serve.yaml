@@ -1,0 +1,122 @@
+# rise-serve replicas on GPU nodes: one GPU each. The same names and labels as the CPU
+# variant, so the Service, the disruption budget and the fleet clients do not change.
+# Needs the NVIDIA device plugin (it provides the nvidia.com/gpu resource).
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: rise-serve
+  labels:
+    app.kubernetes.io/name: rise-serve
+    app.kubernetes.io/part-of: rise-serve
+    rise-serve/variant: gpu
+spec:
+  replicas: 2
+  selector:
+    matchLabels:
+      app.kubernetes.io/name: rise-serve
+  strategy:
+    type: RollingUpdate
+    rollingUpdate:
+      # a GPU node rarely has a spare GPU for a surge pod: replace one pod at a time instead
+      maxSurge: 0
+      maxUnavailable: 1
+  template:
+    metadata:
+      labels:
+        app.kubernetes.io/name: rise-serve
+        app.kubernetes.io/part-of: rise-serve
+        rise-serve/variant: gpu
+      annotations:
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "8000"
+        prometheus.io/path: /metrics
+    spec:
+      terminationGracePeriodSeconds: 45
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 10001
+        runAsGroup: 10001
+        fsGroup: 10001
+      tolerations:
+        - key: nvidia.com/gpu
+          operator: Exists
+          effect: NoSchedule
+      containers:
+        - name: rise-serve
+          image: rise-serve:cuda
+          # the image's entrypoint already adds --device cuda
+          args:
+            - "--ckpt"
+            - "/models/model.rise"
+            - "--zenoh-connect"
+            - "tcp/rise-router:7447"
+            - "--key-prefix"
+            - "rise/policy"
+            - "--max-batch"
+            - "16"
+            - "--queue"
+            - "64"
+          env:
+            - name: RISE_SERVE_TOKEN
+              valueFrom:
+                secretKeyRef:
+                  name: rise-serve-token
+                  key: token
+            - name: RISE_SERVE_CACHE
+              value: /var/cache/rise-serve
+            - name: HOME
+              value: /tmp
+          ports:
+            - name: http
+              containerPort: 8000
+          startupProbe:
+            httpGet:
+              path: /healthz
+              port: http
+            periodSeconds: 5
+            failureThreshold: 60
+          readinessProbe:
+            httpGet:
+              path: /readyz
+              port: http
+            periodSeconds: 5
+            failureThreshold: 2
+          livenessProbe:
+            httpGet:
+              path: /healthz
+              port: http
+            periodSeconds: 10
+            timeoutSeconds: 3
+            failureThreshold: 3
+          resources:
+            requests:
+              cpu: "4"
+              memory: 8Gi
+              nvidia.com/gpu: 1
+            limits:
+              memory: 16Gi
+              nvidia.com/gpu: 1
+          securityContext:
+            allowPrivilegeEscalation: false
+            readOnlyRootFilesystem: true
+            capabilities:
+              drop: ["ALL"]
+          volumeMounts:
+            - name: models
+              mountPath: /models
+              readOnly: true
+            - name: cache
+              mountPath: /var/cache/rise-serve
+            - name: tmp
+              mountPath: /tmp
+      volumes:
+        - name: models
+          persistentVolumeClaim:
+            claimName: rise-models
+            readOnly: true
+        - name: cache
+          emptyDir:
+            sizeLimit: 4Gi
+        - name: tmp
+          emptyDir:
+            sizeLimit: 1Gi

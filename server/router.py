@@ -1,0 +1,136 @@
+"""rise-router: a Zenoh router in a Python process, for platforms without zenohd."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import re
+import signal
+import sys
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import zenoh
+
+from ..client.zenoh_config import zenoh_config
+
+log = logging.getLogger("rise_serve.router")
+
+DEFAULT_LISTEN = "tcp/0.0.0.0:7447"
+# proto/address, e.g. tcp/0.0.0.0:7447, tls/router.lan:7447, udp/[::1]:7447, unixsock-stream//tmp/z.sock
+_ENDPOINT = re.compile(r"^[a-z][a-z0-9-]*/\S+$")
+
+DESCRIPTION = f"""\
+Run a Zenoh router: robots and rise-serve replicas connect to it in client mode, and it
+routes each robot's queries to the replica that the robot picked (docs/deploy.md).
+
+It is a zenoh-python session in router mode, so it needs nothing beyond this package: no
+zenohd binary, but also no zenohd plugins (REST, storages). Several routers form a mesh
+when each --connect's the others.
+
+Without --config and --listen it listens on {DEFAULT_LISTEN}. With --config FILE (JSON5,
+e.g. deploy/zenoh/router.json5, or the TLS and access-control examples next to it), the
+file's endpoints are kept unless --listen / --connect replace them. Multicast scouting is
+off unless the config file turns it on. Stops on SIGINT or SIGTERM.
+"""
+
+EPILOG = """\
+examples:
+  rise-router                                               # tcp/0.0.0.0:7447
+  rise-router --listen tcp/0.0.0.0:7447 --connect tcp/router-b:7447     # a two-router mesh
+  rise-router --config deploy/zenoh/router-tls.json5                     # TLS, mutual auth
+
+then:
+  rise-serve --ckpt model.rise --zenoh-connect tcp/ROUTER:7447      # each replica, client mode
+"""
+
+
+@dataclass(frozen=True)
+class RouterConfig:
+    listen: tuple[str, ...] = field(default=(DEFAULT_LISTEN,))
+    connect: tuple[str, ...] = ()
+    config_file: Path | None = None
+
+    def __post_init__(self) -> None:
+        for endpoint in (*self.listen, *self.connect):
+            if not _ENDPOINT.match(endpoint):
+                raise ValueError(f"expected a Zenoh endpoint PROTO/ADDRESS (e.g. {DEFAULT_LISTEN}), got {endpoint!r}")
+        if self.config_file is not None and not self.config_file.is_file():
+            raise FileNotFoundError(f"zenoh config file {self.config_file} does not exist")
+        if not self.listen and self.config_file is None:
+            raise ValueError("a router needs a listen endpoint or a config file that has one")
+
+    def zenoh(self) -> zenoh.Config:
+        return zenoh_config(
+            "router", self.listen, self.connect, config_file=str(self.config_file) if self.config_file else None
+        )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="rise-router", description=DESCRIPTION, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument(
+        "--listen",
+        action="append",
+        metavar="ENDPOINT",
+        help=f"endpoint to accept clients and peers on (repeatable; default {DEFAULT_LISTEN} without --config)",
+    )
+    p.add_argument("--connect", action="append", metavar="ENDPOINT", help="another router to mesh with (repeatable)")
+    p.add_argument("--config", type=Path, metavar="FILE", help="JSON5 Zenoh config to start from (TLS, ACL)")
+    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> RouterConfig:
+    listen = tuple(args.listen or ())
+    if not listen and args.config is None:
+        listen = (DEFAULT_LISTEN,)
+    return RouterConfig(listen=listen, connect=tuple(args.connect or ()), config_file=args.config)
+
+
+def _on_transport(event: zenoh.TransportEvent) -> None:
+    change = "connected" if event.kind == zenoh.SampleKind.PUT else "disconnected"
+    log.info("%s %s %s", change, event.transport.whatami, event.transport.zid)
+
+
+def _endpoints(config: zenoh.Config, key: str) -> str:
+    value = json.loads(config.get_json(key))
+    if isinstance(value, dict):  # a config file may give endpoints per mode: {router: [...], peer: [...]}
+        value = value.get("router", [])
+    return ", ".join(value) if isinstance(value, list) and value else "none"
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)-7s %(name)s: %(message)s")
+    try:
+        config = config_from_args(args)
+        zconfig = config.zenoh()
+        session = zenoh.open(zconfig)
+    except (ValueError, FileNotFoundError, zenoh.ZError) as exc:
+        print(f"rise-router: error: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    listener = session.info.declare_transport_events_listener(_on_transport, history=True)
+    log.info(
+        "router %s listening on %s; connecting to %s",
+        session.zid(),
+        _endpoints(zconfig, "listen/endpoints"),
+        _endpoints(zconfig, "connect/endpoints"),
+    )
+    try:
+        stop.wait()
+    finally:
+        listener.undeclare()
+        session.close()
+        log.info("router stopped")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
