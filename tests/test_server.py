@@ -308,3 +308,17 @@ def test_graceful_shutdown_finishes_in_flight_work(golden_ckpt, golden_bundle, f
     assert code == 0
     assert isinstance(result["r"].reply, InferReply)
     assert "draining" in process.log() and "stopped" in process.log()
+
+
+def test_without_a_checkpoint_the_demo_model_is_served_and_labelled(tmp_path, frames):
+    process = ServerProcess(None, tmp_path, zenoh=False).start(timeout=900)
+    try:
+        client = PolicyClient(HttpTransport(process.url), "robot-demo", timeout=60)
+        meta = client.metadata()
+        result = client.infer(frames.frame(0), seed=0)
+        client.close()
+    finally:
+        process.stop()
+    assert meta.untrained is True and meta.model_name == "rise-demo-untrained"
+    assert isinstance(result.reply, InferReply) and result.reply.chunk.model_id == meta.model_id
+    assert "DEMO model" in process.log() and "untrained" in process.log()
