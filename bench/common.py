@@ -48,9 +48,15 @@ def percentile(values: list[float], q: float) -> float:
 
 
 class Server:
-    """A rise-serve process on free loopback ports (for benchmarks)."""
+    """A rise-serve process on free loopback ports (for benchmarks); ckpt None serves the demo model."""
 
-    def __init__(self, ckpt: Path, *extra: str, log: Path = Path("/tmp/rise-bench/server.log")):
+    def __init__(
+        self,
+        ckpt: Path | None,
+        *extra: str,
+        log: Path = Path("/tmp/rise-bench/server.log"),
+        ready_timeout: float = 1800,
+    ):
         import socket
         import subprocess
         import sys
@@ -61,31 +67,27 @@ class Server:
                 return s.getsockname()[1]
 
         self.http_port, self.zenoh_port = port(), port()
+        self.log = log
         log.parent.mkdir(parents=True, exist_ok=True)
-        self._log = open(log, "w")  # noqa: SIM115  closed in stop()
-        self.process = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "rise_serve.server.cli",
-                "--ckpt",
-                str(ckpt),
-                "--http",
-                f"127.0.0.1:{self.http_port}",
-                "--zenoh-listen",
-                f"tcp/127.0.0.1:{self.zenoh_port}",
-                "--log-level",
-                "WARNING",
-                *extra,
-            ],
-            stdout=self._log,
-            stderr=self._log,
-        )
+        args = [
+            sys.executable,
+            "-m",
+            "rise_serve.server.cli",
+            "--http",
+            f"127.0.0.1:{self.http_port}",
+            "--zenoh-listen",
+            f"tcp/127.0.0.1:{self.zenoh_port}",
+            "--log-level",
+            "WARNING",
+        ]
+        args += ["--ckpt", str(ckpt)] if ckpt is not None else []
+        with log.open("w") as out:  # the child keeps its own copy of the descriptor
+            self.process = subprocess.Popen([*args, *extra], stdout=out, stderr=subprocess.STDOUT)
         self.url = f"http://127.0.0.1:{self.http_port}"
         self.zenoh_endpoint = f"tcp/127.0.0.1:{self.zenoh_port}"
-        self._wait_ready()
+        self._wait_ready(ready_timeout)
 
-    def _wait_ready(self, timeout: float = 600) -> None:
+    def _wait_ready(self, timeout: float) -> None:
         import time
 
         import httpx
@@ -93,16 +95,16 @@ class Server:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if self.process.poll() is not None:
-                raise RuntimeError("rise-serve exited; see /tmp/rise-bench/server.log")
+                raise SystemExit(f"rise-serve exited with {self.process.returncode}; see {self.log}")
             try:
                 if httpx.get(f"{self.url}/readyz", timeout=1).status_code == 200:
                     return
             except httpx.HTTPError:
-                pass
-            time.sleep(0.3)
-        raise TimeoutError("rise-serve did not become ready")
+                pass  # not listening yet (a first start exports the model)
+            time.sleep(0.5)
+        self.process.terminate()
+        raise SystemExit(f"rise-serve was not ready after {timeout:.0f} s; see {self.log}")
 
     def stop(self) -> None:
         self.process.terminate()
         self.process.wait(60)
-        self._log.close()

@@ -20,42 +20,11 @@ from __future__ import annotations
 import argparse
 import json
 import shlex
-import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
-import httpx
-
-from common import REPO, default_frames
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def start_server(ckpt: Path | None, log: Path, ready_timeout: float) -> tuple[subprocess.Popen, str, str]:
-    http, zenoh = free_port(), free_port()
-    args = [sys.executable, "-m", "rise_serve.server.cli", "--http", f"127.0.0.1:{http}"]
-    args += ["--zenoh-listen", f"tcp/127.0.0.1:{zenoh}"] + (["--ckpt", str(ckpt)] if ckpt else [])
-    with log.open("w") as out:  # the child keeps its own copy of the descriptor
-        process = subprocess.Popen(args, stdout=out, stderr=subprocess.STDOUT)
-    url = f"http://127.0.0.1:{http}"
-    deadline = time.monotonic() + ready_timeout
-    while time.monotonic() < deadline:
-        if process.poll() is not None:
-            raise SystemExit(f"rise-serve exited with {process.returncode}; see {log}")
-        try:
-            if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
-                return process, url, f"tcp/127.0.0.1:{zenoh}"
-        except httpx.HTTPError:
-            pass  # not listening yet (the first start exports the model)
-        time.sleep(1)
-    process.terminate()
-    raise SystemExit(f"rise-serve was not ready after {ready_timeout:.0f} s; see {log}")
+from common import REPO, Server, default_frames
 
 
 def table(rows: list[tuple[str, dict]]) -> str:
@@ -89,7 +58,8 @@ def main() -> int:
     args = p.parse_args()
     frames = args.frames or default_frames()
     args.out.mkdir(parents=True, exist_ok=True)
-    server, url, endpoint = start_server(args.ckpt, args.out / "server.log", args.ready_timeout)
+    server = Server(args.ckpt, log=args.out / "server.log", ready_timeout=args.ready_timeout)
+    url, endpoint = server.url, server.zenoh_endpoint
     rows, commands, failed = [], [], 0
     try:
         for transport in args.transports:
@@ -112,8 +82,7 @@ def main() -> int:
                 report = json.loads((args.out / f"{name}.json").read_text())
                 rows += [(transport, r) for r in report["results"]]
     finally:
-        server.terminate()
-        server.wait(60)
+        server.stop()
     model = args.ckpt.name if args.ckpt else "demo model (untrained weights)"
     summary = [
         f"# rise-load sweep: {model}",
