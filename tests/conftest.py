@@ -12,8 +12,8 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def shared_dir() -> Path:
-    """RISE_SHARED_DIR, else the `shared/` folder beside the checkout."""
-    candidates = [os.environ.get("RISE_SHARED_DIR"), REPO.parent / "shared", REPO / "shared"]
+    """RISE_SHARED_DIR, else a `shared/` folder beside the checkout or beside one of its parents."""
+    candidates = [os.environ.get("RISE_SHARED_DIR"), REPO / "shared", *(parent / "shared" for parent in REPO.parents)]
     for candidate in candidates:
         if candidate and (Path(candidate) / "data").is_dir():
             return Path(candidate)
