@@ -4,41 +4,37 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
 
 from .calibration import Calibration
 from .ensemble import available_modes
 from .images import COLOR_ENCODINGS, DEPTH_ENCODINGS
+from .options import option
 from .safety import SafetyConfig
 
 TRANSPORTS = ("zenoh", "http")
 
 
-def _help(text: str, default: Any) -> Any:
-    return field(default=default, metadata={"help": text})
-
-
 @dataclass(frozen=True)
 class ClientConfig:
-    transport: str = _help("'zenoh' or 'http'", "zenoh")
-    endpoint: str = _help("zenoh: the server or router endpoint; http: the server URL", "tcp/127.0.0.1:7447")
-    key_prefix: str = _help("zenoh key prefix of the served model", "rise/rise-demo-untrained")
-    token: str | None = _help("access token, if the server requires one", None)
-    robot_id: str = _help("identifies this robot in server logs and metrics", "robot")
+    transport: str = option("'zenoh' or 'http'", "zenoh")
+    endpoint: str = option("zenoh: the server or router endpoint; http: the server URL", "tcp/127.0.0.1:7447")
+    key_prefix: str = option("zenoh key prefix of the served model", "rise/rise-demo-untrained")
+    token: str | None = option("access token, if the server requires one", None)
+    robot_id: str = option("identifies this robot in server logs and metrics", "robot")
     calibration: Calibration = field(default_factory=Calibration, metadata={"help": "camera -> base transform"})
-    ensemble: str = _help(f"temporal ensembling mode, one of {available_modes()}", "rise-act")
-    ensemble_params: tuple[tuple[str, float], ...] = _help("mode parameters, e.g. (('k', 0.01),)", ())
-    control_rate_hz: float = _help("how often step() is called; used for pacing checks and defaults", 10.0)
-    action_dt_s: float = _help("time between consecutive actions of a chunk (the training frame interval)", 0.1)
-    action_offset_steps: int = _help("chunk element i is due at capture_time + (i + offset) * dt", 0)
-    request_horizon_s: float = _help("ask for a new chunk when fewer seconds of actions remain buffered", 1.0)
-    request_timeout_s: float = _help("give up on a reply after this long", 3.0)
-    deadline_ms: float | None = _help("server-side deadline per request (None: none)", None)
-    hold_on_error: bool = _help("hold the arm after a server error until a fresh chunk arrives", True)
-    backoff_min_s: float = _help("first retry delay after a failure", 0.1)
-    backoff_max_s: float = _help("longest retry delay (reconnect attempts are bounded by it)", 2.0)
-    color_encoding: str = _help(f"colour payload encoding, one of {COLOR_ENCODINGS}", "raw")
-    depth_encoding: str = _help(f"depth payload encoding, one of {DEPTH_ENCODINGS}", "raw")
+    ensemble: str = option(f"temporal ensembling mode, one of {available_modes()}", "rise-act")
+    ensemble_params: tuple[tuple[str, float], ...] = option("mode parameters, e.g. (('k', 0.01),)", ())
+    control_rate_hz: float = option("how often step() is called; used for pacing checks and defaults", 10.0)
+    action_dt_s: float = option("time between consecutive actions of a chunk (the training frame interval)", 0.1)
+    action_offset_steps: int = option("chunk element i is due at capture_time + (i + offset) * dt", 0)
+    request_horizon_s: float = option("ask for a new chunk when fewer seconds of actions remain buffered", 1.0)
+    request_timeout_s: float = option("give up on a reply after this long", 3.0)
+    deadline_ms: float | None = option("server-side deadline per request (None: none)", None)
+    hold_on_error: bool = option("hold the arm after a server error until a fresh chunk arrives", True)
+    backoff_min_s: float = option("first retry delay after a failure", 0.1)
+    backoff_max_s: float = option("longest retry delay (reconnect attempts are bounded by it)", 2.0)
+    color_encoding: str = option(f"colour payload encoding, one of {COLOR_ENCODINGS}", "raw")
+    depth_encoding: str = option(f"depth payload encoding, one of {DEPTH_ENCODINGS}", "raw")
     safety: SafetyConfig = field(default_factory=SafetyConfig, metadata={"help": "limits applied before the arm"})
 
     def __post_init__(self) -> None:

@@ -11,6 +11,15 @@ COLOR_ENCODINGS = ("raw", "png", "jpeg")
 DEPTH_ENCODINGS = ("raw", "png")
 
 
+def as_uint16(array: np.ndarray) -> np.ndarray:
+    """A 16-bit depth image as uint16: PIL may hand 16-bit PNGs back as int32 ("I" mode)."""
+    if array.dtype == np.uint16:
+        return array
+    if array.dtype.kind not in "iu" or array.min() < 0 or array.max() > 65535:
+        raise ValueError(f"not a 16-bit depth image (dtype {array.dtype})")
+    return array.astype(np.uint16)
+
+
 def encode_image(array: np.ndarray, encoding: str, jpeg_quality: int = 90) -> bytes:
     """uint8 [H, W, 3] or uint16 [H, W] -> bytes in `encoding`."""
     if encoding == "raw":
@@ -40,15 +49,7 @@ def decode_image(data: bytes, encoding: str, dtype: np.dtype, shape: tuple[int, 
         raise ValueError(f"unknown image encoding {encoding!r}")
     with Image.open(io.BytesIO(data)) as img:
         img.load()
-        if dtype == np.uint8:
-            array = np.asarray(img.convert("RGB"))
-        else:
-            array = np.asarray(img)
-            if array.dtype != dtype:
-                # PIL may hand 16-bit PNGs back as int32 ("I" mode); the values are what was stored.
-                if array.min() < 0 or array.max() > np.iinfo(dtype).max:
-                    raise ValueError(f"decoded image does not fit {dtype}")
-                array = array.astype(dtype)
+        array = np.asarray(img.convert("RGB")) if dtype == np.uint8 else as_uint16(np.asarray(img))
     if array.shape != tuple(shape):
         raise ValueError(f"decoded image is {array.shape}, the message says {tuple(shape)}")
     return array

@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from types import ModuleType, TracebackType
 from typing import Any
 
 import numpy as np
 
 from .frames import RGBD, Intrinsics
+from .options import option
 
 INSTALL_HINT = 'pip install "rise-serve[realsense]"'
 
@@ -38,18 +39,14 @@ def import_pyrealsense2() -> ModuleType:
     return pyrealsense2
 
 
-def _help(text: str, default: Any) -> Any:
-    return field(default=default, metadata={"help": text})
-
-
 @dataclass(frozen=True)
 class RealSenseConfig:
-    width: int = _help("colour (and depth) width in pixels; must be a mode the camera supports", 1280)
-    height: int = _help("colour (and depth) height in pixels", 720)
-    fps: int = _help("camera frame rate: a mode the camera supports (6, 15, 30, 60 on D4xx)", 30)
-    serial: str | None = _help("serial number of the camera to open (rs-enumerate-devices); None: the first", None)
-    timeout_ms: int = _help("longest wait for one frame before giving up", 5000)
-    settle_frames: int = _help("frames discarded after start while auto-exposure settles", 30)
+    width: int = option("colour (and depth) width in pixels; must be a mode the camera supports", 1280)
+    height: int = option("colour (and depth) height in pixels", 720)
+    fps: int = option("camera frame rate: a mode the camera supports (6, 15, 30, 60 on D4xx)", 30)
+    serial: str | None = option("serial number of the camera to open (rs-enumerate-devices); None: the first", None)
+    timeout_ms: int = option("longest wait for one frame before giving up", 5000)
+    settle_frames: int = option("frames discarded after start while auto-exposure settles", 30)
 
     def __post_init__(self) -> None:
         if self.width < 1 or self.height < 1 or self.fps < 1:

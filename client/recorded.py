@@ -10,6 +10,7 @@ import numpy as np
 from PIL import Image
 
 from .frames import RGBD, Intrinsics
+from .images import as_uint16
 
 
 class RecordedFrames:
@@ -57,12 +58,10 @@ class RecordedFrames:
         with Image.open(color_path) as img:
             color = np.asarray(img.convert("RGB"))
         with Image.open(depth_path) as img:
-            depth = np.asarray(img)
-        if depth.dtype != np.uint16:
-            # PIL opens some 16-bit PNGs as int32 mode "I"; the values still fit.
-            if depth.min() < 0 or depth.max() > 65535:
-                raise ValueError(f"{depth_path} is not a 16-bit depth image")
-            depth = depth.astype(np.uint16)
+            try:
+                depth = as_uint16(np.asarray(img))
+            except ValueError as exc:
+                raise ValueError(f"{depth_path}: {exc}") from None
         return RGBD(
             color=color,
             depth=depth,

@@ -3,33 +3,29 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass
 
 import numpy as np
 
 from .actions import Command, TimedAction
+from .options import option
 from .rotation import rotation_angle, slerp
 
 Vec3 = tuple[float, float, float]
-
-
-def _help(text: str, default: Any) -> Any:
-    return field(default=default, metadata={"help": text})
 
 
 @dataclass(frozen=True)
 class SafetyConfig:
     """Defaults are the official RISE safe box (base frame) and gripper threshold."""
 
-    workspace_min: Vec3 = _help("base-frame box minimum, metres", (0.2, -0.4, 0.0))
-    workspace_max: Vec3 = _help("base-frame box maximum, metres", (0.8, 0.4, 0.4))
-    margin: float = _help("keep this far inside the box, metres (official SAFE_EPS)", 0.002)
-    max_step_m: float = _help("largest translation per control tick, metres", 0.03)
-    max_step_rad: float = _help("largest rotation per control tick, radians", 0.2)
-    gripper_threshold_m: float = _help("command the gripper only when the width changes by more (official 2 cm)", 0.02)
-    gripper_range: tuple[float, float] = _help("physical gripper width range, metres", (0.0, 0.095))
-    max_action_age_s: float = _help("ignore chunks whose frame is older than this: hold instead", 1.0)
+    workspace_min: Vec3 = option("base-frame box minimum, metres", (0.2, -0.4, 0.0))
+    workspace_max: Vec3 = option("base-frame box maximum, metres", (0.8, 0.4, 0.4))
+    margin: float = option("keep this far inside the box, metres (official SAFE_EPS)", 0.002)
+    max_step_m: float = option("largest translation per control tick, metres", 0.03)
+    max_step_rad: float = option("largest rotation per control tick, radians", 0.2)
+    gripper_threshold_m: float = option("command the gripper only when the width changes by more (official 2 cm)", 0.02)
+    gripper_range: tuple[float, float] = option("physical gripper width range, metres", (0.0, 0.095))
+    max_action_age_s: float = option("ignore chunks whose frame is older than this: hold instead", 1.0)
 
     def __post_init__(self) -> None:
         lo, hi = np.asarray(self.workspace_min), np.asarray(self.workspace_max)

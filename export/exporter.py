@@ -8,7 +8,7 @@ import tempfile
 import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..client.options import option
 from ..model.checkpoint import CheckpointError, build_policy, read_state_dict
 from ..model.config import ProcessingConfig, processing_preset
 from ..model.postprocess import ACTION_LAYOUT
@@ -37,20 +38,16 @@ from .parity import PARITY_TOLERANCE, parity_report
 DESIGNS = tuple(DIFFUSION_FILES)
 
 
-def _help(text: str, default: Any) -> Any:
-    return field(default=default, metadata={"help": text})
-
-
 @dataclass(frozen=True)
 class ExportSettings:
     """Everything that changes what rise-export writes (and so keys the export cache)."""
 
-    opset: int = _help("ONNX opset for the TorchScript exporter", 17)
-    preset: str = _help("normalisation preset: 'official' or 'legacy-2024' (pre-Feb-2025 checkpoints)", "official")
-    steps: int = _help("DDIM inference steps baked into the graph (the official setting is 20)", 20)
-    design: str = _help("'unrolled': all DDIM steps in one graph; 'step': one U-Net call per step", "unrolled")
-    nheads: int | None = _help("attention heads, when the checkpoint was not trained with the default 8", None)
-    num_action: int | None = _help("action horizon, when the checkpoint was not trained with the default 20", None)
+    opset: int = option("ONNX opset for the TorchScript exporter", 17)
+    preset: str = option("normalisation preset: 'official' or 'legacy-2024' (pre-Feb-2025 checkpoints)", "official")
+    steps: int = option("DDIM inference steps baked into the graph (the official setting is 20)", 20)
+    design: str = option("'unrolled': all DDIM steps in one graph; 'step': one U-Net call per step", "unrolled")
+    nheads: int | None = option("attention heads, when the checkpoint was not trained with the default 8", None)
+    num_action: int | None = option("action horizon, when the checkpoint was not trained with the default 20", None)
 
     def __post_init__(self) -> None:
         if not 13 <= self.opset <= 20:

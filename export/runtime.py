@@ -7,13 +7,13 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from ..client.frames import RGBD
+from ..client.options import option
 from ..model.batching import collate
 from ..model.ddim import DDIMSchedule
 from ..model.encoder import Sparse3DEncoder, require_tokens
@@ -29,17 +29,13 @@ _PROVIDERS = {
 }
 
 
-def _help(text: str, default: Any) -> Any:
-    return field(default=default, metadata={"help": text})
-
-
 @dataclass(frozen=True)
 class RuntimeOptions:
     """How the pipeline uses the hardware."""
 
-    device: str = _help("'cpu' or 'cuda' (the encoder's torch device and the default ONNX provider)", "cpu")
-    threads: int = _help("CPU threads for torch and ONNX Runtime; 0 = one per core", 0)
-    providers: tuple[str, ...] = _help(
+    device: str = option("'cpu' or 'cuda' (the encoder's torch device and the default ONNX provider)", "cpu")
+    threads: int = option("CPU threads for torch and ONNX Runtime; 0 = one per core", 0)
+    providers: tuple[str, ...] = option(
         "ONNX Runtime providers in priority order: cpu, cuda, tensorrt; empty = chosen from the device", ()
     )
 

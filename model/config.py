@@ -8,38 +8,36 @@ constants in the official repository, not stored in checkpoints).
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
+from ..client.options import option
+
 Vec3 = tuple[float, float, float]
-
-
-def _help(text: str, default: Any) -> Any:
-    return field(default=default, metadata={"help": text})
 
 
 @dataclass(frozen=True)
 class RiseConfig:
     """Architecture of the official RISE policy (defaults = the official constructor)."""
 
-    num_action: int = _help("action horizon T (chunk length); must be even for the U-Net", 20)
-    input_dim: int = _help("per-point feature channels (xyz + normalised rgb)", 6)
-    obs_feature_dim: int = _help("sparse encoder output width = token width", 512)
-    action_dim: int = _help("3 translation + 6 rot6d + 1 gripper width", 10)
-    hidden_dim: int = _help("transformer d_model; must equal obs_feature_dim", 512)
-    nheads: int = _help("attention heads", 8)
-    num_encoder_layers: int = _help("transformer encoder layers", 4)
-    num_decoder_layers: int = _help("transformer decoder layers", 1)
-    dim_feedforward: int = _help("transformer FFN width (the official scripts always use 2048)", 2048)
-    max_num_token: int = _help("tokens kept per sample, in encoder row order", 100)
-    encoder_init_dim: int = _help("ResNet14 stem width", 64)
-    encoder_planes: tuple[int, int, int, int] = _help("ResNet14 block widths", (64, 128, 256, 512))
-    diffusion_step_embed_dim: int = _help("U-Net diffusion-step embedding width", 256)
-    down_dims: tuple[int, ...] = _help("U-Net level widths", (256, 512))
-    unet_kernel_size: int = _help("U-Net Conv1d kernel size", 5)
-    unet_groups: int = _help("U-Net GroupNorm groups", 8)
-    num_train_timesteps: int = _help("DDIM training timesteps", 100)
-    num_inference_steps: int = _help("DDIM inference steps", 20)
+    num_action: int = option("action horizon T (chunk length); must be even for the U-Net", 20)
+    input_dim: int = option("per-point feature channels (xyz + normalised rgb)", 6)
+    obs_feature_dim: int = option("sparse encoder output width = token width", 512)
+    action_dim: int = option("3 translation + 6 rot6d + 1 gripper width", 10)
+    hidden_dim: int = option("transformer d_model; must equal obs_feature_dim", 512)
+    nheads: int = option("attention heads", 8)
+    num_encoder_layers: int = option("transformer encoder layers", 4)
+    num_decoder_layers: int = option("transformer decoder layers", 1)
+    dim_feedforward: int = option("transformer FFN width (the official scripts always use 2048)", 2048)
+    max_num_token: int = option("tokens kept per sample, in encoder row order", 100)
+    encoder_init_dim: int = option("ResNet14 stem width", 64)
+    encoder_planes: tuple[int, int, int, int] = option("ResNet14 block widths", (64, 128, 256, 512))
+    diffusion_step_embed_dim: int = option("U-Net diffusion-step embedding width", 256)
+    down_dims: tuple[int, ...] = option("U-Net level widths", (256, 512))
+    unet_kernel_size: int = option("U-Net Conv1d kernel size", 5)
+    unet_groups: int = option("U-Net GroupNorm groups", 8)
+    num_train_timesteps: int = option("DDIM training timesteps", 100)
+    num_inference_steps: int = option("DDIM inference steps", 20)
 
     def __post_init__(self) -> None:
         positive = [f.name for f in fields(self) if isinstance(getattr(self, f.name), int)]
@@ -79,15 +77,15 @@ class RiseConfig:
 class ProcessingConfig:
     """Pre- and post-processing constants of the official eval pipeline (camera frame, metres)."""
 
-    voxel_size: float = _help("voxel edge in metres (voxel_down_sample and integer coordinates)", 0.005)
-    depth_trunc: float = _help("depths at or beyond this many metres are dropped (open3d default)", 3.0)
-    workspace_min: Vec3 = _help("camera-frame crop box minimum, metres (inclusive)", (-0.5, -0.5, 0.0))
-    workspace_max: Vec3 = _help("camera-frame crop box maximum, metres (inclusive)", (0.5, 0.5, 1.0))
-    trans_min: Vec3 = _help("translation normalisation minimum, metres", (-0.5, -0.5, 0.0))
-    trans_max: Vec3 = _help("translation normalisation maximum, metres", (0.5, 0.5, 1.0))
-    max_gripper_width: float = _help("gripper width normalisation range, metres", 0.11)
-    img_mean: Vec3 = _help("ImageNet colour mean", (0.485, 0.456, 0.406))
-    img_std: Vec3 = _help("ImageNet colour standard deviation", (0.229, 0.224, 0.225))
+    voxel_size: float = option("voxel edge in metres (voxel_down_sample and integer coordinates)", 0.005)
+    depth_trunc: float = option("depths at or beyond this many metres are dropped (open3d default)", 3.0)
+    workspace_min: Vec3 = option("camera-frame crop box minimum, metres (inclusive)", (-0.5, -0.5, 0.0))
+    workspace_max: Vec3 = option("camera-frame crop box maximum, metres (inclusive)", (0.5, 0.5, 1.0))
+    trans_min: Vec3 = option("translation normalisation minimum, metres", (-0.5, -0.5, 0.0))
+    trans_max: Vec3 = option("translation normalisation maximum, metres", (0.5, 0.5, 1.0))
+    max_gripper_width: float = option("gripper width normalisation range, metres", 0.11)
+    img_mean: Vec3 = option("ImageNet colour mean", (0.485, 0.456, 0.406))
+    img_std: Vec3 = option("ImageNet colour standard deviation", (0.229, 0.224, 0.225))
 
     def __post_init__(self) -> None:
         for name in ("voxel_size", "depth_trunc", "max_gripper_width"):

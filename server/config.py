@@ -5,14 +5,10 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
+from ..client.options import option
 from ..export.runtime import RuntimeOptions
 from .engine import EngineConfig
-
-
-def _help(text: str, default: Any) -> Any:
-    return field(default=default, metadata={"help": text})
 
 
 def parse_host_port(value: str) -> tuple[str, int]:
@@ -31,18 +27,18 @@ def model_name_for(path: Path | None) -> str:
 
 @dataclass(frozen=True)
 class ServeConfig:
-    ckpt: Path | None = _help("checkpoint or bundle; None serves the untrained demo model", None)
-    http: str | None = _help("HOST:PORT for HTTP, None disables it", "127.0.0.1:8000")
-    zenoh: bool = _help("serve over Zenoh", True)
-    zenoh_listen: tuple[str, ...] = _help("Zenoh endpoints to listen on (peer mode)", ("tcp/127.0.0.1:7447",))
-    zenoh_connect: tuple[str, ...] = _help("Zenoh endpoints to connect to (a router: client mode)", ())
-    zenoh_config: Path | None = _help("JSON5 Zenoh config to start from (TLS, access control)", None)
-    key_prefix: str | None = _help("Zenoh key prefix; default rise/<model-name>", None)
+    ckpt: Path | None = option("checkpoint or bundle; None serves the untrained demo model", None)
+    http: str | None = option("HOST:PORT for HTTP, None disables it", "127.0.0.1:8000")
+    zenoh: bool = option("serve over Zenoh", True)
+    zenoh_listen: tuple[str, ...] = option("Zenoh endpoints to listen on (peer mode)", ("tcp/127.0.0.1:7447",))
+    zenoh_connect: tuple[str, ...] = option("Zenoh endpoints to connect to (a router: client mode)", ())
+    zenoh_config: Path | None = option("JSON5 Zenoh config to start from (TLS, access control)", None)
+    key_prefix: str | None = option("Zenoh key prefix; default rise/<model-name>", None)
     engine: EngineConfig = field(default_factory=EngineConfig)
     runtime: RuntimeOptions = field(default_factory=RuntimeOptions)
-    token: str | None = _help("access token required from clients (constant-time compared)", None)
-    max_payload_mb: float = _help("largest accepted request body, MiB", 16.0)
-    legacy_ranges: bool = _help("normalisation of checkpoints trained before Feb 2025", False)
+    token: str | None = option("access token required from clients (constant-time compared)", None)
+    max_payload_mb: float = option("largest accepted request body, MiB", 16.0)
+    legacy_ranges: bool = option("normalisation of checkpoints trained before Feb 2025", False)
 
     def __post_init__(self) -> None:
         if self.http is not None:

@@ -14,11 +14,11 @@ import queue
 import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass
 
 import numpy as np
 
+from ..client.options import option
 from ..client.protocol import ErrorCode, InferRequest, ProtocolError, ServerTimings
 from ..model.inference import Chunk, Pipeline, noise_from_seed
 from ..model.policy import EmptyCloudError
@@ -28,16 +28,12 @@ from .metrics import ServerMetrics
 log = logging.getLogger(__name__)
 
 
-def _help(text: str, default: Any) -> Any:
-    return field(default=default, metadata={"help": text})
-
-
 @dataclass(frozen=True)
 class EngineConfig:
-    max_batch: int = _help("largest batch run at once", 8)
-    max_delay_ms: float = _help("how long the first request of a batch waits for company", 5.0)
-    queue_size: int = _help("requests admitted but not finished; beyond it: overloaded", 32)
-    preprocess_threads: int = _help("threads for RGB-D -> point cloud preprocessing", 1)
+    max_batch: int = option("largest batch run at once", 8)
+    max_delay_ms: float = option("how long the first request of a batch waits for company", 5.0)
+    queue_size: int = option("requests admitted but not finished; beyond it: overloaded", 32)
+    preprocess_threads: int = option("threads for RGB-D -> point cloud preprocessing", 1)
 
     def __post_init__(self) -> None:
         if self.max_batch < 1 or self.queue_size < 1 or self.preprocess_threads < 1:

@@ -8,15 +8,12 @@ from pathlib import Path
 from typing import Any
 
 from ..images import COLOR_ENCODINGS, DEPTH_ENCODINGS
+from ..options import option
 
 TRANSPORTS = ("zenoh", "http")
 DEFAULT_SERVER = {"http": "http://127.0.0.1:8000", "zenoh": "tcp/127.0.0.1:7447"}
 _ZENOH_ENDPOINT = re.compile(r"^[a-z0-9]+/\S+$")  # e.g. tcp/127.0.0.1:7447, tls/host:7447, udp/[::1]:7447
 MAX_ROBOTS = 256
-
-
-def _help(text: str, default: Any) -> Any:
-    return field(default=default, metadata={"help": text})
 
 
 def _required(text: str) -> Any:
@@ -28,19 +25,19 @@ class LoadConfig:
     frames: Path = _required("recorded-frame folder whose frames every robot cycles through")
     transport: str = _required("zenoh or http")
     server: str = _required("http(s):// URL for http, a Zenoh endpoint (tcp/HOST:PORT) for zenoh")
-    robots: tuple[int, ...] = _help("robot counts; several run one after the other (a sweep)", (1,))
-    hz: float = _help("requests per second per robot, on a fixed schedule", 10.0)
-    duration: float = _help("measured seconds per robot count (after the warm-up)", 10.0)
-    warmup: float = _help("seconds of load before measuring, excluded from the results", 1.0)
-    token: str | None = _help("access token, if the server requires one", None)
-    timeout: float = _help("seconds before an unanswered request counts as a 'timeout' error", 10.0)
-    key_prefix: str | None = _help("Zenoh key prefix; None: discovered by querying rise/*/metadata", None)
-    color_encoding: str = _help(f"colour payload encoding: {', '.join(COLOR_ENCODINGS)}", "raw")
-    depth_encoding: str = _help(f"depth payload encoding: {', '.join(DEPTH_ENCODINGS)}", "raw")
-    deadline_ms: float | None = _help("a reply later than this after its intended send is a miss; None: 1 period", None)
-    send_deadline: bool = _help("also send deadline_ms in requests, so the server drops work it starts too late", False)
-    max_frames: int | None = _help("use only the first N recorded frames (less memory); None: all", None)
-    seed: int = _help("seed of the robots' random schedule phases", 0)
+    robots: tuple[int, ...] = option("robot counts; several run one after the other (a sweep)", (1,))
+    hz: float = option("requests per second per robot, on a fixed schedule", 10.0)
+    duration: float = option("measured seconds per robot count (after the warm-up)", 10.0)
+    warmup: float = option("seconds of load before measuring, excluded from the results", 1.0)
+    token: str | None = option("access token, if the server requires one", None)
+    timeout: float = option("seconds before an unanswered request counts as a 'timeout' error", 10.0)
+    key_prefix: str | None = option("Zenoh key prefix; None: discovered by querying rise/*/metadata", None)
+    color_encoding: str = option(f"colour payload encoding: {', '.join(COLOR_ENCODINGS)}", "raw")
+    depth_encoding: str = option(f"depth payload encoding: {', '.join(DEPTH_ENCODINGS)}", "raw")
+    deadline_ms: float | None = option("a reply later than this after its send time is a miss; None: 1 period", None)
+    send_deadline: bool = option("also send deadline_ms, so the server drops work it would start too late", False)
+    max_frames: int | None = option("use only the first N recorded frames (less memory); None: all", None)
+    seed: int = option("seed of the robots' random schedule phases", 0)
 
     def __post_init__(self) -> None:
         if self.transport not in TRANSPORTS:
