@@ -10,7 +10,11 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def shared_dir() -> Path:
-    for candidate in (os.environ.get("RISE_SHARED_DIR"), *(parent / "shared" for parent in REPO.parents)):
+    for candidate in (
+        os.environ.get("RISE_SHARED_DIR"),
+        *(parent / "shared" for parent in REPO.parents),
+        "/work/shared",
+    ):
         if candidate and (Path(candidate) / "data").is_dir():
             return Path(candidate)
     raise SystemExit("reference data not found: set RISE_SHARED_DIR to the shared/ folder")

@@ -12,8 +12,14 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def shared_dir() -> Path:
-    """RISE_SHARED_DIR, else a `shared/` folder beside the checkout or beside one of its parents."""
-    candidates = [os.environ.get("RISE_SHARED_DIR"), REPO / "shared", *(parent / "shared" for parent in REPO.parents)]
+    """RISE_SHARED_DIR, else a `shared/` folder beside the checkout or one of its parents, else /work/shared
+    (where the development and CI machines keep it, wherever the clone itself lives)."""
+    candidates = [
+        os.environ.get("RISE_SHARED_DIR"),
+        REPO / "shared",
+        *(parent / "shared" for parent in REPO.parents),
+        "/work/shared",
+    ]
     for candidate in candidates:
         if candidate and (Path(candidate) / "data").is_dir():
             return Path(candidate)
