@@ -59,9 +59,4 @@ class RouterProcess:
 def replica_behind(router: RouterProcess, ckpt: Path, log_dir: Path, prefix: str, *extra: str) -> ServerProcess:
     """A rise-serve replica that connects to `router` without listening (client mode), with HTTP
     on a free port for /readyz and /metrics."""
-    process = ServerProcess(
-        ckpt, log_dir, "--zenoh-connect", router.endpoint, "--key-prefix", prefix, *extra, zenoh=False
-    )
-    # ServerProcess knows peer mode (--zenoh-listen) or no Zenoh; client mode is Zenoh without listening
-    process.args.remove("--no-zenoh")
-    return process
+    return ServerProcess(ckpt, log_dir, "--key-prefix", prefix, *extra, zenoh_connect=router.endpoint)

@@ -32,15 +32,22 @@ class ServerProcess:
         env: dict[str, str] | None = None,
         http_port: int | None = None,
         zenoh_port: int | None = None,
+        zenoh_connect: str | None = None,
     ):
         self.http_port = (http_port or free_port()) if http else None
-        self.zenoh_port = (zenoh_port or free_port()) if zenoh else None
+        # zenoh_connect: client mode behind a router (no listening port); otherwise peer mode on a free port
+        self.zenoh_port = (zenoh_port or free_port()) if zenoh and zenoh_connect is None else None
         self.log_path = log_dir / f"server-{self.http_port or self.zenoh_port}-{time.monotonic_ns()}.log"
         args = [sys.executable, "-m", "rise_serve.server.cli", "--log-level", "INFO"]
         if ckpt is not None:
             args += ["--ckpt", str(ckpt)]
         args += ["--http", f"127.0.0.1:{self.http_port}"] if http else ["--no-http"]
-        args += ["--zenoh-listen", f"tcp/127.0.0.1:{self.zenoh_port}"] if zenoh else ["--no-zenoh"]
+        if not zenoh:
+            args += ["--no-zenoh"]
+        elif zenoh_connect is not None:
+            args += ["--zenoh-connect", zenoh_connect]
+        else:
+            args += ["--zenoh-listen", f"tcp/127.0.0.1:{self.zenoh_port}"]
         self.args = [*args, *extra]
         self.env = {**os.environ, **(env or {})}
         self.process: subprocess.Popen | None = None
@@ -102,3 +109,16 @@ class ServerProcess:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+def metric(server: ServerProcess, name: str, **labels: str) -> float:
+    """Sum of the samples of `name` on the server's /metrics whose labels include `labels`."""
+    total = 0.0
+    for line in httpx.get(f"{server.url}/metrics", timeout=10).text.splitlines():
+        if line.startswith("#"):
+            continue
+        key, _, value = line.rpartition(" ")
+        metric_name, _, label_text = key.partition("{")
+        if metric_name == name and all(f'{k}="{v}"' in label_text for k, v in labels.items()):
+            total += float(value)
+    return total

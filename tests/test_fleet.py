@@ -15,11 +15,10 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-import httpx
 import pytest
 import zenoh
 from fleet_helpers import RouterProcess, replica_behind
-from helpers import ServerProcess
+from helpers import ServerProcess, metric
 
 from rise_serve.client.fleet import FleetConfig, FleetZenohTransport
 from rise_serve.client.frames import RGBD, Intrinsics
@@ -166,11 +165,7 @@ def wait_until(condition: Callable[[], bool], timeout: float, what: str) -> floa
 
 
 def requests_ok(server: ServerProcess) -> float:
-    """rise_requests_total{transport="zenoh", outcome="ok"} from the server's /metrics."""
-    for line in httpx.get(f"{server.url}/metrics", timeout=10).text.splitlines():
-        if line.startswith("rise_requests_total{") and 'transport="zenoh"' in line and 'outcome="ok"' in line:
-            return float(line.rpartition(" ")[2])
-    return 0.0
+    return metric(server, "rise_requests_total", transport="zenoh", outcome="ok")
 
 
 def robots_in_log(server: ServerProcess) -> set[str]:

@@ -8,10 +8,9 @@ import sys
 import threading
 import time
 
-import httpx
 import numpy as np
 import pytest
-from helpers import ServerProcess, free_port
+from helpers import ServerProcess, free_port, metric
 
 from rise_serve.client.frames import RGBD
 from rise_serve.client.loadtest.cli import main as rise_load
@@ -261,12 +260,8 @@ def server(golden_ckpt, golden_bundle, tmp_path_factory):
 
 
 def requests_total(server, transport: str, outcome: str | None = None) -> float:
-    total = 0.0
-    for line in httpx.get(f"{server.url}/metrics").text.splitlines():
-        wanted = f'transport="{transport}"' in line and (outcome is None or f'outcome="{outcome}"' in line)
-        if line.startswith("rise_requests_total{") and wanted:
-            total += float(line.rpartition(" ")[2])
-    return total
+    labels = {"transport": transport} if outcome is None else {"transport": transport, "outcome": outcome}
+    return metric(server, "rise_requests_total", **labels)
 
 
 def run_rise_load(server, frames_dir, tmp_path, transport: str, *extra: str) -> dict:

@@ -13,7 +13,7 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
-from helpers import ServerProcess
+from helpers import ServerProcess, metric
 
 from rise_serve.client.frames import RGBD
 from rise_serve.client.policy_client import PolicyClient
@@ -87,19 +87,6 @@ def raw_call(server, transport: str, payload: bytes, token: str | None = TOKEN) 
         return decode_reply(t.infer(payload, 60))
     finally:
         t.close()
-
-
-def metric(server, name: str, **labels: str) -> float:
-    text = httpx.get(f"{server.url}/metrics").text
-    total = 0.0
-    for line in text.splitlines():
-        if line.startswith("#"):
-            continue
-        key, _, value = line.rpartition(" ")
-        metric_name, _, label_text = key.partition("{")
-        if metric_name == name and all(f'{k}="{v}"' in label_text for k, v in labels.items()):
-            total += float(value)
-    return total
 
 
 @pytest.mark.parametrize("transport", ["http", "zenoh"])
