@@ -229,13 +229,15 @@ def _require_str(message: dict[str, Any], key: str, limit: int = MAX_ID_LENGTH, 
     return value
 
 
+def _finite_number(value: Any, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ProtocolError(ErrorCode.BAD_REQUEST, f"{name} must be a finite number, got {value!r}")
+    return float(value)
+
+
 def _finite(message: dict[str, Any], key: str, optional: bool = False) -> float | None:
     value = message.get(key)
-    if value is None and optional:
-        return None
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        raise ProtocolError(ErrorCode.BAD_REQUEST, f"{key} must be a finite number, got {value!r}")
-    return float(value)
+    return None if value is None and optional else _finite_number(value, key)
 
 
 def _decode_image(message: dict[str, Any], key: str, encodings: tuple[str, ...], dtype: str, ndim: int) -> np.ndarray:
@@ -274,7 +276,8 @@ def decode_request(payload: bytes) -> InferRequest:
         intrinsics = message.get("intrinsics")
         if not isinstance(intrinsics, list) or len(intrinsics) != 4:
             raise ProtocolError(ErrorCode.BAD_REQUEST, "intrinsics must be [fx, fy, cx, cy]")
-        values = {name: _finite({name: v}, name) for name, v in zip(("fx", "fy", "cx", "cy"), intrinsics, strict=True)}
+        names = ("fx", "fy", "cx", "cy")
+        values = {name: _finite_number(v, f"intrinsics.{name}") for name, v in zip(names, intrinsics, strict=True)}
         color = _decode_image(message, "color", COLOR_ENCODINGS, "uint8", 3)
         depth = _decode_image(message, "depth", DEPTH_ENCODINGS, "<u2", 2)
         depth_scale = _finite(message, "depth_scale")

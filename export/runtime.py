@@ -85,7 +85,6 @@ class OnnxPipeline:
         self.bundle = bundle
         self.config = bundle.config
         self.processing = bundle.processing
-        self.model_id = bundle.model_id
         self.device = torch.device(self.options.device)
         torch.set_num_threads(self.options.resolved_threads())
         self.encoder = self._load_encoder()

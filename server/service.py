@@ -27,7 +27,7 @@ from ..client.protocol import (
 )
 from ..model.postprocess import ACTION_LAYOUT
 from .engine import Engine, EngineResult
-from .metrics import ServerMetrics
+from .metrics import STAGES, ServerMetrics
 
 log = logging.getLogger("rise_serve.server")
 
@@ -155,9 +155,9 @@ class InferenceService:
         return Outcome(body)
 
     def _observe(self, timings, total_s: float) -> None:
-        for stage in ("queue_wait", "decode", "preprocess", "encoder", "transformer", "diffusion", "encode"):
-            self.metrics.stage_seconds.labels(stage).observe(getattr(timings, stage) / 1e3)
-        self.metrics.stage_seconds.labels("total").observe(total_s)
+        for stage in STAGES:
+            seconds = total_s if stage == "total" else getattr(timings, stage) / 1e3
+            self.metrics.stage_seconds.labels(stage).observe(seconds)
 
     def _error(
         self, code: ErrorCode, message: str, request_id: str | None, transport: str, robot_id: str | None = None
