@@ -20,11 +20,11 @@ from rise_serve.client.calibration import Calibration
 from rise_serve.client.config import ClientConfig
 from rise_serve.client.ensemble import available_modes
 from rise_serve.client.execution import timed_chunk
-from rise_serve.client.frames import RGBD, Intrinsics
-from rise_serve.client.protocol import ActionChunk
 from rise_serve.client.rise_client import RiseClient
 from rise_serve.client.rotation import matrix_to_rot6d, quaternion_to_matrix
 from rise_serve.client.safety import SafetyConfig
+from rise_serve.protocol.frames import RGBD, Intrinsics
+from rise_serve.protocol.wire import ActionChunk
 
 
 def fake_chunk(rng: np.random.Generator) -> ActionChunk:

@@ -14,10 +14,10 @@ from pathlib import Path
 import torch
 
 from common import default_frames, golden_checkpoint, median
-from rise_serve.client.recorded import RecordedFrames
 from rise_serve.model.checkpoint import load_policy
 from rise_serve.model.config import ProcessingConfig
 from rise_serve.model.inference import EagerPipeline, noise_from_seed
+from rise_serve.protocol.recordings.reader import RecordedFrames
 
 
 def main() -> None:

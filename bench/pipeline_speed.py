@@ -19,13 +19,13 @@ from pathlib import Path
 import numpy as np
 
 from common import default_frames, golden_checkpoint, median
-from rise_serve.client.recorded import RecordedFrames
 from rise_serve.export.bundle import load_bundle
 from rise_serve.export.exporter import ExportSettings, export_bundle
 from rise_serve.export.runtime import OnnxPipeline, RuntimeOptions
 from rise_serve.model.checkpoint import load_policy
 from rise_serve.model.config import ProcessingConfig
 from rise_serve.model.inference import EagerPipeline, noise_from_seed
+from rise_serve.protocol.recordings.reader import RecordedFrames
 
 WORK = Path("/tmp/rise-bench")
 

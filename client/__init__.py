@@ -5,13 +5,13 @@
 See README.md for a complete control loop.
 """
 
+from ..protocol.frames import RGBD, Intrinsics
+from ..protocol.recordings.reader import RecordedFrames
 from .actions import Command
 from .arm import Arm, FlexivArm, SimulatedArm
 from .calibration import Calibration, load_calibration, load_official_calibration
 from .config import ClientConfig
 from .ensemble import available_modes
-from .frames import RGBD, Intrinsics
-from .recorded import RecordedFrames
 from .rise_client import RiseClient
 from .safety import SafetyConfig
 

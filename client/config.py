@@ -5,10 +5,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from ..protocol.images import COLOR_ENCODINGS, DEPTH_ENCODINGS
+from ..protocol.options import option
 from .calibration import Calibration
 from .ensemble import available_modes
-from .images import COLOR_ENCODINGS, DEPTH_ENCODINGS
-from .options import option
 from .safety import SafetyConfig
 
 TRANSPORTS = ("zenoh", "http")

@@ -7,9 +7,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..protocol.wire import ActionChunk
 from .actions import Prediction, TimedChunk
 from .calibration import Calibration
-from .protocol import ActionChunk
 from .rotation import matrix_to_quaternion
 
 

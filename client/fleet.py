@@ -24,10 +24,10 @@ from dataclasses import dataclass
 
 import zenoh
 
-from .protocol import ErrorCode, ErrorReply, ProtocolError, decode_reply
+from ..protocol.wire import ErrorCode, ErrorReply, ProtocolError, decode_reply
+from ..protocol.zenoh_config import zenoh_config
 from .replica_tracker import ReplicaTracker
 from .transport import TransportError, ZenohTransport
-from .zenoh_config import zenoh_config
 
 log = logging.getLogger(__name__)
 

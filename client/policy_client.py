@@ -9,8 +9,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .frames import RGBD
-from .protocol import (
+from ..protocol.frames import RGBD
+from ..protocol.wire import (
     ErrorReply,
     InferReply,
     InferRequest,

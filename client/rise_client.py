@@ -17,14 +17,14 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
+from ..protocol.frames import RGBD
+from ..protocol.wire import ErrorReply, ProtocolError, ServerTimings
 from .actions import Command
 from .arm import Arm
 from .config import ClientConfig
 from .ensemble import combine, ensembler
 from .execution import ChunkBuffer, timed_chunk
-from .frames import RGBD
 from .policy_client import PolicyClient
-from .protocol import ErrorReply, ProtocolError, ServerTimings
 from .safety import SafetyFilter
 from .transport import HttpTransport, Transport, TransportError, ZenohTransport
 

@@ -7,8 +7,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..protocol.options import option
 from .actions import Command, TimedAction
-from .options import option
 from .rotation import rotation_angle, slerp
 
 Vec3 = tuple[float, float, float]

@@ -10,7 +10,7 @@ from typing import Protocol
 
 import httpx
 
-from .protocol import CONTENT_TYPE
+from ..protocol.wire import CONTENT_TYPE
 
 
 class TransportError(ConnectionError):
@@ -67,7 +67,7 @@ class ZenohTransport:
     ):
         import zenoh
 
-        from .zenoh_config import zenoh_config
+        from ..protocol.zenoh_config import zenoh_config
 
         self.prefix = prefix.rstrip("/")
         self._owns_session = session is None

@@ -16,10 +16,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..client.options import option
 from ..model.checkpoint import CheckpointError, build_policy, read_state_dict
 from ..model.config import ProcessingConfig, processing_preset
 from ..model.postprocess import ACTION_LAYOUT
+from ..protocol.options import option
 from .bundle import (
     BUNDLE_FORMAT,
     BUNDLE_FORMAT_VERSION,

@@ -10,11 +10,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..client.recorded import RecordedFrames
 from ..model.checkpoint import CheckpointError, load_policy
 from ..model.config import processing_preset
 from ..model.inference import EagerPipeline, Pipeline, noise_from_seed
 from ..model.policy import EmptyCloudError
+from ..protocol.recordings.reader import RecordedFrames
 from .bundle import BundleError, is_bundle
 from .cache import resolve_bundle
 from .exporter import ExportError, ExportSettings

@@ -12,14 +12,14 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..client.frames import RGBD
-from ..client.options import option
 from ..model.batching import collate
 from ..model.ddim import DDIMSchedule
 from ..model.encoder import Sparse3DEncoder, require_tokens
 from ..model.inference import BatchOutput, Chunk, StageTimes, Stopwatch, check_noise, prepare_checked
 from ..model.postprocess import unnormalize_actions
 from ..model.preprocess import Cloud
+from ..protocol.frames import RGBD
+from ..protocol.options import option
 from .bundle import DIFFUSION_FILES, ENCODER_FILE, TRANSFORMER_FILE, Bundle, BundleError
 
 _PROVIDERS = {

@@ -11,7 +11,7 @@ import math
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
-from ..client.options import option
+from ..protocol.options import option
 
 Vec3 = tuple[float, float, float]
 

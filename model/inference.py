@@ -15,7 +15,7 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from ..client.frames import RGBD
+from ..protocol.frames import RGBD
 from .batching import collate
 from .config import ProcessingConfig, RiseConfig
 from .policy import RISE, EmptyCloudError

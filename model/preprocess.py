@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
-from ..client.frames import RGBD
+from ..protocol.frames import RGBD
 from .config import ProcessingConfig
 
 

@@ -12,11 +12,11 @@ from types import FrameType
 
 import uvicorn
 
-from ..client.zenoh_config import zenoh_config
 from ..export.cache import cache_root, resolve_bundle
 from ..export.exporter import ExportSettings
 from ..export.parity import synthetic_scene
 from ..export.runtime import OnnxPipeline
+from ..protocol.zenoh_config import zenoh_config
 from .config import ServeConfig, parse_host_port
 from .demo import demo_checkpoint
 from .engine import Engine

@@ -6,8 +6,8 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..client.options import option
 from ..export.runtime import RuntimeOptions
+from ..protocol.options import option
 from .engine import EngineConfig
 
 

@@ -18,11 +18,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..client.options import option
-from ..client.protocol import ErrorCode, InferRequest, ProtocolError, ServerTimings
 from ..model.inference import Chunk, Pipeline, noise_from_seed
 from ..model.policy import EmptyCloudError
 from ..model.preprocess import Cloud
+from ..protocol.options import option
+from ..protocol.wire import ErrorCode, InferRequest, ProtocolError, ServerTimings
 from .metrics import ServerMetrics
 
 log = logging.getLogger(__name__)

@@ -8,7 +8,7 @@ from collections.abc import Callable
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse, Response
 
-from ..client.protocol import CONTENT_TYPE
+from ..protocol.wire import CONTENT_TYPE
 from .service import InferenceService, Outcome
 
 _MSGPACK_BODY = {"content": {CONTENT_TYPE: {"schema": {"type": "string", "format": "binary"}}}}

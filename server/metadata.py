@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from ..client.images import COLOR_ENCODINGS, DEPTH_ENCODINGS
-from ..client.protocol import MAX_IMAGE_SIDE, ModelMetadata
 from ..export.bundle import Bundle
+from ..protocol.images import COLOR_ENCODINGS, DEPTH_ENCODINGS
+from ..protocol.wire import MAX_IMAGE_SIDE, ModelMetadata
 
 
 def build_metadata(bundle: Bundle, model_name: str, untrained: bool, max_payload_bytes: int) -> ModelMetadata:

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import zenoh
 
-from ..client.zenoh_config import zenoh_config
+from ..protocol.zenoh_config import zenoh_config
 
 log = logging.getLogger("rise_serve.router")
 

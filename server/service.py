@@ -12,7 +12,8 @@ import time
 from concurrent.futures import Future
 from dataclasses import dataclass, replace
 
-from ..client.protocol import (
+from ..model.postprocess import ACTION_LAYOUT
+from ..protocol.wire import (
     ActionChunk,
     ErrorCode,
     ErrorReply,
@@ -25,7 +26,6 @@ from ..client.protocol import (
     encode_metadata,
     encode_reply,
 )
-from ..model.postprocess import ACTION_LAYOUT
 from .engine import Engine, EngineResult
 from .metrics import STAGES, ServerMetrics
 

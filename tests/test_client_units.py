@@ -21,9 +21,9 @@ from rise_serve.client.calibration import (
 )
 from rise_serve.client.ensemble import available_modes, combine, ensembler
 from rise_serve.client.execution import ChunkBuffer, timed_chunk
-from rise_serve.client.protocol import ActionChunk
 from rise_serve.client.rotation import matrix_to_quaternion, matrix_to_rot6d, quaternion_to_matrix, rotation_angle
 from rise_serve.client.safety import SafetyConfig, SafetyFilter
+from rise_serve.protocol.wire import ActionChunk
 
 
 def rot_z(angle: float) -> np.ndarray:

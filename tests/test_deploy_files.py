@@ -25,7 +25,7 @@ import zenoh
 from helpers import free_port
 from jsonschema import Draft202012Validator
 
-from rise_serve.client.zenoh_config import zenoh_config
+from rise_serve.protocol.zenoh_config import zenoh_config
 from rise_serve.server import cli, router
 
 REPO = Path(__file__).resolve().parents[1]

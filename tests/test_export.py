@@ -10,13 +10,13 @@ import sys
 import numpy as np
 import pytest
 
-from rise_serve.client.recorded import RecordedFrames
 from rise_serve.export.bundle import BUNDLE_FORMAT_VERSION, BundleError, load_bundle, sha256_file
 from rise_serve.export.cache import cache_key, resolve_bundle
 from rise_serve.export.exporter import ExportSettings, export_bundle
 from rise_serve.export.runtime import OnnxPipeline
 from rise_serve.model.config import ProcessingConfig
 from rise_serve.model.inference import EagerPipeline, noise_from_seed
+from rise_serve.protocol.recordings.reader import RecordedFrames
 
 
 @pytest.fixture(scope="module")

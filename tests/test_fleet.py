@@ -21,14 +21,14 @@ from fleet_helpers import RouterProcess, replica_behind
 from helpers import ServerProcess, metric
 
 from rise_serve.client.fleet import FleetConfig, FleetZenohTransport
-from rise_serve.client.frames import RGBD, Intrinsics
 from rise_serve.client.policy_client import PolicyClient
-from rise_serve.client.protocol import InferReply
-from rise_serve.client.recorded import RecordedFrames
 from rise_serve.client.rendezvous import rank
 from rise_serve.client.replica_tracker import ReplicaTracker
 from rise_serve.client.transport import TransportError
-from rise_serve.client.zenoh_config import zenoh_config
+from rise_serve.protocol.frames import RGBD, Intrinsics
+from rise_serve.protocol.recordings.reader import RecordedFrames
+from rise_serve.protocol.wire import InferReply
+from rise_serve.protocol.zenoh_config import zenoh_config
 
 PREFIX = "rise/fleet-test"
 ROBOTS_PER_REPLICA = 3

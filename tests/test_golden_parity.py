@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 import torch
 
-from rise_serve.client.recorded import RecordedFrames
 from rise_serve.model.batching import collate
 from rise_serve.model.config import ProcessingConfig
 from rise_serve.model.inference import EagerPipeline, noise_from_seed
 from rise_serve.model.postprocess import unnormalize_actions
 from rise_serve.model.preprocess import Cloud, prepare_frame
+from rise_serve.protocol.recordings.reader import RecordedFrames
 
 
 @pytest.fixture(scope="module")

@@ -8,11 +8,11 @@ import sys
 import numpy as np
 import pytest
 
-from rise_serve.client.frames import RGBD
-from rise_serve.client.recorded import RecordedFrames
 from rise_serve.model.config import ProcessingConfig, processing_preset
 from rise_serve.model.inference import EagerPipeline, noise_from_seed
 from rise_serve.model.policy import EmptyCloudError
+from rise_serve.protocol.frames import RGBD
+from rise_serve.protocol.recordings.reader import RecordedFrames
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:

@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 from helpers import ServerProcess, free_port, metric
 
-from rise_serve.client.frames import RGBD
 from rise_serve.client.loadtest.cli import main as rise_load
 from rise_serve.client.loadtest.config import LoadConfig
 from rise_serve.client.loadtest.payloads import PayloadTemplate
@@ -21,7 +20,9 @@ from rise_serve.client.loadtest.runner import LoadRun, RunPlan, settle
 from rise_serve.client.loadtest.samples import OK, TIMEOUT, Sample
 from rise_serve.client.loadtest.schedule import make_schedules, merged
 from rise_serve.client.loadtest.stats import Distribution, percentile
-from rise_serve.client.protocol import (
+from rise_serve.protocol.frames import RGBD
+from rise_serve.protocol.recordings.reader import RecordedFrames
+from rise_serve.protocol.wire import (
     ActionChunk,
     ErrorCode,
     ErrorReply,
@@ -31,7 +32,6 @@ from rise_serve.client.protocol import (
     encode_error,
     encode_reply,
 )
-from rise_serve.client.recorded import RecordedFrames
 
 TOKEN = "load-token"
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"

@@ -12,10 +12,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from rise_serve.client.frames import RGBD, Intrinsics
-from rise_serve.client.realsense import INSTALL_HINT, RealSenseUnavailable, import_pyrealsense2
-from rise_serve.client.recorded import RecordedFrames
-from rise_serve.client.recording import FrameRecorder, RecordingError
+from rise_serve.protocol.frames import RGBD, Intrinsics
+from rise_serve.protocol.recordings.reader import RecordedFrames
+from rise_serve.protocol.recordings.realsense import INSTALL_HINT, RealSenseUnavailable, import_pyrealsense2
+from rise_serve.protocol.recordings.writer import FrameRecorder, RecordingError
 
 
 @pytest.fixture(scope="module")
@@ -131,7 +131,7 @@ def test_missing_pyrealsense2_names_the_extra(tmp_path):
     with pytest.raises(RealSenseUnavailable, match=r"rise-serve\[realsense\]"):
         import_pyrealsense2()
     cli = subprocess.run(
-        [sys.executable, "-m", "rise_serve.client.record_cli", "--out", "unused", "--frames", "1"],
+        [sys.executable, "-m", "rise_serve.protocol.recordings.cli", "--out", "unused", "--frames", "1"],
         capture_output=True,
         text=True,
         timeout=60,

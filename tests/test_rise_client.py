@@ -12,9 +12,9 @@ from helpers import ServerProcess
 from rise_serve.client.arm import SimulatedArm
 from rise_serve.client.calibration import Calibration
 from rise_serve.client.config import ClientConfig
-from rise_serve.client.frames import RGBD
-from rise_serve.client.recorded import RecordedFrames
 from rise_serve.client.rise_client import RiseClient
+from rise_serve.protocol.frames import RGBD
+from rise_serve.protocol.recordings.reader import RecordedFrames
 
 PREFIX = "rise/golden"
 # a camera 0.9 m above the table looking straight down, x along the base x axis
@@ -205,7 +205,7 @@ def test_client_holds_while_the_server_is_down_and_resumes(golden_ckpt, golden_b
 
 
 def test_every_sent_frame_is_recorded(server, frames, tmp_path):
-    from rise_serve.client.recording import FrameRecorder
+    from rise_serve.protocol.recordings.writer import FrameRecorder
 
     recorder = FrameRecorder(tmp_path / "recorded")
     with RiseClient(config_for(server, "zenoh"), recorder=recorder) as client:

@@ -9,7 +9,7 @@ import time
 import zenoh
 from fleet_helpers import RouterProcess
 
-from rise_serve.client.zenoh_config import zenoh_config
+from rise_serve.protocol.zenoh_config import zenoh_config
 
 ROUTER = [sys.executable, "-m", "rise_serve.server.router"]
 

@@ -15,9 +15,11 @@ import pytest
 import zenoh
 from helpers import ServerProcess, metric
 
-from rise_serve.client.frames import RGBD
 from rise_serve.client.policy_client import PolicyClient
-from rise_serve.client.protocol import (
+from rise_serve.client.transport import HttpTransport, ZenohTransport
+from rise_serve.protocol.frames import RGBD
+from rise_serve.protocol.recordings.reader import RecordedFrames
+from rise_serve.protocol.wire import (
     CONTENT_TYPE,
     ErrorCode,
     ErrorReply,
@@ -26,9 +28,7 @@ from rise_serve.client.protocol import (
     decode_reply,
     encode_request,
 )
-from rise_serve.client.recorded import RecordedFrames
-from rise_serve.client.transport import HttpTransport, ZenohTransport
-from rise_serve.client.zenoh_config import zenoh_config
+from rise_serve.protocol.zenoh_config import zenoh_config
 
 TOKEN = "s3cret-token"
 PREFIX = "rise/golden"

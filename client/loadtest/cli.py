@@ -7,7 +7,7 @@ import os
 import sys
 from pathlib import Path
 
-from ..images import COLOR_ENCODINGS, DEPTH_ENCODINGS
+from ...protocol.images import COLOR_ENCODINGS, DEPTH_ENCODINGS
 from ..transport import TransportError
 from .config import DEFAULT_SERVER, TRANSPORTS, LoadConfig
 from .connect import ConnectError, Target, connect

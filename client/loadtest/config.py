@@ -7,8 +7,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ..images import COLOR_ENCODINGS, DEPTH_ENCODINGS
-from ..options import option
+from ...protocol.images import COLOR_ENCODINGS, DEPTH_ENCODINGS
+from ...protocol.options import option
 
 TRANSPORTS = ("zenoh", "http")
 DEFAULT_SERVER = {"http": "http://127.0.0.1:8000", "zenoh": "tcp/127.0.0.1:7447"}

@@ -16,7 +16,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from ..protocol import ErrorCode, ModelMetadata, ProtocolError, decode_metadata
+from ...protocol.wire import ErrorCode, ModelMetadata, ProtocolError, decode_metadata
 from ..transport import HttpTransport, Transport, TransportError, ZenohTransport
 from .config import LoadConfig
 
@@ -69,7 +69,7 @@ def _connect_http(config: LoadConfig) -> Target:
 def _connect_zenoh(config: LoadConfig) -> Target:
     import zenoh
 
-    from ..zenoh_config import zenoh_config
+    from ...protocol.zenoh_config import zenoh_config
 
     try:
         session = zenoh.open(zenoh_config("client", connect=[config.server]))

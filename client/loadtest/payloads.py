@@ -14,9 +14,9 @@ from pathlib import Path
 
 import msgpack
 
-from ..frames import RGBD
-from ..protocol import InferRequest, encode_request
-from ..recorded import RecordedFrames
+from ...protocol.frames import RGBD
+from ...protocol.recordings.reader import RecordedFrames
+from ...protocol.wire import InferRequest, encode_request
 
 _STAMPED = ("request_id", "robot_id")
 _KEYS = {key: msgpack.packb(key) for key in _STAMPED}

@@ -21,7 +21,7 @@ from dataclasses import asdict, dataclass, fields
 from datetime import datetime, timezone
 from typing import Any
 
-from ..protocol import ErrorCode, ServerTimings
+from ...protocol.wire import ErrorCode, ServerTimings
 from .config import LoadConfig
 from .runner import RunPlan
 from .samples import OK, TIMEOUT, Sample

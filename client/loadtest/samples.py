@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from ..protocol import ServerTimings
+from ...protocol.wire import ServerTimings
 
 OK = "ok"
 # Outcomes besides OK and the server's ErrorCode values (overloaded, deadline_exceeded, ...):

@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 
 from .realsense import RealSenseCamera, RealSenseConfig, RealSenseError, RealSenseUnavailable
-from .recording import FrameRecorder, RecordingError
+from .writer import FrameRecorder, RecordingError
 
 DESCRIPTION = """\
 Record N aligned RGB-D frames from an Intel RealSense into a recorded-frame folder:

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from .frames import RGBD, Intrinsics
-from .images import as_uint16
+from ..frames import RGBD, Intrinsics
+from ..images import as_uint16
 
 
 class RecordedFrames:

@@ -15,8 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from .frames import RGBD, Intrinsics
-from .options import option
+from ..frames import RGBD, Intrinsics
+from ..options import option
 
 INSTALL_HINT = 'pip install "rise-serve[realsense]"'
 

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
-from .frames import RGBD, Intrinsics
+from ..frames import RGBD, Intrinsics
 
 _RESERVED_KEYS = {"fx", "fy", "cx", "cy", "width", "height", "depth_scale", "frames", "depth_registered_to_color"}
 
