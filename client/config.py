@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from ..protocol.defaults import DEMO_PREFIX, LOCAL_ZENOH_ENDPOINT
 from ..protocol.images import COLOR_ENCODINGS, DEPTH_ENCODINGS
 from ..protocol.options import option
 from .calibration import Calibration
@@ -17,8 +18,8 @@ TRANSPORTS = ("zenoh", "http")
 @dataclass(frozen=True)
 class ClientConfig:
     transport: str = option("'zenoh' or 'http'", "zenoh")
-    endpoint: str = option("zenoh: the server or router endpoint; http: the server URL", "tcp/127.0.0.1:7447")
-    key_prefix: str = option("zenoh key prefix of the served model", "rise/rise-demo-untrained")
+    endpoint: str = option("zenoh: the server or router endpoint; http: the server URL", LOCAL_ZENOH_ENDPOINT)
+    key_prefix: str = option("zenoh key prefix of the served model", DEMO_PREFIX)
     token: str | None = option("access token, if the server requires one", None)
     robot_id: str = option("identifies this robot in server logs and metrics", "robot")
     calibration: Calibration = field(default_factory=Calibration, metadata={"help": "camera -> base transform"})

@@ -24,6 +24,8 @@ from dataclasses import dataclass
 
 import zenoh
 
+from ..protocol.defaults import LOCAL_ZENOH_ENDPOINT
+from ..protocol.keys import replica_prefix
 from ..protocol.wire import ErrorCode, ErrorReply, ProtocolError, decode_reply
 from ..protocol.zenoh_config import zenoh_config
 from .replica_tracker import ReplicaTracker
@@ -69,7 +71,7 @@ class FleetZenohTransport:
         self,
         prefix: str,
         robot_id: str,
-        connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",),
+        connect: tuple[str, ...] = (LOCAL_ZENOH_ENDPOINT,),
         token: str | None = None,
         mode: str = "client",
         session: zenoh.Session | None = None,
@@ -136,7 +138,7 @@ class FleetZenohTransport:
     # ------------------------------------------------------------ routing
     def _route(self, replica: str | None) -> ZenohTransport:
         """A ZenohTransport on one replica's keys (or the shared keys), over the shared session."""
-        prefix = self.prefix if replica is None else f"{self.prefix}/replica/{replica}"
+        prefix = self.prefix if replica is None else replica_prefix(self.prefix, replica)
         with self._lock:
             route = self._routes.get(prefix)
             if route is None:

@@ -15,6 +15,7 @@ from collections.abc import Callable
 
 import zenoh
 
+from ..protocol.keys import alive_pattern, replica_of_alive_key
 from .rendezvous import rank
 
 log = logging.getLogger(__name__)
@@ -37,7 +38,6 @@ class ReplicaTracker:
             raise ValueError("quarantine_s must be >= 0 and discovery_timeout_s > 0")
         self.session, self.prefix = session, prefix.rstrip("/")
         self.quarantine_s = quarantine_s
-        self._alive_prefix = f"{self.prefix}/alive/"
         self._changed = threading.Condition()
         self._live: set[str] = set()
         self._heard: set[str] | None = set()  # replicas the subscriber reported, until the start is done
@@ -50,7 +50,7 @@ class ReplicaTracker:
         # in zenoh 1.10, hence this order.)
         expected = self._listed(discovery_timeout_s)
         self._subscriber = session.liveliness().declare_subscriber(
-            f"{self._alive_prefix}*", self._on_sample, history=True
+            alive_pattern(self.prefix), self._on_sample, history=True
         )
         with self._changed:
             # a replica that went away between the get and the subscriber is never reported: the
@@ -60,14 +60,12 @@ class ReplicaTracker:
 
     # ------------------------------------------------------------ events
     def _replica_of(self, key_expr: object) -> str | None:
-        key = str(key_expr)
-        replica = key[len(self._alive_prefix) :] if key.startswith(self._alive_prefix) else ""
-        return replica if replica and "/" not in replica else None
+        return replica_of_alive_key(self.prefix, str(key_expr))
 
     def _listed(self, timeout: float) -> set[str]:
         """The replicas whose tokens the network lists now (one liveliness get)."""
         found = set()
-        for reply in self.session.liveliness().get(f"{self._alive_prefix}*", timeout=timeout):
+        for reply in self.session.liveliness().get(alive_pattern(self.prefix), timeout=timeout):
             if reply.ok is not None and (replica := self._replica_of(reply.ok.key_expr)) is not None:
                 found.add(replica)
         return found

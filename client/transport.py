@@ -10,6 +10,8 @@ from typing import Protocol
 
 import httpx
 
+from ..protocol.defaults import LOCAL_ZENOH_ENDPOINT
+from ..protocol.keys import infer_key, metadata_key
 from ..protocol.wire import CONTENT_TYPE
 
 
@@ -60,7 +62,7 @@ class ZenohTransport:
     def __init__(
         self,
         prefix: str,
-        connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",),
+        connect: tuple[str, ...] = (LOCAL_ZENOH_ENDPOINT,),
         token: str | None = None,
         mode: str = "client",
         session=None,
@@ -78,10 +80,10 @@ class ZenohTransport:
         self._token = token.encode() if token else None
 
     def infer(self, payload: bytes, timeout: float) -> bytes:
-        return self._query(f"{self.prefix}/infer", payload, timeout)
+        return self._query(infer_key(self.prefix), payload, timeout)
 
     def metadata(self, timeout: float) -> bytes:
-        return self._query(f"{self.prefix}/metadata", b"", timeout)
+        return self._query(metadata_key(self.prefix), b"", timeout)
 
     def _query(self, key: str, payload: bytes, timeout: float) -> bytes:
         import zenoh

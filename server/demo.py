@@ -12,14 +12,14 @@ import torch
 
 from ..model.checkpoint import save_checkpoint
 from ..model.policy import RISE
+from ..protocol.defaults import DEMO_MODEL_NAME
 
-DEMO_NAME = "rise-demo-untrained"
 DEMO_SEED = 20261213
 
 
 def demo_checkpoint(folder: Path) -> Path:
     """Write the demo weights once (the same bytes on every machine with this torch version)."""
-    path = folder / f"{DEMO_NAME}.ckpt"
+    path = folder / f"{DEMO_MODEL_NAME}.ckpt"
     if not path.exists():
         folder.mkdir(parents=True, exist_ok=True)
         generator_state = torch.random.get_rng_state()

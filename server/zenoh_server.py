@@ -15,6 +15,7 @@ from concurrent.futures import Future
 
 import zenoh
 
+from ..protocol.keys import alive_key, infer_key, metadata_key, replica_prefix
 from .service import InferenceService, Outcome
 
 log = logging.getLogger(__name__)
@@ -32,18 +33,18 @@ class ZenohServer:
     def __init__(self, service: InferenceService, session: zenoh.Session, prefix: str):
         self.service, self.session, self.prefix = service, session, prefix.rstrip("/")
         self.replica_id = str(session.zid())
-        self.infer_key = f"{self.prefix}/infer"
-        self.metadata_key = f"{self.prefix}/metadata"
-        self.alive_key = f"{self.prefix}/alive/{self.replica_id}"
-        replica = f"{self.prefix}/replica/{self.replica_id}"
+        self.infer_key = infer_key(self.prefix)
+        self.metadata_key = metadata_key(self.prefix)
+        self.alive_key = alive_key(self.prefix, self.replica_id)
+        replica = replica_prefix(self.prefix, self.replica_id)
         self._queryables = [
             # complete=True: a query on the shared key goes to one replica, not to every one of them
             session.declare_queryable(self.infer_key, lambda q: self._on_infer(q, self.infer_key), complete=True),
             session.declare_queryable(
                 self.metadata_key, lambda q: self._on_metadata(q, self.metadata_key), complete=True
             ),
-            session.declare_queryable(f"{replica}/infer", lambda q: self._on_infer(q, f"{replica}/infer")),
-            session.declare_queryable(f"{replica}/metadata", lambda q: self._on_metadata(q, f"{replica}/metadata")),
+            session.declare_queryable(infer_key(replica), lambda q: self._on_infer(q, infer_key(replica))),
+            session.declare_queryable(metadata_key(replica), lambda q: self._on_metadata(q, metadata_key(replica))),
         ]
         self._alive: zenoh.LivelinessToken | None = None
 

@@ -16,11 +16,11 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+from ...protocol.defaults import LOCAL_ZENOH_ENDPOINT
+from ...protocol.keys import DISCOVERY_KEY, metadata_key, prefix_of_metadata_key
 from ...protocol.wire import ErrorCode, ModelMetadata, ProtocolError, decode_metadata
 from ..transport import HttpTransport, Transport, TransportError, ZenohTransport
 from .config import LoadConfig
-
-DISCOVERY_KEY = "rise/*/metadata"
 
 
 class ConnectError(Exception):
@@ -76,7 +76,7 @@ def _connect_zenoh(config: LoadConfig) -> Target:
     except zenoh.ZError as exc:
         raise ConnectError(
             f"cannot connect to the Zenoh endpoint {config.server} ({exc}): is rise-serve (or a Zenoh router) "
-            "listening there? rise-serve listens on tcp/127.0.0.1:7447 unless --zenoh-listen says otherwise"
+            f"listening there? rise-serve listens on {LOCAL_ZENOH_ENDPOINT} unless --zenoh-listen says otherwise"
         ) from exc
     try:
         prefix = config.key_prefix or _discover_prefix(session, config)
@@ -84,7 +84,7 @@ def _connect_zenoh(config: LoadConfig) -> Target:
         def make() -> Transport:
             return ZenohTransport(prefix, session=session, token=config.token)
 
-        metadata = _metadata(make(), config, f"rise-serve on {prefix}/metadata via {config.server}")
+        metadata = _metadata(make(), config, f"rise-serve on {metadata_key(prefix)} via {config.server}")
     except BaseException:
         session.close()
         raise
@@ -110,7 +110,7 @@ def _discover_prefix(session: Any, config: LoadConfig) -> str:
     timeout = min(config.timeout, 5.0)
     for reply in session.get(DISCOVERY_KEY, attachment=token, target=zenoh.QueryTarget.ALL, timeout=timeout):
         if reply.ok is not None:
-            prefixes.add(str(reply.ok.key_expr).removesuffix("/metadata"))
+            prefixes.add(prefix_of_metadata_key(str(reply.ok.key_expr)))
         else:
             refusals.append(reply.err.payload.to_bytes())
     if len(prefixes) == 1:
