@@ -8,7 +8,7 @@ import tempfile
 import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -17,9 +17,7 @@ import numpy as np
 import torch
 
 from ..model.checkpoint import CheckpointError, build_policy, read_state_dict
-from ..model.config import ProcessingConfig, processing_preset
 from ..model.postprocess import ACTION_LAYOUT
-from ..protocol.options import option
 from .bundle import (
     BUNDLE_FORMAT,
     BUNDLE_FORMAT_VERSION,
@@ -34,41 +32,7 @@ from .bundle import (
 )
 from .graphs import SamplerGraph, TransformerGraph, UnetStepGraph
 from .parity import PARITY_TOLERANCE, parity_report
-
-DESIGNS = tuple(DIFFUSION_FILES)
-
-
-@dataclass(frozen=True)
-class ExportSettings:
-    """Everything that changes what rise-export writes (and so keys the export cache)."""
-
-    opset: int = option("ONNX opset for the TorchScript exporter", 17)
-    preset: str = option("normalisation preset: 'official' or 'legacy-2024' (pre-Feb-2025 checkpoints)", "official")
-    steps: int = option("DDIM inference steps baked into the graph (the official setting is 20)", 20)
-    design: str = option("'unrolled': all DDIM steps in one graph; 'step': one U-Net call per step", "unrolled")
-    nheads: int | None = option("attention heads, when the checkpoint was not trained with the default 8", None)
-    num_action: int | None = option("action horizon, when the checkpoint was not trained with the default 20", None)
-
-    def __post_init__(self) -> None:
-        if not 13 <= self.opset <= 20:
-            raise ValueError(f"opset must be between 13 and 20, got {self.opset}")
-        processing_preset(self.preset)
-        if self.steps < 1:
-            raise ValueError(f"steps must be positive, got {self.steps}")
-        if self.design not in DESIGNS:
-            raise ValueError(f"design must be one of {DESIGNS}, got {self.design!r}")
-
-    @property
-    def processing(self) -> ProcessingConfig:
-        return processing_preset(self.preset)
-
-    def model_overrides(self) -> dict[str, int]:
-        overrides = {"num_inference_steps": self.steps}
-        if self.nheads is not None:
-            overrides["nheads"] = self.nheads
-        if self.num_action is not None:
-            overrides["num_action"] = self.num_action
-        return overrides
+from .settings import ExportSettings
 
 
 class ExportError(RuntimeError):

@@ -5,20 +5,21 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
-from ..model.checkpoint import CheckpointError, load_policy
-from ..model.config import processing_preset
-from ..model.inference import EagerPipeline, Pipeline, noise_from_seed
-from ..model.policy import EmptyCloudError
+from ..protocol.arguments import add_options, build_config
+from ..protocol.options import OneOf, option, section
 from ..protocol.recordings.reader import RecordedFrames
 from .bundle import BundleError, is_bundle
-from .cache import resolve_bundle
-from .exporter import ExportError, ExportSettings
-from .runtime import OnnxPipeline, RuntimeOptions
+from .runtime_options import RuntimeOptions
+from .settings import ExportSettings
+
+if TYPE_CHECKING:
+    from ..model.inference import Pipeline
 
 DESCRIPTION = """\
 Run a RISE checkpoint on one RGB-D frame (or a point cloud) and write the action chunk.
@@ -40,33 +41,46 @@ examples:
 """
 
 
+ENGINES = ("onnx", "eager")
+SOURCE = OneOf("source", required=True)
+NOISE = OneOf("noise")
+
+
+@dataclass(frozen=True)
+class InferConfig:
+    """One rise-infer run: which model, which input, which noise, where the chunk goes."""
+
+    ckpt: Path = option("official RISE checkpoint, or a bundle directory")
+    out: Path = option("output .npz", metavar="FILE")
+    engine: str = option(
+        "onnx: the exported bundle; eager: the PyTorch model (reference, checkpoints only)", "onnx", choices=ENGINES
+    )
+    frames: Path | None = option(
+        "recorded-frame folder (color/, depth/, intrinsics.json)", None, metavar="DIR", one_of=SOURCE
+    )
+    cloud: Path | None = option(
+        "float32 [N, 6] .npy: camera-frame xyz metres + rgb in [0, 1]", None, metavar="FILE", one_of=SOURCE
+    )
+    index: int = option("frame number within --frames (color/{I:06d}.png)", 0)
+    noise: Path | None = option(
+        "initial diffusion noise, float32 .npy [T, 10] or [1, T, 10]", None, metavar="FILE", one_of=NOISE
+    )
+    seed: int = option("seed for numpy-generated initial noise (numpy.random.default_rng)", 0, one_of=NOISE)
+    export: ExportSettings = section("how a checkpoint is exported", ExportSettings, group="model")
+    runtime: RuntimeOptions = section("how the pipeline uses the hardware", RuntimeOptions, group="hardware")
+
+    def __post_init__(self) -> None:
+        if self.engine not in ENGINES:
+            raise ValueError(f"engine must be one of {ENGINES}, got {self.engine!r}")
+        if (self.frames is None) == (self.cloud is None):
+            raise ValueError("give exactly one input: --frames DIR or --cloud FILE.npy")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="rise-infer", description=DESCRIPTION, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument("--ckpt", required=True, type=Path, help="official RISE checkpoint, or a bundle directory")
-    p.add_argument(
-        "--engine",
-        choices=("onnx", "eager"),
-        default="onnx",
-        help="onnx: exported bundle (default); eager: the PyTorch model (reference)",
-    )
-    source = p.add_mutually_exclusive_group(required=True)
-    source.add_argument("--frames", type=Path, help="recorded-frame folder (color/, depth/, intrinsics.json)")
-    source.add_argument("--cloud", type=Path, help="float32 [N, 6] .npy: camera-frame xyz metres + rgb in [0, 1]")
-    p.add_argument("--index", type=int, default=0, help="frame number within --frames (color/{I:06d}.png)")
-    noise = p.add_mutually_exclusive_group()
-    noise.add_argument("--noise", type=Path, help="initial diffusion noise, float32 .npy [T, 10] or [1, T, 10]")
-    noise.add_argument("--seed", type=int, default=0, help="seed for numpy-generated initial noise (default 0)")
-    p.add_argument(
-        "--legacy-ranges",
-        action="store_true",
-        help="normalisation ranges of checkpoints trained before Feb 2025 (translation +-0.35 m, z 0-0.7 m)",
-    )
-    p.add_argument("--nheads", type=int, help="attention heads, if the checkpoint was not trained with 8")
-    p.add_argument("--num-action", type=int, help="action horizon, if the checkpoint was not trained with 20")
-    p.add_argument("--threads", type=int, default=0, help="CPU threads for torch and ONNX Runtime (0 = all cores)")
-    p.add_argument("--out", required=True, type=Path, help="output .npz")
+    add_options(p, InferConfig)
     return p
 
 
@@ -79,45 +93,63 @@ def load_noise(path: Path, horizon: int, action_dim: int) -> np.ndarray:
     return noise
 
 
-def build_pipeline(args: argparse.Namespace) -> Pipeline:
-    preset = "legacy-2024" if args.legacy_ranges else "official"
-    if args.engine == "eager":
-        if is_bundle(args.ckpt):
+def build_pipeline(config: InferConfig) -> Pipeline:
+    import torch
+
+    from ..model.checkpoint import load_policy
+    from ..model.inference import EagerPipeline
+    from .cache import resolve_bundle
+    from .runtime import OnnxPipeline
+
+    settings, runtime = config.export, config.runtime
+    if config.engine == "eager":
+        if is_bundle(config.ckpt):
             raise ValueError("--engine eager needs the checkpoint itself, not a bundle")
-        if args.threads:
-            torch.set_num_threads(args.threads)
-        overrides = {k: v for k, v in (("nheads", args.nheads), ("num_action", args.num_action)) if v is not None}
-        return EagerPipeline(load_policy(args.ckpt, **overrides), processing_preset(preset))
-    settings = ExportSettings(preset=preset, nheads=args.nheads, num_action=args.num_action)
-    bundle = resolve_bundle(args.ckpt, settings, progress=sys.stderr.isatty())
-    return OnnxPipeline(bundle, RuntimeOptions(threads=args.threads))
+        if runtime.threads:
+            torch.set_num_threads(runtime.threads)
+        policy = load_policy(config.ckpt, **settings.model_overrides())
+        return EagerPipeline(policy, settings.processing, device=runtime.device)
+    bundle = resolve_bundle(config.ckpt, settings, progress=sys.stderr.isatty())
+    return OnnxPipeline(bundle, runtime)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        pipeline = build_pipeline(args)
-        config = pipeline.config
-        if args.noise is not None:
-            noise = load_noise(args.noise, config.num_action, config.action_dim)
+        config = build_config(InferConfig, args)
+    except ValueError as exc:
+        return _fail(exc)
+    # torch, onnxruntime and open3d only once the arguments are valid
+    from ..model.checkpoint import CheckpointError
+    from ..model.inference import noise_from_seed
+    from ..model.policy import EmptyCloudError
+    from .exporter import ExportError
+
+    try:
+        pipeline = build_pipeline(config)
+        model = pipeline.config
+        if config.noise is not None:
+            noise = load_noise(config.noise, model.num_action, model.action_dim)
         else:
-            noise = noise_from_seed(args.seed, config.num_action, config.action_dim)
+            noise = noise_from_seed(config.seed, model.num_action, model.action_dim)
         start = time.perf_counter()
-        if args.frames is not None:
-            source = RecordedFrames(args.frames).frame(args.index)
+        if config.frames is not None:
+            source = RecordedFrames(config.frames).frame(config.index)
         else:
-            source = np.load(args.cloud)
+            assert config.cloud is not None  # InferConfig requires one of the two
+            source = np.load(config.cloud)
             if source.dtype != np.float32:
-                raise ValueError(f"{args.cloud}: point cloud must be float32 [N, 6], got {source.dtype}")
+                raise ValueError(f"{config.cloud}: point cloud must be float32 [N, 6], got {source.dtype}")
         cloud = pipeline.prepare(source)
         preprocess_ms = (time.perf_counter() - start) * 1e3
         out = pipeline.run([cloud], noise[None])
     except (CheckpointError, BundleError, ExportError, EmptyCloudError, FileNotFoundError, ValueError) as exc:
-        print(f"rise-infer: error: {exc}", file=sys.stderr)
-        return 2
+        return _fail(exc)
     chunk = out.chunks[0]
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(args.out, actions=chunk.actions, actions_normalized=chunk.actions_normalized, num_tokens=chunk.num_tokens)
+    config.out.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(
+        config.out, actions=chunk.actions, actions_normalized=chunk.actions_normalized, num_tokens=chunk.num_tokens
+    )
     times = out.times
     rows = [
         ("preprocess", preprocess_ms),
@@ -126,11 +158,16 @@ def main(argv: list[str] | None = None) -> int:
         ("diffusion", times.diffusion),
         ("total", preprocess_ms + times.total()),
     ]
-    print(f"{len(cloud)} points, {chunk.num_tokens} tokens -> {args.out}")
+    print(f"{len(cloud)} points, {chunk.num_tokens} tokens -> {config.out}")
     print(f"{'stage':<12} {'ms':>8}")
     for name, ms in rows:
         print(f"{name:<12} {ms:8.1f}")
     return 0
+
+
+def _fail(exc: Exception) -> int:
+    print(f"rise-infer: error: {exc}", file=sys.stderr)
+    return 2
 
 
 if __name__ == "__main__":

@@ -5,9 +5,7 @@ A batch of B frames is one encoder call and one call per ONNX model.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -19,51 +17,8 @@ from ..model.inference import BatchOutput, Chunk, StageTimes, Stopwatch, check_n
 from ..model.postprocess import unnormalize_actions
 from ..model.preprocess import Cloud
 from ..protocol.frames import RGBD
-from ..protocol.options import option
 from .bundle import DIFFUSION_FILES, ENCODER_FILE, TRANSFORMER_FILE, Bundle, BundleError
-
-_PROVIDERS = {
-    "cpu": "CPUExecutionProvider",
-    "cuda": "CUDAExecutionProvider",
-    "tensorrt": "TensorrtExecutionProvider",
-}
-
-
-@dataclass(frozen=True)
-class RuntimeOptions:
-    """How the pipeline uses the hardware."""
-
-    device: str = option("'cpu' or 'cuda' (the encoder's torch device and the default ONNX provider)", "cpu")
-    threads: int = option("CPU threads for torch and ONNX Runtime; 0 = one per core", 0)
-    providers: tuple[str, ...] = option(
-        "ONNX Runtime providers in priority order: cpu, cuda, tensorrt; empty = chosen from the device", ()
-    )
-
-    def __post_init__(self) -> None:
-        if self.device not in ("cpu", "cuda"):
-            raise ValueError(f"device must be 'cpu' or 'cuda', got {self.device!r}")
-        if self.threads < 0:
-            raise ValueError("threads must be >= 0")
-        unknown = [p for p in self.providers if p not in _PROVIDERS]
-        if unknown:
-            raise ValueError(f"unknown providers {unknown}; choose from {sorted(_PROVIDERS)}")
-
-    def resolved_threads(self) -> int:
-        return self.threads or os.cpu_count() or 1
-
-    def ort_providers(self) -> list[str]:
-        import onnxruntime as ort
-
-        wanted = list(self.providers) or (["cuda", "cpu"] if self.device == "cuda" else ["cpu"])
-        available = set(ort.get_available_providers())
-        missing = [p for p in wanted if _PROVIDERS[p] not in available]
-        if missing:
-            raise RuntimeError(
-                f"ONNX Runtime providers {missing} are not available here (available: {sorted(available)}); "
-                "install onnxruntime-gpu for cuda/tensorrt or run with --device cpu"
-            )
-        names = [_PROVIDERS[p] for p in wanted]
-        return names if "CPUExecutionProvider" in names else [*names, "CPUExecutionProvider"]
+from .runtime_options import RuntimeOptions
 
 
 def _session(path, options: RuntimeOptions):

@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
-from ..export.runtime import RuntimeOptions
-from ..protocol.options import option
-from .engine import EngineConfig
+from ..export.runtime_options import RuntimeOptions
+from ..export.settings import LEGACY_RANGES_HELP
+from ..protocol.defaults import DEMO_MODEL_NAME, LOCAL_HTTP_ADDRESS, LOCAL_ZENOH_ENDPOINT
+from ..protocol.keys import default_prefix
+from ..protocol.options import option, section
+
+TRANSPORTS = "transports"
 
 
 def parse_host_port(value: str) -> tuple[str, int]:
@@ -20,25 +24,62 @@ def parse_host_port(value: str) -> tuple[str, int]:
 
 def model_name_for(path: Path | None) -> str:
     if path is None:
-        return "rise-demo-untrained"
+        return DEMO_MODEL_NAME
     stem = path.name.removesuffix(".rise") if path.is_dir() else path.stem
     return re.sub(r"[^A-Za-z0-9_-]+", "-", stem).strip("-") or "rise"
 
 
 @dataclass(frozen=True)
+class EngineConfig:
+    max_batch: int = option("largest batch run at once", 8)
+    max_delay_ms: float = option("how long the first request of a batch waits for company, ms", 5.0)
+    queue_size: int = option("requests admitted but not finished; beyond it: 'overloaded'", 32, flag="--queue")
+    preprocess_threads: int = option("threads for RGB-D -> point cloud preprocessing", 1)
+
+    def __post_init__(self) -> None:
+        if self.max_batch < 1 or self.queue_size < 1 or self.preprocess_threads < 1:
+            raise ValueError("max_batch, queue_size and preprocess_threads must be at least 1")
+        if not 0 <= self.max_delay_ms <= 10_000:
+            raise ValueError("max_delay_ms must be between 0 and 10000")
+
+
+@dataclass(frozen=True)
 class ServeConfig:
-    ckpt: Path | None = option("checkpoint or bundle; None serves the untrained demo model", None)
-    http: str | None = option("HOST:PORT for HTTP, None disables it", "127.0.0.1:8000")
-    zenoh: bool = option("serve over Zenoh", True)
-    zenoh_listen: tuple[str, ...] = option("Zenoh endpoints to listen on (peer mode)", ("tcp/127.0.0.1:7447",))
-    zenoh_connect: tuple[str, ...] = option("Zenoh endpoints to connect to (a router: client mode)", ())
-    zenoh_config: Path | None = option("JSON5 Zenoh config to start from (TLS, access control)", None)
-    key_prefix: str | None = option("Zenoh key prefix; default rise/<model-name>", None)
-    engine: EngineConfig = field(default_factory=EngineConfig)
-    runtime: RuntimeOptions = field(default_factory=RuntimeOptions)
-    token: str | None = option("access token required from clients (constant-time compared)", None)
-    max_payload_mb: float = option("largest accepted request body, MiB", 16.0)
-    legacy_ranges: bool = option("normalisation of checkpoints trained before Feb 2025", False)
+    ckpt: Path | None = option("checkpoint or bundle directory; none: the untrained demo model", None)
+    http: str | None = option(
+        "HTTP address", LOCAL_HTTP_ADDRESS, metavar="HOST:PORT", off="do not serve HTTP", group=TRANSPORTS
+    )
+    zenoh: bool = option("serve over Zenoh", True, off="do not serve Zenoh", group=TRANSPORTS)
+    zenoh_listen: tuple[str, ...] = option(
+        "Zenoh endpoint to listen on, peer mode (repeatable; not listened on by default when --zenoh-connect is given)",
+        (LOCAL_ZENOH_ENDPOINT,),
+        metavar="ENDPOINT",
+        repeatable=True,
+        group=TRANSPORTS,
+    )
+    zenoh_connect: tuple[str, ...] = option(
+        "Zenoh router to connect to (client mode unless --zenoh-listen is also given; repeatable)",
+        (),
+        metavar="ENDPOINT",
+        repeatable=True,
+        group=TRANSPORTS,
+    )
+    zenoh_config: Path | None = option(
+        "JSON5 Zenoh config to start from (TLS, access control)", None, metavar="FILE", group=TRANSPORTS
+    )
+    key_prefix: str | None = option(
+        f"Zenoh key prefix (none: {default_prefix('<model-name>')})", None, metavar="PREFIX", group=TRANSPORTS
+    )
+    engine: EngineConfig = section("batching and admission", EngineConfig, group="engine")
+    runtime: RuntimeOptions = section("how the pipeline uses the hardware", RuntimeOptions, group="engine")
+    token: str | None = option(
+        "access token clients must present (constant-time compared; none: open)",
+        None,
+        env="RISE_SERVE_TOKEN",
+        group="security",
+    )
+    max_payload_mb: float = option("largest accepted request body, MiB", 16.0, metavar="MIB", group="security")
+    legacy_ranges: bool = option(LEGACY_RANGES_HELP, False)
 
     def __post_init__(self) -> None:
         if self.http is not None:
@@ -60,7 +101,7 @@ class ServeConfig:
 
     @property
     def prefix(self) -> str:
-        return self.key_prefix or f"rise/{self.model_name}"
+        return self.key_prefix or default_prefix(self.model_name)
 
     @property
     def zenoh_mode(self) -> str:

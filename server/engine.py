@@ -21,25 +21,11 @@ import numpy as np
 from ..model.inference import Chunk, Pipeline, noise_from_seed
 from ..model.policy import EmptyCloudError
 from ..model.preprocess import Cloud
-from ..protocol.options import option
 from ..protocol.wire import ErrorCode, InferRequest, ProtocolError, ServerTimings
+from .config import EngineConfig
 from .metrics import ServerMetrics
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class EngineConfig:
-    max_batch: int = option("largest batch run at once", 8)
-    max_delay_ms: float = option("how long the first request of a batch waits for company", 5.0)
-    queue_size: int = option("requests admitted but not finished; beyond it: overloaded", 32)
-    preprocess_threads: int = option("threads for RGB-D -> point cloud preprocessing", 1)
-
-    def __post_init__(self) -> None:
-        if self.max_batch < 1 or self.queue_size < 1 or self.preprocess_threads < 1:
-            raise ValueError("max_batch, queue_size and preprocess_threads must be at least 1")
-        if not 0 <= self.max_delay_ms <= 10_000:
-            raise ValueError("max_delay_ms must be between 0 and 10000")
 
 
 @dataclass(frozen=True)

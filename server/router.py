@@ -9,11 +9,13 @@ import re
 import signal
 import sys
 import threading
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import zenoh
 
+from ..protocol.arguments import add_options, build_config
+from ..protocol.options import option
 from ..protocol.zenoh_config import zenoh_config
 
 log = logging.getLogger("rise_serve.router")
@@ -49,46 +51,43 @@ then:
 
 @dataclass(frozen=True)
 class RouterConfig:
-    listen: tuple[str, ...] = field(default=(DEFAULT_LISTEN,))
-    connect: tuple[str, ...] = ()
-    config_file: Path | None = None
+    listen: tuple[str, ...] = option(
+        "endpoint to accept clients and peers on (repeatable; not listened on by default with --config)",
+        (DEFAULT_LISTEN,),
+        metavar="ENDPOINT",
+        repeatable=True,
+    )
+    connect: tuple[str, ...] = option(
+        "another router to mesh with (repeatable)", (), metavar="ENDPOINT", repeatable=True
+    )
+    config: Path | None = option("JSON5 Zenoh config to start from (TLS, ACL)", None, metavar="FILE")
 
     def __post_init__(self) -> None:
         for endpoint in (*self.listen, *self.connect):
             if not _ENDPOINT.match(endpoint):
                 raise ValueError(f"expected a Zenoh endpoint PROTO/ADDRESS (e.g. {DEFAULT_LISTEN}), got {endpoint!r}")
-        if self.config_file is not None and not self.config_file.is_file():
-            raise FileNotFoundError(f"zenoh config file {self.config_file} does not exist")
-        if not self.listen and self.config_file is None:
+        if self.config is not None and not self.config.is_file():
+            raise FileNotFoundError(f"zenoh config file {self.config} does not exist")
+        if not self.listen and self.config is None:
             raise ValueError("a router needs a listen endpoint or a config file that has one")
 
     def zenoh(self) -> zenoh.Config:
-        return zenoh_config(
-            "router", self.listen, self.connect, config_file=str(self.config_file) if self.config_file else None
-        )
+        return zenoh_config("router", self.listen, self.connect, config_file=str(self.config) if self.config else None)
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="rise-router", description=DESCRIPTION, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument(
-        "--listen",
-        action="append",
-        metavar="ENDPOINT",
-        help=f"endpoint to accept clients and peers on (repeatable; default {DEFAULT_LISTEN} without --config)",
-    )
-    p.add_argument("--connect", action="append", metavar="ENDPOINT", help="another router to mesh with (repeatable)")
-    p.add_argument("--config", type=Path, metavar="FILE", help="JSON5 Zenoh config to start from (TLS, ACL)")
+    add_options(p, RouterConfig)
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     return p
 
 
 def config_from_args(args: argparse.Namespace) -> RouterConfig:
-    listen = tuple(args.listen or ())
-    if not listen and args.config is None:
-        listen = (DEFAULT_LISTEN,)
-    return RouterConfig(listen=listen, connect=tuple(args.connect or ()), config_file=args.config)
+    # a config file brings its own endpoints: the default listener only without one
+    overrides = {"listen": ()} if args.config is not None and not args.listen else {}
+    return build_config(RouterConfig, args, **overrides)
 
 
 def _on_transport(event: zenoh.TransportEvent) -> None:

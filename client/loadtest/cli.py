@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 
-from ...protocol.images import COLOR_ENCODINGS, DEPTH_ENCODINGS
+from ...protocol.arguments import add_options, build_config
 from ..transport import TransportError
-from .config import DEFAULT_SERVER, TRANSPORTS, LoadConfig
+from .config import LoadConfig, Objectives
 from .connect import ConnectError, Target, connect
 from .payloads import load_templates
 from .plot import PlotUnavailable, plot_runs, require_matplotlib
@@ -57,113 +56,17 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="rise-load", description=DESCRIPTION, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument(
-        "--frames", type=Path, required=True, metavar="DIR", help="recorded-frame folder (rise-record makes one)"
-    )
-    p.add_argument("--transport", choices=TRANSPORTS, required=True, help="how robots reach the server")
-    p.add_argument(
-        "--server",
-        metavar="ADDRESS",
-        help=f"http: a URL (default {DEFAULT_SERVER['http']}); zenoh: an endpoint (default {DEFAULT_SERVER['zenoh']})",
-    )
-    p.add_argument(
-        "--key-prefix",
-        metavar="PREFIX",
-        help="Zenoh key prefix of the model (default: discovered by querying rise/*/metadata, "
-        "which finds a server started with the default prefix rise/<model-name>)",
-    )
-    p.add_argument(
-        "--token",
-        metavar="T",
-        default=os.environ.get("RISE_SERVE_TOKEN"),
-        help="access token (default: $RISE_SERVE_TOKEN)",
-    )
-    load = p.add_argument_group("load")
-    load.add_argument(
-        "--robots", type=int, nargs="+", default=[1], metavar="N", help="robot count; several run in turn (a sweep)"
-    )
-    load.add_argument(
-        "--hz", type=float, default=10.0, metavar="F", help="requests per second per robot (default %(default)s)"
-    )
-    load.add_argument(
-        "--duration",
-        type=float,
-        default=10.0,
-        metavar="S",
-        help="measured seconds per robot count (default %(default)s)",
-    )
-    load.add_argument(
-        "--warmup",
-        type=float,
-        default=1.0,
-        metavar="S",
-        help="seconds of load before measuring, not counted (default %(default)s)",
-    )
-    load.add_argument(
-        "--timeout",
-        type=float,
-        default=10.0,
-        metavar="S",
-        help="seconds before a request counts as 'timeout' (default %(default)s)",
-    )
-    load.add_argument(
-        "--deadline-ms",
-        type=float,
-        metavar="MS",
-        help="an ok reply later than this after its intended send is a deadline miss (default: one period)",
-    )
-    load.add_argument(
-        "--send-deadline",
-        action="store_true",
-        help="put the deadline in the requests too, so the server answers 'deadline_exceeded' instead of "
-        "computing work it starts too late",
-    )
-    load.add_argument("--color-encoding", choices=COLOR_ENCODINGS, default="raw", help="(default %(default)s)")
-    load.add_argument("--depth-encoding", choices=DEPTH_ENCODINGS, default="raw", help="(default %(default)s)")
-    load.add_argument("--max-frames", type=int, metavar="N", help="use only the first N recorded frames (less memory)")
-    load.add_argument(
-        "--seed", type=int, default=0, metavar="N", help="seed of the robots' schedule phases (default 0)"
-    )
+    groups = add_options(p, LoadConfig)
     out = p.add_argument_group("output")
     out.add_argument("--report", type=Path, metavar="FILE.json", help="write the full report as JSON")
     out.add_argument("--plot", type=Path, metavar="FILE.png", help="plot latency over time and its distribution")
     out.add_argument("--quiet", action="store_true", help="no progress display")
-    slo = p.add_argument_group("service-level objectives (exit status 1 when violated, for deployment gates)")
-    slo.add_argument(
-        "--slo-p99-ms", type=float, metavar="MS", help="every robot count's p99 latency must be at most this"
-    )
-    slo.add_argument(
-        "--slo-error-rate",
-        type=float,
-        metavar="FRACTION",
-        help="every robot count's error fraction must be at most this",
-    )
+    add_options(p, Objectives, groups)
     return p
 
 
 def config_from_args(args: argparse.Namespace) -> LoadConfig:
-    if args.slo_p99_ms is not None and args.slo_p99_ms <= 0:
-        raise ValueError("--slo-p99-ms must be positive")
-    if args.slo_error_rate is not None and not 0 <= args.slo_error_rate <= 1:
-        raise ValueError("--slo-error-rate is a fraction in [0, 1]")
-    return LoadConfig(
-        frames=args.frames,
-        transport=args.transport,
-        server=args.server or DEFAULT_SERVER[args.transport],
-        robots=tuple(args.robots),
-        hz=args.hz,
-        duration=args.duration,
-        warmup=args.warmup,
-        token=args.token,
-        timeout=args.timeout,
-        key_prefix=args.key_prefix,
-        color_encoding=args.color_encoding,
-        depth_encoding=args.depth_encoding,
-        deadline_ms=args.deadline_ms,
-        send_deadline=args.send_deadline,
-        max_frames=args.max_frames,
-        seed=args.seed,
-    )
+    return build_config(LoadConfig, args)
 
 
 def _fail(message: str) -> int:
@@ -176,6 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         config = config_from_args(args)
+        objectives = build_config(Objectives, args)
     except ValueError as exc:
         parser.error(str(exc))  # exits with status 2 and the usage line
     for path in (args.report, args.plot):
@@ -217,18 +121,19 @@ def main(argv: list[str] | None = None) -> int:
         target.close()
     if not runs:
         return stopped or 130
-    return _finish(args, config, target, runs, stopped)
+    return _finish(args, config, objectives, target, runs, stopped)
 
 
 def _finish(
     args: argparse.Namespace,
     config: LoadConfig,
+    objectives: Objectives,
     target: Target,
     runs: list[tuple[RunResult, list[Sample]]],
     stopped: int | None,
 ) -> int:
     results = [result for result, _ in runs]
-    slo = check_slo(results, args.slo_p99_ms, args.slo_error_rate)
+    slo = check_slo(results, objectives.slo_p99_ms, objectives.slo_error_rate)
     report = build_report(config, target.describe(), results, slo)
     print(results_table(results))
     print("\nserver stages, mean ms over ok replies (queue_wait includes decode):")

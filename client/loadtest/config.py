@@ -3,50 +3,79 @@
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from ...protocol.defaults import LOCAL_HTTP_URL, LOCAL_ZENOH_ENDPOINT
 from ...protocol.images import COLOR_ENCODINGS, DEPTH_ENCODINGS
+from ...protocol.keys import DISCOVERY_KEY
 from ...protocol.options import option
 
 TRANSPORTS = ("zenoh", "http")
-DEFAULT_SERVER = {"http": "http://127.0.0.1:8000", "zenoh": "tcp/127.0.0.1:7447"}
+DEFAULT_SERVER = {"http": LOCAL_HTTP_URL, "zenoh": LOCAL_ZENOH_ENDPOINT}
 _ZENOH_ENDPOINT = re.compile(r"^[a-z0-9]+/\S+$")  # e.g. tcp/127.0.0.1:7447, tls/host:7447, udp/[::1]:7447
 MAX_ROBOTS = 256
-
-
-def _required(text: str) -> Any:
-    return field(metadata={"help": text})
+LOAD = "load"
+SLO = "service-level objectives (exit status 1 when violated, for deployment gates)"
 
 
 @dataclass(frozen=True)
 class LoadConfig:
-    frames: Path = _required("recorded-frame folder whose frames every robot cycles through")
-    transport: str = _required("zenoh or http")
-    server: str = _required("http(s):// URL for http, a Zenoh endpoint (tcp/HOST:PORT) for zenoh")
-    robots: tuple[int, ...] = option("robot counts; several run one after the other (a sweep)", (1,))
-    hz: float = option("requests per second per robot, on a fixed schedule", 10.0)
-    duration: float = option("measured seconds per robot count (after the warm-up)", 10.0)
-    warmup: float = option("seconds of load before measuring, excluded from the results", 1.0)
-    token: str | None = option("access token, if the server requires one", None)
-    timeout: float = option("seconds before an unanswered request counts as a 'timeout' error", 10.0)
-    key_prefix: str | None = option("Zenoh key prefix; None: discovered by querying rise/*/metadata", None)
-    color_encoding: str = option(f"colour payload encoding: {', '.join(COLOR_ENCODINGS)}", "raw")
-    depth_encoding: str = option(f"depth payload encoding: {', '.join(DEPTH_ENCODINGS)}", "raw")
-    deadline_ms: float | None = option("a reply later than this after its send time is a miss; None: 1 period", None)
-    send_deadline: bool = option("also send deadline_ms, so the server drops work it would start too late", False)
-    max_frames: int | None = option("use only the first N recorded frames (less memory); None: all", None)
-    seed: int = option("seed of the robots' random schedule phases", 0)
+    frames: Path = option(
+        "recorded-frame folder whose frames every robot cycles through (rise-record makes one)", metavar="DIR"
+    )
+    transport: str = option("how robots reach the server", choices=TRANSPORTS)
+    server: str | None = option(
+        f"http: a URL (none: {DEFAULT_SERVER['http']}); zenoh: an endpoint (none: {DEFAULT_SERVER['zenoh']})",
+        None,
+        metavar="ADDRESS",
+    )
+    robots: tuple[int, ...] = option(
+        "robot counts; several run one after the other (a sweep)", (1,), metavar="N", group=LOAD
+    )
+    hz: float = option("requests per second per robot, on a fixed schedule", 10.0, metavar="F", group=LOAD)
+    duration: float = option("measured seconds per robot count (after the warm-up)", 10.0, metavar="S", group=LOAD)
+    warmup: float = option("seconds of load before measuring, excluded from the results", 1.0, metavar="S", group=LOAD)
+    token: str | None = option("access token, if the server requires one", None, metavar="T", env="RISE_SERVE_TOKEN")
+    timeout: float = option(
+        "seconds before an unanswered request counts as a 'timeout' error", 10.0, metavar="S", group=LOAD
+    )
+    key_prefix: str | None = option(
+        f"Zenoh key prefix of the model (none: discovered by querying {DISCOVERY_KEY}, which finds a server "
+        "started with the default prefix rise/<model-name>)",
+        None,
+        metavar="PREFIX",
+    )
+    color_encoding: str = option("colour payload encoding", "raw", choices=COLOR_ENCODINGS, group=LOAD)
+    depth_encoding: str = option("depth payload encoding", "raw", choices=DEPTH_ENCODINGS, group=LOAD)
+    deadline_ms: float | None = option(
+        "an ok reply later than this after its intended send is a deadline miss (none: one period)",
+        None,
+        metavar="MS",
+        group=LOAD,
+    )
+    send_deadline: bool = option(
+        "put the deadline in the requests too, so the server answers 'deadline_exceeded' instead of "
+        "computing work it starts too late",
+        False,
+        group=LOAD,
+    )
+    max_frames: int | None = option(
+        "use only the first N recorded frames (less memory); none: all", None, metavar="N", group=LOAD
+    )
+    seed: int = option("seed of the robots' random schedule phases", 0, metavar="N", group=LOAD)
 
     def __post_init__(self) -> None:
         if self.transport not in TRANSPORTS:
             raise ValueError(f"transport must be one of {TRANSPORTS}, got {self.transport!r}")
+        if self.server is None:  # frozen: the transport's default is filled in once, here
+            object.__setattr__(self, "server", DEFAULT_SERVER[self.transport])
         if self.transport == "http" and not self.server.startswith(("http://", "https://")):
-            raise ValueError(f"for --transport http, --server is a URL like http://127.0.0.1:8000, got {self.server!r}")
+            raise ValueError(f"for --transport http, --server is a URL like {LOCAL_HTTP_URL}, got {self.server!r}")
         if self.transport == "zenoh" and not _ZENOH_ENDPOINT.match(self.server):
             raise ValueError(
-                f"for --transport zenoh, --server is a Zenoh endpoint like tcp/127.0.0.1:7447, got {self.server!r}"
+                f"for --transport zenoh, --server is a Zenoh endpoint like {LOCAL_ZENOH_ENDPOINT}, got {self.server!r}"
             )
         if not self.robots or any(not 1 <= n <= MAX_ROBOTS for n in self.robots):
             raise ValueError(f"robot counts must be between 1 and {MAX_ROBOTS}, got {list(self.robots)}")
@@ -98,3 +127,21 @@ class LoadConfig:
             "seed": self.seed,
             "token": "set" if self.token else None,
         }
+
+
+@dataclass(frozen=True)
+class Objectives:
+    """Service-level objectives a sweep must meet (rise-load exits 1 otherwise)."""
+
+    slo_p99_ms: float | None = option(
+        "every robot count's p99 latency must be at most this", None, metavar="MS", group=SLO
+    )
+    slo_error_rate: float | None = option(
+        "every robot count's error fraction must be at most this", None, metavar="FRACTION", group=SLO
+    )
+
+    def __post_init__(self) -> None:
+        if self.slo_p99_ms is not None and self.slo_p99_ms <= 0:
+            raise ValueError("--slo-p99-ms must be positive")
+        if self.slo_error_rate is not None and not 0 <= self.slo_error_rate <= 1:
+            raise ValueError("--slo-error-rate is a fraction in [0, 1]")

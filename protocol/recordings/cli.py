@@ -5,8 +5,11 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
+from ..arguments import add_options, build_config
+from ..options import option, section
 from .realsense import RealSenseCamera, RealSenseConfig, RealSenseError, RealSenseUnavailable
 from .writer import FrameRecorder, RecordingError
 
@@ -26,6 +29,17 @@ examples:
 """
 
 
+@dataclass(frozen=True)
+class RecordConfig:
+    out: Path = option("new (or empty) folder to record into", metavar="DIR")
+    frames: int = option("how many frames to record", metavar="N")
+    camera: RealSenseConfig = section("the camera", RealSenseConfig, group="camera")
+
+    def __post_init__(self) -> None:
+        if self.frames < 1:
+            raise ValueError("--frames must be at least 1")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="rise-record",
@@ -33,32 +47,19 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="new (or empty) folder to record into")
-    p.add_argument("--frames", type=int, required=True, metavar="N", help="how many frames to record")
-    p.add_argument(
-        "--fps",
-        type=int,
-        default=30,
-        metavar="F",
-        help="camera frame rate, a mode the camera supports (default %(default)s)",
-    )
-    p.add_argument(
-        "--serial", metavar="S", help="camera serial number (see rs-enumerate-devices; default: the first camera)"
-    )
-    p.add_argument("--width", type=int, default=1280, metavar="W", help="colour and depth width (default %(default)s)")
-    p.add_argument("--height", type=int, default=720, metavar="H", help="colour and depth height (default %(default)s)")
+    add_options(p, RecordConfig)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
-    if args.frames < 1:
-        parser.error("--frames must be at least 1")
     try:
-        config = RealSenseConfig(width=args.width, height=args.height, fps=args.fps, serial=args.serial)
-        camera = RealSenseCamera(config)
-        recorder = FrameRecorder(args.out, info={"camera": "Intel RealSense", "serial": args.serial})
+        config = build_config(RecordConfig, parser.parse_args(argv))
+    except ValueError as exc:
+        parser.error(str(exc))
+    try:
+        camera = RealSenseCamera(config.camera)
+        recorder = FrameRecorder(config.out, info={"camera": "Intel RealSense", "serial": config.camera.serial})
     except (ValueError, FileExistsError, RealSenseUnavailable) as exc:
         print(f"rise-record: error: {exc}", file=sys.stderr)
         return 2
@@ -66,10 +67,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with recorder, camera:
             start = time.monotonic()
-            for count in range(1, args.frames + 1):
+            for count in range(1, config.frames + 1):
                 recorder.add(camera.read())
                 rate = count / max(time.monotonic() - start, 1e-9)
-                line = f"\rrecording {count}/{args.frames} frames ({rate:.1f} fps) -> {args.out}"
+                line = f"\rrecording {count}/{config.frames} frames ({rate:.1f} fps) -> {config.out}"
                 print(line, end="", file=sys.stderr)
             print(f"\nwriting the last {len(recorder) - recorder.frames_written} frames ...", file=sys.stderr)
     except KeyboardInterrupt:
@@ -80,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     except RecordingError as exc:
         print(f"\nrise-record: {exc}", file=sys.stderr)
         return 1
-    print(f"{'stopped: ' if interrupted else ''}{recorder.frames_written} frames in {args.out}", file=sys.stderr)
+    print(f"{'stopped: ' if interrupted else ''}{recorder.frames_written} frames in {config.out}", file=sys.stderr)
     return 130 if interrupted else 0
 
 

@@ -41,12 +41,14 @@ def import_pyrealsense2() -> ModuleType:
 
 @dataclass(frozen=True)
 class RealSenseConfig:
-    width: int = option("colour (and depth) width in pixels; must be a mode the camera supports", 1280)
-    height: int = option("colour (and depth) height in pixels", 720)
-    fps: int = option("camera frame rate: a mode the camera supports (6, 15, 30, 60 on D4xx)", 30)
-    serial: str | None = option("serial number of the camera to open (rs-enumerate-devices); None: the first", None)
-    timeout_ms: int = option("longest wait for one frame before giving up", 5000)
-    settle_frames: int = option("frames discarded after start while auto-exposure settles", 30)
+    width: int = option("colour (and depth) width in pixels; must be a mode the camera supports", 1280, metavar="W")
+    height: int = option("colour (and depth) height in pixels", 720, metavar="H")
+    fps: int = option("camera frame rate: a mode the camera supports (6, 15, 30, 60 on D4xx)", 30, metavar="F")
+    serial: str | None = option(
+        "serial number of the camera to open (rs-enumerate-devices); none: the first", None, metavar="S"
+    )
+    timeout_ms: int = option("longest wait for one frame before giving up", 5000, metavar="MS")
+    settle_frames: int = option("frames discarded after start while auto-exposure settles", 30, metavar="N")
 
     def __post_init__(self) -> None:
         if self.width < 1 or self.height < 1 or self.fps < 1:

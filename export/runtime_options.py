@@ -1,0 +1,52 @@
+"""How the serving pipeline uses the hardware (torch-free, so command lines can show it fast)."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+from ..protocol.options import option
+
+DEVICES = ("cpu", "cuda")
+_PROVIDERS = {
+    "cpu": "CPUExecutionProvider",
+    "cuda": "CUDAExecutionProvider",
+    "tensorrt": "TensorrtExecutionProvider",
+}
+
+
+@dataclass(frozen=True)
+class RuntimeOptions:
+    """How the pipeline uses the hardware."""
+
+    device: str = option("the encoder's torch device and the default ONNX Runtime provider", "cpu", choices=DEVICES)
+    threads: int = option("CPU threads for torch and ONNX Runtime; 0 = one per core", 0, metavar="N")
+    providers: tuple[str, ...] = option(
+        "ONNX Runtime providers in priority order; none given: chosen from --device", (), choices=tuple(_PROVIDERS)
+    )
+
+    def __post_init__(self) -> None:
+        if self.device not in DEVICES:
+            raise ValueError(f"device must be 'cpu' or 'cuda', got {self.device!r}")
+        if self.threads < 0:
+            raise ValueError("threads must be >= 0")
+        unknown = [p for p in self.providers if p not in _PROVIDERS]
+        if unknown:
+            raise ValueError(f"unknown providers {unknown}; choose from {sorted(_PROVIDERS)}")
+
+    def resolved_threads(self) -> int:
+        return self.threads or os.cpu_count() or 1
+
+    def ort_providers(self) -> list[str]:
+        import onnxruntime as ort
+
+        wanted = list(self.providers) or (["cuda", "cpu"] if self.device == "cuda" else ["cpu"])
+        available = set(ort.get_available_providers())
+        missing = [p for p in wanted if _PROVIDERS[p] not in available]
+        if missing:
+            raise RuntimeError(
+                f"ONNX Runtime providers {missing} are not available here (available: {sorted(available)}); "
+                "install onnxruntime-gpu for cuda/tensorrt or run with --device cpu"
+            )
+        names = [_PROVIDERS[p] for p in wanted]
+        return names if "CPUExecutionProvider" in names else [*names, "CPUExecutionProvider"]
