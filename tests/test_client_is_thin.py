@@ -1,4 +1,4 @@
-"""The robot-side client must import without torch, onnxruntime or open3d."""
+"""The robot-side client imports without torch, onnxruntime or open3d; the model without the client."""
 
 from __future__ import annotations
 
@@ -21,3 +21,10 @@ def test_client_imports_without_heavy_dependencies():
     assert result.returncode == 0, result.stderr
     assert "heavy: []" in result.stdout, result.stdout
     assert int(result.stdout.split("loaded:")[1].split()[0]) >= 3
+
+
+def test_model_imports_without_the_client():
+    check = "import sys, rise_serve.model.policy; print(sorted(m for m in sys.modules if 'rise_serve.client' in m))"
+    result = subprocess.run([sys.executable, "-c", check], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "[]", result.stdout
