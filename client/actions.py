@@ -131,4 +131,5 @@ class Command:
         """[x, y, z, qw, qx, qy, qz], the official robot's (and tcp.npy's) pose format."""
         if not self.is_move:
             raise ValueError("a hold command has no pose")
+        assert self.position is not None and self.rotation is not None  # a move has both
         return [*map(float, self.position), *map(float, matrix_to_quaternion(self.rotation))]

@@ -43,6 +43,7 @@ class SimulatedArm:
     def send(self, command: Command) -> None:
         if not command.is_move:
             raise ValueError("the arm only receives move commands; a hold sends nothing")
+        assert command.position is not None and command.rotation is not None and command.width is not None  # a move has all three
         if not (np.isfinite(command.position).all() and np.isfinite(command.rotation).all()):
             raise ValueError("refusing a non-finite pose")
         with self._lock:
@@ -84,6 +85,7 @@ class FlexivArm:
     def send(self, command: Command) -> None:
         self._send_pose(command.flexiv_pose())
         if command.gripper_changed:
+            assert command.width is not None  # flexiv_pose() refused a hold
             self._send_width(float(command.width))
 
     def current_pose(self) -> tuple[np.ndarray, np.ndarray] | None:

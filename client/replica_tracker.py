@@ -55,7 +55,7 @@ class ReplicaTracker:
         with self._changed:
             # a replica that went away between the get and the subscriber is never reported: the
             # wait then ends at the timeout, which only a start during a change can cost
-            self._changed.wait_for(lambda: expected <= self._heard, discovery_timeout_s)
+            self._changed.wait_for(lambda: expected <= (self._heard or set()), discovery_timeout_s)
             self._heard = None
 
     # ------------------------------------------------------------ events

@@ -155,6 +155,7 @@ class RiseClient:
                 if self._closed:
                     return
                 frame, self._pending_frame, generation = self._pending_frame, None, self._generation
+                assert frame is not None  # the wait ends with a frame, or on close (returned above)
             try:
                 self._request(frame, generation)
             finally:

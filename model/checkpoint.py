@@ -65,7 +65,7 @@ def infer_config(state_dict: StateDict, **overrides: Any) -> RiseConfig:
     sd = state_dict
     conv1 = _shape(sd, _ENCODER + "conv1.kernel")
     planes = tuple(_shape(sd, f"{_ENCODER}layer{i}.0.conv1.kernel")[2] for i in range(1, 5))
-    down_dims = []
+    down_dims: list[int] = []
     while f"{_UNET}down_modules.{len(down_dims)}.0.blocks.0.block.0.weight" in sd:
         down_dims.append(_shape(sd, f"{_UNET}down_modules.{len(down_dims)}.0.blocks.0.block.0.weight")[0])
     unet_conv = _shape(sd, f"{_UNET}down_modules.0.0.blocks.0.block.0.weight")

@@ -69,7 +69,7 @@ class RiseConfig:
         unknown = set(data) - known
         if unknown:
             raise ValueError(f"unknown RiseConfig fields: {sorted(unknown)}")
-        converted = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+        converted: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
         return cls(**converted)
 
 
@@ -110,7 +110,7 @@ class ProcessingConfig:
         unknown = set(data) - known
         if unknown:
             raise ValueError(f"unknown ProcessingConfig fields: {sorted(unknown)}")
-        converted = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+        converted: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
         return cls(**converted)
 
 

@@ -35,8 +35,9 @@ class Cloud:
 
 def rgbd_to_points(frame: RGBD, config: ProcessingConfig) -> o3d.geometry.PointCloud:
     """Back-project every pixel with 0 < depth < depth_trunc (open3d, identity extrinsic)."""
-    color = o3d.geometry.Image(np.ascontiguousarray(frame.color))
-    depth = o3d.geometry.Image(frame.depth_metres())
+    # numpy declares the buffer protocol to type checkers only from Python 3.12 on
+    color = o3d.geometry.Image(np.ascontiguousarray(frame.color))  # type: ignore[call-overload]
+    depth = o3d.geometry.Image(frame.depth_metres())  # type: ignore[call-overload]
     rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
         color, depth, depth_scale=1.0, depth_trunc=config.depth_trunc, convert_rgb_to_intensity=False
     )

@@ -220,10 +220,8 @@ def _short_str(value: Any) -> str | None:
     return value if isinstance(value, str) and len(value) <= MAX_ID_LENGTH else None
 
 
-def _require_str(message: dict[str, Any], key: str, limit: int = MAX_ID_LENGTH, optional: bool = False) -> str | None:
+def _require_str(message: dict[str, Any], key: str, limit: int = MAX_ID_LENGTH) -> str:
     value = message.get(key)
-    if value is None and optional:
-        return None
     if not isinstance(value, str) or not value or len(value) > limit:
         raise ProtocolError(ErrorCode.BAD_REQUEST, f"{key} must be a non-empty string of at most {limit} characters")
     return value
@@ -244,7 +242,8 @@ def _decode_image(message: dict[str, Any], key: str, encodings: tuple[str, ...],
     value = message.get(key)
     if not isinstance(value, dict):
         raise ProtocolError(ErrorCode.BAD_REQUEST, f"{key} must be an image map (encoding, dtype, shape, data)")
-    encoding, shape = value.get("encoding"), value.get("shape")
+    encoding = value.get("encoding")
+    shape: Any = value.get("shape")  # checked below before it is used
     if encoding not in encodings:
         raise ProtocolError(ErrorCode.BAD_REQUEST, f"{key}.encoding must be one of {encodings}, got {encoding!r}")
     if value.get("dtype") != np.dtype(dtype).str:
@@ -280,7 +279,7 @@ def decode_request(payload: bytes) -> InferRequest:
         values = {name: _finite_number(v, f"intrinsics.{name}") for name, v in zip(names, intrinsics, strict=True)}
         color = _decode_image(message, "color", COLOR_ENCODINGS, "uint8", 3)
         depth = _decode_image(message, "depth", DEPTH_ENCODINGS, "<u2", 2)
-        depth_scale = _finite(message, "depth_scale")
+        depth_scale = _finite_number(message.get("depth_scale"), "depth_scale")
         if not 0 < depth_scale <= 1:
             raise ProtocolError(
                 ErrorCode.BAD_REQUEST, f"depth_scale is metres per depth unit, in (0, 1]; got {depth_scale}"
@@ -291,7 +290,7 @@ def decode_request(payload: bytes) -> InferRequest:
                 depth=depth,
                 intrinsics=Intrinsics(**values),
                 depth_scale=depth_scale,
-                capture_time=_finite(message, "capture_time"),
+                capture_time=_finite_number(message.get("capture_time"), "capture_time"),
             )
         except ValueError as exc:
             raise ProtocolError(ErrorCode.BAD_REQUEST, str(exc)) from None

@@ -9,6 +9,7 @@ import threading
 from collections.abc import Callable
 from pathlib import Path
 from types import FrameType
+from typing import TYPE_CHECKING
 
 import uvicorn
 
@@ -25,6 +26,11 @@ from .metadata import build_metadata
 from .metrics import ServerMetrics
 from .service import InferenceService
 
+if TYPE_CHECKING:  # start() imports them, only when Zenoh is served
+    import zenoh
+
+    from .zenoh_server import ZenohServer
+
 log = logging.getLogger("rise_serve.server")
 
 
@@ -32,7 +38,7 @@ class RiseServer:
     def __init__(self, config: ServeConfig):
         self.config = config
         untrained = config.ckpt is None
-        source = demo_checkpoint(cache_root() / "demo") if untrained else config.ckpt
+        source = config.ckpt if config.ckpt is not None else demo_checkpoint(cache_root() / "demo")
         settings = ExportSettings(preset="legacy-2024" if config.legacy_ranges else "official")
         self.bundle = resolve_bundle(Path(source), settings, progress=True)
         if untrained:
@@ -47,8 +53,8 @@ class RiseServer:
         self.service = InferenceService(self.engine, metadata, self.metrics, config.token, config.max_payload_bytes)
         self.ready = threading.Event()
         self.stopping = threading.Event()
-        self.zenoh_session = None
-        self.zenoh_server = None
+        self.zenoh_session: zenoh.Session | None = None
+        self.zenoh_server: ZenohServer | None = None
 
     # ------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -110,6 +116,7 @@ class RiseServer:
         self.engine.shutdown()
         if self.zenoh_server is not None:
             self.zenoh_server.close()
+        if self.zenoh_session is not None:
             self.zenoh_session.close()
         log.info("stopped")
 
@@ -118,7 +125,7 @@ class RiseServer:
         self.start()
         try:
             if self.config.http is not None:
-                self._run_http()
+                self._run_http(self.config.http)
             else:
                 self._wait_for_signal()
         finally:
@@ -130,8 +137,8 @@ class RiseServer:
             signal.signal(sig, lambda *_: done.set())
         done.wait()
 
-    def _run_http(self) -> None:
-        host, port = parse_host_port(self.config.http)
+    def _run_http(self, address: str) -> None:
+        host, port = parse_host_port(address)
         app = create_app(self.service, self.ready.is_set, title=f"rise-serve: {self.service.metadata.model_name}")
         server = _DrainingUvicorn(
             uvicorn.Config(

@@ -45,6 +45,11 @@ class _Job:
     preprocess_ms: float = 0.0
     prep_wait_ms: float = 0.0
 
+    def prepared_cloud(self) -> Cloud:
+        if self.cloud is None:
+            raise RuntimeError(f"request {self.request.request_id} was batched before it was preprocessed")
+        return self.cloud
+
     def expired(self, now: float) -> bool:
         return self.request.deadline_ms is not None and (now - self.received) * 1e3 > self.request.deadline_ms
 
@@ -196,7 +201,7 @@ class Engine:
         noise = np.stack([self._noise(job, config.num_action, config.action_dim) for job in batch])
         self.metrics.batch_size.observe(len(batch))
         try:
-            out = self.pipeline.run([job.cloud for job in batch], noise)
+            out = self.pipeline.run([job.prepared_cloud() for job in batch], noise)
         except Exception as exc:
             log.exception("batch of %d failed: %s", len(batch), [job.request.request_id for job in batch])
             for job in batch:

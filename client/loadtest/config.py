@@ -26,7 +26,7 @@ class LoadConfig:
         "recorded-frame folder whose frames every robot cycles through (rise-record makes one)", metavar="DIR"
     )
     transport: str = option("how robots reach the server", choices=TRANSPORTS)
-    server: str | None = option(
+    server: str = option(  # None: the transport's default, filled in by __post_init__
         f"http: a URL (none: {DEFAULT_SERVER['http']}); zenoh: an endpoint (none: {DEFAULT_SERVER['zenoh']})",
         None,
         metavar="ADDRESS",

@@ -114,15 +114,14 @@ def summarise(plan: RunPlan, deadline_ms: float, samples: Sequence[Sample], sett
 
 
 def _stages(ok: Sequence[Sample]) -> dict[str, Distribution]:
-    timed = [s for s in ok if s.timings is not None]
-    stages = {name: Distribution.of([getattr(s.timings, name) for s in timed]) for name in STAGES} if timed else {}
+    timed = [s.timings for s in ok if s.timings is not None]
+    stages = {name: Distribution.of([getattr(t, name) for t in timed]) for name in STAGES}
     # The server's own receipt-to-send span, not a sum of the stages (queue_wait covers decoding too).
-    spans = [s for s in ok if s.server_ms is not None]
-    if spans:
-        stages["server_total"] = Distribution.of([s.server_ms for s in spans])
-        # What the server did not see: the network, the transports' stacks, the client's reply decoding.
-        stages["transport"] = Distribution.of([s.service_ms - s.server_ms for s in spans])
-    return stages
+    spans = [(s.service_ms, s.server_ms) for s in ok if s.server_ms is not None]
+    stages["server_total"] = Distribution.of([server for _, server in spans])
+    # What the server did not see: the network, the transports' stacks, the client's reply decoding.
+    stages["transport"] = Distribution.of([service - server for service, server in spans])
+    return {name: d for name, d in stages.items() if d is not None}  # a stage nobody reported is left out
 
 
 def robots_label(robots: int) -> str:

@@ -134,7 +134,7 @@ def _first_occurrences(coords: np.ndarray) -> np.ndarray:
     bits = [max(int(s).bit_length(), 1) for s in span]
     if sum(bits) <= 63:
         # Pack each row into one int64: far faster to sort than whole rows.
-        key = np.zeros(len(c), dtype=np.int64)
+        key: np.ndarray = np.zeros(len(c), dtype=np.int64)
         for col, b in enumerate(bits):
             key = (key << b) | (c[:, col] - lo[col])
     else:
