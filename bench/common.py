@@ -2,22 +2,19 @@
 
 from __future__ import annotations
 
-import os
 import statistics
 from pathlib import Path
+
+from rise_serve.model import reference_data
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def shared_dir() -> Path:
-    for candidate in (
-        os.environ.get("RISE_SHARED_DIR"),
-        *(parent / "shared" for parent in REPO.parents),
-        "/work/shared",
-    ):
-        if candidate and (Path(candidate) / "data").is_dir():
-            return Path(candidate)
-    raise SystemExit("reference data not found: set RISE_SHARED_DIR to the shared/ folder")
+    found = reference_data.shared_dir()
+    if found is None:
+        raise SystemExit(f"reference data not found: set {reference_data.ENV} to the shared/ folder")
+    return found
 
 
 def default_frames() -> Path:

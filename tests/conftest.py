@@ -1,4 +1,4 @@
-"""Shared fixtures: the read-only reference data in ../shared and the golden weights."""
+"""Shared fixtures: the read-only reference data (model/reference_data.py) and the golden weights."""
 
 from __future__ import annotations
 
@@ -8,22 +8,14 @@ from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
+from rise_serve.model.reference_data import ENV, describe, shared_dir
 
 
-def shared_dir() -> Path:
-    """RISE_SHARED_DIR, else a `shared/` folder beside the checkout or one of its parents, else /work/shared
-    (where the development and CI machines keep it, wherever the clone itself lives)."""
-    candidates = [
-        os.environ.get("RISE_SHARED_DIR"),
-        REPO / "shared",
-        *(parent / "shared" for parent in REPO.parents),
-        "/work/shared",
-    ]
-    for candidate in candidates:
-        if candidate and (Path(candidate) / "data").is_dir():
-            return Path(candidate)
-    pytest.skip("reference data not found: set RISE_SHARED_DIR to the shared/ folder")
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """Say where the reference data is before anything runs (also under -q)."""
+    reporter = session.config.pluginmanager.get_plugin("terminalreporter")
+    if reporter is not None:
+        reporter.write_line(describe())
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -47,7 +39,10 @@ def golden_bundle(golden_ckpt, isolated_export_cache):
 
 @pytest.fixture(scope="session")
 def shared() -> Path:
-    return shared_dir()
+    found = shared_dir()
+    if found is None:
+        pytest.skip(f"reference data not found: set {ENV} to the shared/ folder")
+    return found
 
 
 @pytest.fixture(scope="session")
