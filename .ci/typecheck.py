@@ -12,13 +12,17 @@ point at the real files.
 from __future__ import annotations
 
 import sys
-import tomllib
 from pathlib import Path
 
 from mypy.build import build
 from mypy.errors import CompileError
 from mypy.main import process_options
 from mypy.modulefinder import BuildSource
+
+try:
+    import tomllib
+except ImportError:  # Python 3.10: mypy brings tomli
+    import tomli as tomllib
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -43,7 +43,8 @@ class SimulatedArm:
     def send(self, command: Command) -> None:
         if not command.is_move:
             raise ValueError("the arm only receives move commands; a hold sends nothing")
-        assert command.position is not None and command.rotation is not None and command.width is not None  # a move has all three
+        # a move has all three
+        assert command.position is not None and command.rotation is not None and command.width is not None
         if not (np.isfinite(command.position).all() and np.isfinite(command.rotation).all()):
             raise ValueError("refusing a non-finite pose")
         with self._lock:

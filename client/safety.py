@@ -57,7 +57,8 @@ class SafetyFilter:
         width = float(np.clip(action.width, *self.config.gripper_range))
         gripper_changed = True
         if previous is not None and previous.is_move:
-            assert previous.position is not None and previous.rotation is not None and previous.width is not None  # a move has all three
+            # a move has all three
+            assert previous.position is not None and previous.rotation is not None and previous.width is not None
             step = target - previous.position
             distance = float(np.linalg.norm(step))
             if distance > self.config.max_step_m:

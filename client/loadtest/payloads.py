@@ -4,7 +4,7 @@ Each recorded frame is encoded once by the protocol's own `encode_request` (so t
 exactly what PolicyClient would send) and re-packed with `request_id` and `robot_id` moved to
 the end of the msgpack map (decoders look fields up by name; order carries no meaning). A
 request is then the constant head plus a few dozen bytes of ids: one concatenation, no
-image work, and no change to protocol.py.
+image work, and no change to the wire codec.
 """
 
 from __future__ import annotations
