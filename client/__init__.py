@@ -7,6 +7,7 @@ See README.md for a complete control loop.
 
 from ..protocol.frames import RGBD, Intrinsics
 from ..protocol.recordings.reader import RecordedFrames
+from ..protocol.recordings.writer import FrameRecorder
 from .actions import Command
 from .arm import Arm, FlexivArm, SimulatedArm
 from .calibration import Calibration, load_calibration, load_official_calibration
@@ -22,6 +23,7 @@ __all__ = [
     "ClientConfig",
     "Command",
     "FlexivArm",
+    "FrameRecorder",
     "Intrinsics",
     "RecordedFrames",
     "RiseClient",

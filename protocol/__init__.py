@@ -1,9 +1,10 @@
 """The shared kernel of rise-serve: what the robot client and the server both stand on.
 
 `wire` (messages and their msgpack codec), `frames` (RGBD, Intrinsics), `images` (payload
-encodings), `keys` (the Zenoh key schema), `zenoh_config` (session configuration),
-`options` (config dataclass fields and the command lines built from them) and `recordings`
-(recorded-frame folders: reading, writing, RealSense capture, rise-record).
+encodings), `keys` (the Zenoh key schema), `defaults` (local addresses, the demo model's
+name), `zenoh_config` (session configuration), `options` and `arguments` (config dataclass
+fields and the command lines generated from them) and `recordings` (recorded-frame folders:
+reading, writing, RealSense capture, rise-record).
 
 It imports neither the client nor the server, nor torch, onnxruntime or open3d (see the
 import contracts in pyproject.toml and docs/architecture.md).
