@@ -112,3 +112,13 @@ class Server:
     def stop(self) -> None:
         self.process.terminate()
         self.process.wait(60)
+
+
+def cpu_summary() -> str:
+    """CPU model, core count and the SIMD flags that matter for these kernels (/proc/cpuinfo)."""
+    info = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
+    model = next((line.split(":", 1)[1].strip() for line in info.splitlines() if line.startswith("model name")), "?")
+    flags = next((line.split(":", 1)[1].split() for line in info.splitlines() if line.startswith("flags")), [])
+    wanted = ("avx2", "fma", "avx512", "amx", "vnni", "bf16")
+    simd = sorted(f for f in flags if f.startswith(wanted) or any(w in f for w in ("vnni", "bf16", "amx")))
+    return f"{model}, {os.cpu_count()} logical CPUs; flags: {' '.join(simd) or 'none of ' + ', '.join(wanted)}"

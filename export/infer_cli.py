@@ -15,6 +15,7 @@ from ..model.checkpoint import CheckpointError, load_policy
 from ..model.config import processing_preset
 from ..model.inference import EagerPipeline, Pipeline, noise_from_seed
 from ..model.policy import EmptyCloudError
+from ..model.preprocess import DEFAULT_PREPROCESS, PREPROCESS_HELP, PREPROCESSORS
 from .bundle import BundleError, is_bundle
 from .cache import resolve_bundle
 from .exporter import ExportError, ExportSettings
@@ -66,6 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--nheads", type=int, help="attention heads, if the checkpoint was not trained with 8")
     p.add_argument("--num-action", type=int, help="action horizon, if the checkpoint was not trained with 20")
     p.add_argument("--threads", type=int, default=0, help="CPU threads for torch and ONNX Runtime (0 = all cores)")
+    p.add_argument("--preprocess", choices=PREPROCESSORS, default=DEFAULT_PREPROCESS, help=PREPROCESS_HELP)
     p.add_argument("--out", required=True, type=Path, help="output .npz")
     return p
 
@@ -87,10 +89,10 @@ def build_pipeline(args: argparse.Namespace) -> Pipeline:
         if args.threads:
             torch.set_num_threads(args.threads)
         overrides = {k: v for k, v in (("nheads", args.nheads), ("num_action", args.num_action)) if v is not None}
-        return EagerPipeline(load_policy(args.ckpt, **overrides), processing_preset(preset))
+        return EagerPipeline(load_policy(args.ckpt, **overrides), processing_preset(preset), preprocess=args.preprocess)
     settings = ExportSettings(preset=preset, nheads=args.nheads, num_action=args.num_action)
     bundle = resolve_bundle(args.ckpt, settings, progress=sys.stderr.isatty())
-    return OnnxPipeline(bundle, RuntimeOptions(threads=args.threads))
+    return OnnxPipeline(bundle, RuntimeOptions(threads=args.threads, preprocess=args.preprocess))
 
 
 def main(argv: list[str] | None = None) -> int:

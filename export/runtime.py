@@ -19,7 +19,7 @@ from ..model.ddim import DDIMSchedule
 from ..model.encoder import Sparse3DEncoder, require_tokens
 from ..model.inference import BatchOutput, Chunk, StageTimes, Stopwatch, check_noise, prepare_checked
 from ..model.postprocess import unnormalize_actions
-from ..model.preprocess import Cloud
+from ..model.preprocess import DEFAULT_PREPROCESS, PREPROCESS_HELP, PREPROCESSORS, Cloud, make_preprocessor
 from .bundle import DIFFUSION_FILES, ENCODER_FILE, TRANSFORMER_FILE, Bundle, BundleError
 
 _PROVIDERS = {
@@ -38,6 +38,7 @@ class RuntimeOptions:
     providers: tuple[str, ...] = option(
         "ONNX Runtime providers in priority order: cpu, cuda, tensorrt; empty = chosen from the device", ()
     )
+    preprocess: str = option(PREPROCESS_HELP, DEFAULT_PREPROCESS)
 
     def __post_init__(self) -> None:
         if self.device not in ("cpu", "cuda"):
@@ -47,6 +48,8 @@ class RuntimeOptions:
         unknown = [p for p in self.providers if p not in _PROVIDERS]
         if unknown:
             raise ValueError(f"unknown providers {unknown}; choose from {sorted(_PROVIDERS)}")
+        if self.preprocess not in PREPROCESSORS:
+            raise ValueError(f"unknown preprocess {self.preprocess!r}; choose from {sorted(PREPROCESSORS)}")
 
     def resolved_threads(self) -> int:
         return self.threads or os.cpu_count() or 1
@@ -92,6 +95,7 @@ class OnnxPipeline:
         self.design = bundle.diffusion_design
         self.diffusion = _session(bundle.path(DIFFUSION_FILES[self.design]), self.options)
         self.schedule = DDIMSchedule.official(self.config.num_train_timesteps, self.config.num_inference_steps)
+        self.preprocessor = make_preprocessor(self.options.preprocess, self.options.device)
 
     def _load_encoder(self) -> Sparse3DEncoder:
         c = self.config
@@ -106,7 +110,7 @@ class OnnxPipeline:
         return encoder.eval().to(self.device)
 
     def prepare(self, frame: RGBD | np.ndarray) -> Cloud:
-        return prepare_checked(frame, self.processing)
+        return prepare_checked(frame, self.processing, self.preprocessor)
 
     def run(self, clouds: Sequence[Cloud], noise: np.ndarray) -> BatchOutput:
         noise = check_noise(noise, len(clouds), self.config)

@@ -20,7 +20,7 @@ from .batching import collate
 from .config import ProcessingConfig, RiseConfig
 from .policy import RISE, EmptyCloudError
 from .postprocess import unnormalize_actions
-from .preprocess import Cloud, prepare_array, prepare_frame
+from .preprocess import DEFAULT_PREPROCESS, Cloud, Preprocessor, make_preprocessor
 
 
 @dataclass(frozen=True)
@@ -81,9 +81,16 @@ def check_noise(noise: np.ndarray, batch: int, config: RiseConfig) -> np.ndarray
     return noise
 
 
-def prepare_checked(frame: RGBD | np.ndarray, processing: ProcessingConfig) -> Cloud:
+def prepare_checked(
+    frame: RGBD | np.ndarray, processing: ProcessingConfig, preprocessor: Preprocessor | None = None
+) -> Cloud:
     """Preprocess a frame (or a raw [N, 6] point array) and refuse an empty workspace crop."""
-    cloud = prepare_array(frame, processing) if isinstance(frame, np.ndarray) else prepare_frame(frame, processing)
+    preprocessor = preprocessor or make_preprocessor()
+    cloud = (
+        preprocessor.points(frame, processing)
+        if isinstance(frame, np.ndarray)
+        else preprocessor.frame(frame, processing)
+    )
     if len(cloud) == 0:
         lo, hi = processing.workspace_min, processing.workspace_max
         raise EmptyCloudError(
@@ -111,14 +118,17 @@ class Stopwatch:
 class EagerPipeline:
     """The RISE model in eager PyTorch; the reference the exported pipeline is checked against."""
 
-    def __init__(self, policy: RISE, processing: ProcessingConfig, device: str = "cpu"):
+    def __init__(
+        self, policy: RISE, processing: ProcessingConfig, device: str = "cpu", preprocess: str = DEFAULT_PREPROCESS
+    ):
         self.policy = policy.eval().to(device)
         self.config = policy.config
         self.processing = processing
         self.device = torch.device(device)
+        self.preprocessor = make_preprocessor(preprocess, device)  # a registry name: exact, open3d, fast
 
     def prepare(self, frame: RGBD | np.ndarray) -> Cloud:
-        return prepare_checked(frame, self.processing)
+        return prepare_checked(frame, self.processing, self.preprocessor)
 
     @torch.inference_mode()
     def run(self, clouds: Sequence[Cloud], noise: np.ndarray) -> BatchOutput:

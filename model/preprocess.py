@@ -1,80 +1,96 @@
-"""RGB-D frame -> RISE input cloud, exactly as the official eval pipeline builds it.
+"""RGB-D frame (or raw [N, 6] cloud) -> RISE input cloud: a named registry of strategies.
 
-Steps (rise-reference §3, official-golden README): depth to float32 metres, open3d
-back-projection with the colour intrinsics and 3 m truncation, `voxel_down_sample` on the
-whole cloud, float32, inclusive workspace crop, ImageNet colour normalisation, int32
-truncation of xyz / voxel_size. open3d's output row order decides which duplicate voxel
-survives later, so the open3d calls themselves are kept rather than re-implemented.
+The official eval pipeline (rise-reference §3, official-golden README): depth to float32
+metres, open3d back-projection with the colour intrinsics and 3 m truncation,
+`voxel_down_sample` of the whole cloud, then `cloud.finish_cloud` (float32, inclusive
+workspace crop, ImageNet colour normalisation, int32 truncation of xyz / voxel_size).
+open3d's voxel row order decides which duplicate voxel survives later, so it matters.
+
+Strategies (`--preprocess`):
+  exact   open3d 0.20's rows and row order, bit for bit, replayed in numpy (default; no open3d)
+  open3d  open3d itself (needs it installed; for checking the replay)
+  fast    torch on the inference device (CPU or CUDA); voxels in key order, not open3d's
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Callable
+from functools import cache
+from typing import Protocol
 
 import numpy as np
-import open3d as o3d
 
 from ..client.frames import RGBD
+from .cloud import Cloud, check_point_array, finish_cloud
 from .config import ProcessingConfig
+from .preprocess_exact import ExactPreprocessor
+
+__all__ = [
+    "DEFAULT_PREPROCESS",
+    "PREPROCESSORS",
+    "PREPROCESS_HELP",
+    "Cloud",
+    "Preprocessor",
+    "check_point_array",
+    "finish_cloud",
+    "make_preprocessor",
+    "prepare_array",
+    "prepare_frame",
+]
 
 
-@dataclass(frozen=True)
-class Cloud:
-    """The policy input for one frame, before duplicate removal (official row order).
+class Preprocessor(Protocol):
+    name: str
 
-    feats: float32 [N, 6] = xyz metres (camera frame) + normalised rgb.
-    coords: int32 [N, 3] = trunc(xyz / voxel_size).
-    """
+    def frame(self, frame: RGBD, config: ProcessingConfig) -> Cloud: ...
 
-    feats: np.ndarray
-    coords: np.ndarray
-
-    def __len__(self) -> int:
-        return int(self.feats.shape[0])
+    def points(self, points: np.ndarray, config: ProcessingConfig) -> Cloud: ...
 
 
-def rgbd_to_points(frame: RGBD, config: ProcessingConfig) -> o3d.geometry.PointCloud:
-    """Back-project every pixel with 0 < depth < depth_trunc (open3d, identity extrinsic)."""
-    color = o3d.geometry.Image(np.ascontiguousarray(frame.color))
-    depth = o3d.geometry.Image(frame.depth_metres())
-    rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
-        color, depth, depth_scale=1.0, depth_trunc=config.depth_trunc, convert_rgb_to_intensity=False
-    )
-    k = frame.intrinsics
-    intrinsic = o3d.camera.PinholeCameraIntrinsic(frame.width, frame.height, k.fx, k.fy, k.cx, k.cy)
-    return o3d.geometry.PointCloud.create_from_rgbd_image(rgbd, intrinsic)
+def _exact(device: str) -> Preprocessor:
+    return ExactPreprocessor()
 
 
-def array_to_points(points: np.ndarray) -> o3d.geometry.PointCloud:
-    """[N, 6] xyz metres + rgb in [0, 1] (camera frame) -> open3d cloud."""
-    if points.ndim != 2 or points.shape[1] != 6:
-        raise ValueError(f"a point array must be [N, 6] (xyz + rgb), got {points.shape}")
-    if not np.isfinite(points).all():
-        raise ValueError("point array contains NaN or infinite values")
-    cloud = o3d.geometry.PointCloud()
-    cloud.points = o3d.utility.Vector3dVector(points[:, :3].astype(np.float64))
-    cloud.colors = o3d.utility.Vector3dVector(points[:, 3:].astype(np.float64))
-    return cloud
+def _open3d(device: str) -> Preprocessor:
+    try:
+        from .preprocess_open3d import Open3dPreprocessor
+    except ImportError as exc:
+        raise RuntimeError(
+            f"--preprocess open3d needs open3d ({exc}); install it (pip install open3d-cpu) "
+            "or use --preprocess exact, which gives the same cloud without it"
+        ) from exc
+    return Open3dPreprocessor()
 
 
-def points_to_cloud(points: o3d.geometry.PointCloud, config: ProcessingConfig) -> Cloud:
-    """Voxel-average the whole cloud, crop to the workspace, normalise colours, voxelise."""
-    down = points.voxel_down_sample(config.voxel_size)
-    xyz = np.asarray(down.points).astype(np.float32)
-    rgb = np.asarray(down.colors).astype(np.float32)
-    # float32 values against float64 bounds, inclusive, as the official crop compares them.
-    lo, hi = np.asarray(config.workspace_min), np.asarray(config.workspace_max)
-    inside = np.all((xyz >= lo) & (xyz <= hi), axis=1)
-    xyz, rgb = xyz[inside], rgb[inside]
-    rgb_norm = (rgb - np.asarray(config.img_mean)) / np.asarray(config.img_std)  # float64, as numpy promotes
-    feats = np.concatenate([xyz, rgb_norm], axis=-1).astype(np.float32)
-    coords = (feats[:, :3] / np.float32(config.voxel_size)).astype(np.int32)  # truncates toward zero
-    return Cloud(feats=feats, coords=coords)
+def _fast(device: str) -> Preprocessor:
+    from .preprocess_fast import FastPreprocessor
+
+    return FastPreprocessor(device)
 
 
-def prepare_frame(frame: RGBD, config: ProcessingConfig) -> Cloud:
-    return points_to_cloud(rgbd_to_points(frame, config), config)
+PREPROCESSORS: dict[str, Callable[[str], Preprocessor]] = {"exact": _exact, "open3d": _open3d, "fast": _fast}
+DEFAULT_PREPROCESS = "exact"
+PREPROCESS_HELP = (
+    "RGB-D -> point cloud: exact = the official open3d 0.20 cloud bit for bit, replayed in numpy "
+    "(default; open3d not needed); open3d = open3d itself (for checking; must be installed); "
+    "fast = torch on the inference device (CPU or CUDA), the same voxels in key order instead of open3d's "
+    "(normalised actions move by up to ~1.5e-3)"
+)
 
 
-def prepare_array(points: np.ndarray, config: ProcessingConfig) -> Cloud:
-    return points_to_cloud(array_to_points(points), config)
+@cache
+def make_preprocessor(name: str = DEFAULT_PREPROCESS, device: str = "cpu") -> Preprocessor:
+    """The strategy called `name`; `device` is where `fast` runs (the others use the CPU)."""
+    try:
+        factory = PREPROCESSORS[name]
+    except KeyError:
+        raise ValueError(f"unknown preprocessing {name!r}; choose one of {sorted(PREPROCESSORS)}") from None
+    return factory(device)
+
+
+def prepare_frame(frame: RGBD, config: ProcessingConfig, method: str = DEFAULT_PREPROCESS) -> Cloud:
+    return make_preprocessor(method).frame(frame, config)
+
+
+def prepare_array(points: np.ndarray, config: ProcessingConfig, method: str = DEFAULT_PREPROCESS) -> Cloud:
+    return make_preprocessor(method).points(points, config)

@@ -12,6 +12,7 @@ from ..export.bundle import BundleError
 from ..export.exporter import ExportError
 from ..export.runtime import RuntimeOptions
 from ..model.checkpoint import CheckpointError
+from ..model.preprocess import DEFAULT_PREPROCESS, PREPROCESS_HELP, PREPROCESSORS
 from .config import ServeConfig
 from .engine import EngineConfig
 
@@ -81,6 +82,7 @@ def build_parser() -> argparse.ArgumentParser:
     eng.add_argument("--preprocess-threads", type=int, default=1, help="RGB-D preprocessing threads (default 1)")
     eng.add_argument("--threads", type=int, default=0, help="CPU threads for torch and ONNX Runtime (0 = all cores)")
     eng.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="inference device (default cpu)")
+    eng.add_argument("--preprocess", choices=PREPROCESSORS, default=DEFAULT_PREPROCESS, help=PREPROCESS_HELP)
     sec = p.add_argument_group("security")
     sec.add_argument(
         "--token",
@@ -111,7 +113,7 @@ def config_from_args(args: argparse.Namespace) -> ServeConfig:
             queue_size=args.queue,
             preprocess_threads=args.preprocess_threads,
         ),
-        runtime=RuntimeOptions(device=args.device, threads=args.threads),
+        runtime=RuntimeOptions(device=args.device, threads=args.threads, preprocess=args.preprocess),
         token=args.token,
         max_payload_mb=args.max_payload_mb,
         legacy_ranges=args.legacy_ranges,

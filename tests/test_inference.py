@@ -55,11 +55,11 @@ def test_cli_reproduces_the_official_actions(golden_ckpt, golden_bundle, frames_
 
 
 def test_cli_cloud_input_and_noise_file(golden_ckpt, frames_dir, golden, tmp_path, pipeline):
-    from rise_serve.model.preprocess import rgbd_to_points
+    from rise_serve.model.backproject import backproject
 
     frame = RecordedFrames(frames_dir).frame(0)
-    points = rgbd_to_points(frame, ProcessingConfig())
-    cloud = np.concatenate([np.asarray(points.points), np.asarray(points.colors)], 1).astype(np.float32)
+    points, colors = backproject(frame, ProcessingConfig().depth_trunc)  # open3d's back-projection, bit for bit
+    cloud = np.concatenate([points, colors]).T.astype(np.float32)
     np.save(tmp_path / "cloud.npy", cloud)
     np.save(tmp_path / "noise.npy", golden["noise"])
     out = tmp_path / "chunk.npz"

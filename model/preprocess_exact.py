@@ -1,0 +1,36 @@
+"""The `exact` preprocessing: open3d 0.20's output replayed in numpy, without open3d.
+
+Back-projection (`backproject`) and voxel averaging (`voxel_grid`) give bit-identical
+float64 rows in open3d's order, so the cloud equals the official one bit for bit. Single
+threaded numpy throughout: the result cannot depend on the thread count.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..client.frames import RGBD
+from .backproject import backproject
+from .cloud import Cloud, check_point_array, finish_cloud
+from .config import ProcessingConfig
+from .voxel_grid import voxel_down_sample
+
+
+class ExactPreprocessor:
+    name = "exact"
+
+    def frame(self, frame: RGBD, config: ProcessingConfig) -> Cloud:
+        points, colors = backproject(frame, config.depth_trunc)
+        return self._finish(points, colors, config)
+
+    def points(self, points: np.ndarray, config: ProcessingConfig) -> Cloud:
+        check_point_array(points)
+        # open3d's Vector3dVector widens to float64 too; rows per axis suit the voxel pass.
+        xyz = np.ascontiguousarray(points[:, :3].T, dtype=np.float64)
+        rgb = np.ascontiguousarray(points[:, 3:].T, dtype=np.float64)
+        return self._finish(xyz, rgb, config)
+
+    @staticmethod
+    def _finish(points: np.ndarray, colors: np.ndarray, config: ProcessingConfig) -> Cloud:
+        means = voxel_down_sample(points, colors, config.voxel_size)
+        return finish_cloud(means.points, means.colors, config)

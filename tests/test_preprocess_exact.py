@@ -1,0 +1,121 @@
+"""The exact preprocessing replays open3d 0.20 bit for bit: rows and row order.
+
+open3d itself is the oracle (a test dependency only): the back-projection, the voxel means
+and the final cloud are compared with `np.array_equal`, i.e. every bit and the order.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rise_serve.client.frames import RGBD
+from rise_serve.client.recorded import RecordedFrames
+from rise_serve.model import preprocess_open3d as o3d_path
+from rise_serve.model.backproject import backproject
+from rise_serve.model.config import ProcessingConfig
+from rise_serve.model.preprocess import make_preprocessor
+from rise_serve.model.voxel_grid import voxel_down_sample
+
+CONFIG = ProcessingConfig()
+# Every sixth frame and the last: the camera approaches the bin, so near, middle and far scenes
+# (19 k down to 8 k voxels). bench/preprocess_speed.py checks all 30 frames on every run.
+FRAME_INDICES = (0, 6, 12, 18, 24, 29)
+
+
+@pytest.fixture(scope="module")
+def frames(frames_dir) -> RecordedFrames:
+    return RecordedFrames(frames_dir)
+
+
+def rows(points: np.ndarray, colors: np.ndarray) -> np.ndarray:
+    return np.concatenate([points, colors], axis=1)
+
+
+@pytest.mark.parametrize("index", FRAME_INDICES)
+def test_frame_is_bit_identical_to_open3d(frames, index):
+    frame = frames.frame(index)
+    reference = o3d_path.rgbd_to_points(frame, CONFIG)
+    points, colors = backproject(frame, CONFIG.depth_trunc)
+    assert np.array_equal(rows(points.T, colors.T), rows(np.asarray(reference.points), np.asarray(reference.colors)))
+
+    down = voxel_down_sample(points, colors, CONFIG.voxel_size)
+    assert np.array_equal(rows(down.points, down.colors), rows(*o3d_path.down_sample(reference, CONFIG)))
+
+    ours, theirs = make_preprocessor("exact").frame(frame, CONFIG), make_preprocessor("open3d").frame(frame, CONFIG)
+    assert len(ours) > 5000
+    assert np.array_equal(ours.feats, theirs.feats) and np.array_equal(ours.coords, theirs.coords)
+
+
+def test_depth_truncation_compares_in_float64(frames):
+    # float32(0.45) is just below 0.45, and 450 mm becomes exactly that float32 depth: open3d
+    # keeps it (0.44999999 < 0.45 in float64), a float32 comparison with 0.45 would drop it.
+    frame = frames.frame(0)
+    edge = np.float32(0.45)
+    assert float(edge) < 0.45 and np.float32(450 * frame.depth_scale) == edge
+    at_edge = int((frame.depth == 450).sum())
+    assert at_edge > 100, "the frame must have depths of exactly 0.45 m"
+    metres = frame.depth_metres()
+    float32_count = int(((metres > 0) & (metres < edge)).sum())
+    config = ProcessingConfig(depth_trunc=0.45)
+    assert len(o3d_path.rgbd_to_points(frame, config).points) == float32_count + at_edge
+    assert backproject(frame, config.depth_trunc)[0].shape[1] == float32_count + at_edge
+    ours, theirs = make_preprocessor("exact").frame(frame, config), make_preprocessor("open3d").frame(frame, config)
+    assert np.array_equal(ours.feats, theirs.feats) and np.array_equal(ours.coords, theirs.coords)
+
+
+def test_empty_depth_gives_an_empty_cloud(frames):
+    frame = frames.frame(0)
+    blank = RGBD(color=frame.color, depth=np.zeros_like(frame.depth), intrinsics=frame.intrinsics)
+    ours, theirs = make_preprocessor("exact").frame(blank, CONFIG), make_preprocessor("open3d").frame(blank, CONFIG)
+    assert len(ours) == len(theirs) == 0
+    assert ours.feats.shape == (0, 6) and ours.coords.shape == (0, 3)
+
+
+def synthetic_cloud(seed: int, n: int, spread: float, offset: float) -> np.ndarray:
+    """[N, 6] float32 camera-frame points (negative coordinates included) with colours."""
+    rng = np.random.default_rng(seed)
+    xyz = rng.normal(scale=spread, size=(n, 3)) + offset
+    return np.concatenate([xyz, rng.random((n, 3))], axis=1).astype(np.float32)
+
+
+@pytest.mark.parametrize(
+    ("n", "spread", "offset", "min_voxels"),
+    [
+        (10_000, 0.3, -0.2, 9_000),  # almost every point its own voxel: 9 rehashes
+        (400_000, 0.25, 0.1, 300_000),  # 16 rehashes, to 351 061 buckets and past them
+        (2_000_000, 0.03, -0.05, 40_000),  # dense: ~50 points per voxel, in random order
+    ],
+)
+def test_point_arrays_are_bit_identical_to_open3d(n, spread, offset, min_voxels):
+    cloud = synthetic_cloud(n, n, spread, offset)
+    reference = o3d_path.down_sample(o3d_path.array_to_points(cloud), CONFIG)
+    xyz = np.ascontiguousarray(cloud[:, :3].T, dtype=np.float64)
+    rgb = np.ascontiguousarray(cloud[:, 3:].T, dtype=np.float64)
+    down = voxel_down_sample(xyz, rgb, CONFIG.voxel_size)
+    assert len(down) >= min_voxels
+    assert np.array_equal(rows(down.points, down.colors), rows(*reference))
+
+
+def test_point_array_path_gives_the_open3d_cloud():
+    cloud = synthetic_cloud(7, 60_000, 0.2, 0.3)
+    ours, theirs = make_preprocessor("exact").points(cloud, CONFIG), make_preprocessor("open3d").points(cloud, CONFIG)
+    assert len(ours) > 1000
+    assert np.array_equal(ours.feats, theirs.feats) and np.array_equal(ours.coords, theirs.coords)
+
+
+def test_points_on_voxel_boundaries():
+    # Coordinates on a 2.5 mm lattice put many points exactly on open3d's cell walls (the
+    # origin sits half a voxel below the minimum), where floor() decides the voxel.
+    rng = np.random.default_rng(3)
+    xyz = rng.integers(-40, 40, size=(30_000, 3)) * 0.0025
+    cloud = np.concatenate([xyz, rng.random((30_000, 3))], axis=1)
+    reference = o3d_path.down_sample(o3d_path.array_to_points(cloud), CONFIG)
+    down = voxel_down_sample(np.ascontiguousarray(xyz.T), np.ascontiguousarray(cloud[:, 3:].T), CONFIG.voxel_size)
+    assert np.array_equal(rows(down.points, down.colors), rows(*reference))
+
+
+def test_refuses_what_open3d_refuses():
+    points = np.array([[0.0, 0.0, 0.0], [3e7, 0.0, 0.0]]).T  # 3e7 m / 5 mm voxels overflow int
+    with pytest.raises(ValueError, match="too small"):
+        voxel_down_sample(np.ascontiguousarray(points), np.zeros((3, 2)), CONFIG.voxel_size)
