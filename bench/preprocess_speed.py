@@ -1,17 +1,21 @@
 """RGB-D preprocessing strategies side by side: open3d, exact (numpy replay), fast (torch).
 
-    python bench/preprocess_speed.py [--runs 5] [--every 1] [--threads 1] [--no-actions]
+    python bench/preprocess_speed.py [--runs 3] [--rounds 3] [--every 1] [--threads 1] [--no-actions]
 
-One process, the three strategies interleaved frame by frame and run by run, so the ratios
-are fair on a shared machine. Prints (markdown): the CPU, per-frame medians and their
-ratios, bit-identity of exact against open3d on every frame (voxel rows and final cloud),
-synthetic [N, 6] clouds, and fast mode's deviation from exact in normalised actions through
-the eager model with the golden weights and the same noise.
+Timing runs each strategy in its own process (open3d's OpenMP workers, which keep spinning
+after a call, would otherwise slow whatever runs next), the processes alternating for
+--rounds rounds; a frame's time is the median of all its runs. Prints (markdown): the CPU and
+load, per-frame medians and their ratios, bit-identity of exact against open3d on every
+frame (voxel rows and final cloud), synthetic [N, 6] clouds, and fast mode's deviation from
+exact in normalised actions through the eager model with the golden weights and the same noise.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -38,21 +42,30 @@ def timed(fn, *args) -> tuple[float, object]:
     return (time.perf_counter() - start) * 1e3, out
 
 
-def frame_timings(frames: RecordedFrames, indices: list[int], runs: int) -> dict[str, list[float]]:
-    """Median ms per frame and strategy (one warm-up pass first)."""
-    preprocessors = {name: make_preprocessor(name) for name in STRATEGIES}
-    per_frame: dict[str, list[float]] = {name: [] for name in STRATEGIES}
+def time_child(strategy: str, folder: Path, indices: list[int], runs: int, threads: int) -> None:
+    """One process, one strategy: ms per run of every frame (after a warm-up), as JSON."""
+    torch.set_num_threads(threads)
+    frames = RecordedFrames(folder)
+    prep = make_preprocessor(strategy)
+    out = {}
     for index in indices:
         frame = frames.frame(index)
-        samples: dict[str, list[float]] = {name: [] for name in STRATEGIES}
-        for run in range(runs + 1):
-            for name, prep in preprocessors.items():
-                ms, _ = timed(prep.frame, frame, CONFIG)
-                if run:
-                    samples[name].append(ms)
+        prep.frame(frame, CONFIG)
+        out[index] = [timed(prep.frame, frame, CONFIG)[0] for _ in range(runs)]
+    print(json.dumps(out))
+
+
+def frame_timings(folder: Path, indices: list[int], runs: int, rounds: int, threads: int) -> dict[str, list[float]]:
+    """Median ms per frame and strategy over `rounds` alternating processes of `runs` runs each."""
+    samples: dict[str, dict[int, list[float]]] = {name: {i: [] for i in indices} for name in STRATEGIES}
+    for _ in range(rounds):
         for name in STRATEGIES:
-            per_frame[name].append(median(samples[name]))
-    return per_frame
+            args = ["--time-child", name, "--frames", str(folder), "--runs", str(runs), "--threads", str(threads)]
+            args += ["--indices", ",".join(map(str, indices))]
+            out = subprocess.run([sys.executable, __file__, *args], capture_output=True, text=True, check=True)
+            for index, values in json.loads(out.stdout.strip().splitlines()[-1]).items():
+                samples[name][int(index)].extend(values)
+    return {name: [median(samples[name][i]) for i in indices] for name in STRATEGIES}
 
 
 def bit_identity(frames: RecordedFrames, indices: list[int]) -> tuple[int, int]:
@@ -105,20 +118,29 @@ def fast_deviation(frames: RecordedFrames, indices: list[int], ckpt: Path) -> li
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--runs", type=int, default=5, help="timed runs per frame and strategy (after one warm-up)")
+    p.add_argument("--runs", type=int, default=3, help="timed runs per frame, strategy and round (after a warm-up)")
+    p.add_argument("--rounds", type=int, default=3, help="alternating rounds of one process per strategy")
     p.add_argument("--every", type=int, default=1, help="use every k-th frame of the shared set")
     p.add_argument("--threads", type=int, default=1, help="torch threads (the fast strategy)")
     p.add_argument("--frames", type=Path, default=None, help="recorded-frame folder (default: the shared set)")
     p.add_argument("--ckpt", type=Path, default=Path("/tmp/rise-bench/golden.ckpt"))
     p.add_argument("--no-actions", action="store_true", help="skip fast mode's action deviation")
+    p.add_argument("--time-child", help=argparse.SUPPRESS)
+    p.add_argument("--indices", help=argparse.SUPPRESS)
     args = p.parse_args()
+    folder = args.frames or default_frames()
+    if args.time_child:
+        time_child(args.time_child, folder, [int(i) for i in args.indices.split(",")], args.runs, args.threads)
+        return
     torch.set_num_threads(args.threads)
-    frames = RecordedFrames(args.frames or default_frames())
+    frames = RecordedFrames(folder)
     indices = frames.indices[:: args.every]
     print(f"CPU: {cpu_summary()}; torch threads {args.threads}; numpy single-threaded")
+    print(f"load average at start (1/5/15 min): {load_average()}")
 
-    per_frame = frame_timings(frames, indices, args.runs)
-    print(f"\n### RGB-D frames ({len(indices)} frames, 1280x720): per-frame medians of {args.runs} runs, ms\n")
+    per_frame = frame_timings(folder, indices, args.runs, args.rounds, args.threads)
+    total_runs = args.runs * args.rounds
+    print(f"\n### RGB-D frames ({len(indices)} frames, 1280x720): per-frame medians of {total_runs} runs, ms\n")
     print("| statistic | open3d | exact | fast | open3d / exact | open3d / fast |")
     print("|---|---|---|---|---|---|")
     ratios_exact = [o / e for o, e in zip(per_frame["open3d"], per_frame["exact"], strict=True)]
@@ -147,6 +169,12 @@ def main() -> None:
         print("frames: " + ", ".join(f"{i}: {d:.2e}" for i, d, _, _ in rows))
         print(f"\nmax {worst[1]:.3e} (frame {worst[0]}), median {median([r[1] for r in rows]):.3e}; ", end="")
         print(f"token counts equal on {sum(a == b for _, _, a, b in rows)}/{len(rows)} frames")
+    print(f"\nload average at end: {load_average()}")
+
+
+def load_average() -> str:
+    path = Path("/proc/loadavg")
+    return " ".join(path.read_text().split()[:3]) if path.exists() else "?"
 
 
 if __name__ == "__main__":

@@ -9,6 +9,9 @@ PointCloudFactory.cpp) for a float32 depth image, depth_scale 1 and the identity
 * in float64, `x = (u - cx) * z / fx` and `y = (v - cy) * z / fy`, evaluated left to
   right, `z = d`; the identity pose leaves them unchanged;
 * colour = uint8 RGB / 255.0.
+
+`FrameBlocks` computes the points a band of rows at a time for `voxel_grid`, which walks
+them twice, so nothing the size of the frame is materialised in float64.
 """
 
 from __future__ import annotations
@@ -18,8 +21,11 @@ from functools import lru_cache
 import numpy as np
 
 from ..client.frames import RGBD
+from .voxel_grid import BLOCK_POINTS
 
-__all__ = ["backproject", "float32_below"]
+__all__ = ["FrameBlocks", "backproject", "float32_below"]
+
+_PIXEL = np.dtype((np.void, 3))  # one RGB pixel as a single item, so a mask picks whole pixels
 
 
 def float32_below(depth: np.ndarray, limit: float) -> np.ndarray:
@@ -34,38 +40,87 @@ def float32_below(depth: np.ndarray, limit: float) -> np.ndarray:
     return depth < t
 
 
+class FrameBlocks:
+    """The pixels open3d keeps (0 < depth < depth_trunc) as points, in open3d's order, by bands of rows."""
+
+    def __init__(self, frame: RGBD, depth_trunc: float, block_points: int = BLOCK_POINTS):
+        self.depth, self.scale, self.k = frame.depth, frame.depth_scale, frame.intrinsics
+        low, high = _valid_units(frame.depth_scale, depth_trunc)
+        # 0 < metres < depth_trunc is a range of uint16 values (metres grows with the value);
+        # the subtraction wraps values below `low` past the top of that range.
+        if low <= high:
+            self.valid = (frame.depth - np.uint16(low)) <= np.uint16(high - low)
+        else:
+            self.valid = np.zeros(frame.depth.shape, dtype=bool)
+        self.per_row = np.count_nonzero(self.valid, axis=1)
+        self.count = int(self.per_row.sum())
+        self.column = np.arange(frame.width) - self.k.cx  # u - cx, float64
+        self.row = np.arange(frame.height) - self.k.cy
+        self.pixels = np.ascontiguousarray(frame.color).reshape(frame.height, -1).view(_PIXEL)
+        self.band = max(1, block_points // frame.width)
+        self.bands = [r for r in range(0, frame.height, self.band) if self.per_row[r : r + self.band].any()]
+
+    def __len__(self) -> int:
+        return len(self.bands)
+
+    def xyz(self, block: int) -> np.ndarray:
+        rows = self._rows(block)
+        mask = self.valid[rows]
+        xyz = np.empty((3, int(self.per_row[rows].sum())))
+        z = self._metres(self.depth[rows][mask], out=xyz[2])
+        np.multiply(np.broadcast_to(self.column, mask.shape)[mask], z, out=xyz[0])
+        xyz[0] /= self.k.fx
+        np.multiply(np.repeat(self.row[rows], self.per_row[rows]), z, out=xyz[1])
+        xyz[1] /= self.k.fy
+        return xyz
+
+    def values(self, block: int) -> np.ndarray:
+        xyz = self.xyz(block)
+        rows = self._rows(block)
+        rgb = self.pixels[rows][self.valid[rows]].view(np.uint8).reshape(-1, 3)
+        values = np.empty((6, xyz.shape[1]))
+        values[:3] = xyz
+        np.divide(rgb.T, 255.0, out=values[3:])
+        return values
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per-axis (min, max) of all the points, from each column's and row's depth extremes.
+
+        Along one column x = (u - cx) * z / fx is monotone in z (rounding is monotone), and
+        so is y along a row, so the extremes lie at the nearest or farthest depth there.
+        """
+        depth, valid = self.depth, self.valid
+        columns, rows = valid.any(axis=0), self.per_row > 0
+        top = np.iinfo(np.uint16).max
+        near = [self._metres(depth.min(axis=a, where=valid, initial=top)) for a in (0, 1)]
+        far = [self._metres(depth.max(axis=a, where=valid, initial=0)) for a in (0, 1)]
+        x = np.concatenate([self.column * z / self.k.fx for z in (near[0], far[0])])[np.tile(columns, 2)]
+        y = np.concatenate([self.row * z / self.k.fy for z in (near[1], far[1])])[np.tile(rows, 2)]
+        low = np.array([x.min(), y.min(), near[0][columns].min()])
+        high = np.array([x.max(), y.max(), far[0][columns].max()])
+        return low, high
+
+    def _rows(self, block: int) -> slice:
+        return slice(self.bands[block], self.bands[block] + self.band)
+
+    def _metres(self, units: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """RGBD.depth_metres' float32 metres (float64 product, then rounded), widened to float64."""
+        metres = np.multiply(units, self.scale, dtype=np.float64).astype(np.float32)
+        if out is None:
+            return metres.astype(np.float64)
+        out[...] = metres
+        return out
+
+
 def backproject(frame: RGBD, depth_trunc: float) -> tuple[np.ndarray, np.ndarray]:
     """Every pixel with 0 < depth < depth_trunc as a point, in open3d's pixel order.
 
     Returns (points, colors): float64 [3, N], one contiguous row per axis / channel
     (x, y, z in metres, camera frame; r, g, b in [0, 1]).
     """
-    low, high = _valid_units(frame.depth_scale, depth_trunc)
-    # 0 < metres < depth_trunc is a range of uint16 values (metres grows with the value);
-    # the subtraction wraps values below `low` past the top of that range.
-    if low <= high:
-        valid = (frame.depth - np.uint16(low)) <= np.uint16(high - low)
-    else:
-        valid = np.zeros(frame.depth.shape, dtype=bool)
-    metres = np.multiply(frame.depth[valid], frame.depth_scale, dtype=np.float64).astype(np.float32)
-    z = metres.astype(np.float64)  # RGBD.depth_metres (float64 product, float32), widened as open3d does
-    k = frame.intrinsics
-    points = np.empty((3, len(z)))
-    column = np.arange(frame.width) - k.cx  # u - cx, float64
-    row = np.arange(frame.height) - k.cy
-    np.multiply(np.broadcast_to(column, valid.shape)[valid], z, out=points[0])
-    points[0] /= k.fx
-    np.multiply(np.broadcast_to(row[:, None], valid.shape)[valid], z, out=points[1])
-    points[1] /= k.fy
-    points[2] = z
-
-    # Pick whole 3-byte pixels in one pass, then convert each channel to float64.
-    color = np.ascontiguousarray(frame.color)
-    pixels = color.reshape(-1).view(np.dtype((np.void, 3)))[valid.reshape(-1)]
-    rgb = pixels.view(np.uint8).reshape(-1, 3)
-    colors = np.empty((3, len(z)))
-    np.divide(rgb.T, 255.0, out=colors)
-    return points, colors
+    blocks = FrameBlocks(frame, depth_trunc)
+    values = np.concatenate([blocks.values(b) for b in range(len(blocks))], axis=1) if len(blocks) else np.zeros((6, 0))
+    return values[:3], values[3:]
 
 
 @lru_cache(maxsize=16)

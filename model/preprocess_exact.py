@@ -10,27 +10,28 @@ from __future__ import annotations
 import numpy as np
 
 from ..client.frames import RGBD
-from .backproject import backproject
+from .backproject import FrameBlocks
 from .cloud import Cloud, check_point_array, finish_cloud
 from .config import ProcessingConfig
-from .voxel_grid import voxel_down_sample
+from .voxel_grid import Grid, VoxelMeans, voxel_down_sample, voxel_means
 
 
 class ExactPreprocessor:
     name = "exact"
 
     def frame(self, frame: RGBD, config: ProcessingConfig) -> Cloud:
-        points, colors = backproject(frame, config.depth_trunc)
-        return self._finish(points, colors, config)
+        blocks = FrameBlocks(frame, config.depth_trunc)
+        if blocks.count == 0:
+            return _finish(voxel_down_sample(np.zeros((3, 0)), np.zeros((3, 0)), config.voxel_size), config)
+        return _finish(voxel_means(blocks, Grid(*blocks.bounds(), config.voxel_size)), config)
 
     def points(self, points: np.ndarray, config: ProcessingConfig) -> Cloud:
         check_point_array(points)
         # open3d's Vector3dVector widens to float64 too; rows per axis suit the voxel pass.
         xyz = np.ascontiguousarray(points[:, :3].T, dtype=np.float64)
         rgb = np.ascontiguousarray(points[:, 3:].T, dtype=np.float64)
-        return self._finish(xyz, rgb, config)
+        return _finish(voxel_down_sample(xyz, rgb, config.voxel_size), config)
 
-    @staticmethod
-    def _finish(points: np.ndarray, colors: np.ndarray, config: ProcessingConfig) -> Cloud:
-        means = voxel_down_sample(points, colors, config.voxel_size)
-        return finish_cloud(means.points, means.colors, config)
+
+def _finish(means: VoxelMeans, config: ProcessingConfig) -> Cloud:
+    return finish_cloud(means.points, means.colors, config)

@@ -7,7 +7,7 @@ coordinate survives later and so moves the actions slightly (docs/model.md gives
 measured deviation). Order and values are deterministic on every device: for RGB-D frames
 the per-voxel sums are sums of integers (depth in 2^-30 m, pixel index times that, colour
 bytes), which float64 adds exactly in any order, CUDA atomics included; the voxel means
-then equal the exact path's after the float32 cast.
+then equal the exact path's after the float32 cast (checked on every shared frame).
 """
 
 from __future__ import annotations
@@ -19,6 +19,8 @@ from ..client.frames import RGBD
 from .cloud import Cloud, check_point_array, finish_cloud
 from .config import ProcessingConfig
 
+# Every float32 depth of at least 2^-7 m is a whole number of 2^-30 m, and the sums stay
+# far below 2^53 of them, so float64 adds these integers exactly.
 _Z_UNITS = 2.0**30
 
 
@@ -36,57 +38,55 @@ class FastPreprocessor:
         pixel = torch.nonzero((metres > 0) & (metres.double() < config.depth_trunc)).squeeze(1)
         u = (pixel % frame.width).double()
         v = torch.div(pixel, frame.width, rounding_mode="floor").double()
-        z = metres[pixel].double()
-        voxel = _voxel_ids(torch.stack([(u - k.cx) * z / k.fx, (v - k.cy) * z / k.fy, z]), config.voxel_size)
+        z = metres.index_select(0, pixel).double()
+        x = (u - k.cx) * z / k.fx
+        y = (v - k.cy) * z / k.fy
+        voxel, count = _voxel_ids((x, y, z), config.voxel_size)
 
-        # Per voxel: sum(u z), sum(v z), sum(z), sum(r), sum(g), sum(b), count, with z as an
-        # integer count of 2^-30 m (exact for the float32 depths above 8 mm) and colour bytes:
-        # integers, so float64 sums them exactly in any order; the means follow from them.
         zq = torch.round(z * _Z_UNITS)
-        rgb = torch.from_numpy(np.array(frame.color).reshape(-1, 3)).to(dev)[pixel].double()
-        source = torch.cat([torch.stack([u * zq, v * zq, zq], dim=1), rgb, torch.ones_like(z)[:, None]], dim=1)
-        sums = source.new_zeros(voxel.count, source.shape[1]).index_add_(0, voxel.ids, source)
-        count = sums[:, 6:7]
-        sums[:, :3] /= _Z_UNITS
+        planes = torch.from_numpy(np.ascontiguousarray(np.moveaxis(frame.color, 2, 0)).reshape(3, -1)).to(dev)
+        rgb = planes.index_select(1, pixel).double()
+        sums = _sums((u * zq, v * zq, zq, *rgb, torch.ones_like(z)), voxel, count)
+        n = sums[6]
+        z_sum = sums[2] / _Z_UNITS
         points = torch.stack(
-            [(sums[:, 0] - k.cx * sums[:, 2]) / k.fx, (sums[:, 1] - k.cy * sums[:, 2]) / k.fy, sums[:, 2]], 1
+            [(sums[0] / _Z_UNITS - k.cx * z_sum) / k.fx, (sums[1] / _Z_UNITS - k.cy * z_sum) / k.fy, z_sum]
         )
-        return finish_cloud(_numpy(points / count), _numpy(sums[:, 3:6] / (255.0 * count)), config)
+        return finish_cloud(_numpy(points / n), _numpy(sums[3:6] / (255.0 * n)), config)
 
     @torch.inference_mode()
     def points(self, points: np.ndarray, config: ProcessingConfig) -> Cloud:
         check_point_array(points)
-        rows = torch.from_numpy(np.asarray(points, dtype=np.float64)).to(self.device)
-        voxel = _voxel_ids(rows[:, :3].T, config.voxel_size)
+        rows = torch.from_numpy(np.ascontiguousarray(points.T, dtype=np.float64)).to(self.device)
+        voxel, count = _voxel_ids(tuple(rows[:3]), config.voxel_size)
         # float64 sums; index_add_ adds in point order on the CPU (on CUDA the last bits
         # of a mean may depend on the atomics' order)
-        source = torch.cat([rows, torch.ones_like(rows[:, :1])], dim=1)
-        sums = source.new_zeros(voxel.count, 7).index_add_(0, voxel.ids, source)
-        means = sums[:, :6] / sums[:, 6:7]
-        return finish_cloud(_numpy(means[:, :3]), _numpy(means[:, 3:]), config)
+        sums = _sums((*rows, torch.ones_like(rows[0])), voxel, count)
+        means = sums[:6] / sums[6]
+        return finish_cloud(_numpy(means[:3]), _numpy(means[3:]), config)
 
 
-class _VoxelIds:
-    """Each point's voxel number (voxels numbered in key order) and how many voxels."""
-
-    def __init__(self, ids: torch.Tensor, count: int):
-        self.ids = ids
-        self.count = count
-
-
-def _voxel_ids(xyz: torch.Tensor, voxel_size: float) -> _VoxelIds:
-    """xyz [3, N] float64 -> open3d's voxel of each point, voxels numbered in key order."""
-    if xyz.shape[1] == 0:
-        return _VoxelIds(torch.zeros(0, dtype=torch.long, device=xyz.device), 0)
-    origin = xyz.min(dim=1).values - voxel_size * 0.5
-    index = torch.floor((xyz - origin[:, None]) / voxel_size).long()
-    dims = index.max(dim=1).values + 1
-    key = (index[0] * dims[1] + index[1]) * dims[2] + index[2]
+def _voxel_ids(xyz: tuple[torch.Tensor, ...], voxel_size: float) -> tuple[torch.Tensor, int]:
+    """open3d's voxel of each point (float64 x, y, z), voxels numbered in key order; and their count."""
+    if xyz[0].numel() == 0:
+        return torch.zeros(0, dtype=torch.long, device=xyz[0].device), 0
+    index = [torch.floor((a - (a.min() - voxel_size * 0.5)) / voxel_size).long() for a in xyz]
+    ny, nz = (int(i.max()) + 1 for i in index[1:])
+    key = (index[0] * ny + index[1]) * nz + index[2]
     # Runs of equal neighbours first: the sort then sees ~7x fewer keys on a depth image.
     run_keys, run_lengths = torch.unique_consecutive(key, return_counts=True)
     voxel_keys, run_ids = torch.unique(run_keys, sorted=True, return_inverse=True)
-    return _VoxelIds(torch.repeat_interleave(run_ids, run_lengths), len(voxel_keys))
+    return torch.repeat_interleave(run_ids, run_lengths), len(voxel_keys)
 
 
-def _numpy(values: torch.Tensor) -> np.ndarray:
-    return values.contiguous().cpu().numpy()
+def _sums(rows: tuple[torch.Tensor, ...], voxel: torch.Tensor, count: int) -> torch.Tensor:
+    """Per-voxel sum of each 1-D row -> float64 [len(rows), count]."""
+    sums = torch.zeros(len(rows), count, dtype=torch.float64, device=voxel.device)
+    for out, values in zip(sums, rows, strict=True):
+        out.index_add_(0, voxel, values)
+    return sums
+
+
+def _numpy(rows: torch.Tensor) -> np.ndarray:
+    """[3, M] tensor -> float64 [M, 3] numpy."""
+    return rows.T.contiguous().cpu().numpy()

@@ -6,27 +6,33 @@ What open3d computes (cpp/open3d/geometry/PointCloud.cpp, VoxelDownSample):
   a point's voxel is `int(floor((p - origin) / voxel_size))` per axis, in float64;
 * each voxel accumulates its points and colours in point order (`sum += p`, from 0) and
   emits `sum / double(count)`;
-* voxels come out in the iteration order of its hash map (`stl_hash_order`), keyed by the
-  voxel index, which depends on the keys' first-occurrence order.
+* voxels come out in the iteration order of its hash map (`stl_hash_order`), which
+  depends on the voxel keys' first-occurrence order.
 
-Neighbouring pixels mostly share a voxel, so the voxel keys are run-length encoded in
-point order first: the first occurrence of every key survives, and the distinct-key sort
-runs over ~7x fewer entries. `np.bincount` adds its weights one by one in input order,
-which is exactly open3d's per-voxel summation.
+The cloud is walked in blocks of ~40 k points, small enough to stay in cache, twice:
+
+1. voxel keys, run-length encoded (neighbouring pixels mostly share a voxel: frame 0's
+   919 k points are 137 k runs); one sort over the runs then numbers the voxels by first
+   occurrence;
+2. the sums: `np.add.at` adds one point at a time in point order into each voxel's running
+   sum, exactly open3d's sequential accumulation, continued block after block (computing
+   the block's coordinates again is cheaper than reading them back from memory).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
 from .stl_hash_order import hash_eigen3, unordered_map_order
 
-__all__ = ["VoxelMeans", "voxel_down_sample"]
+__all__ = ["BLOCK_POINTS", "ArrayBlocks", "Grid", "PointBlocks", "VoxelMeans", "voxel_down_sample", "voxel_means"]
 
+BLOCK_POINTS = 40_960  # points per block: a block's dozen float64 temporaries fit in L2
 _INT_MAX = 2**31 - 1
-_EXACT_FLOAT_INT = 2**53  # every integer up to this is exact in float64
+_EXACT_FLOAT_INT = 2**53  # every integer below this is exact in float64
 
 
 @dataclass(frozen=True)
@@ -40,81 +46,133 @@ class VoxelMeans:
         return int(self.points.shape[0])
 
 
-class _Grid:
-    """open3d's voxel grid over one cloud: origin and the float64 index arithmetic."""
+class Grid:
+    """open3d's voxel grid over one cloud, given the cloud's per-axis min and max."""
 
-    def __init__(self, points: np.ndarray, voxel_size: float):
+    def __init__(self, low: np.ndarray, high: np.ndarray, voxel_size: float):
         half = voxel_size * 0.5
-        low, high = points.min(axis=1), points.max(axis=1)
-        self.origin = low - half
-        if voxel_size * _INT_MAX < float(np.max(high + half - self.origin)):
+        self.origin = np.asarray(low, dtype=np.float64) - half
+        if voxel_size * _INT_MAX < float(np.max(np.asarray(high) + half - self.origin)):
             raise ValueError(f"voxel_size {voxel_size} is too small for a cloud this wide (open3d refuses it too)")
-        self.points = points
         self.voxel_size = voxel_size
-        # floor is monotone, so the largest index is the highest point's
-        self.dims = [int(np.floor((high[a] - self.origin[a]) / voxel_size)) + 1 for a in range(3)]
+        # floor is monotone, so the highest point has the largest index
+        nx, self.ny, self.nz = (int(np.floor((high[a] - self.origin[a]) / voxel_size)) + 1 for a in range(3))
+        if nx * self.ny * self.nz >= _EXACT_FLOAT_INT:
+            raise ValueError(
+                f"a {nx} x {self.ny} x {self.nz} voxel grid is too large for the exact replay's packed keys; "
+                "use --preprocess open3d for a cloud this wide"
+            )
 
-    def index(self, axis: int, out: np.ndarray | None = None, rows: np.ndarray | None = None) -> np.ndarray:
-        """floor((p - origin) / voxel_size) along one axis, float64 (all rows, or `rows`)."""
-        values = self.points[axis] if rows is None else self.points[axis, rows]
-        out = np.subtract(values, self.origin[axis], out=out)
-        out /= self.voxel_size
-        return np.floor(out, out=out)
+    def keys(self, xyz: np.ndarray) -> np.ndarray:
+        """(ix * ny + iy) * nz + iz of each point (xyz: float64 [3, b]), packed in float64 (exact)."""
+        key = self._index(xyz[0], 0)
+        key *= self.ny
+        key += self._index(xyz[1], 1)
+        key *= self.nz
+        key += self._index(xyz[2], 2)
+        return key
 
-    def indices(self, rows: np.ndarray) -> tuple[np.ndarray, ...]:
-        return tuple(self.index(a, rows=rows).astype(np.int64) for a in range(3))
+    def decode(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """int64 keys -> (ix, iy, iz)."""
+        rest, iz = np.divmod(keys, self.nz)
+        ix, iy = np.divmod(rest, self.ny)
+        return ix, iy, iz
+
+    def _index(self, values: np.ndarray, axis: int) -> np.ndarray:
+        index = np.subtract(values, self.origin[axis])
+        index /= self.voxel_size
+        return np.floor(index, out=index)
+
+
+class PointBlocks(Protocol):
+    """A cloud in point order, cut into consecutive blocks."""
+
+    def __len__(self) -> int: ...
+
+    def xyz(self, block: int) -> np.ndarray:
+        """float64 [3, b]: the block's coordinates."""
+        ...
+
+    def values(self, block: int) -> np.ndarray:
+        """float64 [6, b]: the block's coordinates and colours (r, g, b)."""
+        ...
+
+
+class ArrayBlocks:
+    """PointBlocks over float64 [3, N] points and colours held in memory."""
+
+    def __init__(self, points: np.ndarray, colors: np.ndarray, block: int = BLOCK_POINTS):
+        self.points, self.colors = points, colors
+        self.starts = range(0, points.shape[1], block)
+        self.block = block
+
+    def __len__(self) -> int:
+        return len(self.starts)
+
+    def xyz(self, block: int) -> np.ndarray:
+        return self.points[:, self._slice(block)]
+
+    def values(self, block: int) -> np.ndarray:
+        part = self._slice(block)
+        return np.concatenate([self.points[:, part], self.colors[:, part]])
+
+    def _slice(self, block: int) -> slice:
+        return slice(self.starts[block], self.starts[block] + self.block)
 
 
 def voxel_down_sample(points: np.ndarray, colors: np.ndarray, voxel_size: float) -> VoxelMeans:
     """points, colors: float64 [3, N] (one contiguous row per axis / channel), in point order."""
-    n_points = points.shape[1]
-    if n_points == 0:
+    if points.shape[1] == 0:
         return VoxelMeans(points=np.zeros((0, 3)), colors=np.zeros((0, 3)))
-    grid = _Grid(points, voxel_size)
-    run_starts, run_keys = _run_keys(grid)
-    run_lengths = np.diff(np.append(run_starts, n_points))
+    grid = Grid(points.min(axis=1), points.max(axis=1), voxel_size)
+    return voxel_means(ArrayBlocks(points, colors), grid)
+
+
+def voxel_means(blocks: PointBlocks, grid: Grid) -> VoxelMeans:
+    """Per-voxel means of a cloud (at least one point) in open3d's row order."""
+    # Pass 1: run-length encoded voxel keys, block by block (runs never span blocks).
+    starts, keys, offset = [], [], 0
+    for block in range(len(blocks)):
+        key = grid.keys(blocks.xyz(block))
+        first = _run_starts(key)
+        starts.append(first + offset)
+        keys.append(key[first].astype(np.int64))
+        offset += len(key)
+    run_starts, run_keys = np.concatenate(starts), np.concatenate(keys)
+    run_lengths = np.diff(np.append(run_starts, offset))
     run_voxel, first_runs = _first_occurrence(run_keys)
 
+    # Pass 2: sums in point order, continued block by block.
     n_voxels = len(first_runs)
-    point_voxel = np.repeat(run_voxel, run_lengths)
-    counts = np.bincount(run_voxel, weights=run_lengths, minlength=n_voxels)
-    sums = np.empty((6, n_voxels))
-    for row, values in enumerate((*points, *colors)):
-        sums[row] = np.bincount(point_voxel, weights=values, minlength=n_voxels)
+    sums, counts = np.zeros((6, n_voxels)), np.zeros(n_voxels)
+    block_runs = np.cumsum([0, *(len(s) for s in starts)])  # each block's first run
+    for block in range(len(blocks)):
+        runs = slice(block_runs[block], block_runs[block + 1])
+        _accumulate(sums, counts, run_voxel[runs], run_lengths[runs], blocks.values(block))
     sums /= counts
 
-    order = unordered_map_order(hash_eigen3(*grid.indices(run_starts[first_runs])))
+    order = unordered_map_order(hash_eigen3(*grid.decode(run_keys[first_runs])))
     means = sums[:, order]
     return VoxelMeans(points=means[:3].T.copy(), colors=means[3:].T.copy())
 
 
-def _run_keys(grid: _Grid) -> tuple[np.ndarray, np.ndarray]:
-    """Start index and one int64 key per run of consecutive points in the same voxel."""
-    nx, ny, nz = grid.dims
-    if nx * ny * nz >= _EXACT_FLOAT_INT:
-        return _wide_run_keys(grid)
-    # (ix * ny + iy) * nz + iz packed in float64: exact, and no int64 casts of N values
-    key = grid.index(0)
-    key *= ny
-    scratch = grid.index(1)
-    key += scratch
-    key *= nz
-    key += grid.index(2, out=scratch)
-    starts = _run_starts(key[1:] != key[:-1])
-    return starts, key[starts].astype(np.int64)
+def _accumulate(sums: np.ndarray, counts: np.ndarray, voxel: np.ndarray, lengths: np.ndarray, values: np.ndarray):
+    """Add one block's points (values [6, b], in runs of `voxel` ids) to the running sums.
+
+    `np.add.at` adds one element at a time in index order: open3d's `sum += p` loop.
+    """
+    point_voxel = np.repeat(voxel, lengths)
+    for row in range(6):
+        np.add.at(sums[row], point_voxel, values[row])
+    np.add.at(counts, voxel, lengths)  # integers: exact in any order
 
 
-def _wide_run_keys(grid: _Grid) -> tuple[np.ndarray, np.ndarray]:
-    """Clouds too wide to pack: compare the three indices, then rank the distinct triples."""
-    index = np.stack([grid.index(a) for a in range(3)])
-    starts = _run_starts(np.any(index[:, 1:] != index[:, :-1], axis=0))
-    _, keys = np.unique(index[:, starts].T, axis=0, return_inverse=True)
-    return starts, keys.reshape(-1).astype(np.int64)
-
-
-def _run_starts(changed: np.ndarray) -> np.ndarray:
-    """Indices where a run begins, given `changed[i]` = entry i+1 differs from entry i."""
-    return np.flatnonzero(np.concatenate([[True], changed]))
+def _run_starts(key: np.ndarray) -> np.ndarray:
+    """Indices where a run of equal consecutive keys begins."""
+    change = np.empty(len(key), dtype=bool)
+    change[0] = True
+    np.not_equal(key[1:], key[:-1], out=change[1:])
+    return np.flatnonzero(change)
 
 
 def _first_occurrence(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -12,10 +12,10 @@ import pytest
 from rise_serve.client.frames import RGBD
 from rise_serve.client.recorded import RecordedFrames
 from rise_serve.model import preprocess_open3d as o3d_path
-from rise_serve.model.backproject import backproject
+from rise_serve.model.backproject import FrameBlocks, backproject
 from rise_serve.model.config import ProcessingConfig
 from rise_serve.model.preprocess import make_preprocessor
-from rise_serve.model.voxel_grid import voxel_down_sample
+from rise_serve.model.voxel_grid import Grid, voxel_down_sample
 
 CONFIG = ProcessingConfig()
 # Every sixth frame and the last: the camera approaches the bin, so near, middle and far scenes
@@ -38,6 +38,9 @@ def test_frame_is_bit_identical_to_open3d(frames, index):
     reference = o3d_path.rgbd_to_points(frame, CONFIG)
     points, colors = backproject(frame, CONFIG.depth_trunc)
     assert np.array_equal(rows(points.T, colors.T), rows(np.asarray(reference.points), np.asarray(reference.colors)))
+    # the grid origin comes from column / row depth extremes, not from the points themselves
+    low, high = FrameBlocks(frame, CONFIG.depth_trunc).bounds()
+    assert np.array_equal(low, points.min(axis=1)) and np.array_equal(high, points.max(axis=1))
 
     down = voxel_down_sample(points, colors, CONFIG.voxel_size)
     assert np.array_equal(rows(down.points, down.colors), rows(*o3d_path.down_sample(reference, CONFIG)))
@@ -119,3 +122,10 @@ def test_refuses_what_open3d_refuses():
     points = np.array([[0.0, 0.0, 0.0], [3e7, 0.0, 0.0]]).T  # 3e7 m / 5 mm voxels overflow int
     with pytest.raises(ValueError, match="too small"):
         voxel_down_sample(np.ascontiguousarray(points), np.zeros((3, 2)), CONFIG.voxel_size)
+
+
+def test_grids_too_large_to_pack_are_refused_with_the_alternative():
+    # 2^53 cells and more do not pack exactly into a float64 key: say which strategy still works
+    with pytest.raises(ValueError, match="--preprocess open3d"):
+        Grid(np.zeros(3), np.full(3, 2e3), 0.005)  # 400 001^3 cells
+    assert Grid(np.zeros(3), np.full(3, 100.0), 0.005).nz == 20_001

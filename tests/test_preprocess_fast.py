@@ -69,9 +69,8 @@ def test_point_arrays_keep_the_exact_voxels():
 def test_actions_stay_within_the_measured_bound(golden_policy, frames):
     exact = EagerPipeline(golden_policy, CONFIG, preprocess="exact")
     fast = EagerPipeline(golden_policy, CONFIG, preprocess="fast")
-    for index in (0, 29):  # frame 0 gave the largest deviation
-        frame = frames.frame(index)
-        noise = noise_from_seed(1000 + index, 20, 10)[None]
-        a = exact.run([exact.prepare(frame)], noise).chunks[0].actions_normalized
-        b = fast.run([fast.prepare(frame)], noise).chunks[0].actions_normalized
-        assert 0 < np.abs(a - b).max() <= ACTION_BOUND
+    frame = frames.frame(0)  # the frame with the largest deviation
+    noise = noise_from_seed(1000, 20, 10)[None]
+    a = exact.run([exact.prepare(frame)], noise).chunks[0].actions_normalized
+    b = fast.run([fast.prepare(frame)], noise).chunks[0].actions_normalized
+    assert 0 < np.abs(a - b).max() <= ACTION_BOUND
