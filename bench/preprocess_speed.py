@@ -141,13 +141,17 @@ def main() -> None:
     per_frame = frame_timings(folder, indices, args.runs, args.rounds, args.threads)
     total_runs = args.runs * args.rounds
     print(f"\n### RGB-D frames ({len(indices)} frames, 1280x720): per-frame medians of {total_runs} runs, ms\n")
-    print("| statistic | open3d | exact | fast | open3d / exact | open3d / fast |")
+    print("Each column on its own: median, min and max over the frames of the per-frame value.\n")
+    print("| over frames | open3d | exact | fast | open3d / exact | open3d / fast |")
     print("|---|---|---|---|---|---|")
     ratios_exact = [o / e for o, e in zip(per_frame["open3d"], per_frame["exact"], strict=True)]
     ratios_fast = [o / f for o, f in zip(per_frame["open3d"], per_frame["fast"], strict=True)]
-    for label, pick in (("median over frames", median), ("slowest frame", max), ("fastest frame", min)):
+    for label, pick in (("median", median), ("min", min), ("max", max)):
         cells = [f"{pick(per_frame[name]):.1f}" for name in STRATEGIES]
         print(f"| {label} | " + " | ".join(cells) + f" | {pick(ratios_exact):.2f}x | {pick(ratios_fast):.2f}x |")
+    print(
+        "\nopen3d / exact per frame: " + ", ".join(f"{i}: {r:.2f}" for i, r in zip(indices, ratios_exact, strict=True))
+    )
 
     rows_equal, clouds_equal = bit_identity(frames, indices)
     print(f"\nexact vs open3d, bit for bit and in order: voxel rows {rows_equal}/{len(indices)} frames, ", end="")

@@ -79,7 +79,10 @@ def unordered_map_order(hashes: np.ndarray) -> np.ndarray:
     """
     n = len(hashes)
     if n > MAX_KEYS:
-        raise ValueError(f"{n} distinct voxels exceed the measured libstdc++ growth schedule ({MAX_KEYS})")
+        raise ValueError(
+            f"{n} distinct voxels exceed the measured libstdc++ growth schedule ({MAX_KEYS}); "
+            "use --preprocess open3d for a cloud this large"
+        )
     order = np.zeros(0, dtype=np.int64)
     # Segment k holds the keys inserted while the table has counts[k] buckets: ranks
     # counts[k-1] .. counts[k]-1 (the first key is inserted after growing from 1 to 13).

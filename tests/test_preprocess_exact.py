@@ -86,7 +86,7 @@ def synthetic_cloud(seed: int, n: int, spread: float, offset: float) -> np.ndarr
     ("n", "spread", "offset", "min_voxels"),
     [
         (10_000, 0.3, -0.2, 9_000),  # almost every point its own voxel: 9 rehashes
-        (400_000, 0.25, 0.1, 300_000),  # 16 rehashes, to 351 061 buckets and past them
+        (400_000, 0.25, 0.1, 300_000),  # 386 k voxels: 15 rehashes, the last to 712 697 buckets
         (2_000_000, 0.03, -0.05, 40_000),  # dense: ~50 points per voxel, in random order
     ],
 )
