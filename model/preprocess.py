@@ -73,8 +73,8 @@ DEFAULT_PREPROCESS = "exact"
 PREPROCESS_HELP = (
     "RGB-D -> point cloud: exact = the official open3d 0.20 cloud bit for bit, replayed in numpy "
     "(default; open3d not needed); open3d = open3d itself (for checking; must be installed); "
-    "fast = torch on the inference device (CPU or CUDA), the same voxels in key order instead of open3d's "
-    "(normalised actions move by up to ~1.5e-3)"
+    "fast = torch on the inference device (meant for CUDA), the same voxels in key order instead of "
+    "open3d's (normalised actions move by up to ~1.5e-3)"
 )
 
 
