@@ -15,7 +15,7 @@ from ..model.ddim import DDIMSchedule
 from ..model.encoder import Sparse3DEncoder, require_tokens
 from ..model.inference import BatchOutput, Chunk, StageTimes, Stopwatch, check_noise, prepare_checked
 from ..model.postprocess import unnormalize_actions
-from ..model.preprocess import Cloud
+from ..model.preprocess import Cloud, make_preprocessor
 from ..protocol.frames import RGBD
 from .bundle import DIFFUSION_FILES, ENCODER_FILE, TRANSFORMER_FILE, Bundle, BundleError
 from .runtime_options import RuntimeOptions
@@ -47,6 +47,7 @@ class OnnxPipeline:
         self.design = bundle.diffusion_design
         self.diffusion = _session(bundle.path(DIFFUSION_FILES[self.design]), self.options)
         self.schedule = DDIMSchedule.official(self.config.num_train_timesteps, self.config.num_inference_steps)
+        self.preprocessor = make_preprocessor(self.options.preprocess, self.options.device)
 
     def _load_encoder(self) -> Sparse3DEncoder:
         c = self.config
@@ -61,7 +62,7 @@ class OnnxPipeline:
         return encoder.eval().to(self.device)
 
     def prepare(self, frame: RGBD | np.ndarray) -> Cloud:
-        return prepare_checked(frame, self.processing)
+        return prepare_checked(frame, self.processing, self.preprocessor)
 
     def run(self, clouds: Sequence[Cloud], noise: np.ndarray) -> BatchOutput:
         noise = check_noise(noise, len(clouds), self.config)

@@ -1,0 +1,185 @@
+"""RGB-D preprocessing strategies side by side: open3d, exact (numpy replay), fast (torch).
+
+    python bench/preprocess_speed.py [--runs 3] [--rounds 3] [--every 1] [--threads 1] [--no-actions]
+
+Timing runs each strategy in its own process (open3d's OpenMP workers, which keep spinning
+after a call, would otherwise slow whatever runs next), the processes alternating for
+--rounds rounds; a frame's time is the median of all its runs. Prints (markdown): the CPU and
+load, per-frame medians and their ratios, bit-identity of exact against open3d on every
+frame (voxel rows and final cloud), synthetic [N, 6] clouds, and fast mode's deviation from
+exact in normalised actions through the eager model with the golden weights and the same noise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from common import cpu_summary, default_frames, golden_checkpoint, median
+from rise_serve.model import preprocess_open3d
+from rise_serve.model.backproject import backproject
+from rise_serve.model.checkpoint import load_policy
+from rise_serve.model.config import ProcessingConfig
+from rise_serve.model.inference import EagerPipeline, noise_from_seed
+from rise_serve.model.preprocess import make_preprocessor
+from rise_serve.model.voxel_grid import voxel_down_sample
+from rise_serve.protocol.recordings.reader import RecordedFrames
+
+STRATEGIES = ("open3d", "exact", "fast")
+CONFIG = ProcessingConfig()
+
+
+def timed(fn, *args) -> tuple[float, object]:
+    start = time.perf_counter()
+    out = fn(*args)
+    return (time.perf_counter() - start) * 1e3, out
+
+
+def time_child(strategy: str, folder: Path, indices: list[int], runs: int, threads: int) -> None:
+    """One process, one strategy: ms per run of every frame (after a warm-up), as JSON."""
+    torch.set_num_threads(threads)
+    frames = RecordedFrames(folder)
+    prep = make_preprocessor(strategy)
+    out = {}
+    for index in indices:
+        frame = frames.frame(index)
+        prep.frame(frame, CONFIG)
+        out[index] = [timed(prep.frame, frame, CONFIG)[0] for _ in range(runs)]
+    print(json.dumps(out))
+
+
+def frame_timings(folder: Path, indices: list[int], runs: int, rounds: int, threads: int) -> dict[str, list[float]]:
+    """Median ms per frame and strategy over `rounds` alternating processes of `runs` runs each."""
+    samples: dict[str, dict[int, list[float]]] = {name: {i: [] for i in indices} for name in STRATEGIES}
+    for _ in range(rounds):
+        for name in STRATEGIES:
+            args = ["--time-child", name, "--frames", str(folder), "--runs", str(runs), "--threads", str(threads)]
+            args += ["--indices", ",".join(map(str, indices))]
+            out = subprocess.run([sys.executable, __file__, *args], capture_output=True, text=True, check=True)
+            for index, values in json.loads(out.stdout.strip().splitlines()[-1]).items():
+                samples[name][int(index)].extend(values)
+    return {name: [median(samples[name][i]) for i in indices] for name in STRATEGIES}
+
+
+def bit_identity(frames: RecordedFrames, indices: list[int]) -> tuple[int, int]:
+    """(frames whose voxel rows match open3d bit for bit and in order, frames whose cloud does)."""
+    rows_equal = clouds_equal = 0
+    exact, reference = make_preprocessor("exact"), make_preprocessor("open3d")
+    for index in indices:
+        frame = frames.frame(index)
+        points, colors = backproject(frame, CONFIG.depth_trunc)
+        ours = voxel_down_sample(points, colors, CONFIG.voxel_size)
+        theirs = preprocess_open3d.down_sample(preprocess_open3d.rgbd_to_points(frame, CONFIG), CONFIG)
+        rows_equal += np.array_equal(ours.points, theirs[0]) and np.array_equal(ours.colors, theirs[1])
+        a, b = exact.frame(frame, CONFIG), reference.frame(frame, CONFIG)
+        clouds_equal += np.array_equal(a.feats, b.feats) and np.array_equal(a.coords, b.coords)
+    return rows_equal, clouds_equal
+
+
+def synthetic(runs: int) -> list[tuple[str, dict[str, float]]]:
+    rng = np.random.default_rng(0)
+    cases = [("10 k points, ~10 k voxels", 10_000, 0.3), ("200 k points, ~190 k voxels", 200_000, 0.3)]
+    cases += [("2 M points, ~50 k voxels (dense, random order)", 2_000_000, 0.03)]
+    out = []
+    for label, n, spread in cases:
+        cloud = np.concatenate([rng.normal(scale=spread, size=(n, 3)), rng.random((n, 3))], 1).astype(np.float32)
+        samples: dict[str, list[float]] = {name: [] for name in STRATEGIES}
+        for run in range(runs + 1):
+            for name in STRATEGIES:
+                ms, _ = timed(make_preprocessor(name).points, cloud, CONFIG)
+                if run:
+                    samples[name].append(ms)
+        out.append((label, {name: median(v) for name, v in samples.items()}))
+    return out
+
+
+def fast_deviation(frames: RecordedFrames, indices: list[int], ckpt: Path) -> list[tuple[int, float, int, int]]:
+    """Per frame: max |fast - exact| of the normalised actions (same weights, same noise), tokens."""
+    exact = EagerPipeline(load_policy(ckpt), CONFIG, preprocess="exact")
+    fast = EagerPipeline(exact.policy, CONFIG, preprocess="fast")
+    out = []
+    for index in indices:
+        frame = frames.frame(index)
+        noise = noise_from_seed(1000 + index, 20, 10)[None]
+        a = exact.run([exact.prepare(frame)], noise).chunks[0]
+        b = fast.run([fast.prepare(frame)], noise).chunks[0]
+        out.append(
+            (index, float(np.abs(a.actions_normalized - b.actions_normalized).max()), a.num_tokens, b.num_tokens)
+        )
+    return out
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--runs", type=int, default=3, help="timed runs per frame, strategy and round (after a warm-up)")
+    p.add_argument("--rounds", type=int, default=3, help="alternating rounds of one process per strategy")
+    p.add_argument("--every", type=int, default=1, help="use every k-th frame of the shared set")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (the fast strategy)")
+    p.add_argument("--frames", type=Path, default=None, help="recorded-frame folder (default: the shared set)")
+    p.add_argument("--ckpt", type=Path, default=Path("/tmp/rise-bench/golden.ckpt"))
+    p.add_argument("--no-actions", action="store_true", help="skip fast mode's action deviation")
+    p.add_argument("--time-child", help=argparse.SUPPRESS)
+    p.add_argument("--indices", help=argparse.SUPPRESS)
+    args = p.parse_args()
+    folder = args.frames or default_frames()
+    if args.time_child:
+        time_child(args.time_child, folder, [int(i) for i in args.indices.split(",")], args.runs, args.threads)
+        return
+    torch.set_num_threads(args.threads)
+    frames = RecordedFrames(folder)
+    indices = frames.indices[:: args.every]
+    print(f"CPU: {cpu_summary()}; torch threads {args.threads}; numpy single-threaded")
+    print(f"load average at start (1/5/15 min): {load_average()}")
+
+    per_frame = frame_timings(folder, indices, args.runs, args.rounds, args.threads)
+    total_runs = args.runs * args.rounds
+    print(f"\n### RGB-D frames ({len(indices)} frames, 1280x720): per-frame medians of {total_runs} runs, ms\n")
+    print("Each column on its own: median, min and max over the frames of the per-frame value.\n")
+    print("| over frames | open3d | exact | fast | open3d / exact | open3d / fast |")
+    print("|---|---|---|---|---|---|")
+    ratios_exact = [o / e for o, e in zip(per_frame["open3d"], per_frame["exact"], strict=True)]
+    ratios_fast = [o / f for o, f in zip(per_frame["open3d"], per_frame["fast"], strict=True)]
+    for label, pick in (("median", median), ("min", min), ("max", max)):
+        cells = [f"{pick(per_frame[name]):.1f}" for name in STRATEGIES]
+        print(f"| {label} | " + " | ".join(cells) + f" | {pick(ratios_exact):.2f}x | {pick(ratios_fast):.2f}x |")
+    print(
+        "\nopen3d / exact per frame: " + ", ".join(f"{i}: {r:.2f}" for i, r in zip(indices, ratios_exact, strict=True))
+    )
+
+    rows_equal, clouds_equal = bit_identity(frames, indices)
+    print(f"\nexact vs open3d, bit for bit and in order: voxel rows {rows_equal}/{len(indices)} frames, ", end="")
+    print(f"final clouds {clouds_equal}/{len(indices)} frames")
+
+    print("\n### Synthetic [N, 6] clouds (array path), median ms\n")
+    print("| cloud | open3d | exact | fast | open3d / exact |")
+    print("|---|---|---|---|---|")
+    for label, ms in synthetic(max(1, args.runs // 2)):
+        cells = " | ".join(f"{ms[name]:.1f}" for name in STRATEGIES)
+        print(f"| {label} | {cells} | {ms['open3d'] / ms['exact']:.2f}x |")
+
+    if not args.no_actions:
+        rows = fast_deviation(frames, indices, golden_checkpoint(args.ckpt))
+        worst = max(rows, key=lambda r: r[1])
+        print(
+            "\n### fast vs exact: max |difference| of the normalised actions, per frame (golden weights, same noise)\n"
+        )
+        print("frames: " + ", ".join(f"{i}: {d:.2e}" for i, d, _, _ in rows))
+        print(f"\nmax {worst[1]:.3e} (frame {worst[0]}), median {median([r[1] for r in rows]):.3e}; ", end="")
+        print(f"token counts equal on {sum(a == b for _, _, a, b in rows)}/{len(rows)} frames")
+    print(f"\nload average at end: {load_average()}")
+
+
+def load_average() -> str:
+    path = Path("/proc/loadavg")
+    return " ".join(path.read_text().split()[:3]) if path.exists() else "?"
+
+
+if __name__ == "__main__":
+    main()
