@@ -20,8 +20,9 @@ def collate(clouds: Sequence[Cloud], device: torch.device | str = "cpu") -> Spar
     if not clouds:
         raise ValueError("cannot collate an empty batch")
     batch = np.concatenate([np.full(len(c), i, dtype=np.int64) for i, c in enumerate(clouds)])
-    coords = np.concatenate([c.coords for c in clouds]).astype(np.int64)
-    coords = torch.from_numpy(np.concatenate([batch[:, None], coords], axis=1))
-    feats = torch.from_numpy(np.concatenate([c.feats for c in clouds]))
-    keep = quantize(coords).unique_rows
-    return SparseTensor.from_unique(coords[keep].to(device), feats[keep].to(device))
+    coords = np.concatenate([batch[:, None], np.concatenate([c.coords for c in clouds]).astype(np.int64)], axis=1)
+    feats = np.concatenate([c.feats for c in clouds])
+    # Duplicate removal runs where the network runs (plain torch on either device).
+    coords_t = torch.from_numpy(coords).to(device)
+    keep = quantize(coords_t).unique_rows
+    return SparseTensor.from_unique(coords_t[keep], torch.from_numpy(feats).to(device)[keep])

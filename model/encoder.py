@@ -30,7 +30,7 @@ class BasicBlock(nn.Module):
         self.norm1 = SparseBatchNorm(planes, momentum=bn_momentum)
         self.conv2 = SparseConv3d(planes, planes, kernel_size=3, stride=1)
         self.norm2 = SparseBatchNorm(planes, momentum=bn_momentum)
-        self.relu = SparseReLU()
+        self.relu = SparseReLU(inplace=True)  # its inputs are batch-norm outputs nothing else reads
         self.downsample = nn.Sequential(
             SparseConv3d(inplanes, planes, kernel_size=1, stride=stride),
             SparseBatchNorm(planes, momentum=bn_momentum),
@@ -40,7 +40,7 @@ class BasicBlock(nn.Module):
         out = self.relu(self.norm1(self.conv1(x)))
         out = self.norm2(self.conv2(out))
         residual = self.downsample(x)
-        return out.with_feats(torch.relu(out.feats + residual.feats))
+        return out.with_feats(torch.relu_(out.feats.add_(residual.feats)))
 
 
 class ResNet14(nn.Module):
@@ -50,7 +50,7 @@ class ResNet14(nn.Module):
         super().__init__()
         self.conv1 = SparseConv3d(in_channels, init_dim, kernel_size=3, stride=1)
         self.bn1 = SparseBatchNorm(init_dim, momentum=0.02)
-        self.relu = SparseReLU()
+        self.relu = SparseReLU(inplace=True)
         self.pool = SparsePool3d(kernel_size=2, stride=2, mode="sum")
         widths = (init_dim, *planes)
         self.layer1 = nn.Sequential(BasicBlock(widths[0], widths[1], stride=2))

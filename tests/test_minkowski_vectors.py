@@ -45,13 +45,18 @@ def test_offset_tables(shared, kernel_size):
     assert np.array_equal(kernel_offsets(kernel_size).numpy(), expected)
 
 
+STRATEGIES = ["dense", "pairs"]
+
+
+@pytest.mark.parametrize("strategy", STRATEGIES)
 @pytest.mark.parametrize("variant", VARIANTS)
 @pytest.mark.parametrize("name", ["conv_k3_s1", "conv_k3_s2", "conv_k2_s2", "conv_k1_s1"])
-def test_convolution(shared, name, variant):
+def test_convolution(shared, name, variant, strategy):
     d = load(shared, f"{name}_{variant}")
     k, s = int(d["kernel_size"]), int(d["stride"])
     for suffix, dtype, atol in (("_f64", torch.float64, 1e-12), ("", torch.float32, 2e-6)):
         conv = SparseConv3d(4, 8, kernel_size=k, stride=s).to(dtype)
+        conv.strategy = strategy
         assert tuple(conv.kernel.shape) == tuple(d["kernel_me_native_shape"])
         with torch.no_grad():
             conv.kernel.copy_(torch.from_numpy(d["kernel" + suffix]).reshape(conv.kernel.shape))
@@ -66,11 +71,13 @@ def test_convolution(shared, name, variant):
         np.testing.assert_allclose(out.feats.detach().numpy()[perm], d["out_F" + suffix], atol=atol, rtol=0)
 
 
+@pytest.mark.parametrize("strategy", STRATEGIES)
 @pytest.mark.parametrize("variant", VARIANTS)
-def test_chain_scales_offsets_by_tensor_stride(shared, variant):
+def test_chain_scales_offsets_by_tensor_stride(shared, variant, strategy):
     d = load(shared, f"conv_chain_k2s2_k3s1_{variant}")
     conv1 = SparseConv3d(4, 8, kernel_size=2, stride=2).double()
     conv2 = SparseConv3d(8, 8, kernel_size=3, stride=1).double()
+    conv1.strategy = conv2.strategy = strategy
     with torch.no_grad():
         conv1.kernel.copy_(torch.from_numpy(d["kernel1_f64"]))
         conv2.kernel.copy_(torch.from_numpy(d["kernel2_f64"]))

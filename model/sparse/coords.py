@@ -13,17 +13,18 @@ a million cells. Larger sets fall back to sorted keys and binary search.
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass
 
 import numpy as np
 import torch
+
+from .kernel_map import KernelMap, NeighbourTable, pairs_from_rows, symmetric_pairs, table_from_rows
 
 _COORD_BITS = 18
 _COORD_OFFSET = 1 << (_COORD_BITS - 1)
 _COORD_MASK = (1 << _COORD_BITS) - 1
 COORD_LIMIT = 1 << 16  # |x|, |y|, |z| in voxels; leaves room in each key field for offsets
 MAX_BATCH = 1 << (63 - 3 * _COORD_BITS)
-DENSE_GRID_MAX_CELLS = 1 << 24  # 64 MiB of int32
+DENSE_GRID_MAX_CELLS = 1 << 24  # 128 MiB of int64
 _GRID_PAD = 2  # cells of margin around the bounding box: covers k<=3 kernels at stride ratio <=2
 
 
@@ -72,90 +73,134 @@ def kernel_offsets(kernel_size: int) -> torch.Tensor:
 
 
 class CoordinateSet:
-    """The coordinates of one tensor stride and a structure to find rows by coordinate."""
+    """The coordinates of one tensor stride and a structure to find rows by coordinate.
+
+    With a dense grid, cell (b, x, y, z) of the padded bounding box sits at linear index
+    ((b * e0 + x) * e1 + y) * e2 + z: ascending linear index is lexicographic coordinate order.
+    """
 
     def __init__(self, coords: torch.Tensor, stride: int):
         self.coords = coords  # [N, 4] int64, spatial values are multiples of `stride`
         self.stride = stride
-        cells = coords[:, 1:] // stride
-        self._low = cells.min(0).values - _GRID_PAD if len(coords) else torch.zeros(3, dtype=torch.int64)
-        high = cells.max(0).values + _GRID_PAD if len(coords) else torch.zeros(3, dtype=torch.int64)
-        self._extent = high - self._low + 1
-        num_batches = int(coords[:, 0].max()) + 1 if len(coords) else 1
         self._grid: torch.Tensor | None = None
         self._sorted: tuple[torch.Tensor, torch.Tensor] | None = None
-        if num_batches * int(self._extent.prod()) <= DENSE_GRID_MAX_CELLS:
-            grid = torch.full((num_batches * int(self._extent.prod()),), -1, dtype=torch.int64, device=coords.device)
-            grid[self._linear(coords)] = torch.arange(len(coords), device=coords.device)
-            self._grid = grid
+        self._own_linear: torch.Tensor | None = None
+        if len(coords):
+            cells = coords[:, 1:] // stride
+            bounds = torch.cat((cells.min(0).values, cells.max(0).values, coords[:1, 0].new_tensor([0])))
+            bounds[6] = coords[:, 0].max()
+            values = bounds.tolist()  # one device sync for all bounds
+            self._low = [v - _GRID_PAD for v in values[:3]]
+            self._extent = [hi + _GRID_PAD - lo + 1 for lo, hi in zip(self._low, values[3:6], strict=True)]
+            self._batches = values[6] + 1
         else:
-            keys, rows = torch.sort(pack_keys(coords))
-            self._sorted = (keys, rows)
+            self._low, self._extent, self._batches = [0, 0, 0], [1, 1, 1], 1
+        if self._cells() <= DENSE_GRID_MAX_CELLS:
+            grid = torch.full((self._cells(),), len(coords), dtype=torch.int64, device=coords.device)
+            grid[self.linear()] = torch.arange(len(coords), device=coords.device)
+            self._grid = grid
+
+    @classmethod
+    def _from_grid(
+        cls, coords: torch.Tensor, stride: int, low: list[int], extent: list[int], batches: int, grid: torch.Tensor
+    ) -> CoordinateSet:
+        self = cls.__new__(cls)
+        self.coords, self.stride = coords, stride
+        self._low, self._extent, self._batches = low, extent, batches
+        self._grid, self._sorted, self._own_linear = grid, None, None
+        return self
 
     def __len__(self) -> int:
         return int(self.coords.shape[0])
 
+    def _cells(self) -> int:
+        return self._batches * self._extent[0] * self._extent[1] * self._extent[2]
+
     def _linear(self, coords: torch.Tensor) -> torch.Tensor:
-        rel = coords[:, 1:] // self.stride - self._low
-        e0, e1, e2 = (int(v) for v in self._extent)
-        return ((coords[:, 0] * e0 + rel[:, 0]) * e1 + rel[:, 1]) * e2 + rel[:, 2]
+        rel = coords[:, 1:] // self.stride
+        e0, e1, e2 = self._extent
+        x0, y0, z0 = self._low
+        return ((coords[:, 0] * e0 + (rel[:, 0] - x0)) * e1 + (rel[:, 1] - y0)) * e2 + (rel[:, 2] - z0)
 
-    def lookup(self, base: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
-        """rows[i, k] = row of coordinate base[i] + (0, offsets[k]), or -1 if absent.
+    def linear(self) -> torch.Tensor:
+        """Grid index of every row (cached)."""
+        if self._own_linear is None:
+            self._own_linear = self._linear(self.coords)
+        return self._own_linear
 
-        base: [M, 4] coordinates, spatially multiples of this set's stride;
-        offsets: [K, 3] voxel offsets, multiples of this set's stride.
+    def lookup(self, base: CoordinateSet, offsets: torch.Tensor, offset_major: bool = True) -> torch.Tensor:
+        """rows[k, i] = row of coordinate base.coords[i] + (0, offsets[k]), or len(self) if absent.
+
+        base: a set at this stride or a multiple of it; offsets: [K, 3] voxel offsets,
+        multiples of this set's stride. Offset-major [K, M] keeps each offset's rows together
+        (for pair lists); offset_major=False gives [M, K], each output's neighbours together
+        (for a dense gather). len(self) is the index of a padding row after the last row.
         """
+        shape = (len(offsets), len(base)) if offset_major else (len(base), len(offsets))
         if len(self) == 0 or len(base) == 0:
-            return torch.full((len(base), len(offsets)), -1, dtype=torch.int64, device=base.device)
+            return torch.full(shape, len(self), dtype=torch.int64, device=base.coords.device)
         if self._grid is not None and self._fits(base, offsets):
-            e1, e2 = int(self._extent[1]), int(self._extent[2])
+            _, e1, e2 = self._extent
             step = offsets // self.stride
             delta = (step[:, 0] * e1 + step[:, 1]) * e2 + step[:, 2]
-            return self._grid[self._linear(base).unsqueeze(1) + delta.unsqueeze(0)]
-        return self._search(base, offsets)
+            at = base.linear() if base is self else self._linear(base.coords)
+            query = delta.unsqueeze(1) + at.unsqueeze(0) if offset_major else at.unsqueeze(1) + delta.unsqueeze(0)
+            return self._grid.index_select(0, query.reshape(-1)).reshape(shape)
+        rows = self._search(base.coords, offsets)
+        return rows if offset_major else rows.t().contiguous()
 
-    def _fits(self, base: torch.Tensor, offsets: torch.Tensor) -> bool:
-        cells = base[:, 1:] // self.stride
-        step = offsets // self.stride
-        low = cells.min(0).values + step.min(0).values
-        high = cells.max(0).values + step.max(0).values
-        return bool((low >= self._low).all() and (high < self._low + self._extent).all())
+    def _fits(self, base: CoordinateSet, offsets: torch.Tensor) -> bool:
+        # The base set's padded box, in this set's cells, bounds every query without a pass over the rows.
+        ratio = base.stride // self.stride
+        steps = (offsets // self.stride).tolist()
+        for axis in range(3):
+            low = (base._low[axis] + _GRID_PAD) * ratio + min(s[axis] for s in steps)
+            high = (base._low[axis] + base._extent[axis] - 1 - _GRID_PAD) * ratio + max(s[axis] for s in steps)
+            if low < self._low[axis] or high >= self._low[axis] + self._extent[axis]:
+                return False
+        return True
+
+    def coarsened(self, out_stride: int) -> tuple[CoordinateSet, torch.Tensor] | None:
+        """The set of floor(c / out_stride) * out_stride in lexicographic order, and each row's row in it.
+
+        Marks the coarse cells in a grid instead of sorting keys; None without a grid.
+        """
+        ratio = out_stride // self.stride
+        if self._grid is None or not len(self) or out_stride % self.stride:
+            return None
+        low = [(lo + _GRID_PAD) // ratio - _GRID_PAD for lo in self._low]
+        high = [(lo + e - 1 - _GRID_PAD) // ratio + _GRID_PAD for lo, e in zip(self._low, self._extent, strict=True)]
+        extent = [hi - lo + 1 for lo, hi in zip(low, high, strict=True)]
+        device = self.coords.device
+        coarse = CoordinateSet._from_grid(self.coords[:0], out_stride, low, extent, self._batches, self._grid[:0])
+        at = coarse._linear(self.coords)
+        occupied = torch.zeros(coarse._cells(), dtype=torch.bool, device=device)
+        occupied[at] = True
+        cells = occupied.nonzero().squeeze(1)  # ascending linear index = lexicographic order
+        grid = torch.full((coarse._cells(),), len(cells), dtype=torch.int64, device=device)
+        grid[cells] = torch.arange(len(cells), device=device)
+        e0, e1, e2 = extent
+        z, rest = cells % e2, cells // e2
+        y, rest = rest % e1, rest // e1
+        x, b = rest % e0, rest // e0
+        spatial = torch.stack((x + low[0], y + low[1], z + low[2]), dim=1) * out_stride
+        coords = torch.cat((b.unsqueeze(1), spatial), dim=1)
+        return CoordinateSet._from_grid(coords, out_stride, low, extent, self._batches, grid), grid[at]
 
     def _search(self, base: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
         if self._sorted is None:
             self._sorted = torch.sort(pack_keys(self.coords))
         keys, rows = self._sorted
         delta = (offsets[:, 0] << (2 * _COORD_BITS)) + (offsets[:, 1] << _COORD_BITS) + offsets[:, 2]
-        query = (pack_keys(base).unsqueeze(1) + delta.unsqueeze(0)).reshape(-1)
+        query = (delta.unsqueeze(1) + pack_keys(base).unsqueeze(0)).reshape(-1)
         if query.device.type == "cpu":
             # numpy's binary search is about 3x faster than torch's for int64 on CPU.
             pos = torch.from_numpy(np.searchsorted(keys.numpy(), query.numpy()))
         else:
             pos = torch.searchsorted(keys, query)
         pos = pos.clamp_(max=len(keys) - 1)
-        found = torch.where(keys[pos] == query, rows[pos], torch.full_like(pos, -1))
-        return found.reshape(len(base), len(offsets))
-
-
-@dataclass(frozen=True)
-class KernelMap:
-    """neighbours[u, j] = input row at output u + offset_{offsets[j]} * in_stride, or `num_in`.
-
-    Only kernel offsets that connect at least one pair are kept (`offsets` lists their
-    kernel indices): at coarse strides most offsets connect nothing, and skipping them
-    skips their share of the matrix multiply. `num_in` doubles as the index of an
-    all-zero padding row, so a convolution is one gather and one matrix multiply.
-    """
-
-    neighbours: torch.Tensor  # [N_out, K_active] int64
-    offsets: torch.Tensor  # [K_active] int64 kernel indices
-    num_in: int
-    kernel_volume: int
-
-    @property
-    def num_out(self) -> int:
-        return int(self.neighbours.shape[0])
+        found = torch.where(keys[pos] == query, rows[pos], torch.full_like(pos, len(keys)))
+        return found.reshape(len(offsets), len(base))
 
 
 class CoordinateManager:
@@ -167,6 +212,7 @@ class CoordinateManager:
         self._sets: dict[int, CoordinateSet] = {1: CoordinateSet(coords, 1)}
         self._inverse: dict[tuple[int, int], torch.Tensor] = {}
         self._maps: dict[tuple[int, int, int], KernelMap] = {}
+        self._tables: dict[tuple[int, int, int], NeighbourTable] = {}
 
     def coordinates(self, stride: int) -> CoordinateSet:
         return self._sets[stride]
@@ -179,26 +225,51 @@ class CoordinateManager:
         any fixed order gives the same convolution), which keeps each sample's rows together.
         """
         if (in_stride, out_stride) not in self._inverse:
-            coords = self._sets[in_stride].coords.clone()
-            coords[:, 1:] = torch.div(coords[:, 1:], out_stride, rounding_mode="floor") * out_stride
-            unique_keys, inverse = torch.unique(pack_keys(coords), sorted=True, return_inverse=True)
-            if out_stride not in self._sets:
-                self._sets[out_stride] = CoordinateSet(unpack_keys(unique_keys), out_stride)
-            self._inverse[(in_stride, out_stride)] = inverse
+            source = self._sets[in_stride]
+            coarse = source.coarsened(out_stride)
+            if coarse is None:
+                coords = source.coords.clone()
+                coords[:, 1:] = torch.div(coords[:, 1:], out_stride, rounding_mode="floor") * out_stride
+                unique_keys, inverse = torch.unique(pack_keys(coords), sorted=True, return_inverse=True)
+                coarse = (CoordinateSet(unpack_keys(unique_keys), out_stride), inverse)
+            self._sets.setdefault(out_stride, coarse[0])
+            self._inverse[(in_stride, out_stride)] = coarse[1]
         return self._sets[out_stride], self._inverse[(in_stride, out_stride)]
 
     def kernel_map(self, in_stride: int, out_stride: int, kernel_size: int) -> KernelMap:
-        """Output u reads input u + offset_k * in_stride (a cross-correlation, as in ME)."""
+        """Pair lists: output u reads input u + offset_k * in_stride (a cross-correlation, as in ME).
+
+        Built once per (strides, kernel size) and cached. A 1x1 strided map is the centre block
+        of the 3x3x3 map between the same strides when that one exists (a ResNet block builds
+        its 3x3x3 map first); a stride-1 map of an odd kernel looks up only half its offsets.
+        """
         cache_key = (in_stride, out_stride, kernel_size)
         if cache_key not in self._maps:
-            source = self._sets[in_stride]
-            target = source if out_stride == in_stride else self.strided(in_stride, out_stride)[0]
-            offsets = kernel_offsets(kernel_size).to(source.coords.device) * in_stride
-            rows = source.lookup(target.coords, offsets)
-            active = (rows >= 0).any(0).nonzero().flatten()
-            rows = rows[:, active]
-            neighbours = torch.where(rows >= 0, rows, torch.full_like(rows, len(source)))
-            self._maps[cache_key] = KernelMap(
-                neighbours=neighbours, offsets=active, num_in=len(source), kernel_volume=len(offsets)
-            )
+            self._maps[cache_key] = self._build_map(in_stride, out_stride, kernel_size)
         return self._maps[cache_key]
+
+    def neighbour_table(self, in_stride: int, out_stride: int, kernel_size: int) -> NeighbourTable:
+        """The same map as one [N_out, K] table of input rows, for a dense gather (cached)."""
+        cache_key = (in_stride, out_stride, kernel_size)
+        if cache_key not in self._tables:
+            source, target = self._source_target(in_stride, out_stride)
+            offsets = kernel_offsets(kernel_size).to(source.coords.device) * in_stride
+            self._tables[cache_key] = table_from_rows(source.lookup(target, offsets, offset_major=False), len(source))
+        return self._tables[cache_key]
+
+    def _source_target(self, in_stride: int, out_stride: int) -> tuple[CoordinateSet, CoordinateSet]:
+        source = self._sets[in_stride]
+        return source, source if out_stride == in_stride else self.strided(in_stride, out_stride)[0]
+
+    def _build_map(self, in_stride: int, out_stride: int, kernel_size: int) -> KernelMap:
+        source, target = self._source_target(in_stride, out_stride)
+        volume = kernel_size**3
+        wider = self._maps.get((in_stride, out_stride, 3))
+        if kernel_size == 1 and wider is not None:
+            return wider.restricted_to(wider.kernel_volume // 2, volume)
+        offsets = kernel_offsets(kernel_size).to(source.coords.device) * in_stride
+        if target is source and kernel_size % 2 and len(source):
+            upper = list(range(volume // 2 + 1, volume))
+            half = source.lookup(source, offsets[upper]) if upper else offsets.new_zeros((0, len(source)))
+            return symmetric_pairs(half, upper, len(source), volume)
+        return pairs_from_rows(source.lookup(target, offsets), list(range(volume)), len(source), volume)

@@ -13,6 +13,7 @@ from typing import ClassVar
 import torch
 from torch import nn
 
+from .conv import sparse_conv
 from .tensor import SparseTensor
 
 
@@ -27,6 +28,7 @@ class SparseConv3d(nn.Module):
         super().__init__()
         self.in_channels, self.out_channels = in_channels, out_channels
         self.kernel_size, self.stride = kernel_size, stride
+        self.strategy = "auto"  # see `conv.STRATEGIES`; not part of the state_dict
         volume = kernel_size**3
         self.is_matmul = volume == 1 and stride == 1
         shape = (in_channels, out_channels) if self.is_matmul else (volume, in_channels, out_channels)
@@ -43,11 +45,7 @@ class SparseConv3d(nn.Module):
             out_stride = x.stride
         else:
             out_stride = x.stride * self.stride
-            kmap = x.manager.kernel_map(x.stride, out_stride, self.kernel_size)
-            padded = torch.cat((x.feats, x.feats.new_zeros(1, self.in_channels)))
-            gathered = padded.index_select(0, kmap.neighbours.reshape(-1)).reshape(kmap.num_out, -1)  # [N_out, K * in]
-            kernel = self.kernel if len(kmap.offsets) == kmap.kernel_volume else self.kernel[kmap.offsets]
-            out = gathered @ kernel.reshape(-1, self.out_channels)
+            out = sparse_conv(self.strategy, x, out_stride, self.kernel_size, self.kernel)
         if self.bias is not None:
             out = out + self.bias
         return x.with_feats(out, out_stride)
@@ -78,13 +76,9 @@ class SparsePool3d(nn.Module):
             out = x.feats.new_zeros(len(out_set), x.feats.shape[1]).index_add_(0, inverse, x.feats)
             return x.with_feats(out, out_stride)
         kmap = x.manager.kernel_map(x.stride, out_stride, self.kernel_size)
-        present = kmap.neighbours < kmap.num_in
-        out_rows = torch.arange(kmap.num_out, device=x.feats.device).unsqueeze(1).expand_as(present)[present]
-        index = out_rows.unsqueeze(1).expand(-1, x.feats.shape[1])
+        index = kmap.out_rows.unsqueeze(1).expand(-1, x.feats.shape[1])
         out = x.feats.new_zeros(kmap.num_out, x.feats.shape[1])
-        out = out.scatter_reduce(
-            0, index, x.feats[kmap.neighbours[present]], self._REDUCE[self.mode], include_self=False
-        )
+        out = out.scatter_reduce(0, index, x.feats[kmap.in_rows], self._REDUCE[self.mode], include_self=False)
         return x.with_feats(out, out_stride)
 
 
@@ -100,8 +94,14 @@ class SparseBatchNorm(nn.Module):
 
 
 class SparseReLU(nn.Module):
+    """ReLU of the features; `inplace` overwrites the input's features (as nn.ReLU(inplace=True))."""
+
+    def __init__(self, inplace: bool = False):
+        super().__init__()
+        self.inplace = inplace
+
     def forward(self, x: SparseTensor) -> SparseTensor:
-        return x.with_feats(torch.relu(x.feats))
+        return x.with_feats(torch.relu_(x.feats) if self.inplace else torch.relu(x.feats))
 
 
 def global_avg_pool(x: SparseTensor, batch_size: int) -> torch.Tensor:

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .coords import pack_keys
+from .coords import DENSE_GRID_MAX_CELLS, pack_keys
 
 
 @dataclass(frozen=True)
@@ -28,6 +28,12 @@ def quantize(coords: torch.Tensor) -> Quantization:
     and `ME.utils.sparse_quantize(return_index=True)` do; which duplicate survives changes
     the features fed to the network, so the rule must be exact.
     """
+    if len(coords) == 0:
+        empty = torch.zeros(0, dtype=torch.int64, device=coords.device)
+        return Quantization(unique_rows=empty, inverse=empty)
+    cells = _grid_cells(coords)
+    if cells is not None:
+        return _quantize_on_grid(*cells)
     keys = pack_keys(coords)
     sorted_keys, order = torch.sort(keys, stable=True)
     group_start = torch.ones_like(sorted_keys, dtype=torch.bool)
@@ -39,6 +45,31 @@ def quantize(coords: torch.Tensor) -> Quantization:
     inverse = torch.empty_like(keys)
     inverse[order] = appearance_rank[group_id]
     return Quantization(unique_rows=torch.sort(first_in_group).values, inverse=inverse)
+
+
+def _grid_cells(coords: torch.Tensor) -> tuple[torch.Tensor, int] | None:
+    """Each row's index in a dense grid over the coordinates' bounding box, if that grid is small."""
+    c = coords.to(torch.int64)
+    low, high = c.min(0).values, c.max(0).values
+    extent = (high - low + 1).tolist()
+    cells = 1
+    for e in extent:
+        cells *= e
+    if cells > DENSE_GRID_MAX_CELLS:
+        return None
+    rel = c - low
+    return ((rel[:, 0] * extent[1] + rel[:, 1]) * extent[2] + rel[:, 2]) * extent[3] + rel[:, 3], cells
+
+
+def _quantize_on_grid(cell: torch.Tensor, cells: int) -> Quantization:
+    """First occurrence per cell as the smallest row index that lands there (no sort)."""
+    rows = torch.arange(len(cell), device=cell.device)
+    first = torch.full((cells,), len(cell), dtype=torch.int64, device=cell.device)
+    first.scatter_reduce_(0, cell, rows, "amin")
+    first_of_row = first.index_select(0, cell)
+    is_first = first_of_row == rows
+    rank = torch.cumsum(is_first, 0) - 1
+    return Quantization(unique_rows=is_first.nonzero().squeeze(1), inverse=rank.index_select(0, first_of_row))
 
 
 def average_duplicates(feats: torch.Tensor, quantization: Quantization) -> torch.Tensor:

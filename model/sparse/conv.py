@@ -1,0 +1,63 @@
+"""How a sparse convolution does its multiply-adds over a kernel map: named strategies.
+
+    dense  gather every output's neighbours (zeros where absent) into one [N_out, K*C_in]
+           matrix, then one matrix multiply. Simple and deterministic everywhere; it multiplies
+           the zeros of missing neighbours too (the maps of real clouds are 26-49 % full).
+    pairs  gather-GEMM-scatter per kernel offset (MinkowskiEngine / spconv style): only the
+           pairs present are multiplied. The scatter is `index_add_`, which is deterministic
+           on the CPU but uses atomics on CUDA, so it is the CPU default only.
+    auto   pairs on the CPU for convolutions with >= 32 input channels, dense otherwise.
+
+Both give the same sums in a different order (float32 rounding apart).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .kernel_map import KernelMap, NeighbourTable
+from .tensor import SparseTensor
+
+
+def dense_conv(feats: torch.Tensor, table: NeighbourTable, kernel: torch.Tensor) -> torch.Tensor:
+    """feats [N_in, C_in], kernel [K, C_in, C_out] -> [N_out, C_out] through one gather."""
+    if not table.offsets:
+        return feats.new_zeros(table.num_out, kernel.shape[-1])
+    padded = torch.cat((feats, feats.new_zeros(1, feats.shape[1])))
+    gathered = padded.index_select(0, table.neighbours.reshape(-1)).reshape(table.num_out, -1)
+    weights = kernel if table.offsets == tuple(range(len(kernel))) else kernel[list(table.offsets)]
+    return gathered @ weights.reshape(-1, kernel.shape[-1])
+
+
+def pair_conv(feats: torch.Tensor, kmap: KernelMap, kernel: torch.Tensor) -> torch.Tensor:
+    """Per kernel offset: gather its input rows, multiply by its weights, add into its outputs."""
+    blocks = kmap.blocks()
+    if kmap.identity_block is not None:
+        out = feats @ kernel[blocks[kmap.identity_block][0]]  # every row reads itself: no gather, no scatter
+    else:
+        out = feats.new_zeros(kmap.num_out, kernel.shape[-1])
+    gathered = feats.index_select(0, kmap.in_rows)
+    for j, (offset, rows) in enumerate(blocks):
+        if j != kmap.identity_block:
+            out = out.index_add_(0, kmap.out_rows[rows], gathered[rows] @ kernel[offset])
+    return out
+
+
+STRATEGIES = ("auto", "dense", "pairs")
+# Below this many input channels the per-offset scatter of C_out-wide rows costs more than
+# the dense gather's extra multiply-adds (the 6-channel stem: measured in bench/encoder_speed.py).
+PAIRS_MIN_IN_CHANNELS = 32
+
+
+def sparse_conv(
+    strategy: str, x: SparseTensor, out_stride: int, kernel_size: int, kernel: torch.Tensor
+) -> torch.Tensor:
+    """Features of the convolution of `x` at `out_stride`, computed with the named strategy."""
+    if strategy == "auto":
+        on_cpu = x.feats.device.type == "cpu"
+        strategy = "pairs" if on_cpu and kernel.shape[1] >= PAIRS_MIN_IN_CHANNELS else "dense"
+    if strategy == "pairs":
+        return pair_conv(x.feats, x.manager.kernel_map(x.stride, out_stride, kernel_size), kernel)
+    if strategy == "dense":
+        return dense_conv(x.feats, x.manager.neighbour_table(x.stride, out_stride, kernel_size), kernel)
+    raise ValueError(f"sparse convolution strategy must be one of {STRATEGIES}, got {strategy!r}")

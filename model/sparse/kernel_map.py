@@ -1,0 +1,140 @@
+"""Kernel maps: which input row each output row reads through each kernel offset.
+
+Two forms of the same map, each built straight from grid lookups:
+
+* `KernelMap`, pair lists with one block per kernel offset that connects anything:
+  `in_rows[i]` feeds `out_rows[i]` through offset `offsets[j]` for i in block j. The maps of
+  a real cloud are 26-49 % full, so a convolution over the pairs does well under half the
+  multiply-adds of a dense gather that pads missing neighbours with zeros.
+* `NeighbourTable`, [N_out, K] input rows with `num_in` (a zero padding row) where absent:
+  what a dense gather needs.
+
+Everything here is plain torch on the coordinates' device, so it runs on CPU and CUDA.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+
+@dataclass(frozen=True)
+class KernelMap:
+    """Pairs (input row, output row) grouped by kernel offset.
+
+    offsets: kernel indices of the blocks, in block order (offsets without pairs are left out).
+    counts: pairs per block, as Python ints so that blocks are sliced without a device sync.
+    identity_block: the block whose pairs are (r, r) for every row r (the centre offset of a
+        stride-1 convolution), or None; a convolution can apply it as one plain matmul.
+    """
+
+    in_rows: torch.Tensor  # [P] int64
+    out_rows: torch.Tensor  # [P] int64
+    offsets: tuple[int, ...]
+    counts: tuple[int, ...]
+    num_in: int
+    num_out: int
+    kernel_volume: int
+    identity_block: int | None = None
+
+    @property
+    def num_pairs(self) -> int:
+        return int(self.in_rows.shape[0])
+
+    def blocks(self) -> list[tuple[int, slice]]:
+        """(kernel index, slice of the pair lists) per block."""
+        out, start = [], 0
+        for offset, count in zip(self.offsets, self.counts, strict=True):
+            out.append((offset, slice(start, start + count)))
+            start += count
+        return out
+
+    def restricted_to(self, offset: int, kernel_volume: int) -> KernelMap:
+        """The map of a smaller kernel that keeps only `offset` (e.g. a 1x1 strided conv from a 3x3x3 one)."""
+        for j, (kernel_index, rows) in enumerate(self.blocks()):
+            if kernel_index == offset:
+                return KernelMap(
+                    self.in_rows[rows],
+                    self.out_rows[rows],
+                    (0,),
+                    (self.counts[j],),
+                    self.num_in,
+                    self.num_out,
+                    kernel_volume,
+                    0 if self.identity_block == j else None,
+                )
+        empty = self.in_rows[:0]
+        return KernelMap(empty, empty, (), (), self.num_in, self.num_out, kernel_volume)
+
+
+@dataclass(frozen=True)
+class NeighbourTable:
+    """neighbours[u, j] = input row at output u + offset `offsets[j]`, or `num_in` if absent."""
+
+    neighbours: torch.Tensor  # [N_out, len(offsets)] int64
+    offsets: tuple[int, ...]
+    counts: tuple[int, ...]  # pairs present per column
+    num_in: int
+
+    @property
+    def num_out(self) -> int:
+        return int(self.neighbours.shape[0])
+
+
+def table_from_rows(rows: torch.Tensor, num_in: int) -> NeighbourTable:
+    """Table from an output-major lookup rows[u, k] (`num_in` where absent), empty offsets dropped."""
+    counts = (rows < num_in).sum(0).tolist()
+    kept = [k for k, c in enumerate(counts) if c]
+    if len(kept) < len(counts):
+        rows = rows[:, kept]
+    return NeighbourTable(rows, tuple(kept), tuple(counts[k] for k in kept), num_in)
+
+
+def pairs_from_rows(rows: torch.Tensor, offsets: list[int], num_in: int, kernel_volume: int) -> KernelMap:
+    """Pairs from an offset-major lookup rows[j, u] = input row at output u + offset j (`num_in` if absent)."""
+    num_out = int(rows.shape[1])
+    flat = rows.reshape(-1)
+    hit = (flat < num_in).nonzero().squeeze(1)  # ascending: block by block, outputs ascending inside
+    block = torch.div(hit, max(num_out, 1), rounding_mode="floor")
+    counts = torch.bincount(block, minlength=len(offsets)).tolist()
+    kept = [j for j, c in enumerate(counts) if c]
+    return KernelMap(
+        in_rows=flat.index_select(0, hit),
+        out_rows=hit - block * num_out,
+        offsets=tuple(offsets[j] for j in kept),
+        counts=tuple(counts[j] for j in kept),
+        num_in=num_in,
+        num_out=num_out,
+        kernel_volume=kernel_volume,
+    )
+
+
+def symmetric_pairs(half_rows: torch.Tensor, half_offsets: list[int], num_rows: int, kernel_volume: int) -> KernelMap:
+    """Stride-1 map of an odd kernel from the lookups of its positive half only.
+
+    With the same coordinates in and out, u reads v through offset o exactly when v reads u
+    through -o, so the negative half is the positive half with the pair lists swapped; the
+    centre offset pairs every row with itself. Kernel index k and K-1-k are opposite offsets.
+    half_rows[j, u]: the row at u + offset half_offsets[j] (all indices above the centre).
+    """
+    positive = pairs_from_rows(half_rows, half_offsets, num_rows, kernel_volume)
+    centre = kernel_volume // 2
+    ident = torch.arange(num_rows, device=half_rows.device)
+    blocks = positive.blocks()
+    # Negative offsets first, in ascending kernel index (the positive half read backwards),
+    # then the centre, then the positive half: every block in ascending kernel index.
+    in_parts = [positive.out_rows[rows] for _, rows in reversed(blocks)] + [ident, positive.in_rows]
+    out_parts = [positive.in_rows[rows] for _, rows in reversed(blocks)] + [ident, positive.out_rows]
+    offsets = (*(kernel_volume - 1 - k for k, _ in reversed(blocks)), centre, *positive.offsets)
+    counts = (*reversed(positive.counts), num_rows, *positive.counts)
+    return KernelMap(
+        in_rows=torch.cat(in_parts),
+        out_rows=torch.cat(out_parts),
+        offsets=offsets,
+        counts=counts,
+        num_in=num_rows,
+        num_out=num_rows,
+        kernel_volume=kernel_volume,
+        identity_block=len(blocks),
+    )
