@@ -3,6 +3,8 @@
     model.rise/
       manifest.json      format version, configuration, hashes, versions, parity report
       encoder.pt         sparse encoder state_dict (plain tensors; torch.load(weights_only=True))
+      torch.pt           every other weight of the policy, for the PyTorch (CUDA) pipeline; bundles
+                         from before it existed lack it and serve through ONNX Runtime only
       transformer.onnx   tokens, pos, padding_mask -> readout
       diffusion.onnx     readout, noise -> normalised actions (all DDIM steps)   [design "unrolled"]
       unet.onnx          sample, timestep, readout -> eps (DDIM loop in the runtime) [design "step"]
@@ -24,6 +26,8 @@ BUNDLE_FORMAT = "rise-bundle"
 BUNDLE_FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
 ENCODER_FILE = "encoder.pt"
+TORCH_FILE = "torch.pt"
+ENCODER_PREFIX = "sparse_encoder."  # the policy's keys that encoder.pt holds, without this prefix
 TRANSFORMER_FILE = "transformer.onnx"
 DIFFUSION_FILES = {"unrolled": "diffusion.onnx", "step": "unet.onnx"}
 

@@ -25,6 +25,8 @@ from .bundle import (
     BUNDLE_FORMAT_VERSION,
     DIFFUSION_FILES,
     ENCODER_FILE,
+    ENCODER_PREFIX,
+    TORCH_FILE,
     TRANSFORMER_FILE,
     Bundle,
     load_bundle,
@@ -140,6 +142,10 @@ def export_bundle(
             with bar.stage("writing encoder weights"):
                 encoder_state = {k: v.detach().clone() for k, v in policy.sparse_encoder.state_dict().items()}
                 torch.save(encoder_state, work / ENCODER_FILE)
+                rest = {
+                    k: v.detach().clone() for k, v in policy.state_dict().items() if not k.startswith(ENCODER_PREFIX)
+                }
+                torch.save(rest, work / TORCH_FILE)
             config = policy.config
             batch, tokens, width = 2, 40, config.hidden_dim  # batch > 1 so nothing specialises on size 1
             with bar.stage("exporting transformer"):
@@ -186,7 +192,7 @@ def export_bundle(
         with bar.stage("verifying parity"):
             files = {
                 name: {"sha256": sha256_file(work / name), "bytes": (work / name).stat().st_size}
-                for name in (ENCODER_FILE, TRANSFORMER_FILE, diffusion_file)
+                for name in (ENCODER_FILE, TORCH_FILE, TRANSFORMER_FILE, diffusion_file)
             }
             manifest = _manifest(policy, settings, checkpoint, checkpoint_sha256, files)
             write_manifest(work, manifest)

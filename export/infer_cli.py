@@ -15,10 +15,12 @@ from ..model.checkpoint import CheckpointError, load_policy
 from ..model.config import processing_preset
 from ..model.inference import EagerPipeline, Pipeline, noise_from_seed
 from ..model.policy import EmptyCloudError
+from .backends import create_pipeline
 from .bundle import BundleError, is_bundle
 from .cache import resolve_bundle
+from .devices import DEVICES, DeviceError, require_device
 from .exporter import ExportError, ExportSettings
-from .runtime import OnnxPipeline, RuntimeOptions
+from .runtime import RuntimeOptions
 
 DESCRIPTION = """\
 Run a RISE checkpoint on one RGB-D frame (or a point cloud) and write the action chunk.
@@ -47,10 +49,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ckpt", required=True, type=Path, help="official RISE checkpoint, or a bundle directory")
     p.add_argument(
         "--engine",
-        choices=("onnx", "eager"),
+        choices=("onnx", "torch", "eager"),
         default="onnx",
-        help="onnx: exported bundle (default); eager: the PyTorch model (reference)",
+        help="onnx: exported bundle (default); torch: the bundle in PyTorch (CUDA graphs on cuda); "
+        "eager: the PyTorch model (reference)",
     )
+    p.add_argument("--device", choices=DEVICES, default="cpu", help="inference device (default cpu)")
     source = p.add_mutually_exclusive_group(required=True)
     source.add_argument("--frames", type=Path, help="recorded-frame folder (color/, depth/, intrinsics.json)")
     source.add_argument("--cloud", type=Path, help="float32 [N, 6] .npy: camera-frame xyz metres + rgb in [0, 1]")
@@ -70,6 +74,10 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+# What a user can fix (a wrong path, file, device or argument): one line on stderr, exit code 2.
+USER_ERRORS = (CheckpointError, BundleError, DeviceError, ExportError, EmptyCloudError, FileNotFoundError, ValueError)
+
+
 def load_noise(path: Path, horizon: int, action_dim: int) -> np.ndarray:
     noise = np.load(path)
     if noise.ndim == 3 and noise.shape[0] == 1:
@@ -87,10 +95,12 @@ def build_pipeline(args: argparse.Namespace) -> Pipeline:
         if args.threads:
             torch.set_num_threads(args.threads)
         overrides = {k: v for k, v in (("nheads", args.nheads), ("num_action", args.num_action)) if v is not None}
-        return EagerPipeline(load_policy(args.ckpt, **overrides), processing_preset(preset))
+        device = require_device(args.device)
+        return EagerPipeline(load_policy(args.ckpt, **overrides), processing_preset(preset), str(device))
+    options = RuntimeOptions(device=args.device, threads=args.threads, backend=args.engine)
+    require_device(options.device)  # before a first-use export, which takes a while
     settings = ExportSettings(preset=preset, nheads=args.nheads, num_action=args.num_action)
-    bundle = resolve_bundle(args.ckpt, settings, progress=sys.stderr.isatty())
-    return OnnxPipeline(bundle, RuntimeOptions(threads=args.threads))
+    return create_pipeline(resolve_bundle(args.ckpt, settings, progress=sys.stderr.isatty()), options)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -112,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
         cloud = pipeline.prepare(source)
         preprocess_ms = (time.perf_counter() - start) * 1e3
         out = pipeline.run([cloud], noise[None])
-    except (CheckpointError, BundleError, ExportError, EmptyCloudError, FileNotFoundError, ValueError) as exc:
+    except USER_ERRORS as exc:
         print(f"rise-infer: error: {exc}", file=sys.stderr)
         return 2
     chunk = out.chunks[0]

@@ -21,7 +21,9 @@ from ..model.inference import BatchOutput, Chunk, StageTimes, Stopwatch, check_n
 from ..model.postprocess import unnormalize_actions
 from ..model.preprocess import Cloud
 from .bundle import DIFFUSION_FILES, ENCODER_FILE, TRANSFORMER_FILE, Bundle, BundleError
+from .devices import DEVICES
 
+BACKENDS = ("auto", "onnx", "torch")
 _PROVIDERS = {
     "cpu": "CPUExecutionProvider",
     "cuda": "CUDAExecutionProvider",
@@ -34,14 +36,21 @@ class RuntimeOptions:
     """How the pipeline uses the hardware."""
 
     device: str = option("'cpu' or 'cuda' (the encoder's torch device and the default ONNX provider)", "cpu")
+    backend: str = option(
+        "'onnx' (ONNX Runtime), 'torch' (PyTorch; CUDA graphs on cuda) or 'auto': onnx on cpu; on cuda onnx "
+        "when onnxruntime-gpu is installed, else torch",
+        "auto",
+    )
     threads: int = option("CPU threads for torch and ONNX Runtime; 0 = one per core", 0)
     providers: tuple[str, ...] = option(
         "ONNX Runtime providers in priority order: cpu, cuda, tensorrt; empty = chosen from the device", ()
     )
 
     def __post_init__(self) -> None:
-        if self.device not in ("cpu", "cuda"):
-            raise ValueError(f"device must be 'cpu' or 'cuda', got {self.device!r}")
+        if self.device not in DEVICES:
+            raise ValueError(f"device must be one of {DEVICES}, got {self.device!r}")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
         if self.threads < 0:
             raise ValueError("threads must be >= 0")
         unknown = [p for p in self.providers if p not in _PROVIDERS]
@@ -50,6 +59,16 @@ class RuntimeOptions:
 
     def resolved_threads(self) -> int:
         return self.threads or os.cpu_count() or 1
+
+    def resolved_backend(self) -> str:
+        """The backend 'auto' stands for here: onnx on the CPU and where ONNX Runtime has CUDA, else torch."""
+        if self.backend != "auto":
+            return self.backend
+        if self.device == "cpu":
+            return "onnx"
+        import onnxruntime as ort
+
+        return "onnx" if _PROVIDERS["cuda"] in ort.get_available_providers() else "torch"
 
     def ort_providers(self) -> list[str]:
         import onnxruntime as ort

@@ -13,10 +13,11 @@ from types import FrameType
 import uvicorn
 
 from ..client.zenoh_config import zenoh_config
+from ..export.backends import create_pipeline
 from ..export.cache import cache_root, resolve_bundle
+from ..export.devices import require_device
 from ..export.exporter import ExportSettings
 from ..export.parity import synthetic_scene
-from ..export.runtime import OnnxPipeline
 from .config import ServeConfig, parse_host_port
 from .demo import demo_checkpoint
 from .engine import Engine
@@ -31,6 +32,7 @@ log = logging.getLogger("rise_serve.server")
 class RiseServer:
     def __init__(self, config: ServeConfig):
         self.config = config
+        require_device(config.runtime.device)  # before a first-start export, which takes a while
         untrained = config.ckpt is None
         source = demo_checkpoint(cache_root() / "demo") if untrained else config.ckpt
         settings = ExportSettings(preset="legacy-2024" if config.legacy_ranges else "official")
@@ -41,7 +43,7 @@ class RiseServer:
                 "meaningless; pass --ckpt for a real policy"
             )
         self.metrics = ServerMetrics.create(config.engine.max_batch)
-        self.pipeline = OnnxPipeline(self.bundle, config.runtime)
+        self.pipeline = create_pipeline(self.bundle, config.runtime)
         self.engine = Engine(self.pipeline, config.engine, self.metrics)
         metadata = build_metadata(self.bundle, config.model_name, untrained, config.max_payload_bytes)
         self.service = InferenceService(self.engine, metadata, self.metrics, config.token, config.max_payload_bytes)

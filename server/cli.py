@@ -10,7 +10,7 @@ from pathlib import Path
 
 from ..export.bundle import BundleError
 from ..export.exporter import ExportError
-from ..export.runtime import RuntimeOptions
+from ..export.runtime import BACKENDS, RuntimeOptions
 from ..model.checkpoint import CheckpointError
 from .config import ServeConfig
 from .engine import EngineConfig
@@ -81,6 +81,12 @@ def build_parser() -> argparse.ArgumentParser:
     eng.add_argument("--preprocess-threads", type=int, default=1, help="RGB-D preprocessing threads (default 1)")
     eng.add_argument("--threads", type=int, default=0, help="CPU threads for torch and ONNX Runtime (0 = all cores)")
     eng.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="inference device (default cpu)")
+    eng.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="auto",
+        help="auto (default): onnx on cpu; on cuda onnx with onnxruntime-gpu, else torch (CUDA graphs)",
+    )
     sec = p.add_argument_group("security")
     sec.add_argument(
         "--token",
@@ -111,7 +117,7 @@ def config_from_args(args: argparse.Namespace) -> ServeConfig:
             queue_size=args.queue,
             preprocess_threads=args.preprocess_threads,
         ),
-        runtime=RuntimeOptions(device=args.device, threads=args.threads),
+        runtime=RuntimeOptions(device=args.device, threads=args.threads, backend=args.backend),
         token=args.token,
         max_payload_mb=args.max_payload_mb,
         legacy_ranges=args.legacy_ranges,

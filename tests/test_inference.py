@@ -26,7 +26,7 @@ def pipeline(golden_policy):
     return EagerPipeline(golden_policy, ProcessingConfig())
 
 
-@pytest.mark.parametrize("engine", ["eager", "onnx"])
+@pytest.mark.parametrize("engine", ["eager", "onnx", "torch"])
 def test_cli_reproduces_the_official_actions(golden_ckpt, golden_bundle, frames_dir, golden, tmp_path, engine):
     out = tmp_path / "chunk.npz"
     # the golden noise is numpy default_rng(1000), which is what --seed uses

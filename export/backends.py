@@ -1,0 +1,19 @@
+"""Which pipeline serves a bundle on which device: a registry of backends by name."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from ..model.inference import Pipeline
+from .bundle import Bundle
+from .devices import require_device
+from .runtime import OnnxPipeline, RuntimeOptions
+from .torch_pipeline import TorchPipeline
+
+PIPELINES: dict[str, Callable[[Bundle, RuntimeOptions], Pipeline]] = {"onnx": OnnxPipeline, "torch": TorchPipeline}
+
+
+def create_pipeline(bundle: Bundle, options: RuntimeOptions) -> Pipeline:
+    """The pipeline `options.backend` names ('auto' resolved for `options.device`); DeviceError if unusable."""
+    require_device(options.device)
+    return PIPELINES[options.resolved_backend()](bundle, options)

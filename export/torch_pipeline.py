@@ -1,0 +1,110 @@
+"""The PyTorch pipeline: sparse encoder, transformer and fused DDIM sampler in torch on one device.
+
+This is the CUDA path for machines without onnxruntime-gpu. It runs the very modules the
+bundle's ONNX graphs were exported from (`graphs.TransformerGraph`, `graphs.SamplerGraph` with
+the fused sampler), with the weights the bundle stores for it (torch.pt). On CUDA the
+transformer and the 20-step sampler are each replayed from a CUDA graph captured once per
+batch size, with the tokens padded to the model's maximum so the graph's shapes stay fixed;
+on the CPU the same code runs eagerly on the used tokens only.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+from ..client.frames import RGBD
+from ..model.batching import collate
+from ..model.checkpoint import CheckpointError, load_strict
+from ..model.encoder import Tokens, require_tokens
+from ..model.inference import BatchOutput, Chunk, StageTimes, Stopwatch, check_noise, prepare_checked
+from ..model.policy import RISE
+from ..model.postprocess import unnormalize_actions
+from ..model.preprocess import Cloud
+from .bundle import ENCODER_FILE, ENCODER_PREFIX, TORCH_FILE, Bundle, BundleError
+from .devices import require_device
+from .graphs import SamplerGraph, TransformerGraph
+from .runtime import RuntimeOptions
+from .static_call import StaticCall
+
+
+def load_bundle_policy(bundle: Bundle) -> RISE:
+    """The whole policy from a bundle's encoder.pt and torch.pt, loaded strictly, in eval mode."""
+    if TORCH_FILE not in bundle.manifest["files"]:
+        raise BundleError(
+            f"{bundle.root} has no {TORCH_FILE} (exported by an older rise-export), so the PyTorch pipeline cannot "
+            "run it: export the checkpoint again, or install onnxruntime-gpu to run it through ONNX Runtime"
+        )
+    encoder = torch.load(bundle.path(ENCODER_FILE), map_location="cpu", weights_only=True)
+    rest = torch.load(bundle.path(TORCH_FILE), map_location="cpu", weights_only=True)
+    policy = RISE(bundle.config)
+    try:
+        load_strict(policy, {**{ENCODER_PREFIX + k: v for k, v in encoder.items()}, **rest})
+    except CheckpointError as exc:
+        raise BundleError(f"{bundle.root}: the weights do not fit the manifest's configuration: {exc}") from exc
+    return policy.eval()
+
+
+class TorchPipeline:
+    """Bundle-backed pipeline implementing `rise_serve.model.inference.Pipeline` in PyTorch."""
+
+    def __init__(self, bundle: Bundle, options: RuntimeOptions | None = None):
+        self.options = options or RuntimeOptions()
+        self.device = require_device(self.options.device)
+        self.bundle = bundle
+        self.config = bundle.config
+        self.processing = bundle.processing
+        torch.set_num_threads(self.options.resolved_threads())
+        policy = load_bundle_policy(bundle).to(self.device)
+        self.encoder = policy.sparse_encoder
+        self.transformer = TransformerGraph(policy).eval()
+        self.sampler = SamplerGraph(policy).eval()
+        # On CUDA, graphs fix the token count at the maximum; on the CPU only the used slots run.
+        self.pad_tokens = self.device.type == "cuda"
+        self._calls: dict[tuple[str, tuple[int, ...]], StaticCall] = {}
+
+    def prepare(self, frame: RGBD | np.ndarray) -> Cloud:
+        return prepare_checked(frame, self.processing)
+
+    def _static(self, name: str, fn, inputs: Sequence[torch.Tensor]) -> torch.Tensor:
+        """fn(*inputs) through a StaticCall cached per input shape (a CUDA graph on CUDA)."""
+        key = (name, tuple(d for x in inputs for d in x.shape))
+        call = self._calls.get(key)
+        if call is None:
+            call = self._calls[key] = StaticCall(fn, inputs, self.device)
+        return call(*inputs)
+
+    def _sync(self) -> None:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+
+    def _transformer_inputs(self, tokens: Tokens) -> list[torch.Tensor]:
+        # Padding slots are masked out of attention; dropping the all-padding tail saves
+        # most of the transformer's work where shapes may vary (a frame fills ~10-60 of 100).
+        used = tokens.tokens.shape[1] if self.pad_tokens else int(tokens.num_tokens.max())
+        return [tokens.tokens[:, :used], tokens.pos[:, :used], tokens.padding_mask[:, :used]]
+
+    @torch.inference_mode()
+    def run(self, clouds: Sequence[Cloud], noise: np.ndarray) -> BatchOutput:
+        noise = check_noise(noise, len(clouds), self.config)
+        watch = Stopwatch()
+        with watch.stage("encoder"):
+            sparse = collate(clouds, self.device)
+            tokens = require_tokens(self.encoder(sparse, len(clouds), [c.coords for c in clouds]))
+            inputs = self._transformer_inputs(tokens)
+            noise_t = torch.from_numpy(noise).to(self.device)
+            self._sync()  # CUDA runs asynchronously: wait, so each stage's time is its own
+        with watch.stage("transformer"):
+            readout = self._static("transformer", self.transformer, inputs)
+            self._sync()
+        with watch.stage("diffusion"):
+            normalized = self._static("sampler", self.sampler, [readout, noise_t]).cpu().numpy()
+        actions = unnormalize_actions(normalized, self.processing)
+        counts = tokens.num_tokens.tolist()
+        chunks = tuple(
+            Chunk(actions=actions[i], actions_normalized=normalized[i], num_tokens=int(counts[i]))
+            for i in range(len(clouds))
+        )
+        return BatchOutput(chunks=chunks, times=StageTimes(**watch.ms))
