@@ -57,10 +57,11 @@ class TorchPipeline:
         self.config = bundle.config
         self.processing = bundle.processing
         torch.set_num_threads(self.options.resolved_threads())
-        policy = load_bundle_policy(bundle).to(self.device)
-        self.encoder = policy.sparse_encoder
-        self.transformer = TransformerGraph(policy).eval()
-        self.sampler = SamplerGraph(policy).eval()
+        # Built on the CPU, then moved: the fused sampler precomputes its tables from CPU timesteps.
+        policy = load_bundle_policy(bundle)
+        self.encoder = policy.sparse_encoder.to(self.device)
+        self.transformer = TransformerGraph(policy).eval().to(self.device)
+        self.sampler = SamplerGraph(policy).eval().to(self.device)
         # On CUDA, graphs fix the token count at the maximum; on the CPU only the used slots run.
         self.pad_tokens = self.device.type == "cuda"
         self._calls: dict[tuple[str, tuple[int, ...]], StaticCall] = {}

@@ -1,0 +1,190 @@
+"""The CUDA path checked in one short run: parity, stage latency, batching, server latency.
+
+    python bench/gpu_check.py                          # on a machine with one GPU (<= 5 minutes)
+    python bench/gpu_check.py --device cpu --runs 2    # the same checks on the CPU, quickly
+
+Prints markdown: (1) parity of the pipeline on --device against the CPU eager model on the
+shared frames (normalised actions, max |diff|), on identical clouds and end to end with the
+chosen preprocessing; (2) per-stage latency at batch 1 and 8 (medians); (3) batch-8
+throughput over batch 1; (4) the server-side receipt-to-reply p50 at batch 1, measured through
+the real request path (msgpack request -> InferenceService -> Engine -> pipeline -> reply) in
+this process. Targets on one H100: p50 <= 15 ms at batch 1 with fast preprocessing, batch 8
+>= 4x batch-1 throughput.
+
+Needs only this repository, torch (CUDA build for --device cuda), numpy, onnxruntime (the CPU
+build is enough: the PyTorch backend then serves CUDA), msgpack and the server's small pure-Python
+dependencies; no open3d once a preprocessing mode without it is installed, no network. The
+golden weights and frames come from $RISE_SHARED_DIR (data/official-golden, data/rgbd).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from common import cpu_flags, default_frames, golden_checkpoint, median, percentile, shared_dir
+from rise_serve.client.protocol import InferReply, InferRequest, decode_reply, encode_request
+from rise_serve.client.recorded import RecordedFrames
+from rise_serve.export.backends import create_pipeline
+from rise_serve.export.cache import resolve_bundle
+from rise_serve.export.devices import require_device
+from rise_serve.export.runtime import BACKENDS, RuntimeOptions
+from rise_serve.model.checkpoint import load_policy
+from rise_serve.model.inference import EagerPipeline, Pipeline, noise_from_seed
+from rise_serve.model.preprocess import Cloud
+
+STAGES = ("preprocess", "encoder", "transformer", "diffusion", "total")
+
+
+def runtime_options(args: argparse.Namespace) -> RuntimeOptions:
+    values = {"device": args.device, "backend": args.backend, "threads": args.threads}
+    names = {f.name for f in dataclasses.fields(RuntimeOptions)}
+    if args.preprocess:
+        if "preprocess" not in names:
+            raise SystemExit(f"--preprocess {args.preprocess}: this checkout has no preprocessing modes yet")
+        values["preprocess"] = args.preprocess
+    return RuntimeOptions(**values)
+
+
+def header(args: argparse.Namespace, pipeline: Pipeline) -> None:
+    print("# GPU check\n")
+    print(f"- device: {args.device}" + (f" ({torch.cuda.get_device_name()})" if args.device == "cuda" else ""))
+    print(f"- torch {torch.__version__}, CUDA {torch.version.cuda}, pipeline {type(pipeline).__name__}")
+    print(f"- CPU: {cpu_flags()}")
+    print(f"- preprocessing: {getattr(pipeline.options, 'preprocess', 'default (the only mode in this checkout)')}")
+
+
+def parity(pipeline: Pipeline, eager: EagerPipeline, frames: RecordedFrames, indices: list[int], golden) -> None:
+    noise = np.stack([noise_from_seed(i, 20, 10) for i in indices])
+    reference_clouds = [eager.prepare(frames.frame(i)) for i in indices]
+    reference = eager.run(reference_clouds, noise)
+    same_clouds = pipeline.run(reference_clouds, noise)
+    own_clouds = pipeline.run([pipeline.prepare(frames.frame(i)) for i in indices], noise)
+    golden_cloud = Cloud(feats=golden["cloud"], coords=golden["coords"])
+    official = pipeline.run([golden_cloud], golden["noise"]).chunks[0].actions_normalized
+
+    def worst(out) -> float:
+        return max(
+            float(np.abs(a.actions_normalized - b.actions_normalized).max())
+            for a, b in zip(out.chunks, reference.chunks, strict=True)
+        )
+
+    print(f"\n## Parity with the CPU eager model, {len(indices)} shared frames (max |diff|, normalised actions)\n")
+    print("| comparison | max abs diff | bound |")
+    print("|---|---|---|")
+    print(f"| same clouds (the eager model's preprocessing) | {worst(same_clouds):.2e} | 1e-4 |")
+    print(f"| end to end, this pipeline's preprocessing | {worst(own_clouds):.2e} | preprocessing-dependent |")
+    gap = float(np.abs(official - golden["actions_normalized"][0]).max())
+    print(f"| golden cloud vs the official outputs | {gap:.2e} | 1e-4 |")
+
+
+def timed(pipeline: Pipeline, frames: list, noise: np.ndarray) -> dict[str, float]:
+    start = time.perf_counter()
+    clouds = [pipeline.prepare(f) for f in frames]
+    prep = (time.perf_counter() - start) * 1e3
+    t = pipeline.run(clouds, noise).times
+    total = (time.perf_counter() - start) * 1e3
+    return {
+        "preprocess": prep,
+        "encoder": t.encoder,
+        "transformer": t.transformer,
+        "diffusion": t.diffusion,
+        "total": total,
+    }
+
+
+def latency(pipeline: Pipeline, frames: list, runs: int) -> None:
+    noise = np.stack([noise_from_seed(i, 20, 10) for i in range(len(frames))])
+    rows = {}
+    for batch in (1, len(frames)):
+        for _ in range(2):  # warm-up: captures this batch size's CUDA graphs
+            timed(pipeline, frames[:batch], noise[:batch])
+        samples = [timed(pipeline, frames[:batch], noise[:batch]) for _ in range(runs)]
+        rows[batch] = {k: median([s[k] for s in samples]) for k in STAGES}
+    print(f"\n## Stage latency, median ms over {runs} runs (a batch's whole time)\n")
+    print("| batch | " + " | ".join(STAGES) + " | frames/s |")
+    print("|---|" + "---|" * (len(STAGES) + 1))
+    for batch, row in rows.items():
+        print(f"| {batch} | " + " | ".join(f"{row[k]:.1f}" for k in STAGES) + f" | {batch / row['total'] * 1e3:.1f} |")
+    big = len(frames)
+    ratio = (big / rows[big]["total"]) / (1 / rows[1]["total"])
+    inference = {b: rows[b]["total"] - rows[b]["preprocess"] for b in rows}
+    print(
+        f"\nBatch {big} throughput over batch 1: {ratio:.2f}x end to end, "
+        f"{(big / inference[big]) / (1 / inference[1]):.2f}x without preprocessing (target >= 4x on one H100)."
+    )
+
+
+def server_latency(bundle, pipeline: Pipeline, frame, requests: int, max_delay_ms: float) -> None:
+    from rise_serve.server.engine import Engine, EngineConfig
+    from rise_serve.server.metadata import build_metadata
+    from rise_serve.server.metrics import ServerMetrics
+    from rise_serve.server.service import InferenceService
+
+    config = EngineConfig(max_batch=8, max_delay_ms=max_delay_ms)
+    metrics = ServerMetrics.create(config.max_batch)
+    engine = Engine(pipeline, config, metrics)
+    service = InferenceService(engine, build_metadata(bundle, "gpu-check", False, 64 << 20), metrics)
+    engine.start()
+    try:
+        served, queued = [], []
+        for i in range(requests + 3):
+            body = encode_request(InferRequest(request_id=f"r{i}", robot_id="gpu-check", frame=frame, seed=i))
+            reply = decode_reply(service.infer(body, None, "gpu-check").result(timeout=120).body)
+            if not isinstance(reply, InferReply):
+                raise SystemExit(f"the server answered an error: {reply}")
+            if i >= 3:  # the first requests warm up the engine's threads
+                served.append((reply.server_send_time - reply.server_receive_time) * 1e3)
+                queued.append(reply.timings.queue_wait)
+    finally:
+        engine.shutdown()
+    print(f"\n## Server-side receipt to reply, batch 1, {requests} sequential requests (1280x720 raw RGB-D)\n")
+    print(
+        f"- p50 {percentile(served, 50):.1f} ms, p90 {percentile(served, 90):.1f} ms "
+        f"(target p50 <= 15 ms on one H100 with fast preprocessing)"
+    )
+    print(f"- of which queue wait (batch window, --max-delay-ms {max_delay_ms:g}): p50 {percentile(queued, 50):.1f} ms")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--device", choices=("cuda", "cpu"), default="cuda", help="device under test (default cuda)")
+    p.add_argument("--backend", choices=BACKENDS, default="auto", help="pipeline backend (default auto)")
+    p.add_argument("--preprocess", help="preprocessing mode, e.g. fast (once this checkout has modes)")
+    p.add_argument("--runs", type=int, default=20, help="timed runs per batch size (default 20)")
+    p.add_argument("--frames", type=int, default=30, help="shared frames for the parity check (default all 30)")
+    p.add_argument("--requests", type=int, default=50, help="requests for the server latency (default 50)")
+    p.add_argument("--max-delay-ms", type=float, default=5.0, help="the engine's batch window (server default 5)")
+    p.add_argument("--threads", type=int, default=0, help="CPU threads (0 = all cores)")
+    p.add_argument(
+        "--work",
+        type=Path,
+        default=Path(tempfile.gettempdir()) / "rise-gpu-check",
+        help="folder for the golden checkpoint and its exported bundle",
+    )
+    args = p.parse_args()
+    require_device(args.device)
+    start = time.perf_counter()
+    ckpt = golden_checkpoint(args.work / "golden.ckpt")
+    bundle = resolve_bundle(ckpt, cache=args.work / "bundles", progress=True)
+    pipeline = create_pipeline(bundle, runtime_options(args))
+    eager = EagerPipeline(load_policy(ckpt), bundle.processing)
+    golden = np.load(shared_dir() / "data" / "official-golden" / "anygrasp_tracking_1280x720_0.npz")
+    recorded = RecordedFrames(default_frames())
+    header(args, pipeline)
+    indices = recorded.indices[:: max(1, len(recorded) // args.frames)][: args.frames]
+    parity(pipeline, eager, recorded, indices, golden)
+    eight = [recorded.frame(i) for i in recorded.indices[:8]]
+    latency(pipeline, eight, args.runs)
+    server_latency(bundle, pipeline, eight[0], args.requests, args.max_delay_ms)
+    print(f"\n(whole check: {time.perf_counter() - start:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()
