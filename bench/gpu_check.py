@@ -132,6 +132,7 @@ def server_latency(bundle, pipeline: Pipeline, frame, requests: int, max_delay_m
     engine = Engine(pipeline, config, metrics)
     service = InferenceService(engine, build_metadata(bundle, "gpu-check", False, 64 << 20), metrics)
     engine.start()
+    engine.warm_up([frame])
     try:
         served, queued = [], []
         for i in range(requests + 3):
@@ -139,7 +140,7 @@ def server_latency(bundle, pipeline: Pipeline, frame, requests: int, max_delay_m
             reply = decode_reply(service.infer(body, None, "gpu-check").result(timeout=120).body)
             if not isinstance(reply, InferReply):
                 raise SystemExit(f"the server answered an error: {reply}")
-            if i >= 3:  # the first requests warm up the engine's threads
+            if i >= 3:  # the first few requests warm up the engine's threads
                 served.append((reply.server_send_time - reply.server_receive_time) * 1e3)
                 queued.append(reply.timings.queue_wait)
     finally:
@@ -155,7 +156,13 @@ def server_latency(bundle, pipeline: Pipeline, frame, requests: int, max_delay_m
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--device", choices=("cuda", "cpu"), default="cuda", help="device under test (default cuda)")
-    p.add_argument("--backend", choices=BACKENDS, default="auto", help="pipeline backend (default auto)")
+    p.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="torch",
+        help="pipeline backend (default torch, the path a CUDA machine without onnxruntime-gpu serves with; "
+        "auto picks what rise-serve would)",
+    )
     p.add_argument("--preprocess", help="preprocessing mode, e.g. fast (once this checkout has modes)")
     p.add_argument("--runs", type=int, default=20, help="timed runs per batch size (default 20)")
     p.add_argument("--frames", type=int, default=30, help="shared frames for the parity check (default all 30)")
