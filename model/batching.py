@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from .preprocess import Cloud
-from .sparse import SparseTensor, quantize
+from .sparse import SparseTensor
 
 
 def collate(clouds: Sequence[Cloud], device: torch.device | str = "cpu") -> SparseTensor:
@@ -23,6 +23,4 @@ def collate(clouds: Sequence[Cloud], device: torch.device | str = "cpu") -> Spar
     coords = np.concatenate([batch[:, None], np.concatenate([c.coords for c in clouds]).astype(np.int64)], axis=1)
     feats = np.concatenate([c.feats for c in clouds])
     # Duplicate removal runs where the network runs (plain torch on either device).
-    coords_t = torch.from_numpy(coords).to(device)
-    keep = quantize(coords_t).unique_rows
-    return SparseTensor.from_unique(coords_t[keep], torch.from_numpy(feats).to(device)[keep])
+    return SparseTensor.from_points(torch.from_numpy(coords).to(device), torch.from_numpy(feats).to(device))

@@ -64,6 +64,19 @@ def test_duplicate_removal_keeps_first_occurrence(grid, request):
 
 
 @pytest.mark.parametrize("grid", [True, False])
+def test_sparse_tensor_from_points_keeps_each_coordinates_first_row(grid, request):
+    if not grid:
+        request.getfixturevalue("no_grid")
+    coords = random_coords(4)
+    feats = torch.randn(len(coords), 3)
+    x = SparseTensor.from_points(coords, feats)
+    first = unique_first(coords)
+    assert torch.equal(x.coords, coords[first]) and torch.equal(x.feats, feats[first])
+    rows = x.manager.coordinates(1).lookup(x.manager.coordinates(1), torch.zeros(1, 3, dtype=torch.int64))
+    assert torch.equal(rows[0], torch.arange(len(first)))  # the set finds each of its rows
+
+
+@pytest.mark.parametrize("grid", [True, False])
 @pytest.mark.parametrize(("in_stride", "out_stride"), [(1, 2), (1, 4), (2, 4)])
 def test_strided_set_is_lexicographic_floor_and_inverse_points_into_it(grid, in_stride, out_stride, request):
     if not grid:

@@ -32,15 +32,24 @@ def dense_conv(feats: torch.Tensor, table: NeighbourTable, kernel: torch.Tensor)
 def pair_conv(feats: torch.Tensor, kmap: KernelMap, kernel: torch.Tensor) -> torch.Tensor:
     """Per kernel offset: gather its input rows, multiply by its weights, add into its outputs."""
     blocks = kmap.blocks()
-    if kmap.identity_block is not None:
-        out = feats @ kernel[blocks[kmap.identity_block][0]]  # every row reads itself: no gather, no scatter
+    if kmap.identity_block is not None:  # the last block: every row reads itself, one plain matmul
+        out = feats @ kernel[blocks.pop()[0]]
     else:
         out = feats.new_zeros(kmap.num_out, kernel.shape[-1])
-    gathered = feats.index_select(0, kmap.in_rows)
-    for j, (offset, rows) in enumerate(blocks):
-        if j != kmap.identity_block:
-            out = out.index_add_(0, kmap.out_rows[rows], gathered[rows] @ kernel[offset])
-    return out
+    if not blocks:
+        return out
+    scattered = blocks[-1][1].stop  # the pairs that need a gather and a scatter come first
+    gathered = feats.index_select(0, kmap.in_rows[:scattered])
+    if torch.is_grad_enabled() and (feats.requires_grad or kernel.requires_grad):
+        for offset, rows in blocks:  # out= products are not differentiable
+            out = out.index_add(0, kmap.out_rows[rows], gathered[rows] @ kernel[offset])
+        return out
+    # Inference: every product into one preallocated slab, then a single scatter-add; the sums
+    # per output still run in block order, as above.
+    products = feats.new_empty(scattered, kernel.shape[-1])
+    for offset, rows in blocks:
+        torch.mm(gathered[rows], kernel[offset], out=products[rows])
+    return out.index_add_(0, kmap.out_rows[:scattered], products)
 
 
 STRATEGIES = ("auto", "dense", "pairs")

@@ -54,11 +54,25 @@ def unpack_keys(keys: torch.Tensor) -> torch.Tensor:
 def check_coordinate_range(coords: torch.Tensor) -> None:
     if coords.numel() == 0:
         return
-    largest = int(coords[:, 1:].abs().max())
+    low, high = torch.aminmax(coords, dim=0)
+    (b_low, *lows), (b_high, *highs) = low.tolist(), high.tolist()  # one device sync
+    largest = max(max(abs(v) for v in lows), max(abs(v) for v in highs))
     if largest >= COORD_LIMIT:
         raise ValueError(f"voxel coordinates must lie within +-{COORD_LIMIT}; got {largest}")
-    if int(coords[:, 0].min()) < 0 or int(coords[:, 0].max()) >= MAX_BATCH:
+    if b_low < 0 or b_high >= MAX_BATCH:
         raise ValueError(f"batch indices must lie in [0, {MAX_BATCH})")
+
+
+def floor_div(values: torch.Tensor, divisor: int) -> torch.Tensor:
+    """values // divisor, as an arithmetic shift for powers of two (every tensor stride in practice).
+
+    Integer division has no vector instruction; a shift is ~20x faster and floors negatives the same way.
+    """
+    if divisor == 1:
+        return values
+    if divisor & (divisor - 1) == 0:
+        return values >> (divisor.bit_length() - 1)
+    return torch.div(values, divisor, rounding_mode="floor")
 
 
 def kernel_offsets(kernel_size: int) -> torch.Tensor:
@@ -79,14 +93,14 @@ class CoordinateSet:
     ((b * e0 + x) * e1 + y) * e2 + z: ascending linear index is lexicographic coordinate order.
     """
 
-    def __init__(self, coords: torch.Tensor, stride: int):
+    def __init__(self, coords: torch.Tensor, stride: int, index_grid: bool = True):
         self.coords = coords  # [N, 4] int64, spatial values are multiples of `stride`
         self.stride = stride
         self._grid: torch.Tensor | None = None
         self._sorted: tuple[torch.Tensor, torch.Tensor] | None = None
         self._own_linear: torch.Tensor | None = None
         if len(coords):
-            cells = coords[:, 1:] // stride
+            cells = floor_div(coords[:, 1:], stride)
             bounds = torch.cat((cells.min(0).values, cells.max(0).values, coords[:1, 0].new_tensor([0])))
             bounds[6] = coords[:, 0].max()
             values = bounds.tolist()  # one device sync for all bounds
@@ -95,10 +109,32 @@ class CoordinateSet:
             self._batches = values[6] + 1
         else:
             self._low, self._extent, self._batches = [0, 0, 0], [1, 1, 1], 1
-        if self._cells() <= DENSE_GRID_MAX_CELLS:
+        if index_grid and self._cells() <= DENSE_GRID_MAX_CELLS:
             grid = torch.full((self._cells(),), len(coords), dtype=torch.int64, device=coords.device)
             grid[self.linear()] = torch.arange(len(coords), device=coords.device)
             self._grid = grid
+
+    @classmethod
+    def first_occurrences(cls, coords: torch.Tensor) -> tuple[CoordinateSet, torch.Tensor] | None:
+        """The stride-1 set of the distinct rows of `coords` and the row where each first appears.
+
+        The distinct rows have the bounding box of all rows, so one grid finds the first
+        occurrences (the smallest row index per cell) and then becomes the set's lookup grid.
+        None when the box is too large for a grid (`quantize` then sorts keys instead).
+        """
+        raw = cls(coords, 1, index_grid=False)
+        if not len(coords) or raw._cells() > DENSE_GRID_MAX_CELLS:
+            return None
+        at, rows_in = raw.linear(), torch.arange(len(coords), device=coords.device)
+        grid = torch.full((raw._cells(),), len(coords), dtype=torch.int64, device=coords.device)
+        grid.scatter_reduce_(0, at, rows_in, "amin")
+        first = (grid.index_select(0, at) == rows_in).nonzero().squeeze(1)  # ascending: input order
+        kept_at = at.index_select(0, first)
+        grid.fill_(len(first))
+        grid[kept_at] = torch.arange(len(first), device=coords.device)
+        unique = cls._from_grid(coords.index_select(0, first), 1, raw._low, raw._extent, raw._batches, grid)
+        unique._own_linear = kept_at
+        return unique, first
 
     @classmethod
     def _from_grid(
@@ -117,7 +153,7 @@ class CoordinateSet:
         return self._batches * self._extent[0] * self._extent[1] * self._extent[2]
 
     def _linear(self, coords: torch.Tensor) -> torch.Tensor:
-        rel = coords[:, 1:] // self.stride
+        rel = floor_div(coords[:, 1:], self.stride)
         e0, e1, e2 = self._extent
         x0, y0, z0 = self._low
         return ((coords[:, 0] * e0 + (rel[:, 0] - x0)) * e1 + (rel[:, 1] - y0)) * e2 + (rel[:, 2] - z0)
@@ -206,10 +242,11 @@ class CoordinateSet:
 class CoordinateManager:
     """Caches the coordinate set of each tensor stride and the kernel maps between them."""
 
-    def __init__(self, coords: torch.Tensor) -> None:
+    def __init__(self, coords: torch.Tensor, base: CoordinateSet | None = None) -> None:
+        """coords: distinct [N, 4] rows; base: their stride-1 set when already built."""
         coords = coords.to(torch.int64)
         check_coordinate_range(coords)
-        self._sets: dict[int, CoordinateSet] = {1: CoordinateSet(coords, 1)}
+        self._sets: dict[int, CoordinateSet] = {1: base if base is not None else CoordinateSet(coords, 1)}
         self._inverse: dict[tuple[int, int], torch.Tensor] = {}
         self._maps: dict[tuple[int, int, int], KernelMap] = {}
         self._tables: dict[tuple[int, int, int], NeighbourTable] = {}
@@ -229,7 +266,7 @@ class CoordinateManager:
             coarse = source.coarsened(out_stride)
             if coarse is None:
                 coords = source.coords.clone()
-                coords[:, 1:] = torch.div(coords[:, 1:], out_stride, rounding_mode="floor") * out_stride
+                coords[:, 1:] = floor_div(coords[:, 1:], out_stride) * out_stride
                 unique_keys, inverse = torch.unique(pack_keys(coords), sorted=True, return_inverse=True)
                 coarse = (CoordinateSet(unpack_keys(unique_keys), out_stride), inverse)
             self._sets.setdefault(out_stride, coarse[0])

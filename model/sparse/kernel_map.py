@@ -26,7 +26,8 @@ class KernelMap:
     offsets: kernel indices of the blocks, in block order (offsets without pairs are left out).
     counts: pairs per block, as Python ints so that blocks are sliced without a device sync.
     identity_block: the block whose pairs are (r, r) for every row r (the centre offset of a
-        stride-1 convolution), or None; a convolution can apply it as one plain matmul.
+        stride-1 convolution), or None; a convolution can apply it as one plain matmul. It is
+        always the last block.
     """
 
     in_rows: torch.Tensor  # [P] int64
@@ -74,7 +75,6 @@ class NeighbourTable:
 
     neighbours: torch.Tensor  # [N_out, len(offsets)] int64
     offsets: tuple[int, ...]
-    counts: tuple[int, ...]  # pairs present per column
     num_in: int
 
     @property
@@ -82,13 +82,21 @@ class NeighbourTable:
         return int(self.neighbours.shape[0])
 
 
+# Tables up to this many entries drop their empty offsets (coarse strides have some, and each
+# costs a C_in x C_out block of the matrix multiply); larger ones are fine-stride maps, where
+# every offset is present and the check alone would cost a pass over the table.
+_PRUNE_MAX_ENTRIES = 1 << 16
+
+
 def table_from_rows(rows: torch.Tensor, num_in: int) -> NeighbourTable:
-    """Table from an output-major lookup rows[u, k] (`num_in` where absent), empty offsets dropped."""
-    counts = (rows < num_in).sum(0).tolist()
-    kept = [k for k, c in enumerate(counts) if c]
-    if len(kept) < len(counts):
-        rows = rows[:, kept]
-    return NeighbourTable(rows, tuple(kept), tuple(counts[k] for k in kept), num_in)
+    """Table from an output-major lookup rows[u, k] (`num_in` where absent), empty offsets dropped
+    from small tables (absent neighbours read the zero row, so keeping an empty offset is exact too)."""
+    offsets = tuple(range(rows.shape[1]))
+    if rows.numel() > _PRUNE_MAX_ENTRIES:
+        return NeighbourTable(rows, offsets, num_in)
+    nearest = rows.amin(0).tolist() if len(rows) else [num_in] * rows.shape[1]
+    kept = tuple(k for k in offsets if nearest[k] < num_in)
+    return NeighbourTable(rows[:, list(kept)] if kept != offsets else rows, kept, num_in)
 
 
 def pairs_from_rows(rows: torch.Tensor, offsets: list[int], num_in: int, kernel_volume: int) -> KernelMap:
@@ -96,12 +104,17 @@ def pairs_from_rows(rows: torch.Tensor, offsets: list[int], num_in: int, kernel_
     num_out = int(rows.shape[1])
     flat = rows.reshape(-1)
     hit = (flat < num_in).nonzero().squeeze(1)  # ascending: block by block, outputs ascending inside
-    block = torch.div(hit, max(num_out, 1), rounding_mode="floor")
-    counts = torch.bincount(block, minlength=len(offsets)).tolist()
+    # Block j holds the hits in [j * num_out, (j + 1) * num_out): find the edges by binary search
+    # rather than dividing every hit (integer division is slow).
+    starts = torch.arange(len(offsets) + 1, device=rows.device) * num_out
+    edges = torch.searchsorted(hit, starts)
+    counts_t = edges[1:] - edges[:-1]
+    block_start = torch.repeat_interleave(starts[:-1], counts_t, output_size=len(hit))
+    counts = counts_t.tolist()
     kept = [j for j, c in enumerate(counts) if c]
     return KernelMap(
         in_rows=flat.index_select(0, hit),
-        out_rows=hit - block * num_out,
+        out_rows=hit - block_start,
         offsets=tuple(offsets[j] for j in kept),
         counts=tuple(counts[j] for j in kept),
         num_in=num_in,
@@ -123,11 +136,12 @@ def symmetric_pairs(half_rows: torch.Tensor, half_offsets: list[int], num_rows: 
     ident = torch.arange(num_rows, device=half_rows.device)
     blocks = positive.blocks()
     # Negative offsets first, in ascending kernel index (the positive half read backwards),
-    # then the centre, then the positive half: every block in ascending kernel index.
-    in_parts = [positive.out_rows[rows] for _, rows in reversed(blocks)] + [ident, positive.in_rows]
-    out_parts = [positive.in_rows[rows] for _, rows in reversed(blocks)] + [ident, positive.out_rows]
-    offsets = (*(kernel_volume - 1 - k for k, _ in reversed(blocks)), centre, *positive.offsets)
-    counts = (*reversed(positive.counts), num_rows, *positive.counts)
+    # then the positive half, then the centre last, so the pairs that need a gather and a
+    # scatter are one contiguous range.
+    in_parts = [positive.out_rows[rows] for _, rows in reversed(blocks)] + [positive.in_rows, ident]
+    out_parts = [positive.in_rows[rows] for _, rows in reversed(blocks)] + [positive.out_rows, ident]
+    offsets = (*(kernel_volume - 1 - k for k, _ in reversed(blocks)), *positive.offsets, centre)
+    counts = (*reversed(positive.counts), *positive.counts, num_rows)
     return KernelMap(
         in_rows=torch.cat(in_parts),
         out_rows=torch.cat(out_parts),
@@ -136,5 +150,5 @@ def symmetric_pairs(half_rows: torch.Tensor, half_offsets: list[int], num_rows: 
         num_in=num_rows,
         num_out=num_rows,
         kernel_volume=kernel_volume,
-        identity_block=len(blocks),
+        identity_block=2 * len(blocks),
     )
