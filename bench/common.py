@@ -42,6 +42,36 @@ def golden_checkpoint(path: Path) -> Path:
     return path
 
 
+def cpu_flags() -> str:
+    """The SIMD-relevant flags of this machine's CPU (from /proc/cpuinfo), for benchmark tables."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return "unknown (no /proc/cpuinfo)"
+    flags = next((line.split(":", 1)[1].split() for line in text.splitlines() if line.startswith("flags")), [])
+    model = next((line.split(":", 1)[1].strip() for line in text.splitlines() if line.startswith("model name")), "?")
+    wanted = [f for f in flags if f.startswith(("avx", "amx", "fma", "f16c")) or f in ("sse4_2",)]
+    return f"{model}, {os.cpu_count()} cpus: {' '.join(wanted)}"
+
+
+def end_to_end(pipeline, frames: list, noise) -> dict[str, float]:
+    """One batch, RGB-D in -> chunks out: ms per stage and in total (preprocessing timed here)."""
+    import time
+
+    start = time.perf_counter()
+    clouds = [pipeline.prepare(f) for f in frames]
+    prep = (time.perf_counter() - start) * 1e3
+    t = pipeline.run(clouds, noise).times
+    total = (time.perf_counter() - start) * 1e3
+    return {
+        "preprocess": prep,
+        "encoder": t.encoder,
+        "transformer": t.transformer,
+        "diffusion": t.diffusion,
+        "total": total,
+    }
+
+
 def median(values: list[float]) -> float:
     return statistics.median(values)
 

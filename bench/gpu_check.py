@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from common import cpu_flags, default_frames, golden_checkpoint, median, percentile, shared_dir
+from common import cpu_flags, default_frames, end_to_end, golden_checkpoint, median, percentile, shared_dir
 from rise_serve.client.protocol import InferReply, InferRequest, decode_reply, encode_request
 from rise_serve.client.recorded import RecordedFrames
 from rise_serve.export.backends import create_pipeline
@@ -84,28 +84,13 @@ def parity(pipeline: Pipeline, eager: EagerPipeline, frames: RecordedFrames, ind
     print(f"| golden cloud vs the official outputs | {gap:.2e} | 1e-4 |")
 
 
-def timed(pipeline: Pipeline, frames: list, noise: np.ndarray) -> dict[str, float]:
-    start = time.perf_counter()
-    clouds = [pipeline.prepare(f) for f in frames]
-    prep = (time.perf_counter() - start) * 1e3
-    t = pipeline.run(clouds, noise).times
-    total = (time.perf_counter() - start) * 1e3
-    return {
-        "preprocess": prep,
-        "encoder": t.encoder,
-        "transformer": t.transformer,
-        "diffusion": t.diffusion,
-        "total": total,
-    }
-
-
 def latency(pipeline: Pipeline, frames: list, runs: int) -> None:
     noise = np.stack([noise_from_seed(i, 20, 10) for i in range(len(frames))])
     rows = {}
     for batch in (1, len(frames)):
         for _ in range(2):  # warm-up: captures this batch size's CUDA graphs
-            timed(pipeline, frames[:batch], noise[:batch])
-        samples = [timed(pipeline, frames[:batch], noise[:batch]) for _ in range(runs)]
+            end_to_end(pipeline, frames[:batch], noise[:batch])
+        samples = [end_to_end(pipeline, frames[:batch], noise[:batch]) for _ in range(runs)]
         rows[batch] = {k: median([s[k] for s in samples]) for k in STAGES}
     print(f"\n## Stage latency, median ms over {runs} runs (a batch's whole time)\n")
     print("| batch | " + " | ".join(STAGES) + " | frames/s |")

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common import default_frames, golden_checkpoint, median
+from common import default_frames, end_to_end, golden_checkpoint, median
 from rise_serve.client.recorded import RecordedFrames
 from rise_serve.export.bundle import load_bundle
 from rise_serve.export.exporter import ExportSettings, export_bundle
@@ -47,22 +47,6 @@ def make_engine(name: str, ckpt: Path, paths: dict[str, Path], threads: int):
         torch.set_num_threads(threads)
         return EagerPipeline(load_policy(ckpt), ProcessingConfig())
     return OnnxPipeline(load_bundle(paths[name.split("-")[1]]), RuntimeOptions(threads=threads))
-
-
-def end_to_end(engine, frames, noise) -> dict[str, float]:
-    start = time.perf_counter()
-    clouds = [engine.prepare(f) for f in frames]
-    prep = (time.perf_counter() - start) * 1e3
-    out = engine.run(clouds, noise)
-    total = (time.perf_counter() - start) * 1e3
-    t = out.times
-    return {
-        "preprocess": prep,
-        "encoder": t.encoder,
-        "transformer": t.transformer,
-        "diffusion": t.diffusion,
-        "total": total,
-    }
 
 
 def diffusion_designs(ckpt: Path, engines: dict, runs: int) -> None:

@@ -17,8 +17,7 @@ from ..client.options import option
 from ..model.batching import collate
 from ..model.ddim import DDIMSchedule
 from ..model.encoder import Sparse3DEncoder, require_tokens
-from ..model.inference import BatchOutput, Chunk, StageTimes, Stopwatch, check_noise, prepare_checked
-from ..model.postprocess import unnormalize_actions
+from ..model.inference import BatchOutput, Stopwatch, batch_output, check_noise, prepare_checked
 from ..model.preprocess import Cloud
 from .bundle import DIFFUSION_FILES, ENCODER_FILE, TRANSFORMER_FILE, Bundle, BundleError
 from .devices import DEVICES
@@ -143,13 +142,7 @@ class OnnxPipeline:
             readout = self.transformer.run(None, {"tokens": token_np, "pos": pos_np, "padding_mask": mask_np})[0]
         with watch.stage("diffusion"):
             normalized = self._sample(readout, noise)
-        actions = unnormalize_actions(normalized, self.processing)
-        counts = tokens.num_tokens.tolist()
-        chunks = tuple(
-            Chunk(actions=actions[i], actions_normalized=normalized[i], num_tokens=int(counts[i]))
-            for i in range(len(clouds))
-        )
-        return BatchOutput(chunks=chunks, times=StageTimes(**watch.ms))
+        return batch_output(normalized, tokens.num_tokens, self.processing, watch.ms)
 
     def _sample(self, readout: np.ndarray, noise: np.ndarray) -> np.ndarray:
         if self.design == "unrolled":

@@ -19,9 +19,8 @@ from ..client.frames import RGBD
 from ..model.batching import collate
 from ..model.checkpoint import CheckpointError, load_strict
 from ..model.encoder import Tokens, require_tokens
-from ..model.inference import BatchOutput, Chunk, StageTimes, Stopwatch, check_noise, prepare_checked
+from ..model.inference import BatchOutput, Stopwatch, batch_output, check_noise, prepare_checked
 from ..model.policy import RISE
-from ..model.postprocess import unnormalize_actions
 from ..model.preprocess import Cloud
 from .bundle import ENCODER_FILE, ENCODER_PREFIX, TORCH_FILE, Bundle, BundleError
 from .devices import require_device
@@ -102,10 +101,4 @@ class TorchPipeline:
             self._sync()
         with watch.stage("diffusion"):
             normalized = self._static("sampler", self.sampler, [readout, noise_t]).cpu().numpy()
-        actions = unnormalize_actions(normalized, self.processing)
-        counts = tokens.num_tokens.tolist()
-        chunks = tuple(
-            Chunk(actions=actions[i], actions_normalized=normalized[i], num_tokens=int(counts[i]))
-            for i in range(len(clouds))
-        )
-        return BatchOutput(chunks=chunks, times=StageTimes(**watch.ms))
+        return batch_output(normalized, tokens.num_tokens, self.processing, watch.ms)

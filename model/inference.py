@@ -93,6 +93,19 @@ def prepare_checked(frame: RGBD | np.ndarray, processing: ProcessingConfig) -> C
     return cloud
 
 
+def batch_output(
+    normalized: np.ndarray, num_tokens: torch.Tensor, processing: ProcessingConfig, stage_ms: dict[str, float]
+) -> BatchOutput:
+    """A batch's chunks from its normalised actions [B, T, A] and tokens per frame."""
+    actions = unnormalize_actions(normalized, processing)
+    counts = num_tokens.tolist()
+    chunks = tuple(
+        Chunk(actions=actions[i], actions_normalized=normalized[i], num_tokens=int(counts[i]))
+        for i in range(len(normalized))
+    )
+    return BatchOutput(chunks=chunks, times=StageTimes(**stage_ms))
+
+
 class Stopwatch:
     """Accumulates wall-clock milliseconds per named stage."""
 
@@ -130,11 +143,4 @@ class EagerPipeline:
             readout = self.policy.readout(tokens)
         with watch.stage("diffusion"):
             normalized = self.policy.action_decoder.predict_action(readout, torch.from_numpy(noise).to(self.device))
-        normalized_np = normalized.cpu().numpy()
-        actions = unnormalize_actions(normalized_np, self.processing)
-        counts = tokens.num_tokens.tolist()
-        chunks = tuple(
-            Chunk(actions=actions[i], actions_normalized=normalized_np[i], num_tokens=int(counts[i]))
-            for i in range(len(clouds))
-        )
-        return BatchOutput(chunks=chunks, times=StageTimes(**watch.ms))
+        return batch_output(normalized.cpu().numpy(), tokens.num_tokens, self.processing, watch.ms)
