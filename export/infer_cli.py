@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -41,7 +41,7 @@ examples:
 """
 
 
-ENGINES = ("onnx", "eager")
+ENGINES = ("onnx", "torch", "eager")
 SOURCE = OneOf("source", required=True)
 NOISE = OneOf("noise")
 
@@ -53,7 +53,10 @@ class InferConfig:
     ckpt: Path = option("official RISE checkpoint, or a bundle directory")
     out: Path = option("output .npz", metavar="FILE")
     engine: str = option(
-        "onnx: the exported bundle; eager: the PyTorch model (reference, checkpoints only)", "onnx", choices=ENGINES
+        "onnx: the exported bundle in ONNX Runtime; torch: the bundle in PyTorch (CUDA graphs on cuda); "
+        "eager: the PyTorch model (reference, checkpoints only)",
+        "onnx",
+        choices=ENGINES,
     )
     frames: Path | None = option(
         "recorded-frame folder (color/, depth/, intrinsics.json)", None, metavar="DIR", one_of=SOURCE
@@ -74,6 +77,8 @@ class InferConfig:
             raise ValueError(f"engine must be one of {ENGINES}, got {self.engine!r}")
         if (self.frames is None) == (self.cloud is None):
             raise ValueError("give exactly one input: --frames DIR or --cloud FILE.npy")
+        if self.engine != "eager" and self.runtime.backend not in ("auto", self.engine):
+            raise ValueError(f"--engine {self.engine} and --backend {self.runtime.backend} disagree: give one of them")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -98,8 +103,9 @@ def build_pipeline(config: InferConfig) -> Pipeline:
 
     from ..model.checkpoint import load_policy
     from ..model.inference import EagerPipeline
+    from .backends import create_pipeline
     from .cache import resolve_bundle
-    from .runtime import OnnxPipeline
+    from .devices import require_device
 
     settings, runtime = config.export, config.runtime
     if config.engine == "eager":
@@ -108,9 +114,11 @@ def build_pipeline(config: InferConfig) -> Pipeline:
         if runtime.threads:
             torch.set_num_threads(runtime.threads)
         policy = load_policy(config.ckpt, **settings.model_overrides())
-        return EagerPipeline(policy, settings.processing, device=runtime.device, preprocess=runtime.preprocess)
-    bundle = resolve_bundle(config.ckpt, settings, progress=sys.stderr.isatty())
-    return OnnxPipeline(bundle, runtime)
+        device = str(require_device(runtime.device))
+        return EagerPipeline(policy, settings.processing, device=device, preprocess=runtime.preprocess)
+    runtime = replace(runtime, backend=config.engine)
+    require_device(runtime.device)  # before a first-use export, which takes a while
+    return create_pipeline(resolve_bundle(config.ckpt, settings, progress=sys.stderr.isatty()), runtime)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -123,7 +131,19 @@ def main(argv: list[str] | None = None) -> int:
     from ..model.checkpoint import CheckpointError
     from ..model.inference import noise_from_seed
     from ..model.policy import EmptyCloudError
+    from .devices import DeviceError
     from .exporter import ExportError
+
+    # what a user can fix (a wrong path, file, device or argument): one line on stderr, exit code 2
+    user_errors = (
+        CheckpointError,
+        BundleError,
+        DeviceError,
+        ExportError,
+        EmptyCloudError,
+        FileNotFoundError,
+        ValueError,
+    )
 
     try:
         pipeline = build_pipeline(config)
@@ -143,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
         cloud = pipeline.prepare(source)
         preprocess_ms = (time.perf_counter() - start) * 1e3
         out = pipeline.run([cloud], noise[None])
-    except (CheckpointError, BundleError, ExportError, EmptyCloudError, FileNotFoundError, ValueError) as exc:
+    except user_errors as exc:
         return _fail(exc)
     chunk = out.chunks[0]
     config.out.parent.mkdir(parents=True, exist_ok=True)

@@ -9,6 +9,7 @@ from ..model.preprocess import DEFAULT_PREPROCESS, PREPROCESS_HELP, PREPROCESSOR
 from ..protocol.options import option
 
 DEVICES = ("cpu", "cuda")
+BACKENDS = ("auto", "onnx", "torch")
 _PROVIDERS = {
     "cpu": "CPUExecutionProvider",
     "cuda": "CUDAExecutionProvider",
@@ -21,6 +22,12 @@ class RuntimeOptions:
     """How the pipeline uses the hardware."""
 
     device: str = option("the encoder's torch device and the default ONNX Runtime provider", "cpu", choices=DEVICES)
+    backend: str = option(
+        "onnx: ONNX Runtime; torch: PyTorch (CUDA graphs on cuda); auto: onnx on cpu, and on cuda onnx when "
+        "onnxruntime-gpu is installed, else torch",
+        "auto",
+        choices=BACKENDS,
+    )
     threads: int = option("CPU threads for torch and ONNX Runtime; 0 = one per core", 0, metavar="N")
     providers: tuple[str, ...] = option(
         "ONNX Runtime providers in priority order; none given: chosen from --device", (), choices=tuple(_PROVIDERS)
@@ -30,6 +37,8 @@ class RuntimeOptions:
     def __post_init__(self) -> None:
         if self.device not in DEVICES:
             raise ValueError(f"device must be 'cpu' or 'cuda', got {self.device!r}")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
         if self.threads < 0:
             raise ValueError("threads must be >= 0")
         unknown = [p for p in self.providers if p not in _PROVIDERS]
@@ -40,6 +49,16 @@ class RuntimeOptions:
 
     def resolved_threads(self) -> int:
         return self.threads or os.cpu_count() or 1
+
+    def resolved_backend(self) -> str:
+        """The backend 'auto' stands for here: onnx on the CPU and where ONNX Runtime has CUDA, else torch."""
+        if self.backend != "auto":
+            return self.backend
+        if self.device == "cpu":
+            return "onnx"
+        import onnxruntime as ort
+
+        return "onnx" if _PROVIDERS["cuda"] in ort.get_available_providers() else "torch"
 
     def ort_providers(self) -> list[str]:
         import onnxruntime as ort
