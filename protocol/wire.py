@@ -9,6 +9,7 @@ that says what to fix.
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import asdict, dataclass, field
 from enum import Enum
 from typing import Any
@@ -94,6 +95,11 @@ class ServerTimings:
     diffusion: float = 0.0
     encode: float = 0.0
     batch_size: int = 1
+
+    @property
+    def compute_ms(self) -> float:
+        """How long the server worked on the request: every stage but the queue wait."""
+        return self.decode + self.preprocess + self.encoder + self.transformer + self.diffusion + self.encode
 
 
 @dataclass(frozen=True)
@@ -187,16 +193,43 @@ def encode_request(request: InferRequest, color_encoding: str = "raw", depth_enc
         "noise": None if request.noise is None else pack_array(np.asarray(request.noise, dtype=np.float32)),
         "deadline_ms": request.deadline_ms,
     }
-    return msgpack.packb(message, use_bin_type=True)
+    return _pack_with_views(message)
 
 
 def _image_field(array: np.ndarray, encoding: str) -> dict[str, Any]:
-    return {
-        "encoding": encoding,
-        "dtype": array.dtype.str,
-        "shape": list(array.shape),
-        "data": encode_image(array, encoding),
-    }
+    # raw images travel as views of the arrays: their bytes are copied once, into the message
+    data = memoryview(np.ascontiguousarray(array)).cast("B") if encoding == "raw" else encode_image(array, encoding)
+    return {"encoding": encoding, "dtype": array.dtype.str, "shape": list(array.shape), "data": data}
+
+
+def _pack_with_views(message: dict[str, Any]) -> bytes:
+    """Exactly msgpack.packb(message, use_bin_type=True), with one copy of the image bytes instead of three.
+
+    msgpack copies binaries into a growing buffer and then into the result, all under the
+    GIL: for a 4.4 MiB frame that held the robot's control loop up for ~13-20 ms. Here only
+    the small fields go through msgpack; the image data is joined in once.
+    """
+    packer = msgpack.Packer(use_bin_type=True)
+    parts: list[bytes | memoryview] = []
+
+    def pack(value: Any) -> None:
+        if isinstance(value, dict):
+            parts.append(packer.pack_map_header(len(value)))
+            for key, item in value.items():
+                parts.append(packer.pack(key))
+                pack(item)
+        elif isinstance(value, bytes | memoryview) and len(value) >= 1 << 16:
+            parts.append(_bin_header(len(value)))
+            parts.append(value)
+        else:
+            parts.append(packer.pack(value))
+
+    pack(message)
+    return b"".join(parts)
+
+
+def _bin_header(size: int) -> bytes:
+    return b"\xc6" + struct.pack(">I", size)  # msgpack bin 32: only values of 64 KiB and more come here
 
 
 def _unpack_map(payload: bytes) -> dict[str, Any]:
