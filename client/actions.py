@@ -30,7 +30,11 @@ class Prediction:
 
 @dataclass(frozen=True)
 class TimedChunk:
-    """A chunk in the base frame; element i is due at times[i] (robot monotonic seconds)."""
+    """A chunk in the base frame; element i is due at times[i] (robot monotonic seconds).
+
+    It proposes targets for valid_from <= t <= usable_until: nothing before valid_from (the
+    reply's arrival, once late actions are cut), nothing after its last action or its age limit.
+    """
 
     request_id: str
     capture_time: float
@@ -41,21 +45,34 @@ class TimedChunk:
     rotations: np.ndarray  # [T, 3, 3]
     widths: np.ndarray  # [T]
     quaternions: np.ndarray  # [T, 4], the rotations again, for cheap interpolation
+    expires_at: float = float("inf")  # capture_time + the action-age limit
+    valid_from: float = float("-inf")
 
     @property
     def end_time(self) -> float:
         return float(self.times[-1])
 
+    @property
+    def usable_until(self) -> float:
+        return min(self.end_time, self.expires_at)
+
     def __len__(self) -> int:
         return len(self.times)
 
+    def due_from(self, t: float) -> int:
+        """How many actions are due at or after t."""
+        return int(len(self.times) - np.searchsorted(self.times, t, side="left"))
+
     def after(self, t: float) -> TimedChunk | None:
-        """The actions due at or after t (None if none are): late actions are dropped, not executed."""
-        keep = self.times >= t
-        if not keep.any():
+        """Only what is still ahead of t (None if nothing is): late actions are never executed.
+
+        The last action before t stays as an interpolation anchor, so a tick just after t that
+        falls before the next action still gets a target.
+        """
+        first = int(np.searchsorted(self.times, t, side="left"))
+        if first == len(self.times):
             return None
-        if keep.all():
-            return self
+        keep = slice(max(first - 1, 0), None)
         return TimedChunk(
             self.request_id,
             self.capture_time,
@@ -66,11 +83,13 @@ class TimedChunk:
             self.rotations[keep],
             self.widths[keep],
             self.quaternions[keep],
+            self.expires_at,
+            max(self.valid_from, t),
         )
 
     def sample(self, t: float) -> Prediction | None:
-        """Linear interpolation between the two actions around t; None outside the chunk."""
-        if t < self.times[0] or t > self.times[-1]:
+        """Linear interpolation between the two actions around t; None outside the usable span."""
+        if t < self.times[0] or t < self.valid_from or t > self.times[-1] or t > self.expires_at:
             return None
         i = int(np.searchsorted(self.times, t, side="right")) - 1
         if i >= len(self.times) - 1:
@@ -104,6 +123,27 @@ class TimedAction:
     rotation: np.ndarray
     width: float
     num_predictions: int
+
+
+@dataclass(frozen=True)
+class Pose:
+    """An end-effector pose in the base frame: where the per-tick motion limits are measured from."""
+
+    position: np.ndarray  # [3] metres
+    rotation: np.ndarray  # [3, 3]
+    width: float | None = None  # gripper width, None if unknown (the next width is then commanded)
+
+    def __post_init__(self) -> None:
+        position = np.asarray(self.position, dtype=np.float64)
+        rotation = np.asarray(self.rotation, dtype=np.float64)
+        if position.shape != (3,) or rotation.shape != (3, 3):
+            raise ValueError(f"a pose is a position [3] and a rotation [3, 3], got {position.shape}, {rotation.shape}")
+        if not (np.isfinite(position).all() and np.isfinite(rotation).all()):
+            raise ValueError("a pose must be finite")
+        if not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-4) or np.linalg.det(rotation) < 0.999:
+            raise ValueError("the pose's rotation is not a rotation matrix")
+        object.__setattr__(self, "position", position)
+        object.__setattr__(self, "rotation", rotation)
 
 
 @dataclass(frozen=True)

@@ -28,7 +28,20 @@ class ClientConfig:
     control_rate_hz: float = option("how often step() is called; used for pacing checks and defaults", 10.0)
     action_dt_s: float = option("time between consecutive actions of a chunk (the training frame interval)", 0.1)
     action_offset_steps: int = option("chunk element i is due at capture_time + (i + offset) * dt", 0)
-    request_horizon_s: float = option("ask for a new chunk when fewer seconds of actions remain buffered", 1.0)
+    request_horizon_s: float | None = option(
+        "ask for a new chunk when fewer seconds of actions remain covered; None derives it from the measured "
+        "round trips (p99 + request_margin_s + one control tick)",
+        None,
+    )
+    request_margin_s: float = option("extra lead on top of the p99 round trip when the horizon is derived", 0.1)
+    latency_window: int = option("how many recent round trips the p99 is taken over", 50)
+    latency_prior_s: float = option("round trip assumed until 5 have been measured (the larger of the two counts)", 1.0)
+    max_in_flight: int = option(
+        "most requests out at once; more than one goes out only when a round trip exceeds about half a chunk", 3
+    )
+    clock_tolerance_s: float = option(
+        "refuse frames whose capture_time is further than this from the client clock (another clock)", 5.0
+    )
     request_timeout_s: float = option("give up on a reply after this long", 3.0)
     deadline_ms: float | None = option("server-side deadline per request (None: none)", None)
     hold_on_error: bool = option("hold the arm after a server error until a fresh chunk arrives", True)
@@ -48,7 +61,8 @@ class ClientConfig:
         for name in (
             "control_rate_hz",
             "action_dt_s",
-            "request_horizon_s",
+            "latency_prior_s",
+            "clock_tolerance_s",
             "request_timeout_s",
             "backoff_min_s",
             "backoff_max_s",
@@ -56,6 +70,15 @@ class ClientConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"ClientConfig.{name} must be positive, got {value}")
+        if self.request_horizon_s is not None and not (
+            math.isfinite(self.request_horizon_s) and self.request_horizon_s > 0
+        ):
+            raise ValueError(f"ClientConfig.request_horizon_s must be positive or None, got {self.request_horizon_s}")
+        if not (math.isfinite(self.request_margin_s) and self.request_margin_s >= 0):
+            raise ValueError(f"ClientConfig.request_margin_s must be zero or more, got {self.request_margin_s}")
+        for name in ("latency_window", "max_in_flight"):
+            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
+                raise ValueError(f"ClientConfig.{name} must be an integer of at least 1, got {getattr(self, name)!r}")
         if self.backoff_max_s < self.backoff_min_s:
             raise ValueError("backoff_max_s must be at least backoff_min_s")
         if self.color_encoding not in COLOR_ENCODINGS or self.depth_encoding not in DEPTH_ENCODINGS:

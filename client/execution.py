@@ -11,6 +11,7 @@ from ..protocol.wire import ActionChunk
 from .actions import Prediction, TimedChunk
 from .calibration import Calibration
 from .rotation import matrix_to_quaternion
+from .timing import chunk_age_limit
 
 
 def timed_chunk(
@@ -20,8 +21,12 @@ def timed_chunk(
     dt: float,
     calibration: Calibration,
     offset_steps: int = 0,
+    max_age_s: float | None = None,
 ) -> TimedChunk:
-    """Camera-frame actions -> base frame, element i due at capture_time + (i + offset_steps) * dt."""
+    """Camera-frame actions -> base frame, element i due at capture_time + (i + offset_steps) * dt.
+
+    max_age_s: how long after capture_time the chunk may be used (None: its own length).
+    """
     positions, rotations = calibration.poses_to_base(chunk.actions[:, :3], chunk.actions[:, 3:9])
     times = capture_time + (np.arange(len(chunk.actions)) + offset_steps) * dt
     return TimedChunk(
@@ -34,12 +39,13 @@ def timed_chunk(
         rotations=rotations,
         widths=chunk.actions[:, 9].astype(np.float64),
         quaternions=matrix_to_quaternion(rotations),
+        expires_at=capture_time + chunk_age_limit(len(chunk.actions), dt, offset_steps, max_age_s),
     )
 
 
 @dataclass(frozen=True)
 class Admission:
-    """What happened to a chunk on arrival: how many of its actions were already late."""
+    """What happened to a chunk on arrival: how many of its actions were already late (or past its age limit)."""
 
     dropped: int
     kept: int
@@ -54,27 +60,31 @@ class ChunkBuffer:
         self._lock = threading.Lock()
 
     def add(self, chunk: TimedChunk, now: float) -> Admission:
-        """Keep only the actions due at or after `now`: those before it can no longer be executed."""
-        kept = chunk.after(now)
+        """Keep only what is ahead of `now`: actions due before it can no longer be executed."""
+        kept = chunk.after(now) if now <= chunk.usable_until else None
+        usable = chunk.due_from(now) if kept is not None else 0
         with self._lock:
             if kept is not None:
                 self._chunks.append(kept)
                 self._chunks = self._chunks[-self.max_chunks :]
-        return Admission(dropped=len(chunk) - (len(kept) if kept else 0), kept=len(kept) if kept else 0)
+        return Admission(dropped=len(chunk) - usable, kept=usable)
 
-    def predictions(self, t: float, oldest_capture: float) -> list[Prediction]:
-        """Every chunk's proposal for t (oldest chunk first), from frames captured at or after `oldest_capture`."""
+    def predictions(self, t: float) -> list[Prediction]:
+        """Every usable chunk's proposal for t, oldest chunk first."""
         with self._lock:
-            self._chunks = [c for c in self._chunks if c.end_time >= t]
+            self._chunks = [c for c in self._chunks if c.usable_until >= t]
             chunks = list(self._chunks)
-        found = [c.sample(t) for c in chunks if c.capture_time >= oldest_capture]
+        found = [c.sample(t) for c in chunks]
         return [p for p in found if p is not None]
 
-    def horizon(self, now: float) -> float:
-        """Seconds of actions buffered beyond now (0 if none)."""
+    def covered_until(self, now: float) -> float:
+        """The latest instant some buffered chunk still proposes a target for (now if none does)."""
         with self._lock:
-            end = max((c.end_time for c in self._chunks), default=now)
-        return max(0.0, end - now)
+            return max((c.usable_until for c in self._chunks), default=now)
+
+    def horizon(self, now: float) -> float:
+        """Seconds of usable actions buffered beyond now (0 if none)."""
+        return max(0.0, self.covered_until(now) - now)
 
     def clear(self) -> None:
         with self._lock:

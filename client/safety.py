@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..protocol.options import option
-from .actions import Command, TimedAction
+from .actions import Command, Pose, TimedAction
 from .rotation import rotation_angle, slerp
 
 Vec3 = tuple[float, float, float]
@@ -25,7 +25,11 @@ class SafetyConfig:
     max_step_rad: float = option("largest rotation per control tick, radians", 0.2)
     gripper_threshold_m: float = option("command the gripper only when the width changes by more (official 2 cm)", 0.02)
     gripper_range: tuple[float, float] = option("physical gripper width range, metres", (0.0, 0.095))
-    max_action_age_s: float = option("ignore chunks whose frame is older than this: hold instead", 1.0)
+    max_action_age_s: float | None = option(
+        "ignore chunks whose frame is older than this (hold instead); None: the chunk's own length, "
+        "(actions + action_offset_steps) * action_dt_s",
+        None,
+    )
 
     def __post_init__(self) -> None:
         lo, hi = np.asarray(self.workspace_min), np.asarray(self.workspace_max)
@@ -33,6 +37,8 @@ class SafetyConfig:
             raise ValueError(f"workspace box {self.workspace_min}..{self.workspace_max} is empty after the margin")
         for name in ("max_step_m", "max_step_rad", "gripper_threshold_m", "max_action_age_s"):
             value = getattr(self, name)
+            if value is None and name == "max_action_age_s":
+                continue
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"SafetyConfig.{name} must be a positive number, got {value}")
         if not self.gripper_range[0] < self.gripper_range[1]:
@@ -45,8 +51,14 @@ class SafetyFilter:
         self._lo = np.asarray(config.workspace_min) + config.margin
         self._hi = np.asarray(config.workspace_max) - config.margin
 
-    def apply(self, action: TimedAction, previous: Command | None) -> Command:
-        """A move toward `action` that respects the limits, or a hold if the target is unusable."""
+    def apply(self, action: TimedAction, previous: Command | Pose | None) -> Command:
+        """A move toward `action` that respects the limits, or a hold if the target is unusable.
+
+        previous: where the arm is taken to be (the last move, or a measured pose); None applies
+        only the box. A Pose without a width makes the gripper width a new command.
+        """
+        if isinstance(previous, Command) and not previous.is_move:
+            raise ValueError("limits are measured from a move or a Pose, not from a hold")
         if not (
             np.isfinite(action.position).all() and np.isfinite(action.rotation).all() and math.isfinite(action.width)
         ):
@@ -56,9 +68,7 @@ class SafetyFilter:
         rotation = action.rotation
         width = float(np.clip(action.width, *self.config.gripper_range))
         gripper_changed = True
-        if previous is not None and previous.is_move:
-            # a move has all three
-            assert previous.position is not None and previous.rotation is not None and previous.width is not None
+        if previous is not None:
             step = target - previous.position
             distance = float(np.linalg.norm(step))
             if distance > self.config.max_step_m:
@@ -68,7 +78,7 @@ class SafetyFilter:
             if angle > self.config.max_step_rad:
                 rotation = slerp(previous.rotation, rotation, self.config.max_step_rad / angle)
                 clipped = True
-            if abs(width - previous.width) <= self.config.gripper_threshold_m:
+            if previous.width is not None and abs(width - previous.width) <= self.config.gripper_threshold_m:
                 width, gripper_changed = previous.width, False
         return Command(
             kind="move",

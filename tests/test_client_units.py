@@ -5,10 +5,11 @@ from __future__ import annotations
 import json
 import math
 
+import msgpack
 import numpy as np
 import pytest
 
-from rise_serve.client.actions import Command, Prediction, TimedAction, TimedChunk
+from rise_serve.client.actions import Command, Pose, Prediction, TimedAction, TimedChunk
 from rise_serve.client.arm import FlexivArm, SimulatedArm
 from rise_serve.client.calibration import (
     OFFICIAL_INHAND_CAM_TCP,
@@ -23,7 +24,9 @@ from rise_serve.client.ensemble import available_modes, combine, ensembler
 from rise_serve.client.execution import ChunkBuffer, timed_chunk
 from rise_serve.client.rotation import matrix_to_quaternion, matrix_to_rot6d, quaternion_to_matrix, rotation_angle
 from rise_serve.client.safety import SafetyConfig, SafetyFilter
-from rise_serve.protocol.wire import ActionChunk
+from rise_serve.client.timing import RoundTrips
+from rise_serve.protocol.frames import RGBD, Intrinsics
+from rise_serve.protocol.wire import ActionChunk, InferRequest, decode_request, encode_request
 
 
 def rot_z(angle: float) -> np.ndarray:
@@ -200,12 +203,12 @@ def test_tcp_offset_moves_along_the_tool_axis():
 # ------------------------------------------------------------------------- timing and safety
 
 
-def chunk(capture: float, arrival: float, dt: float = 0.1) -> TimedChunk:
+def chunk(capture: float, arrival: float, dt: float = 0.1, max_age_s: float | None = None) -> TimedChunk:
     actions = np.zeros((20, 10), np.float32)
     actions[:, 0] = np.arange(20) * 0.01
     actions[:, 3:9] = matrix_to_rot6d(np.eye(3))
     message = ActionChunk(request_id="r", model_id="m", actions=actions, layout=tuple("x" * 10))
-    return timed_chunk(message, capture, arrival, dt, Calibration())
+    return timed_chunk(message, capture, arrival, dt, Calibration(), max_age_s=max_age_s)
 
 
 def test_late_actions_are_dropped_on_arrival():
@@ -213,11 +216,22 @@ def test_late_actions_are_dropped_on_arrival():
     admission = buffer.add(chunk(capture=10.0, arrival=10.55), now=10.55)
     assert (admission.dropped, admission.kept) == (6, 14)  # due at 10.0 .. 10.5 had passed
     assert buffer.horizon(10.55) == pytest.approx(1.35)
-    assert buffer.predictions(10.5, oldest_capture=0) == []
-    p = buffer.predictions(10.65, oldest_capture=0)[0]
+    assert buffer.predictions(10.5) == [], "nothing before the reply arrived"
+    # a tick after the arrival but before the next action (10.6) interpolates from the last late one
+    assert buffer.predictions(10.56)[0].position[0] == pytest.approx(0.056)
+    p = buffer.predictions(10.65)[0]
     assert p.position[0] == pytest.approx(0.065) and p.age_steps == pytest.approx(6.5)
-    assert buffer.predictions(10.65, oldest_capture=10.1) == [], "too old a frame is ignored"
     assert buffer.add(chunk(capture=0.0, arrival=5.0), now=5.0).kept == 0
+
+
+def test_the_age_limit_follows_the_chunk_unless_set():
+    derived = chunk(capture=10.0, arrival=10.3)
+    assert derived.expires_at == pytest.approx(12.0), "20 actions of 0.1 s: usable for 2 s after the frame"
+    assert derived.usable_until == pytest.approx(11.9), "so the last action (due at 11.9) is used"
+    explicit = ChunkBuffer()
+    explicit.add(chunk(capture=10.0, arrival=10.3, max_age_s=1.0), now=10.3)
+    assert explicit.horizon(10.3) == pytest.approx(0.7), "an explicit limit cuts the horizon too"
+    assert explicit.predictions(10.95) and explicit.predictions(11.05) == []
 
 
 def action(position, rotation=None, width=0.05) -> TimedAction:
@@ -260,3 +274,111 @@ def test_flexiv_adapter_emits_the_official_pose_format():
     assert widths == [0.04]
     position, rotation = arm.current_pose()
     assert np.allclose(rotation, ready[:3, :3]) and np.allclose(position, [0.5, 0, 0.17])
+
+
+# ------------------------------------------------------------------------- frames and the wire
+
+
+class RealSenseIntrinsics:
+    """The attributes of a pyrealsense2.intrinsics object."""
+
+    def __init__(self, fx=600.0, fy=601.0, ppx=320.0, ppy=240.0, width=640, height=480):
+        self.fx, self.fy, self.ppx, self.ppy, self.width, self.height = fx, fy, ppx, ppy, width, height
+
+
+COLOR, DEPTH = np.zeros((480, 640, 3), np.uint8), np.zeros((480, 640), np.uint16)
+
+
+@pytest.mark.parametrize(
+    "form",
+    [
+        Intrinsics(600.0, 601.0, 320.0, 240.0),
+        (600, 601, 320, 240),
+        [600.0, 601.0, 320.0, 240.0],
+        np.array([600.0, 601.0, 320.0, 240.0], np.float32),
+        [[600, 0, 320], [0, 601, 240], [0, 0, 1]],
+        np.array([[600.0, 0, 320], [0, 601, 240], [0, 0, 1]]),
+        [[600, 0, 320, 0], [0, 601, 240, 0], [0, 0, 1, 0]],  # the official eval's 3x4
+        RealSenseIntrinsics(),
+    ],
+)
+def test_rgbd_accepts_the_usual_intrinsics_forms(form):
+    frame = RGBD(COLOR, DEPTH, form)
+    assert frame.intrinsics == Intrinsics(600.0, 601.0, 320.0, 240.0)
+    assert all(type(v) is float for v in frame.intrinsics.as_tuple())
+
+
+@pytest.mark.parametrize(
+    ("form", "message"),
+    [
+        ((600, 601, 320), "shape"),
+        ({"fx": 600}, "type dict"),
+        ("600 601 320 240", "type str"),
+        ([[600, 0.5, 320], [0, 601, 240], [0, 0, 1]], "not a pinhole"),
+        ([[600, 0, 320], [0, 601, 240], [0, 0, 2]], "not a pinhole"),
+        ((600, 601, "cx", 240), "not numbers"),
+        ((0, 601, 320, 240), "focal lengths must be positive"),
+        (RealSenseIntrinsics(width=1280, height=720), "1280x720 stream but the image is 640x480"),
+    ],
+)
+def test_rgbd_rejects_other_intrinsics_with_the_accepted_forms(form, message):
+    with pytest.raises(ValueError, match=message) as info:
+        RGBD(COLOR, DEPTH, form)
+    if "stream" not in message and "positive" not in message:
+        assert "pyrealsense2" in str(info.value) or "pinhole" in str(info.value)
+
+
+def test_rgbd_rejects_non_arrays_and_non_numbers():
+    with pytest.raises(ValueError, match="color must be a numpy array"):
+        RGBD(COLOR.tolist(), DEPTH, (1, 1, 1, 1))
+    with pytest.raises(ValueError, match="capture_time"):
+        RGBD(COLOR, DEPTH, (1, 1, 1, 1), capture_time=None)
+    with pytest.raises(ValueError, match="depth_scale"):
+        RGBD(COLOR, DEPTH, (1, 1, 1, 1), depth_scale="0.001")
+
+
+@pytest.mark.parametrize(("color", "depth"), [("raw", "raw"), ("jpeg", "png")])
+def test_request_encoding_is_exactly_msgpack(color, depth):
+    rng = np.random.default_rng(0)
+    frame = RGBD(
+        rng.integers(0, 255, (120, 160, 3), dtype=np.uint8),
+        rng.integers(0, 4000, (120, 160), dtype=np.uint16),
+        (100.0, 100.0, 80.0, 60.0),
+        capture_time=12.5,
+    )
+    request = InferRequest("r-1", "robot", frame, seed=7, noise=np.zeros((20, 10), np.float32), deadline_ms=50.0)
+    payload = encode_request(request, color, depth)
+    # the reference: msgpack's own packing of the same message
+    assert payload == msgpack.packb(msgpack.unpackb(payload), use_bin_type=True)
+    back = decode_request(payload)
+    assert back.frame.capture_time == 12.5 and back.seed == 7 and back.frame.intrinsics == frame.intrinsics
+    if color == "raw":
+        assert np.array_equal(back.frame.color, frame.color) and np.array_equal(back.frame.depth, frame.depth)
+
+
+# ------------------------------------------------------------------------- timing helpers
+
+
+def test_round_trip_p99_with_a_prior_until_five_are_measured():
+    window = RoundTrips(window=50, prior_s=1.0)
+    assert window.p99() == 1.0
+    for value in (0.2, 0.3, 0.25, 0.2):
+        window.add(value)
+    assert window.p99() == 1.0, "four samples: the prior still bounds it from below"
+    window.add(0.4)
+    assert window.p99() == pytest.approx(0.4) and window.median() == pytest.approx(0.25)
+    for value in np.linspace(0.1, 0.6, 100):
+        window.add(float(value))
+    assert len(window) == 50 and window.p99() == pytest.approx(0.6), "only the last 50 count"
+
+
+def test_a_measured_pose_reference_commands_the_gripper():
+    safety = SafetyFilter(SafetyConfig())
+    here = Pose(np.array([0.5, 0.0, 0.2]), np.eye(3))
+    command = safety.apply(action([0.5, 0.3, 0.2], width=0.04), here)
+    assert np.linalg.norm(command.position - here.position) == pytest.approx(0.03)
+    assert command.gripper_changed and command.width == pytest.approx(0.04), "unknown width: command it"
+    with pytest.raises(ValueError, match="not a rotation"):
+        Pose(np.zeros(3), 2 * np.eye(3))
+    with pytest.raises(ValueError, match="hold"):
+        safety.apply(action([0.5, 0.0, 0.2]), Command.hold(0.0, "x"))

@@ -135,7 +135,7 @@ def test_a_server_error_makes_the_client_hold(server, frames):
 
 
 def test_reset_waits_for_a_fresh_chunk(server, frames):
-    with RiseClient(config_for(server, "zenoh")) as client:
+    with RiseClient(config_for(server, "zenoh"), arm=SimulatedArm()) as client:
         assert any(c.is_move for c, _ in run_loop(client, frames, seconds=1.0, min_moves=1))
         client.reset()
         command = client.step(captured(frames[0]))
@@ -208,7 +208,7 @@ def test_every_sent_frame_is_recorded(server, frames, tmp_path):
     from rise_serve.protocol.recordings.writer import FrameRecorder
 
     recorder = FrameRecorder(tmp_path / "recorded")
-    with RiseClient(config_for(server, "zenoh"), recorder=recorder) as client:
+    with RiseClient(config_for(server, "zenoh"), arm=SimulatedArm(), recorder=recorder) as client:
         ticks = run_loop(client, frames, seconds=2.0, min_moves=1)
     recorder.close()
     recorded = RecordedFrames(tmp_path / "recorded")
@@ -218,3 +218,71 @@ def test_every_sent_frame_is_recorded(server, frames, tmp_path):
     assert first.capture_time > 0 and first.intrinsics == frames[0].intrinsics
     times = [recorded.frame(i).capture_time for i in recorded.indices]
     assert times == sorted(times)
+
+
+class RealSenseIntrinsics:
+    """What pyrealsense2's video_stream_profile.get_intrinsics() returns (the fields RGBD reads)."""
+
+    def __init__(self, fx, fy, ppx, ppy, width, height):
+        self.fx, self.fy, self.ppx, self.ppy, self.width, self.height = fx, fy, ppx, ppy, width, height
+
+
+def test_intrinsics_in_every_accepted_form_reach_the_server(server, frames):
+    # a tuple once made the request thread die with AttributeError while step() waited forever
+    k = frames[0].intrinsics
+    h, w = frames[0].depth.shape
+    forms = [
+        (k.fx, k.fy, k.cx, k.cy),
+        [[k.fx, 0.0, k.cx], [0.0, k.fy, k.cy], [0.0, 0.0, 1.0]],
+        np.array([[k.fx, 0.0, k.cx], [0.0, k.fy, k.cy], [0.0, 0.0, 1.0]]),
+        RealSenseIntrinsics(k.fx, k.fy, k.cx, k.cy, w, h),
+    ]
+    variants = [RGBD(f.color, f.depth, form, f.depth_scale) for f, form in zip(frames, forms, strict=False)]
+    assert all(v.intrinsics == k for v in variants)
+    with RiseClient(config_for(server, "http"), arm=SimulatedArm()) as client:
+        ticks = run_loop(client, variants, seconds=1.0, min_moves=3)
+        assert client.status.error is None
+    assert sum(c.is_move for c, _ in ticks) >= 3
+
+
+class BrokenDisk:
+    """A frame recorder whose disk fails for the frames in `bad` (runs in the request thread)."""
+
+    def __init__(self, bad: list[RGBD]):
+        self.bad = {id(f.color) for f in bad}
+
+    def add(self, frame: RGBD) -> int:
+        if id(frame.color) in self.bad:
+            raise RuntimeError("disk full")
+        return 0
+
+
+def test_a_failure_in_the_request_thread_holds_with_the_reason_and_recovers(server, frames, caplog):
+    bad = RGBD(frames[0].color.copy(), frames[0].depth, frames[0].intrinsics)
+    arm = SimulatedArm()
+    with RiseClient(config_for(server, "zenoh", backoff_max_s=0.2), arm=arm, recorder=BrokenDisk([bad])) as client:
+        with caplog.at_level("ERROR", logger="rise_serve.client.requester"):
+            held = run_loop(client, [bad], seconds=1.5)
+        status = client.status
+        assert status.client_side and not status.unreachable and "RuntimeError: disk full" in status.error
+        assert all(not c.is_move and "client-side failure" in c.reason for c, _ in held[2:])
+        assert status.consecutive_failures >= 2, "the thread kept retrying"
+        tracebacks = [r for r in caplog.records if r.exc_info and "disk full" in r.getMessage()]
+        assert len(tracebacks) == 1, "logged with its traceback once, not at every retry"
+        assert not arm.commands
+        recovered = run_loop(client, frames, seconds=0.5, min_moves=1)
+        assert any(c.is_move for c, _ in recovered) and client.status.error is None
+
+
+def test_the_first_move_is_limited_from_where_the_arm_is(server, frames):
+    # 0.55 m outside the workspace box: every target the policy can produce (clipped to the box)
+    # is at least that far away, so an unlimited first command would jump > 0.5 m
+    start = np.array([0.5, -0.95, 0.2])
+    arm = SimulatedArm(position=start)
+    with RiseClient(config_for(server, "zenoh"), arm=arm) as client:
+        ticks = run_loop(client, frames, seconds=1.0, min_moves=3)
+    moves = [c for c, _ in ticks if c.is_move]
+    assert np.linalg.norm(moves[0].position - start) <= 0.03 + 1e-9
+    positions = np.array([start] + [m.position for m in moves])
+    assert np.linalg.norm(np.diff(positions, axis=0), axis=1).max() <= 0.03 + 1e-9
+    assert positions[-1][1] > start[1], "heading into the workspace"

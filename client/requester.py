@@ -1,0 +1,262 @@
+"""The request side of RiseClient: frames out on background threads, timed chunks into the buffer.
+
+Nothing here blocks the control loop: `offer()` only decides and enqueues. Each request thread
+sends one frame at a time; up to `max_in_flight` are out at once, which only happens when a
+round trip is longer than about half a chunk (see timing.py). Every failure becomes a
+`LinkStatus` error the control loop holds on, and the next request backs off.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from typing import Protocol
+
+from ..protocol.frames import RGBD
+from ..protocol.wire import ErrorReply, ProtocolError, ServerTimings
+from .config import ClientConfig
+from .execution import ChunkBuffer, timed_chunk
+from .policy_client import PolicyClient
+from .timing import PRIOR_CHUNK_STEPS, RequestPlanner, usable_span
+from .transport import Transport, TransportError
+
+log = logging.getLogger(__name__)
+MAX_LOGGED_ERRORS = 64  # distinct client-side errors logged with a traceback, per client
+
+
+class FrameSink(Protocol):
+    """Anything with add(frame), e.g. recording.FrameRecorder."""
+
+    def add(self, frame: RGBD) -> int: ...
+
+
+@dataclass(frozen=True)
+class LinkStatus:
+    """The latest exchange with the server, and why the client is holding if it is."""
+
+    round_trip_ms: float | None = None
+    server_timings: ServerTimings | None = None
+    dropped_on_arrival: int = 0  # actions of the last chunk that were already late
+    error: str | None = None  # why the client is holding, if a request failed
+    unreachable: bool = False  # the error is a transport failure, not a server reply
+    client_side: bool = False  # the error happened on this side (processing the frame), not at the server
+    consecutive_failures: int = 0
+    request_lead_s: float | None = None  # a request goes out when less than this remains covered
+    frame_error: str | None = None  # why the last frame was refused before sending (e.g. another clock)
+
+
+@dataclass(frozen=True)
+class _Request:
+    capture_time: float
+    sent_at: float
+    generation: int
+
+
+class Requester:
+    def __init__(
+        self,
+        config: ClientConfig,
+        buffer: ChunkBuffer,
+        transport_factory: Callable[[ClientConfig], Transport],
+        clock: Callable[[], float],
+        recorder: FrameSink | None = None,
+    ):
+        self.config, self.clock, self.recorder = config, clock, recorder
+        self._buffer = buffer
+        self._make_transport = transport_factory
+        self._planner = RequestPlanner(
+            tick_s=1.0 / config.control_rate_hz,
+            margin_s=config.request_margin_s,
+            fixed_lead_s=config.request_horizon_s,
+            window=config.latency_window,
+            prior_s=config.latency_prior_s,
+            max_in_flight=config.max_in_flight,
+        )
+        self._lock = threading.Lock()
+        self._work = threading.Condition(self._lock)
+        self._jobs: deque[tuple[int, RGBD]] = deque()
+        self._in_flight: dict[int, _Request] = {}
+        self._ids = itertools.count()
+        self._status = LinkStatus()
+        self._retry_at = -math.inf
+        self._last_sent = -math.inf
+        self._generation = 0  # reset() invalidates replies to requests sent before it
+        # how long after its frame a chunk stays usable: assumed until the first one arrives
+        self._span_s = usable_span(
+            PRIOR_CHUNK_STEPS, config.action_dt_s, config.action_offset_steps, config.safety.max_action_age_s
+        )
+        self._policy: PolicyClient | None = None
+        self._policy_lock = threading.Lock()
+        self._logged: set[str] = set()
+        self._closed = False
+        self._threads = [
+            threading.Thread(target=self._work_loop, name=f"rise-client-{config.robot_id}-{i}", daemon=True)
+            for i in range(config.max_in_flight)
+        ]
+        for thread in self._threads:
+            thread.start()
+
+    # ------------------------------------------------------------ control loop side
+    def offer(self, frame: RGBD, now: float) -> None:
+        """Send `frame` if the actions in hand (and on the way) run out within the lead."""
+        with self._lock:
+            if self._closed or now < self._retry_at:
+                return
+            failing = self._status.error is not None
+            # after a failure, one probe at a time; otherwise as many as the round trip needs
+            if len(self._in_flight) >= (1 if failing else self.config.max_in_flight):
+                return
+            if not failing and not self._planner.due(now, self._covered_until(now), self._last_sent):
+                return
+            self._last_sent = now
+            token = next(self._ids)
+            self._in_flight[token] = _Request(frame.capture_time, now, self._generation)
+            self._jobs.append((token, frame))
+            self._work.notify()
+
+    def _covered_until(self, now: float) -> float:
+        """Until when targets exist, counting the chunks still on their way (caller holds the lock)."""
+        end = self._buffer.covered_until(now)
+        for request in self._in_flight.values():
+            if request.generation == self._generation:
+                end = max(end, request.capture_time + self._span_s)
+        return end
+
+    def refuse_frame(self, reason: str | None) -> None:
+        """Record why the current frame was not sent (None: frames are fine again)."""
+        with self._lock:
+            if self._status.frame_error != reason:
+                self._status = replace(self._status, frame_error=reason)
+
+    @property
+    def status(self) -> LinkStatus:
+        with self._lock:
+            return self._status
+
+    @property
+    def in_flight(self) -> int:
+        with self._lock:
+            return len(self._in_flight)
+
+    def reset(self) -> None:
+        with self._lock:
+            self._generation += 1
+            self._status = LinkStatus()
+            self._retry_at = self._last_sent = -math.inf
+
+    def close(self) -> None:
+        with self._lock:
+            self._closed = True
+            self._work.notify_all()
+        deadline = time.monotonic() + self.config.request_timeout_s + 1  # one wait for all, not one each
+        for thread in self._threads:
+            thread.join(max(0.0, deadline - time.monotonic()))
+        with self._policy_lock:
+            policy, self._policy = self._policy, None
+        if policy is not None:
+            policy.close()
+
+    # ------------------------------------------------------------ request thread side
+    def _work_loop(self) -> None:
+        while True:
+            with self._lock:
+                while not self._jobs and not self._closed:
+                    self._work.wait()
+                if self._closed:
+                    return
+                token, frame = self._jobs.popleft()
+                request = self._in_flight[token]
+            try:
+                self._exchange(frame, request)
+            except Exception as exc:  # any bug or bad frame: reported, logged, retried; never a dead thread
+                self._client_failure(exc)
+            finally:
+                with self._lock:
+                    del self._in_flight[token]
+
+    def _exchange(self, frame: RGBD, request: _Request) -> None:
+        c = self.config
+        if self.recorder is not None:
+            self.recorder.add(frame)
+        policy = None
+        try:
+            policy = self._policy_client()
+            result = policy.infer(frame, deadline_ms=c.deadline_ms)
+        except (TransportError, ProtocolError, OSError) as exc:
+            self._failed(f"server unreachable: {exc}", unreachable=True)
+            self._drop_policy(policy)
+            return
+        arrival = self.clock()
+        if isinstance(result.reply, ErrorReply):
+            self._failed(f"server error {result.reply.code.value}: {result.reply.message}")
+            return
+        chunk = timed_chunk(
+            result.reply.chunk,
+            frame.capture_time,
+            arrival,
+            c.action_dt_s,
+            c.calibration,
+            c.action_offset_steps,
+            c.safety.max_action_age_s,
+        )
+        with self._lock:
+            if request.generation != self._generation:
+                return  # reset() happened while this request was out
+            self._planner.observe(arrival - request.sent_at, result.reply.timings.compute_ms / 1e3)
+            self._span_s = chunk.usable_until - chunk.capture_time
+            admission = self._buffer.add(chunk, arrival)
+            self._status = LinkStatus(
+                round_trip_ms=result.round_trip_ms,
+                server_timings=result.reply.timings,
+                dropped_on_arrival=admission.dropped,
+                request_lead_s=self._planner.lead(),
+                frame_error=self._status.frame_error,
+            )
+            self._retry_at = -math.inf
+
+    def _policy_client(self) -> PolicyClient:
+        with self._policy_lock:
+            if self._policy is None:
+                c = self.config
+                self._policy = PolicyClient(
+                    self._make_transport(c), c.robot_id, c.color_encoding, c.depth_encoding, timeout=c.request_timeout_s
+                )
+            return self._policy
+
+    def _drop_policy(self, policy: PolicyClient | None) -> None:
+        """A fresh transport re-resolves and re-connects; the old one may be wedged."""
+        with self._policy_lock:
+            if policy is None or self._policy is not policy:
+                return  # another thread replaced it already
+            self._policy = None
+        policy.close()
+
+    def _client_failure(self, exc: Exception) -> None:
+        reason = f"client-side failure while sending a frame: {type(exc).__name__}: {exc}"
+        key = f"{type(exc).__name__}: {exc}"
+        first = key not in self._logged and len(self._logged) < MAX_LOGGED_ERRORS
+        if first:
+            self._logged.add(key)
+            log.error("robot %s: %s", self.config.robot_id, reason, exc_info=exc)
+        self._failed(reason, client_side=True, quiet=first)
+
+    def _failed(self, reason: str, unreachable: bool = False, client_side: bool = False, quiet: bool = False) -> None:
+        with self._lock:
+            failures = self._status.consecutive_failures + 1
+            self._status = replace(
+                self._status,
+                error=reason,
+                unreachable=unreachable,
+                client_side=client_side,
+                consecutive_failures=failures,
+            )
+            delay = min(self.config.backoff_max_s, self.config.backoff_min_s * 2 ** (failures - 1))
+            self._retry_at = self.clock() + delay
+        if not quiet:
+            log.warning("robot %s holding: %s (retry in %.2f s)", self.config.robot_id, reason, delay)

@@ -1,0 +1,300 @@
+"""RiseClient's timing, first-move and clock rules on a fake clock (engine-free, deterministic).
+
+The fake server answers after a chosen latency measured on the same fake clock, so every run
+plays out identically however fast the machine is: the test advances the clock tick by tick
+and waits until the request threads have nothing left to do at that instant.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from rise_serve.client.actions import Command
+from rise_serve.client.arm import SimulatedArm
+from rise_serve.client.config import ClientConfig
+from rise_serve.client.rise_client import POSE_UNKNOWN, RiseClient
+from rise_serve.client.rotation import matrix_to_rot6d
+from rise_serve.client.safety import SafetyConfig
+from rise_serve.client.transport import TransportError
+from rise_serve.protocol.frames import RGBD
+from rise_serve.protocol.wire import ActionChunk, InferReply, ServerTimings, decode_request, encode_reply
+
+TICK = 0.1
+READY = np.diag([-1.0, 1.0, -1.0])  # SimulatedArm's rotation
+TARGET = np.array([0.5, 0.0, 0.2])  # where the fake policy sends the arm (identity calibration)
+
+
+class FakeClock:
+    """A clock only the test moves; threads may sleep on it until it passes their deadline."""
+
+    def __init__(self) -> None:
+        self.now = 0.0
+        self._changed = threading.Condition()
+        self._deadlines: list[float] = []
+
+    def __call__(self) -> float:
+        with self._changed:
+            return self.now
+
+    def sleep_until(self, deadline: float) -> None:
+        with self._changed:
+            self._deadlines.append(deadline)
+            while self.now < deadline:
+                self._changed.wait()
+            self._deadlines.remove(deadline)
+
+    def asleep(self) -> int:
+        """Threads still waiting for a later instant."""
+        with self._changed:
+            return sum(d > self.now for d in self._deadlines)
+
+    def next_deadline(self) -> float:
+        with self._changed:
+            return min((d for d in self._deadlines if d > self.now), default=float("inf"))
+
+    def advance_to(self, t: float) -> None:
+        with self._changed:
+            self.now = t
+            self._changed.notify_all()
+
+
+class FakeServer:
+    """Stands in for rise-serve: replies with a fixed 20-step chunk after `latency(i)` fake seconds."""
+
+    def __init__(self, clock: FakeClock, latency, target=TARGET, compute_ms: float = 0.0):
+        self.clock, self.latency, self.target = clock, latency, np.asarray(target, float)
+        self.compute_ms = compute_ms  # what the server says it spent (part of the latency)
+        self.sent_at: list[float] = []
+        self.concurrent = self.most_concurrent = 0
+        self._lock = threading.Lock()
+
+    def infer(self, payload: bytes, timeout: float) -> bytes:
+        request = decode_request(payload)
+        with self._lock:
+            index = len(self.sent_at)
+            self.sent_at.append(self.clock())
+            self.concurrent += 1
+            self.most_concurrent = max(self.most_concurrent, self.concurrent)
+        try:
+            latency = self.latency(index)
+            self.clock.sleep_until(self.sent_at[index] + min(latency, timeout))
+            if latency > timeout:
+                raise TransportError("timed out")
+            actions = np.zeros((20, 10), np.float32)
+            actions[:, :3] = self.target
+            actions[:, 3:9] = matrix_to_rot6d(READY)
+            chunk = ActionChunk(request.request_id, "fake", actions, tuple(f"a{i}" for i in range(10)))
+            return encode_reply(InferReply(chunk, ServerTimings(diffusion=self.compute_ms)))
+        finally:
+            with self._lock:
+                self.concurrent -= 1
+
+    def metadata(self, timeout: float) -> bytes:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        pass
+
+
+def settle(client: RiseClient, clock: FakeClock, timeout: float = 20.0) -> None:
+    """Wait until every request in flight sleeps in the fake server (none is being processed)."""
+    deadline = time.monotonic() + timeout
+    while client.requests_in_flight != clock.asleep():
+        assert time.monotonic() < deadline, "request threads did not settle"
+        time.sleep(0.0002)
+
+
+FRAME = RGBD(np.zeros((8, 8, 3), np.uint8), np.full((8, 8), 500, np.uint16), (10.0, 10.0, 4.0, 4.0))
+
+
+SIMULATED = object()  # Sim's default arm: a SimulatedArm at the policy's target
+
+
+class Sim:
+    def __init__(self, latency, arm=SIMULATED, frame=FRAME, target=TARGET, compute_ms=0.0, **overrides):
+        self.clock = FakeClock()
+        self.server = FakeServer(self.clock, latency, target, compute_ms)
+        config = ClientConfig(**{"transport": "http", "endpoint": "http://fake:1", **overrides})
+        arm = SimulatedArm(position=target) if arm is SIMULATED else arm
+        self.arm = arm
+        self.client = RiseClient(config, arm=arm, transport_factory=lambda _: self.server, clock=self.clock)
+        self.frame, self.tick = frame, 0
+        self.commands: list[Command] = []
+
+    def run(self, ticks: int, frame: RGBD | None = None) -> list[Command]:
+        out = []
+        for _ in range(ticks):
+            now = self.tick * TICK
+            while self.clock.next_deadline() <= now:  # replies arrive between ticks, each at its own time
+                self.clock.advance_to(self.clock.next_deadline())
+                settle(self.client, self.clock)
+            self.clock.advance_to(now)
+            settle(self.client, self.clock)
+            out.append(self.client.step(frame or self.frame))
+            settle(self.client, self.clock)
+            self.tick += 1
+        self.commands += out
+        return out
+
+    def close(self) -> None:
+        self.clock.advance_to(self.clock.now + 60.0)  # let requests still out finish
+        self.client.close()
+
+
+def after_first_move(commands: list[Command]) -> list[Command]:
+    first = next(i for i, c in enumerate(commands) if c.is_move)
+    return commands[first:]
+
+
+def jittered(base: float, seed: int = 0):
+    """base plus exponential jitter (mean 5 ms + 5 % of base), one draw per request."""
+    draws = np.random.default_rng(seed).exponential(0.005 + 0.05 * base, 10_000)
+    return lambda i: base + float(draws[i])
+
+
+@pytest.fixture
+def sims():
+    made: list[Sim] = []
+
+    def make(*args, **kwargs) -> Sim:
+        made.append(Sim(*args, **kwargs))
+        return made[-1]
+
+    yield make
+    for sim in made:
+        sim.close()
+
+
+# ------------------------------------------------------------------------- when to ask
+
+
+@pytest.mark.parametrize(("latency", "allowed_holds"), [(0.0, 0), (0.2, 0), (0.5, 0), (0.8, 0), (1.2, 3)])
+def test_defaults_keep_moving_once_the_first_chunk_arrived(sims, latency, allowed_holds):
+    sim = sims(jittered(latency))
+    moving = after_first_move(sim.run(300))
+    holds = [c.reason for c in moving if not c.is_move]
+    assert len(moving) > 250 and len(holds) <= allowed_holds, holds
+    # 1.2 s is more than half a chunk (1.9 s): only overlapping requests keep up
+    assert sim.server.most_concurrent == (1 if latency < 0.8 else sim.server.most_concurrent) <= 3
+
+
+def test_the_old_fixed_horizon_and_age_limit_stutter(sims):
+    # main's defaults, now explicit: ask when 1 s of actions remains, ignore frames older than 1 s
+    sim = sims(jittered(0.5), request_horizon_s=1.0, max_in_flight=1, safety=SafetyConfig(max_action_age_s=1.0))
+    moving = after_first_move(sim.run(300))
+    holds = sum(not c.is_move for c in moving)
+    # each chunk is usable for 1 s after its frame; with 0.5 s round trips one request at a time
+    # yields about 0.5 s of fresh actions per ~0.6 s
+    assert holds > 0.15 * len(moving)
+
+
+def test_requests_go_out_one_round_trip_plus_margin_and_a_tick_ahead(sims):
+    sim = sims(lambda i: 0.5)
+    sim.run(200)
+    intervals = np.diff(sim.server.sent_at[6:])  # after the prior (5 round trips) has given way
+    # a chunk covers 1.9 s after its frame; asked for when less than 0.5 + 0.1 + 0.1 s of it remains
+    assert np.allclose(intervals, 1.9 - 0.7, atol=TICK + 1e-9), intervals
+    assert sim.client.status.request_lead_s == pytest.approx(0.7)
+    assert sim.server.most_concurrent == 1, "no second request while one round trip covers the gap"
+
+
+def test_the_prior_keeps_requests_early_until_round_trips_are_measured(sims):
+    sim = sims(lambda i: 0.05, latency_prior_s=1.0)
+    sim.run(40)
+    first_intervals = np.diff(sim.server.sent_at[:3])
+    assert np.all(first_intervals <= 1.9 - 1.0 - 0.1 - 0.1 + TICK + 1e-9), first_intervals
+    sim.run(200)
+    later = np.diff(sim.server.sent_at[-5:])
+    assert np.all(later >= 1.9 - 0.05 - 0.2 - TICK - 1e-9), later
+
+
+def test_long_round_trips_are_pipelined_within_max_in_flight(sims):
+    # N requests spread evenly arrive R / N apart; each chunk lasts 1.9 s after its frame, so no gap
+    # opens while R + R / N <= 1.9 s: 1.2 s round trips need two at a time
+    sim = sims(lambda i: 1.2, max_in_flight=2)
+    commands = after_first_move(sim.run(300))
+    assert sim.server.most_concurrent == 2
+    assert sum(not c.is_move for c in commands) <= 1, "at most the start-up tick before the first overlap"
+    single = sims(lambda i: 1.2, max_in_flight=1)
+    assert sum(not c.is_move for c in after_first_move(single.run(300))) > 60, "one at a time cannot keep up"
+
+
+def test_requests_are_not_sent_faster_than_the_server_computes_them(sims):
+    # 1.4 s round trips of which the server computes 0.9 s: overlapping requests would only queue
+    sim = sims(lambda i: 1.4, compute_ms=900.0)
+    sim.run(200)
+    assert np.diff(sim.server.sent_at[6:]).min() >= 0.9 - 1e-9
+    assert sim.server.most_concurrent == 2
+
+
+def test_an_explicit_request_horizon_is_used_as_given(sims):
+    sim = sims(lambda i: 0.2, request_horizon_s=1.5)
+    sim.run(100)
+    assert np.allclose(np.diff(sim.server.sent_at[2:]), 0.4, atol=TICK + 1e-9)
+
+
+# ------------------------------------------------------------------------- first move
+
+
+def test_the_first_move_starts_from_the_arms_measured_pose(sims):
+    start = TARGET + np.array([0.0, 0.5, 0.0])  # 0.5 m from the policy's target
+    arm = SimulatedArm(position=start)
+    sim = sims(lambda i: 0.3, arm=arm)
+    moves = [c for c in sim.run(40) if c.is_move]
+    assert np.linalg.norm(moves[0].position - start) <= 0.03 + 1e-12
+    assert moves[0].clipped
+    steps = np.linalg.norm(np.diff([m.position for m in moves], axis=0), axis=1)
+    assert steps.max() <= 0.03 + 1e-12
+
+
+def test_after_a_long_hold_motion_restarts_from_where_the_arm_is(sims):
+    arm = SimulatedArm(position=TARGET)
+    sim = sims(lambda i: 0.3, arm=arm)
+    sim.run(30)
+    assert sim.commands[-1].is_move
+    moved_to = TARGET + np.array([0.0, -0.4, 0.0])
+    with arm._lock:  # someone moves the arm while the client is not commanding it
+        arm.position = moved_to.copy()
+    held = sim.run(25, frame=RGBD(FRAME.color, FRAME.depth, FRAME.intrinsics, capture_time=-100.0))  # refused
+    assert all(not c.is_move for c in held)
+    restart = next(c for c in sim.run(40) if c.is_move)
+    assert np.linalg.norm(restart.position - moved_to) <= 0.03 + 1e-12
+
+
+def test_an_arm_that_cannot_report_its_pose_waits_for_a_start_pose(sims):
+    sim = sims(lambda i: 0.3, arm=None)  # the caller sends the commands; the client cannot see the arm
+    held = sim.run(20)
+    assert all(c.reason == POSE_UNKNOWN for c in held[5:])
+    start = TARGET + np.array([0.3, 0.0, 0.0])
+    sim.client.reset(start_pose=(start, READY))
+    first = next(c for c in sim.run(20) if c.is_move)
+    assert np.linalg.norm(first.position - start) <= 0.03 + 1e-12
+
+
+# ------------------------------------------------------------------------- clocks
+
+
+def test_a_frame_on_another_clock_holds_with_the_clock_to_use(sims, caplog):
+    sim = sims(lambda i: 0.2)
+    wall = RGBD(FRAME.color, FRAME.depth, FRAME.intrinsics, capture_time=time.time())
+    with caplog.at_level(logging.WARNING, logger="rise_serve.client.rise_client"):
+        held = sim.run(20, frame=wall)
+    assert all(not c.is_move and "time.monotonic()" in c.reason and "ahead of" in c.reason for c in held)
+    assert sim.server.sent_at == [], "nothing is sent for frames whose actions could never be timed"
+    assert "another clock" in sim.client.status.frame_error
+    assert len([r for r in caplog.records if "another clock" in r.getMessage()]) == 1, "warned once"
+    moving = after_first_move(sim.run(30))  # unstamped frames are stamped on arrival
+    assert moving and sim.client.status.frame_error is None
+
+
+def test_a_frame_far_in_the_past_is_refused_too(sims):
+    sim = sims(lambda i: 0.2)
+    sim.clock.advance_to(1000.0)
+    sim.tick = 10_000
+    old = RGBD(FRAME.color, FRAME.depth, FRAME.intrinsics, capture_time=1.0)
+    assert "behind the client clock" in sim.run(1, frame=old)[0].reason
