@@ -208,7 +208,8 @@ class Requester:
         with self._lock:
             if request.generation != self._generation:
                 return  # reset() happened while this request was out
-            self._planner.observe(arrival - request.sent_at, result.reply.timings.compute_ms / 1e3)
+            timings = result.reply.timings
+            self._planner.observe(arrival - request.sent_at, (timings.queue_wait + timings.compute_ms) / 1e3)
             self._span_s = chunk.usable_until - chunk.capture_time
             admission = self._buffer.add(chunk, arrival)
             self._status = LinkStatus(
@@ -240,14 +241,18 @@ class Requester:
     def _client_failure(self, exc: Exception) -> None:
         reason = f"client-side failure while sending a frame: {type(exc).__name__}: {exc}"
         key = f"{type(exc).__name__}: {exc}"
-        first = key not in self._logged and len(self._logged) < MAX_LOGGED_ERRORS
+        with self._lock:
+            first = key not in self._logged and len(self._logged) < MAX_LOGGED_ERRORS
+            if first:
+                self._logged.add(key)
         if first:
-            self._logged.add(key)
             log.error("robot %s: %s", self.config.robot_id, reason, exc_info=exc)
         self._failed(reason, client_side=True, quiet=first)
 
     def _failed(self, reason: str, unreachable: bool = False, client_side: bool = False, quiet: bool = False) -> None:
         with self._lock:
+            if self._closed:
+                return  # close() cut the transport under a request still out
             failures = self._status.consecutive_failures + 1
             self._status = replace(
                 self._status,

@@ -6,8 +6,9 @@ longer than R: the client asks when the covered time ahead drops below the lead
 p99(R) + margin + one control tick, with p99 over the recent round trips. When R is longer
 than about half a chunk, that is before the previous reply is back: requests then overlap,
 spaced at least median(R) / max_in_flight apart so that they stay evenly spread (bunched
-requests arrive together and leave a hole after them), and never closer than the server's
-own compute time per request: faster than that they only queue behind each other there.
+requests arrive together and leave a hole after them), and never closer than the time the
+server spends on a request (queue wait included): faster than that they only queue there, so
+a saturated server, or one shared by a fleet, sees one request at a time from each robot.
 """
 
 from __future__ import annotations
@@ -72,11 +73,11 @@ class RequestPlanner:
         self.tick_s, self.margin_s, self.fixed_lead_s = tick_s, margin_s, fixed_lead_s
         self.max_in_flight = max_in_flight
         self.round_trips = RoundTrips(window, prior_s)
-        self.server_compute = RoundTrips(window, prior_s=0.0)  # seconds the server worked per request
+        self.server_time = RoundTrips(window, prior_s=0.0)  # seconds each request spent in the server
 
-    def observe(self, round_trip_s: float, server_compute_s: float) -> None:
+    def observe(self, round_trip_s: float, server_s: float) -> None:
         self.round_trips.add(round_trip_s)
-        self.server_compute.add(server_compute_s)
+        self.server_time.add(server_s)
 
     def lead(self) -> float:
         """Ask when less than this many seconds of actions remain covered."""
@@ -86,7 +87,7 @@ class RequestPlanner:
 
     def spacing(self) -> float:
         """The shortest time between two requests while targets are still covered."""
-        return max(self.round_trips.median() / self.max_in_flight, self.server_compute.median())
+        return max(self.round_trips.median() / self.max_in_flight, self.server_time.median())
 
     def due(self, now: float, covered_until: float, last_sent: float) -> bool:
         """Whether to send now, given the targets covered by chunks in hand and on their way."""

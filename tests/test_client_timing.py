@@ -224,8 +224,8 @@ def test_long_round_trips_are_pipelined_within_max_in_flight(sims):
     assert sum(not c.is_move for c in after_first_move(single.run(300))) > 60, "one at a time cannot keep up"
 
 
-def test_requests_are_not_sent_faster_than_the_server_computes_them(sims):
-    # 1.4 s round trips of which the server computes 0.9 s: overlapping requests would only queue
+def test_requests_are_not_sent_faster_than_the_server_works_on_them(sims):
+    # 1.4 s round trips of which the server spends 0.9 s: overlapping requests would only queue
     sim = sims(lambda i: 1.4, compute_ms=900.0)
     sim.run(200)
     assert np.diff(sim.server.sent_at[6:]).min() >= 0.9 - 1e-9
