@@ -21,6 +21,7 @@ from typing import Protocol
 from ..protocol.frames import RGBD
 from ..protocol.wire import ErrorReply, ProtocolError, ServerTimings
 from .config import ClientConfig
+from .connections import SharedConnection
 from .execution import ChunkBuffer, timed_chunk
 from .policy_client import PolicyClient
 from .timing import PRIOR_CHUNK_STEPS, RequestPlanner, usable_span
@@ -91,8 +92,7 @@ class Requester:
         self._span_s = usable_span(
             PRIOR_CHUNK_STEPS, config.action_dt_s, config.action_offset_steps, config.safety.max_action_age_s
         )
-        self._policy: PolicyClient | None = None
-        self._policy_lock = threading.Lock()
+        self._connection = SharedConnection(self._connect)
         self._logged: set[str] = set()
         self._closed = False
         self._threads = [
@@ -157,10 +157,7 @@ class Requester:
         deadline = time.monotonic() + self.config.request_timeout_s + 1  # one wait for all, not one each
         for thread in self._threads:
             thread.join(max(0.0, deadline - time.monotonic()))
-        with self._policy_lock:
-            policy, self._policy = self._policy, None
-        if policy is not None:
-            policy.close()
+        self._connection.close()
 
     # ------------------------------------------------------------ request thread side
     def _work_loop(self) -> None:
@@ -184,13 +181,15 @@ class Requester:
         c = self.config
         if self.recorder is not None:
             self.recorder.add(frame)
-        policy = None
         try:
-            policy = self._policy_client()
-            result = policy.infer(frame, deadline_ms=c.deadline_ms)
+            with self._connection.use() as policy:
+                try:
+                    result = policy.infer(frame, deadline_ms=c.deadline_ms)
+                except (TransportError, ProtocolError, OSError):
+                    self._connection.retire(policy)
+                    raise
         except (TransportError, ProtocolError, OSError) as exc:
             self._failed(f"server unreachable: {exc}", unreachable=True)
-            self._drop_policy(policy)
             return
         arrival = self.clock()
         if isinstance(result.reply, ErrorReply):
@@ -221,22 +220,11 @@ class Requester:
             )
             self._retry_at = -math.inf
 
-    def _policy_client(self) -> PolicyClient:
-        with self._policy_lock:
-            if self._policy is None:
-                c = self.config
-                self._policy = PolicyClient(
-                    self._make_transport(c), c.robot_id, c.color_encoding, c.depth_encoding, timeout=c.request_timeout_s
-                )
-            return self._policy
-
-    def _drop_policy(self, policy: PolicyClient | None) -> None:
-        """A fresh transport re-resolves and re-connects; the old one may be wedged."""
-        with self._policy_lock:
-            if policy is None or self._policy is not policy:
-                return  # another thread replaced it already
-            self._policy = None
-        policy.close()
+    def _connect(self) -> PolicyClient:
+        c = self.config
+        return PolicyClient(
+            self._make_transport(c), c.robot_id, c.color_encoding, c.depth_encoding, timeout=c.request_timeout_s
+        )
 
     def _client_failure(self, exc: Exception) -> None:
         reason = f"client-side failure while sending a frame: {type(exc).__name__}: {exc}"

@@ -20,6 +20,7 @@ from rise_serve.client.calibration import (
     load_official_calibration,
     tcp_pose_matrix,
 )
+from rise_serve.client.connections import SharedConnection
 from rise_serve.client.ensemble import available_modes, combine, ensembler
 from rise_serve.client.execution import ChunkBuffer, timed_chunk
 from rise_serve.client.rotation import matrix_to_quaternion, matrix_to_rot6d, quaternion_to_matrix, rotation_angle
@@ -382,3 +383,25 @@ def test_a_measured_pose_reference_commands_the_gripper():
         Pose(np.zeros(3), 2 * np.eye(3))
     with pytest.raises(ValueError, match="hold"):
         safety.apply(action([0.5, 0.0, 0.2]), Command.hold(0.0, "x"))
+
+
+class Closable:
+    def __init__(self) -> None:
+        self.closed = 0
+
+    def close(self) -> None:
+        self.closed += 1
+
+
+def test_a_retired_connection_closes_after_its_last_request():
+    made: list[Closable] = []
+    shared = SharedConnection(lambda: made.append(Closable()) or made[-1])
+    with shared.use() as first, shared.use() as second:
+        assert first is second
+        shared.retire(first)  # one request failed; the other is still out on the same connection
+        with shared.use() as fresh:
+            assert fresh is not first, "new requests get a new connection at once"
+        assert first.closed == 0, "not closed under the request still using it"
+    assert first.closed == 1 and fresh.closed == 0
+    shared.close()
+    assert fresh.closed == 1 and len(made) == 2
