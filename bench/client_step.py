@@ -1,20 +1,33 @@
-"""Overhead of RiseClient.step() with chunks buffered (no network on the measured path).
+"""Overhead of RiseClient.step(): in isolation, and with a live transport busy beside it.
 
     python bench/client_step.py [--steps 2000] [--chunks 3]
+    python bench/client_step.py --live [--seconds 30] [--ckpt CKPT]
 
-Chunks are placed in the client's buffer directly, as the request thread would, so the
-timing covers exactly what runs on the control loop: ensembling, the safety filter and the
+Isolated: chunks are placed in the client's buffer directly, as the request thread would, so
+the timing covers exactly what runs on the control loop: ensembling, the safety filter and the
 (simulated) arm. The request horizon is set so that no request is triggered.
+
+--live: RiseClient at its defaults drives a SimulatedArm at 10 Hz against a real rise-serve
+(the demo model unless --ckpt) with real 1280x720 frames, over both transports, once with the
+request encoder as it was (each image copied to bytes, then msgpack.packb of the whole message)
+and once as shipped (the image bytes joined into the message once). Each step() is classified by the
+control thread's context switches during it (getrusage): it waited (a voluntary switch: the GIL
+or a lock was held by a request thread), it was preempted (an involuntary switch: another
+process, the server among them on this machine's two cores, took the CPU), or neither.
 """
 
 from __future__ import annotations
 
 import argparse
+import resource
 import time
+from pathlib import Path
 
+import msgpack
 import numpy as np
 
-from common import percentile
+from common import Server, cpu_flags, default_frames, percentile
+from rise_serve.client import RecordedFrames, policy_client
 from rise_serve.client.arm import SimulatedArm
 from rise_serve.client.calibration import Calibration
 from rise_serve.client.config import ClientConfig
@@ -23,6 +36,7 @@ from rise_serve.client.execution import timed_chunk
 from rise_serve.client.rise_client import RiseClient
 from rise_serve.client.rotation import matrix_to_rot6d, quaternion_to_matrix
 from rise_serve.client.safety import SafetyConfig
+from rise_serve.protocol import wire
 from rise_serve.protocol.frames import RGBD, Intrinsics
 from rise_serve.protocol.wire import ActionChunk
 
@@ -65,16 +79,88 @@ def measure(mode: str, steps: int, chunks: int) -> tuple[float, float, float]:
     return float(np.median(durations)), percentile(durations, 99), max(durations)
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--steps", type=int, default=2000)
-    p.add_argument("--chunks", type=int, default=3)
-    args = p.parse_args()
+def isolated(args: argparse.Namespace) -> None:
     print(f"| mode | median ms | p99 ms | max ms |   ({args.chunks} overlapping chunks, {args.steps} steps)")
     print("|---|---|---|---|")
     for mode in available_modes():
         med, p99, worst = measure(mode, args.steps, args.chunks)
         print(f"| {mode} | {med:.3f} | {p99:.3f} | {worst:.3f} |")
+
+
+def encode_before(request: wire.InferRequest, color: str = "raw", depth: str = "raw") -> bytes:
+    """The request encoder as it was: each image copied to bytes, the whole message through msgpack."""
+    message = wire.request_message(request, color, depth)
+    for key in ("color", "depth"):
+        message[key]["data"] = bytes(message[key]["data"])
+    return msgpack.packb(message, use_bin_type=True)
+
+
+def live(args: argparse.Namespace) -> None:
+    from client_smoothness import LOOKING_DOWN, count_summary, drive, step_summary
+
+    encoders = {"copy + msgpack.packb (before)": encode_before, "joined once (shipped)": wire.encode_request}
+    recorded = RecordedFrames(args.frames or default_frames())
+    first = recorded.frame(recorded.indices[0])
+    print(f"CPU flags: {cpu_flags()}; {first.width}x{first.height} frames, {args.seconds:g} s per row")
+    # measured before anything else allocates: whether fresh multi-MiB buffers page-fault depends on
+    # the allocator's state (loading more frames first can hide it)
+    request = wire.InferRequest("bench", "bench", first)
+    print("\n| request encoder | encode ms median / max (the GIL is held throughout) | page faults per request |")
+    print("|---|---|---|")
+    for name, encoder in encoders.items():
+        times, faults = [], []
+        for _ in range(20):
+            faults_before, start = resource.getrusage(resource.RUSAGE_SELF).ru_minflt, time.perf_counter()
+            encoder(request)
+            times.append((time.perf_counter() - start) * 1e3)
+            faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults_before)
+        print(f"| {name} | {np.median(times):.2f} / {max(times):.2f} | {np.median(faults):.0f} |")
+    frames = [recorded.frame(i) for i in recorded.indices[:6]]
+    frames = [RGBD(f.color, f.depth, f.intrinsics, f.depth_scale) for f in frames]  # stamped on arrival
+    server = Server(args.ckpt, nice=args.nice_server)
+    print(f"\nrise-serve at nice {args.nice_server}")
+    print(
+        "\n| transport | request encoder | ticks | step p50 / p99 / max ms | undisturbed steps p99 ms | "
+        "steps that waited for the GIL or a lock (max ms) | steps preempted by other processes (max ms) |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    try:
+        for transport in ("zenoh", "http"):
+            for name, encoder in encoders.items():
+                policy_client.encode_request = encoder
+                config = ClientConfig(
+                    transport=transport,
+                    endpoint=server.url if transport == "http" else server.zenoh_endpoint,
+                    calibration=Calibration(base_from_camera=LOOKING_DOWN),
+                )
+                run = drive(config, 0.0, frames, args.seconds, seed=0)
+                print(
+                    f"| {transport} | {name} | {len(run.step_ms)} | {step_summary(run.step_ms)} | "
+                    f"{percentile(run.steps(waited=False, preempted=False), 99):.3f} | "
+                    f"{count_summary(run.steps(waited=True))} | {count_summary(run.steps(preempted=True))} |",
+                    flush=True,
+                )
+    finally:
+        policy_client.encode_request = wire.encode_request
+        server.stop()
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--steps", type=int, default=2000, help="isolated: steps per ensembling mode")
+    p.add_argument("--chunks", type=int, default=3, help="isolated: overlapping chunks buffered")
+    p.add_argument("--live", action="store_true", help="against a real rise-serve with a live transport")
+    p.add_argument("--seconds", type=float, default=30.0, help="live: control loop length per row")
+    p.add_argument("--ckpt", type=Path, default=None, help="live: checkpoint or bundle (default: the demo model)")
+    p.add_argument("--frames", type=Path, default=None, help="live: recorded frames (default: the shared set)")
+    p.add_argument(
+        "--nice-server",
+        type=int,
+        default=0,
+        help="live: run rise-serve at this nice level (10: as if it ran elsewhere)",
+    )
+    args = p.parse_args()
+    live(args) if args.live else isolated(args)
 
 
 if __name__ == "__main__":

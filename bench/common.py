@@ -39,6 +39,15 @@ def golden_checkpoint(path: Path) -> Path:
     return path
 
 
+def cpu_flags() -> str:
+    """The SIMD flags of this CPU that matter for the numbers (print them with every table)."""
+    wanted = ("fma", "avx", "avx2", "avx512f", "avx512_vnni", "avx512_bf16", "amx_tile")
+    for line in Path("/proc/cpuinfo").read_text().splitlines():
+        if line.startswith("flags"):
+            return " ".join(f for f in line.split(":")[1].split() if f in wanted)
+    return "unknown"
+
+
 def median(values: list[float]) -> float:
     return statistics.median(values)
 
@@ -49,7 +58,11 @@ def percentile(values: list[float], q: float) -> float:
 
 
 class Server:
-    """A rise-serve process on free loopback ports (for benchmarks); ckpt None serves the demo model."""
+    """A rise-serve process on free loopback ports (for benchmarks); ckpt None serves the demo model.
+
+    nice > 0 runs it at a lower CPU priority, e.g. so that a robot-side loop on the same machine
+    is measured as if the server ran elsewhere.
+    """
 
     def __init__(
         self,
@@ -57,6 +70,7 @@ class Server:
         *extra: str,
         log: Path = Path("/tmp/rise-bench/server.log"),
         ready_timeout: float = 1800,
+        nice: int = 0,
     ):
         import socket
         import subprocess
@@ -71,6 +85,7 @@ class Server:
         self.log = log
         log.parent.mkdir(parents=True, exist_ok=True)
         args = [
+            *(["nice", "-n", str(nice)] if nice else []),
             sys.executable,
             "-m",
             "rise_serve.server.cli",

@@ -176,10 +176,15 @@ def unpack_array(value: Any, name: str) -> np.ndarray:
 
 
 def encode_request(request: InferRequest, color_encoding: str = "raw", depth_encoding: str = "raw") -> bytes:
+    return _pack_with_views(request_message(request, color_encoding, depth_encoding))
+
+
+def request_message(request: InferRequest, color_encoding: str = "raw", depth_encoding: str = "raw") -> dict[str, Any]:
+    """The request as a msgpack-ready map; raw image data are views of the frame's arrays."""
     frame = request.frame
     if color_encoding not in COLOR_ENCODINGS or depth_encoding not in DEPTH_ENCODINGS:
         raise ValueError(f"colour encodings: {COLOR_ENCODINGS}; depth encodings: {DEPTH_ENCODINGS}")
-    message = {
+    return {
         "v": PROTOCOL_VERSION,
         "type": "infer",
         "request_id": request.request_id,
@@ -193,7 +198,6 @@ def encode_request(request: InferRequest, color_encoding: str = "raw", depth_enc
         "noise": None if request.noise is None else pack_array(np.asarray(request.noise, dtype=np.float32)),
         "deadline_ms": request.deadline_ms,
     }
-    return _pack_with_views(message)
 
 
 def _image_field(array: np.ndarray, encoding: str) -> dict[str, Any]:
@@ -205,9 +209,10 @@ def _image_field(array: np.ndarray, encoding: str) -> dict[str, Any]:
 def _pack_with_views(message: dict[str, Any]) -> bytes:
     """Exactly msgpack.packb(message, use_bin_type=True), with one copy of the image bytes instead of three.
 
-    msgpack copies binaries into a growing buffer and then into the result, all under the
-    GIL: for a 4.4 MiB frame that held the robot's control loop up for ~13-20 ms. Here only
-    the small fields go through msgpack; the image data is joined in once.
+    Copying each image to bytes and packing those made fresh multi-MiB buffers per request
+    and page-faulted them in (~2700 faults, 13-26 ms here), all under the GIL: the robot's
+    control loop waited for it. Here only the small fields go through msgpack; the image
+    bytes are joined in once, into memory the allocator reuses from the previous request.
     """
     packer = msgpack.Packer(use_bin_type=True)
     parts: list[bytes | memoryview] = []
