@@ -6,9 +6,9 @@ longer than R: the client asks when the covered time ahead drops below the lead
 p99(R) + margin + one control tick, with p99 over the recent round trips. When R is longer
 than about half a chunk, that is before the previous reply is back: requests then overlap,
 spaced at least median(R) / max_in_flight apart so that they stay evenly spread (bunched
-requests arrive together and leave a hole after them), and never closer than the time the
-server spends on a request (queue wait included): faster than that they only queue there, so
-a saturated server, or one shared by a fleet, sees one request at a time from each robot.
+requests arrive together and leave a hole after them), and never closer than 1.25x the time
+the server spends on a request (queue wait included): faster than that they only queue there,
+so a saturated server, or one shared by a fleet, sees one request at a time from each robot.
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ from __future__ import annotations
 from collections import deque
 
 MIN_SAMPLES = 5  # round trips measured before the prior is no longer consulted
+SERVER_HEADROOM = 1.25  # overlapping requests keep the server at most ~80 % busy with this robot
 PRIOR_CHUNK_STEPS = 20  # the official RISE horizon, assumed until the first chunk shows the real one
 
 
@@ -87,7 +88,7 @@ class RequestPlanner:
 
     def spacing(self) -> float:
         """The shortest time between two requests while targets are still covered."""
-        return max(self.round_trips.median() / self.max_in_flight, self.server_time.median())
+        return max(self.round_trips.median() / self.max_in_flight, SERVER_HEADROOM * self.server_time.median())
 
     def due(self, now: float, covered_until: float, last_sent: float) -> bool:
         """Whether to send now, given the targets covered by chunks in hand and on their way."""

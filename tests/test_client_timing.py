@@ -225,10 +225,10 @@ def test_long_round_trips_are_pipelined_within_max_in_flight(sims):
 
 
 def test_requests_are_not_sent_faster_than_the_server_works_on_them(sims):
-    # 1.4 s round trips of which the server spends 0.9 s: overlapping requests would only queue
+    # 1.4 s round trips of which the server spends 0.9 s: closer requests would only queue there
     sim = sims(lambda i: 1.4, compute_ms=900.0)
     sim.run(200)
-    assert np.diff(sim.server.sent_at[6:]).min() >= 0.9 - 1e-9
+    assert np.diff(sim.server.sent_at[6:]).min() >= 1.25 * 0.9 - 1e-9
     assert sim.server.most_concurrent == 2
 
 
