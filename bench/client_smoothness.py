@@ -6,7 +6,8 @@ One rise-serve (the demo model unless --ckpt) on loopback; for each transport an
 round-trip latency a RiseClient drives a SimulatedArm at 10 Hz with real recorded 1280x720
 frames, stamped when read (capture_time 0). The latency is added inside the client's transport
 path: half before the request, half after the reply, each half with exponential jitter (mean
-5 ms + 5 % of the latency), so the client only sees a slower network.
+2.5 ms + 2.5 % of the latency, so 5 ms + 5 % per round trip), so the client only sees a slower
+network.
 
 Two configurations run back to back in each cell: the defaults, and the timing main shipped
 made explicit (request_horizon_s=1.0, max_action_age_s=1.0, one request at a time) as the
