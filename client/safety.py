@@ -69,14 +69,16 @@ class SafetyFilter:
         width = float(np.clip(action.width, *self.config.gripper_range))
         gripper_changed = True
         if previous is not None:
-            step = target - previous.position
+            here, facing = previous.position, previous.rotation
+            assert here is not None and facing is not None  # a move (checked above) or a Pose has both
+            step = target - here
             distance = float(np.linalg.norm(step))
             if distance > self.config.max_step_m:
-                target = previous.position + step * (self.config.max_step_m / distance)
+                target = here + step * (self.config.max_step_m / distance)
                 clipped = True
-            angle = float(rotation_angle(previous.rotation, rotation))
+            angle = float(rotation_angle(facing, rotation))
             if angle > self.config.max_step_rad:
-                rotation = slerp(previous.rotation, rotation, self.config.max_step_rad / angle)
+                rotation = slerp(facing, rotation, self.config.max_step_rad / angle)
                 clipped = True
             if previous.width is not None and abs(width - previous.width) <= self.config.gripper_threshold_m:
                 width, gripper_changed = previous.width, False

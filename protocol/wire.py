@@ -202,7 +202,7 @@ def request_message(request: InferRequest, color_encoding: str = "raw", depth_en
 
 def _image_field(array: np.ndarray, encoding: str) -> dict[str, Any]:
     # raw images travel as views of the arrays: their bytes are copied once, into the message
-    data = memoryview(np.ascontiguousarray(array)).cast("B") if encoding == "raw" else encode_image(array, encoding)
+    data = np.ascontiguousarray(array).data.cast("B") if encoding == "raw" else encode_image(array, encoding)
     return {"encoding": encoding, "dtype": array.dtype.str, "shape": list(array.shape), "data": data}
 
 
