@@ -114,7 +114,8 @@ def test_stale_actions_are_dropped_under_an_injected_delay(server, frames):
         status = client.status
     assert status.round_trip_ms is not None
     late_s = 0.8 + status.round_trip_ms / 1e3
-    assert int(late_s / 0.1) - 1 <= status.dropped_on_arrival <= int(late_s / 0.1) + 2
+    # a chunk has 20 actions: on a machine slow enough for all of them to be late, all are dropped
+    assert min(20, int(late_s / 0.1) - 1) <= status.dropped_on_arrival <= int(late_s / 0.1) + 2
     assert status.dropped_on_arrival >= 9
 
 
@@ -128,7 +129,10 @@ def test_a_server_error_makes_the_client_hold(server, frames):
     far = RGBD(frames[0].color, np.full_like(frames[0].depth, 2900), frames[0].intrinsics)
     arm = SimulatedArm()
     with RiseClient(config_for(server, "http"), arm=arm) as client:
-        ticks = run_loop(client, [far], seconds=2.0)
+        ticks: list = []
+        deadline = time.monotonic() + 60  # until the error reply is in, however slow the server is
+        while not any("empty_workspace" in c.reason for c, _ in ticks) and time.monotonic() < deadline:
+            ticks += run_loop(client, [far], seconds=1.0)
     reasons = [c.reason for c, _ in ticks]
     assert all(c.kind == "hold" for c, _ in ticks) and not arm.commands
     assert any("empty_workspace" in r for r in reasons)
@@ -220,6 +224,11 @@ def test_every_sent_frame_is_recorded(server, frames, tmp_path):
     assert times == sorted(times)
 
 
+# These tests need moves, not a particular timing: with 0.3 s between actions a chunk lasts 5.7 s,
+# longer than the slowest round trips of a loaded 2-core machine (1.9 s at the default 0.1 s).
+SLOW_DT = 0.3
+
+
 class RealSenseIntrinsics:
     """What pyrealsense2's video_stream_profile.get_intrinsics() returns (the fields RGBD reads)."""
 
@@ -239,7 +248,7 @@ def test_intrinsics_in_every_accepted_form_reach_the_server(server, frames):
     ]
     variants = [RGBD(f.color, f.depth, form, f.depth_scale) for f, form in zip(frames, forms, strict=False)]
     assert all(v.intrinsics == k for v in variants)
-    with RiseClient(config_for(server, "http"), arm=SimulatedArm()) as client:
+    with RiseClient(config_for(server, "http", action_dt_s=SLOW_DT), arm=SimulatedArm()) as client:
         ticks = run_loop(client, variants, seconds=1.0, min_moves=3)
         assert client.status.error is None
     assert sum(c.is_move for c, _ in ticks) >= 3
@@ -260,7 +269,8 @@ class BrokenDisk:
 def test_a_failure_in_the_request_thread_holds_with_the_reason_and_recovers(server, frames, caplog):
     bad = RGBD(frames[0].color.copy(), frames[0].depth, frames[0].intrinsics)
     arm = SimulatedArm()
-    with RiseClient(config_for(server, "zenoh", backoff_max_s=0.2), arm=arm, recorder=BrokenDisk([bad])) as client:
+    config = config_for(server, "zenoh", backoff_max_s=0.2, action_dt_s=SLOW_DT)
+    with RiseClient(config, arm=arm, recorder=BrokenDisk([bad])) as client:
         with caplog.at_level("ERROR", logger="rise_serve.client.requester"):
             held = run_loop(client, [bad], seconds=1.5)
         status = client.status
@@ -279,7 +289,7 @@ def test_the_first_move_is_limited_from_where_the_arm_is(server, frames):
     # is at least that far away, so an unlimited first command would jump > 0.5 m
     start = np.array([0.5, -0.95, 0.2])
     arm = SimulatedArm(position=start)
-    with RiseClient(config_for(server, "zenoh"), arm=arm) as client:
+    with RiseClient(config_for(server, "zenoh", action_dt_s=SLOW_DT), arm=arm) as client:
         ticks = run_loop(client, frames, seconds=1.0, min_moves=3)
     moves = [c for c, _ in ticks if c.is_move]
     assert np.linalg.norm(moves[0].position - start) <= 0.03 + 1e-9
