@@ -8,7 +8,7 @@ See README.md for a complete control loop.
 from ..protocol.frames import RGBD, Intrinsics
 from ..protocol.recordings.reader import RecordedFrames
 from ..protocol.recordings.writer import FrameRecorder
-from .actions import Command
+from .actions import Command, Pose
 from .arm import Arm, FlexivArm, SimulatedArm
 from .calibration import Calibration, load_calibration, load_official_calibration
 from .config import ClientConfig
@@ -25,6 +25,7 @@ __all__ = [
     "FlexivArm",
     "FrameRecorder",
     "Intrinsics",
+    "Pose",
     "RecordedFrames",
     "RiseClient",
     "SafetyConfig",
