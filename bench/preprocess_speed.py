@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from common import cpu_summary, default_frames, golden_checkpoint, median
+from common import cpu_flags, default_frames, golden_checkpoint, median
 from rise_serve.model import preprocess_open3d
 from rise_serve.model.backproject import backproject
 from rise_serve.model.checkpoint import load_policy
@@ -135,7 +135,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     frames = RecordedFrames(folder)
     indices = frames.indices[:: args.every]
-    print(f"CPU: {cpu_summary()}; torch threads {args.threads}; numpy single-threaded")
+    print(f"CPU: {cpu_flags()}; torch threads {args.threads}; numpy single-threaded")
     print(f"load average at start (1/5/15 min): {load_average()}")
 
     per_frame = frame_timings(folder, indices, args.runs, args.rounds, args.threads)

@@ -9,6 +9,7 @@ that says what to fix.
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import asdict, dataclass, field
 from enum import Enum
 from typing import Any
@@ -95,6 +96,11 @@ class ServerTimings:
     encode: float = 0.0
     batch_size: int = 1
 
+    @property
+    def compute_ms(self) -> float:
+        """How long the server worked on the request: every stage but the queue wait."""
+        return self.decode + self.preprocess + self.encoder + self.transformer + self.diffusion + self.encode
+
 
 @dataclass(frozen=True)
 class ActionChunk:
@@ -170,10 +176,15 @@ def unpack_array(value: Any, name: str) -> np.ndarray:
 
 
 def encode_request(request: InferRequest, color_encoding: str = "raw", depth_encoding: str = "raw") -> bytes:
+    return _pack_with_views(request_message(request, color_encoding, depth_encoding))
+
+
+def request_message(request: InferRequest, color_encoding: str = "raw", depth_encoding: str = "raw") -> dict[str, Any]:
+    """The request as a msgpack-ready map; raw image data are views of the frame's arrays."""
     frame = request.frame
     if color_encoding not in COLOR_ENCODINGS or depth_encoding not in DEPTH_ENCODINGS:
         raise ValueError(f"colour encodings: {COLOR_ENCODINGS}; depth encodings: {DEPTH_ENCODINGS}")
-    message = {
+    return {
         "v": PROTOCOL_VERSION,
         "type": "infer",
         "request_id": request.request_id,
@@ -187,16 +198,43 @@ def encode_request(request: InferRequest, color_encoding: str = "raw", depth_enc
         "noise": None if request.noise is None else pack_array(np.asarray(request.noise, dtype=np.float32)),
         "deadline_ms": request.deadline_ms,
     }
-    return msgpack.packb(message, use_bin_type=True)
 
 
 def _image_field(array: np.ndarray, encoding: str) -> dict[str, Any]:
-    return {
-        "encoding": encoding,
-        "dtype": array.dtype.str,
-        "shape": list(array.shape),
-        "data": encode_image(array, encoding),
-    }
+    # raw images travel as views of the arrays: their bytes are copied once, into the message
+    data = np.ascontiguousarray(array).data.cast("B") if encoding == "raw" else encode_image(array, encoding)
+    return {"encoding": encoding, "dtype": array.dtype.str, "shape": list(array.shape), "data": data}
+
+
+def _pack_with_views(message: dict[str, Any]) -> bytes:
+    """Exactly msgpack.packb(message, use_bin_type=True), with one copy of the image bytes instead of three.
+
+    Copying each image to bytes and packing those made fresh multi-MiB buffers per request
+    and page-faulted them in (~2700 faults, 13-26 ms here), all under the GIL: the robot's
+    control loop waited for it. Here only the small fields go through msgpack; the image
+    bytes are joined in once, into memory the allocator reuses from the previous request.
+    """
+    packer = msgpack.Packer(use_bin_type=True)
+    parts: list[bytes | memoryview] = []
+
+    def pack(value: Any) -> None:
+        if isinstance(value, dict):
+            parts.append(packer.pack_map_header(len(value)))
+            for key, item in value.items():
+                parts.append(packer.pack(key))
+                pack(item)
+        elif isinstance(value, bytes | memoryview) and len(value) >= 1 << 16:
+            parts.append(_bin_header(len(value)))
+            parts.append(value)
+        else:
+            parts.append(packer.pack(value))
+
+    pack(message)
+    return b"".join(parts)
+
+
+def _bin_header(size: int) -> bytes:
+    return b"\xc6" + struct.pack(">I", size)  # msgpack bin 32: only values of 64 KiB and more come here
 
 
 def _unpack_map(payload: bytes) -> dict[str, Any]:
