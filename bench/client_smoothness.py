@@ -34,11 +34,11 @@ import numpy as np
 from common import Server, cpu_flags, default_frames, percentile
 from rise_serve.client import RecordedFrames
 from rise_serve.client.arm import SimulatedArm
-from rise_serve.client.calibration import Calibration
 from rise_serve.client.config import ClientConfig
 from rise_serve.client.rise_client import RiseClient, make_transport
 from rise_serve.client.safety import SafetyConfig
 from rise_serve.client.transport import Transport
+from rise_serve.protocol.calibration import Calibration
 
 # a camera 0.9 m above the table looking straight down (as in tests/test_rise_client.py)
 LOOKING_DOWN = np.array([[1.0, 0, 0, 0.5], [0, -1, 0, 0], [0, 0, -1, 0.9], [0, 0, 0, 1]])

@@ -29,15 +29,15 @@ import numpy as np
 from common import Server, cpu_flags, default_frames, percentile
 from rise_serve.client import RecordedFrames, policy_client
 from rise_serve.client.arm import SimulatedArm
-from rise_serve.client.calibration import Calibration
 from rise_serve.client.config import ClientConfig
 from rise_serve.client.ensemble import available_modes
 from rise_serve.client.execution import timed_chunk
 from rise_serve.client.rise_client import RiseClient
-from rise_serve.client.rotation import matrix_to_rot6d, quaternion_to_matrix
 from rise_serve.client.safety import SafetyConfig
 from rise_serve.protocol import wire
+from rise_serve.protocol.calibration import Calibration
 from rise_serve.protocol.frames import RGBD, Intrinsics
+from rise_serve.protocol.rotation import matrix_to_rot6d, quaternion_to_matrix
 from rise_serve.protocol.wire import ActionChunk
 
 

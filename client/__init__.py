@@ -5,12 +5,12 @@
 See README.md for a complete control loop.
 """
 
+from ..protocol.calibration import Calibration, load_calibration, load_official_calibration
 from ..protocol.frames import RGBD, Intrinsics
 from ..protocol.recordings.reader import RecordedFrames
 from ..protocol.recordings.writer import FrameRecorder
 from .actions import Command, Pose
 from .arm import Arm, FlexivArm, SimulatedArm
-from .calibration import Calibration, load_calibration, load_official_calibration
 from .config import ClientConfig
 from .ensemble import available_modes
 from .rise_client import RiseClient

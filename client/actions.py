@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .rotation import matrix_to_quaternion, orthonormalize, quaternion_slerp, quaternion_to_matrix
+from ..protocol.rotation import matrix_to_quaternion, orthonormalize, quaternion_slerp, quaternion_to_matrix
 
 
 def average_rotations(rotations: np.ndarray, weights: np.ndarray) -> np.ndarray:

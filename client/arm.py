@@ -8,8 +8,8 @@ from typing import Protocol
 
 import numpy as np
 
+from ..protocol.rotation import rotation_angle, slerp
 from .actions import Command
-from .rotation import rotation_angle, slerp
 
 
 class Arm(Protocol):
@@ -92,7 +92,7 @@ class FlexivArm:
     def current_pose(self) -> tuple[np.ndarray, np.ndarray] | None:
         if self._read_pose is None:
             return None
-        from .calibration import tcp_pose_matrix
+        from ..protocol.calibration import tcp_pose_matrix
 
         matrix = tcp_pose_matrix(np.asarray(self._read_pose(), dtype=np.float64))
         return matrix[:3, 3], matrix[:3, :3]

@@ -5,10 +5,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from ..protocol.calibration import Calibration
 from ..protocol.defaults import DEMO_PREFIX, LOCAL_ZENOH_ENDPOINT
 from ..protocol.images import COLOR_ENCODINGS, DEPTH_ENCODINGS
 from ..protocol.options import option
-from .calibration import Calibration
 from .ensemble import available_modes
 from .safety import SafetyConfig
 

@@ -7,10 +7,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..protocol.calibration import Calibration
+from ..protocol.rotation import matrix_to_quaternion
 from ..protocol.wire import ActionChunk
 from .actions import Prediction, TimedChunk
-from .calibration import Calibration
-from .rotation import matrix_to_quaternion
 from .timing import chunk_age_limit
 
 

@@ -8,8 +8,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..protocol.options import option
+from ..protocol.rotation import rotation_angle, slerp
 from .actions import Command, Pose, TimedAction
-from .rotation import rotation_angle, slerp
 
 Vec3 = tuple[float, float, float]
 

@@ -18,10 +18,10 @@ from rise_serve.client.actions import Command
 from rise_serve.client.arm import SimulatedArm
 from rise_serve.client.config import ClientConfig
 from rise_serve.client.rise_client import POSE_UNKNOWN, RiseClient
-from rise_serve.client.rotation import matrix_to_rot6d
 from rise_serve.client.safety import SafetyConfig
 from rise_serve.client.transport import TransportError
 from rise_serve.protocol.frames import RGBD
+from rise_serve.protocol.rotation import matrix_to_rot6d
 from rise_serve.protocol.wire import ActionChunk, InferReply, ServerTimings, decode_request, encode_reply
 
 TICK = 0.1

@@ -11,7 +11,12 @@ import pytest
 
 from rise_serve.client.actions import Command, Pose, Prediction, TimedAction, TimedChunk
 from rise_serve.client.arm import FlexivArm, SimulatedArm
-from rise_serve.client.calibration import (
+from rise_serve.client.connections import SharedConnection
+from rise_serve.client.ensemble import available_modes, combine, ensembler
+from rise_serve.client.execution import ChunkBuffer, timed_chunk
+from rise_serve.client.safety import SafetyConfig, SafetyFilter
+from rise_serve.client.timing import RoundTrips
+from rise_serve.protocol.calibration import (
     OFFICIAL_INHAND_CAM_TCP,
     Calibration,
     CalibrationError,
@@ -20,13 +25,8 @@ from rise_serve.client.calibration import (
     load_official_calibration,
     tcp_pose_matrix,
 )
-from rise_serve.client.connections import SharedConnection
-from rise_serve.client.ensemble import available_modes, combine, ensembler
-from rise_serve.client.execution import ChunkBuffer, timed_chunk
-from rise_serve.client.rotation import matrix_to_quaternion, matrix_to_rot6d, quaternion_to_matrix, rotation_angle
-from rise_serve.client.safety import SafetyConfig, SafetyFilter
-from rise_serve.client.timing import RoundTrips
 from rise_serve.protocol.frames import RGBD, Intrinsics
+from rise_serve.protocol.rotation import matrix_to_quaternion, matrix_to_rot6d, quaternion_to_matrix, rotation_angle
 from rise_serve.protocol.wire import ActionChunk, InferRequest, decode_request, encode_request
 
 

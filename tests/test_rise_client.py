@@ -10,9 +10,9 @@ import pytest
 from helpers import ServerProcess
 
 from rise_serve.client.arm import SimulatedArm
-from rise_serve.client.calibration import Calibration
 from rise_serve.client.config import ClientConfig
 from rise_serve.client.rise_client import RiseClient
+from rise_serve.protocol.calibration import Calibration
 from rise_serve.protocol.frames import RGBD
 from rise_serve.protocol.recordings.reader import RecordedFrames
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rise_serve.client.rotation import (
+from rise_serve.protocol.rotation import (
     matrix_to_quaternion,
     matrix_to_rot6d,
     orthonormalize,
