@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from ..protocol.addresses import check_zenoh_endpoint
 from ..protocol.defaults import DEMO_PREFIX, LOCAL_ZENOH_ENDPOINT
 from ..protocol.images import COLOR_ENCODINGS, DEPTH_ENCODINGS
 from ..protocol.options import option
@@ -43,6 +44,8 @@ class ClientConfig:
             raise ValueError(f"transport must be one of {TRANSPORTS}, got {self.transport!r}")
         if self.transport == "http" and not self.endpoint.startswith(("http://", "https://")):
             raise ValueError(f"an http endpoint is a URL like http://host:8000, got {self.endpoint!r}")
+        if self.transport == "zenoh":
+            check_zenoh_endpoint(self.endpoint, "ClientConfig.endpoint")
         if self.ensemble not in available_modes():
             raise ValueError(f"unknown ensembling mode {self.ensemble!r}; choose one of {available_modes()}")
         for name in (

@@ -27,7 +27,7 @@ import zenoh
 from ..protocol.defaults import LOCAL_ZENOH_ENDPOINT
 from ..protocol.keys import replica_prefix
 from ..protocol.wire import ErrorCode, ErrorReply, ProtocolError, decode_reply
-from ..protocol.zenoh_config import zenoh_config
+from ..protocol.zenoh_config import zenoh_config, zenoh_error_text
 from .replica_tracker import ReplicaTracker
 from .transport import TransportError, ZenohTransport
 
@@ -91,7 +91,7 @@ class FleetZenohTransport:
         try:
             self._session = session if session is not None else zenoh.open(zenoh_config(mode, connect=connect))
         except zenoh.ZError as exc:
-            raise TransportError(f"cannot open a zenoh session to {list(connect)}: {exc}") from exc
+            raise TransportError(f"cannot open a zenoh session to {list(connect)}: {zenoh_error_text(exc)}") from exc
         try:
             self.tracker = tracker or ReplicaTracker(
                 self._session, self.prefix, self.config.quarantine_s, self.config.discovery_timeout_s
@@ -99,7 +99,7 @@ class FleetZenohTransport:
         except zenoh.ZError as exc:
             if self._owns_session:
                 self._session.close()
-            raise TransportError(f"cannot follow the replicas under {self.prefix}: {exc}") from exc
+            raise TransportError(f"cannot follow the replicas under {self.prefix}: {zenoh_error_text(exc)}") from exc
         self._lock = threading.Lock()
         self._routes: dict[str, ZenohTransport] = {}
         self._last_replica: str | None = None

@@ -13,6 +13,9 @@ import httpx
 from ..protocol.defaults import LOCAL_ZENOH_ENDPOINT
 from ..protocol.keys import infer_key, metadata_key
 from ..protocol.wire import CONTENT_TYPE
+from .discovery import discover, wrong_prefix_hint
+
+DISCOVERY_TIMEOUT_S = 1.0  # servers on the network answer metadata at once
 
 
 class TransportError(ConnectionError):
@@ -69,15 +72,16 @@ class ZenohTransport:
     ):
         import zenoh
 
-        from ..protocol.zenoh_config import zenoh_config
+        from ..protocol.zenoh_config import zenoh_config, zenoh_error_text
 
         self.prefix = prefix.rstrip("/")
         self._owns_session = session is None
         try:
             self._session = session or zenoh.open(zenoh_config(mode, connect=connect))
         except zenoh.ZError as exc:
-            raise TransportError(f"cannot open a zenoh session to {list(connect)}: {exc}") from exc
+            raise TransportError(f"cannot open a zenoh session to {list(connect)}: {zenoh_error_text(exc)}") from exc
         self._token = token.encode() if token else None
+        self._no_answer_hint: str | None = None  # found once per run of unanswered queries
 
     def infer(self, payload: bytes, timeout: float) -> bytes:
         return self._query(infer_key(self.prefix), payload, timeout)
@@ -88,6 +92,8 @@ class ZenohTransport:
     def _query(self, key: str, payload: bytes, timeout: float) -> bytes:
         import zenoh
 
+        from ..protocol.zenoh_config import zenoh_error_text
+
         try:
             replies = self._session.get(key, payload=payload, attachment=self._token, timeout=timeout)
             for reply in replies:
@@ -96,10 +102,23 @@ class ZenohTransport:
                 if reply.ok is None and not _looks_like_msgpack_map(body):
                     # zenoh's own error replies (e.g. "Timeout") are text, not protocol messages
                     raise TransportError(f"zenoh query {key} failed: {body.decode(errors='replace')}")
+                self._no_answer_hint = None
                 return body
         except zenoh.ZError as exc:
-            raise TransportError(f"zenoh query {key} failed: {exc}") from exc
-        raise TransportError(f"no rise-serve replica answered on {key} within {timeout:.1f} s")
+            raise TransportError(f"zenoh query {key} failed: {zenoh_error_text(exc)}") from exc
+        raise TransportError(f"no rise-serve replica answered on {key} within {timeout:.1f} s; {self._who_answers()}")
+
+    def _who_answers(self) -> str:
+        """Which prefixes do answer: asked once until a query is answered again (a wrong prefix is common)."""
+        import zenoh
+
+        if self._no_answer_hint is None:
+            try:
+                found = discover(self._session, self._token, DISCOVERY_TIMEOUT_S)
+            except zenoh.ZError:
+                return "no other rise-serve could be looked for"
+            self._no_answer_hint = wrong_prefix_hint(found, self.prefix)
+        return self._no_answer_hint
 
     def close(self) -> None:
         if self._owns_session:

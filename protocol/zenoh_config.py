@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Sequence
 
 import zenoh
@@ -35,3 +36,16 @@ def zenoh_config(
         config.insert_json5("scouting/multicast/enabled", json.dumps(multicast_scouting))
         config.insert_json5("scouting/gossip/enabled", json.dumps(multicast_scouting))
     return config
+
+
+# zenoh's errors end each cause with the Rust source location it was raised at
+# (" at /root/.cargo/git/checkouts/.../endpoint.rs:615."): build paths, not advice.
+_SOURCE_LOCATION = re.compile(r"\s+at\s+\S+\.rs:\d+\.?")
+_JSON5_MESSAGE = re.compile(r'Json5Err\(Message \{ msg: "(.*?)", location: .*', re.S)
+
+
+def zenoh_error_text(exc: BaseException) -> str:
+    """A zenoh error as one readable line: no Rust source paths, no config-parser wrapping."""
+    text = _SOURCE_LOCATION.sub("", str(exc))
+    text = _JSON5_MESSAGE.sub(r"\1", text)
+    return " ".join(text.split()).rstrip(".!")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib.util
 import logging
 import signal
+import socket
 import threading
 from collections.abc import Callable
 from pathlib import Path
@@ -17,26 +18,26 @@ from ..export.cache import cache_root, resolve_bundle
 from ..export.exporter import ExportSettings
 from ..export.parity import synthetic_scene
 from ..export.runtime import OnnxPipeline
-from ..protocol.zenoh_config import zenoh_config
-from .config import ServeConfig, parse_host_port
+from .config import ServeConfig
 from .demo import demo_checkpoint
 from .engine import Engine
 from .http_app import create_app
+from .listeners import Listeners
 from .metadata import build_metadata
 from .metrics import ServerMetrics
 from .service import InferenceService
 
-if TYPE_CHECKING:  # start() imports them, only when Zenoh is served
-    import zenoh
-
+if TYPE_CHECKING:  # start() imports it, only when Zenoh is served
     from .zenoh_server import ZenohServer
 
 log = logging.getLogger("rise_serve.server")
 
 
 class RiseServer:
-    def __init__(self, config: ServeConfig):
-        self.config = config
+    """The model behind `listeners`, which the caller opened first (server/listeners.py) and this closes."""
+
+    def __init__(self, config: ServeConfig, listeners: Listeners):
+        self.config, self.listeners = config, listeners
         untrained = config.ckpt is None
         source = config.ckpt if config.ckpt is not None else demo_checkpoint(cache_root() / "demo")
         settings = ExportSettings(preset="legacy-2024" if config.legacy_ranges else "official")
@@ -53,27 +54,16 @@ class RiseServer:
         self.service = InferenceService(self.engine, metadata, self.metrics, config.token, config.max_payload_bytes)
         self.ready = threading.Event()
         self.stopping = threading.Event()
-        self.zenoh_session: zenoh.Session | None = None
         self.zenoh_server: ZenohServer | None = None
 
     # ------------------------------------------------------------ lifecycle
     def start(self) -> None:
         self.engine.start()
-        if self.config.zenoh:
-            import zenoh
-
+        if self.listeners.zenoh is not None:
             from .zenoh_server import ZenohServer
 
             c = self.config
-            self.zenoh_session = zenoh.open(
-                zenoh_config(
-                    c.zenoh_mode,
-                    c.zenoh_listen,
-                    c.zenoh_connect,
-                    config_file=str(c.zenoh_config) if c.zenoh_config else None,
-                )
-            )
-            self.zenoh_server = ZenohServer(self.service, self.zenoh_session, c.prefix)
+            self.zenoh_server = ZenohServer(self.service, self.listeners.zenoh, c.prefix)
             log.info(
                 "zenoh %s mode on %s, keys %s/{infer,metadata}, replica %s",
                 c.zenoh_mode,
@@ -116,16 +106,15 @@ class RiseServer:
         self.engine.shutdown()
         if self.zenoh_server is not None:
             self.zenoh_server.close()
-        if self.zenoh_session is not None:
-            self.zenoh_session.close()
+        self.listeners.close()
         log.info("stopped")
 
     # ------------------------------------------------------------ main loop
     def serve_forever(self) -> None:
         self.start()
         try:
-            if self.config.http is not None:
-                self._run_http(self.config.http)
+            if self.listeners.http is not None:
+                self._run_http(self.listeners.http)
             else:
                 self._wait_for_signal()
         finally:
@@ -137,14 +126,12 @@ class RiseServer:
             signal.signal(sig, lambda *_: done.set())
         done.wait()
 
-    def _run_http(self, address: str) -> None:
-        host, port = parse_host_port(address)
+    def _run_http(self, sock: socket.socket) -> None:
+        host, port = sock.getsockname()[:2]
         app = create_app(self.service, self.ready.is_set, title=f"rise-serve: {self.service.metadata.model_name}")
         server = _DrainingUvicorn(
             uvicorn.Config(
                 app,
-                host=host,
-                port=port,
                 log_level="warning",
                 loop=_best("uvloop", "auto"),
                 http=_best("httptools", "auto"),
@@ -152,12 +139,12 @@ class RiseServer:
             ),
             on_exit=self.begin_drain,
         )
-        log.info("http on http://%s:%d (docs at /docs)", host, port)
+        log.info("http on http://%s (docs at /docs)", f"[{host}]:{port}" if ":" in host else f"{host}:{port}")
         # uvicorn re-raises the stop signal after its own shutdown, through the handler that was
         # installed before it started: make that one drain, so stop() still runs and exits 0.
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: self.begin_drain())
-        server.run()
+        server.run(sockets=[sock])
 
 
 def _best(module: str, fallback: str) -> str:

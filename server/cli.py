@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
 
 from ..export.bundle import BundleError
 from ..protocol.arguments import add_options, build_config
+from ..protocol.command_line import EXIT_USAGE, add_log_level, configure_logging
 from ..protocol.defaults import LOCAL_HTTP_ADDRESS, LOCAL_ZENOH_ENDPOINT
 from .config import ServeConfig
+from .listeners import ListenError, open_listeners
 
 DESCRIPTION = """\
 Serve a RISE policy: each RGB-D frame in, a 20-step action chunk (camera frame) out.
@@ -40,7 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="rise-serve", description=DESCRIPTION, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     add_options(p, ServeConfig)
-    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    add_log_level(p)
     return p
 
 
@@ -51,20 +52,25 @@ def config_from_args(args: argparse.Namespace) -> ServeConfig:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Every mistake ends the same way: one line on stderr, exit status 2, and as early as it can be known."""
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)-7s %(name)s: %(message)s")
+    configure_logging(args.log_level)
     try:
         config = config_from_args(args)
-    except ValueError as exc:
+        listeners = open_listeners(config)  # before the model loads: a busy port fails in a second
+    except (ValueError, ListenError) as exc:
         return _fail(exc)
-    # heavy imports (torch, onnxruntime) only once the arguments are valid
+    # heavy imports (torch, onnxruntime) only once the arguments are valid and the addresses ours
+    from ..export.devices import DeviceError, require_device
     from ..export.exporter import ExportError
     from ..model.checkpoint import CheckpointError
     from .app import RiseServer
 
     try:
-        server = RiseServer(config)
-    except (CheckpointError, BundleError, ExportError, FileNotFoundError, ValueError, RuntimeError) as exc:
+        require_device(config.runtime.device)
+        server = RiseServer(config, listeners)
+    except (CheckpointError, BundleError, DeviceError, ExportError, FileNotFoundError, ValueError, RuntimeError) as exc:
+        listeners.close()
         return _fail(exc)
     server.serve_forever()
     return 0
@@ -72,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _fail(exc: Exception) -> int:
     print(f"rise-serve: error: {exc}", file=sys.stderr)
-    return 2
+    return EXIT_USAGE
 
 
 if __name__ == "__main__":

@@ -8,18 +8,12 @@ from pathlib import Path
 
 from ..export.runtime_options import RuntimeOptions
 from ..export.settings import LEGACY_RANGES_HELP
+from ..protocol.addresses import check_zenoh_endpoint, parse_host_port
 from ..protocol.defaults import DEMO_MODEL_NAME, LOCAL_HTTP_ADDRESS, LOCAL_ZENOH_ENDPOINT
 from ..protocol.keys import default_prefix
 from ..protocol.options import option, section
 
 TRANSPORTS = "transports"
-
-
-def parse_host_port(value: str) -> tuple[str, int]:
-    host, sep, port = value.rpartition(":")
-    if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
-        raise ValueError(f"expected HOST:PORT, got {value!r}")
-    return host.strip("[]"), int(port)
 
 
 def model_name_for(path: Path | None) -> str:
@@ -82,8 +76,16 @@ class ServeConfig:
     legacy_ranges: bool = option(LEGACY_RANGES_HELP, False)
 
     def __post_init__(self) -> None:
+        if self.ckpt is not None and not self.ckpt.exists():
+            raise ValueError(f"--ckpt {self.ckpt}: no such checkpoint file or bundle directory")
         if self.http is not None:
-            parse_host_port(self.http)
+            parse_host_port(self.http, "--http")
+        for endpoint in self.zenoh_listen:
+            check_zenoh_endpoint(endpoint, "--zenoh-listen")
+        for endpoint in self.zenoh_connect:
+            check_zenoh_endpoint(endpoint, "--zenoh-connect")
+        if self.zenoh_config is not None and not self.zenoh_config.is_file():
+            raise ValueError(f"--zenoh-config {self.zenoh_config}: no such file")
         if not self.zenoh and self.http is None:
             raise ValueError("nothing to serve on: enable HTTP or Zenoh")
         if self.zenoh and not (self.zenoh_listen or self.zenoh_connect or self.zenoh_config):

@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import re
 import signal
 import sys
 import threading
@@ -14,15 +13,15 @@ from pathlib import Path
 
 import zenoh
 
+from ..protocol.addresses import check_zenoh_endpoint
 from ..protocol.arguments import add_options, build_config
+from ..protocol.command_line import EXIT_USAGE, add_log_level, configure_logging
 from ..protocol.options import option
-from ..protocol.zenoh_config import zenoh_config
+from ..protocol.zenoh_config import zenoh_config, zenoh_error_text
 
 log = logging.getLogger("rise_serve.router")
 
 DEFAULT_LISTEN = "tcp/0.0.0.0:7447"
-# proto/address, e.g. tcp/0.0.0.0:7447, tls/router.lan:7447, udp/[::1]:7447, unixsock-stream//tmp/z.sock
-_ENDPOINT = re.compile(r"^[a-z][a-z0-9-]*/\S+$")
 
 DESCRIPTION = f"""\
 Run a Zenoh router: robots and rise-serve replicas connect to it in client mode, and it
@@ -63,9 +62,10 @@ class RouterConfig:
     config: Path | None = option("JSON5 Zenoh config to start from (TLS, ACL)", None, metavar="FILE")
 
     def __post_init__(self) -> None:
-        for endpoint in (*self.listen, *self.connect):
-            if not _ENDPOINT.match(endpoint):
-                raise ValueError(f"expected a Zenoh endpoint PROTO/ADDRESS (e.g. {DEFAULT_LISTEN}), got {endpoint!r}")
+        for endpoint in self.listen:
+            check_zenoh_endpoint(endpoint, "--listen")
+        for endpoint in self.connect:
+            check_zenoh_endpoint(endpoint, "--connect")
         if self.config is not None and not self.config.is_file():
             raise FileNotFoundError(f"zenoh config file {self.config} does not exist")
         if not self.listen and self.config is None:
@@ -80,7 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="rise-router", description=DESCRIPTION, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     add_options(p, RouterConfig)
-    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    add_log_level(p)
     return p
 
 
@@ -104,14 +104,17 @@ def _endpoints(config: zenoh.Config, key: str) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)-7s %(name)s: %(message)s")
+    configure_logging(args.log_level)
     try:
         config = config_from_args(args)
         zconfig = config.zenoh()
         session = zenoh.open(zconfig)
-    except (ValueError, FileNotFoundError, zenoh.ZError) as exc:
+    except (ValueError, FileNotFoundError) as exc:
         print(f"rise-router: error: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
+    except zenoh.ZError as exc:
+        print(f"rise-router: error: cannot start the router: {zenoh_error_text(exc)}", file=sys.stderr)
+        return EXIT_USAGE
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

@@ -16,6 +16,7 @@ from concurrent.futures import Future
 import zenoh
 
 from ..protocol.keys import alive_key, infer_key, metadata_key, replica_prefix
+from ..protocol.zenoh_config import zenoh_error_text
 from .service import InferenceService, Outcome
 
 log = logging.getLogger(__name__)
@@ -81,7 +82,7 @@ class ZenohServer:
         try:
             self._answer(query, key, done.result())
         except zenoh.ZError as exc:  # the querier may have gone away; nothing else to do
-            log.warning("could not deliver a reply on %s: %s", key, exc)
+            log.warning("could not deliver a reply on %s: %s", key, zenoh_error_text(exc))
         finally:
             query.drop()
 

@@ -222,7 +222,8 @@ def test_pre_encoded_payload_decodes_like_a_fresh_request(small_frame, encodings
     ("change", "message"),
     [
         ({"transport": "http", "server": "tcp/127.0.0.1:7447"}, "URL like http"),
-        ({"server": "http://127.0.0.1:8000"}, "Zenoh endpoint like tcp"),
+        ({"server": "http://127.0.0.1:8000"}, "is a URL: a Zenoh endpoint is PROTOCOL/ADDRESS"),
+        ({"server": "127.0.0.1:7447"}, "names no protocol.*tcp/127.0.0.1:7447"),
         ({"hz": 0}, "--hz"),
         ({"robots": (1, 0)}, "robot counts"),
         ({"duration": 0.5, "hz": 1}, "sends no request"),

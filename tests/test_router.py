@@ -23,7 +23,7 @@ def test_help_explains_the_router():
 
 def test_bad_arguments_are_refused_with_a_reason(tmp_path):
     cases = {
-        ("--listen", "7447"): "PROTO/ADDRESS",
+        ("--listen", "7447"): "PROTOCOL/ADDRESS",
         ("--config", str(tmp_path / "missing.json5")): "does not exist",
     }
     for args, reason in cases.items():

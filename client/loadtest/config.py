@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from ...protocol.addresses import check_zenoh_endpoint
 from ...protocol.defaults import LOCAL_HTTP_URL, LOCAL_ZENOH_ENDPOINT
 from ...protocol.images import COLOR_ENCODINGS, DEPTH_ENCODINGS
 from ...protocol.keys import DISCOVERY_KEY
@@ -14,7 +14,6 @@ from ...protocol.options import option
 
 TRANSPORTS = ("zenoh", "http")
 DEFAULT_SERVER = {"http": LOCAL_HTTP_URL, "zenoh": LOCAL_ZENOH_ENDPOINT}
-_ZENOH_ENDPOINT = re.compile(r"^[a-z0-9]+/\S+$")  # e.g. tcp/127.0.0.1:7447, tls/host:7447, udp/[::1]:7447
 MAX_ROBOTS = 256
 LOAD = "load"
 SLO = "service-level objectives (exit status 1 when violated, for deployment gates)"
@@ -73,10 +72,8 @@ class LoadConfig:
             object.__setattr__(self, "server", DEFAULT_SERVER[self.transport])
         if self.transport == "http" and not self.server.startswith(("http://", "https://")):
             raise ValueError(f"for --transport http, --server is a URL like {LOCAL_HTTP_URL}, got {self.server!r}")
-        if self.transport == "zenoh" and not _ZENOH_ENDPOINT.match(self.server):
-            raise ValueError(
-                f"for --transport zenoh, --server is a Zenoh endpoint like {LOCAL_ZENOH_ENDPOINT}, got {self.server!r}"
-            )
+        if self.transport == "zenoh":
+            check_zenoh_endpoint(self.server, "--server (--transport zenoh)")
         if not self.robots or any(not 1 <= n <= MAX_ROBOTS for n in self.robots):
             raise ValueError(f"robot counts must be between 1 and {MAX_ROBOTS}, got {list(self.robots)}")
         if not 0 < self.hz <= 1000:

@@ -17,8 +17,9 @@ from dataclasses import dataclass
 from typing import Any
 
 from ...protocol.defaults import LOCAL_ZENOH_ENDPOINT
-from ...protocol.keys import DISCOVERY_KEY, metadata_key, prefix_of_metadata_key
+from ...protocol.keys import DISCOVERY_KEY, metadata_key
 from ...protocol.wire import ErrorCode, ModelMetadata, ProtocolError, decode_metadata
+from ..discovery import discover
 from ..transport import HttpTransport, Transport, TransportError, ZenohTransport
 from .config import LoadConfig
 
@@ -69,14 +70,15 @@ def _connect_http(config: LoadConfig) -> Target:
 def _connect_zenoh(config: LoadConfig) -> Target:
     import zenoh
 
-    from ...protocol.zenoh_config import zenoh_config
+    from ...protocol.zenoh_config import zenoh_config, zenoh_error_text
 
     try:
         session = zenoh.open(zenoh_config("client", connect=[config.server]))
     except zenoh.ZError as exc:
         raise ConnectError(
-            f"cannot connect to the Zenoh endpoint {config.server} ({exc}): is rise-serve (or a Zenoh router) "
-            f"listening there? rise-serve listens on {LOCAL_ZENOH_ENDPOINT} unless --zenoh-listen says otherwise"
+            f"cannot connect to the Zenoh endpoint {config.server} ({zenoh_error_text(exc)}): is rise-serve "
+            f"(or a Zenoh router) listening there? rise-serve listens on {LOCAL_ZENOH_ENDPOINT} unless "
+            "--zenoh-listen says otherwise"
         ) from exc
     try:
         prefix = config.key_prefix or _discover_prefix(session, config)
@@ -103,29 +105,14 @@ def _metadata(transport: Transport, config: LoadConfig, where: str) -> ModelMeta
 
 
 def _discover_prefix(session: Any, config: LoadConfig) -> str:
-    import zenoh
-
-    prefixes, refusals = set(), []
-    token = config.token.encode() if config.token else None
     timeout = min(config.timeout, 5.0)
-    for reply in session.get(DISCOVERY_KEY, attachment=token, target=zenoh.QueryTarget.ALL, timeout=timeout):
-        if reply.ok is not None:
-            prefixes.add(prefix_of_metadata_key(str(reply.ok.key_expr)))
-        else:
-            refusals.append(reply.err.payload.to_bytes())
-    if len(prefixes) == 1:
-        return prefixes.pop()
-    if prefixes:
-        found = ", ".join(sorted(prefixes))
-        raise ConnectError(f"several models answer on {DISCOVERY_KEY} ({found}): choose one with --key-prefix")
-    reasons = []
-    for body in refusals:
-        try:
-            decode_metadata(body)
-        except ProtocolError as exc:
-            if exc.code is ErrorCode.UNAUTHORIZED:  # zenoh's own error replies (timeouts) are not worth showing
-                reasons.append(exc.message)
-    hint = f" (the server said: {'; '.join(reasons)}; pass the server's --token)" if reasons else ""
+    found = discover(session, config.token.encode() if config.token else None, timeout)
+    if len(found.prefixes) == 1:
+        return found.prefixes[0]
+    if found.prefixes:
+        found_text = ", ".join(found.prefixes)
+        raise ConnectError(f"several models answer on {DISCOVERY_KEY} ({found_text}): choose one with --key-prefix")
+    hint = f" (the server said: {'; '.join(found.refusals)}; pass the server's --token)" if found.refusals else ""
     raise ConnectError(
         f"no rise-serve answered on {DISCOVERY_KEY} via {config.server} within {timeout:g} s{hint}; "
         "if the server uses a custom prefix, pass it with --key-prefix"

@@ -1,0 +1,29 @@
+"""Checking that the requested torch device exists, with errors that say what to do."""
+
+from __future__ import annotations
+
+import torch
+
+DEVICES = ("cpu", "cuda")
+
+
+class DeviceError(RuntimeError):
+    """The requested device is not usable with this PyTorch on this machine."""
+
+
+def require_device(name: str) -> torch.device:
+    """torch.device(name) once it is known to work; DeviceError (one line) otherwise."""
+    if name not in DEVICES:
+        raise DeviceError(f"device must be one of {DEVICES}, got {name!r}")
+    if name == "cuda":
+        if torch.version.cuda is None:
+            raise DeviceError(
+                f"device 'cuda' needs a CUDA build of PyTorch, but torch {torch.__version__} has no CUDA support: "
+                "install a CUDA wheel of torch (see https://pytorch.org/get-started/locally/) or use --device cpu"
+            )
+        if not torch.cuda.is_available():
+            raise DeviceError(
+                f"device 'cuda': torch {torch.__version__} (CUDA {torch.version.cuda}) sees no GPU: check nvidia-smi "
+                "and CUDA_VISIBLE_DEVICES, or use --device cpu"
+            )
+    return torch.device(name)

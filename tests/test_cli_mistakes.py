@@ -1,0 +1,156 @@
+"""The mistakes a new user makes on the command line: each fails at once, the same way.
+
+One line on stderr that says what is wrong and what to do, exit status 2, no traceback, no
+Rust build paths, and nothing loaded first: rise-serve runs with an empty export cache, and a
+model that had started loading would have written the demo checkpoint into it.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from helpers import free_port
+
+from rise_serve.protocol.frames import RGBD, Intrinsics
+from rise_serve.protocol.recordings.writer import FrameRecorder
+
+LOG_LINE = re.compile(r"^\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d+ (INFO|WARNING) ")
+SERVE = [sys.executable, "-m", "rise_serve.server.cli"]
+INFER = [sys.executable, "-m", "rise_serve.export.infer_cli"]
+
+
+def run(command: list[str], cache: Path, timeout: float = 120) -> subprocess.CompletedProcess:
+    env = {**os.environ, "RISE_SERVE_CACHE": str(cache)}
+    env.pop("RISE_SERVE_TOKEN", None)
+    return subprocess.run(command, capture_output=True, text=True, timeout=timeout, env=env)
+
+
+def one_clear_line(result: subprocess.CompletedProcess, program: str) -> str:
+    """The one error line; progress log lines before it (timestamped) may say what was being done."""
+    lines = [line for line in result.stderr.strip().splitlines() if not LOG_LINE.match(line)]
+    assert result.returncode == 2, (result.returncode, result.stderr)
+    assert len(lines) == 1, result.stderr
+    assert lines[0].startswith(f"{program}: error: "), lines[0]
+    assert "Traceback" not in result.stderr and ".rs:" not in result.stderr and ".cargo" not in result.stderr
+    return lines[0]
+
+
+@pytest.fixture
+def busy_port():
+    """A port something else already listens on."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        yield s.getsockname()[1]
+
+
+@pytest.mark.parametrize(
+    ("args", "says"),
+    [
+        (["--http", "http://0.0.0.0:8000"], "give HOST:PORT without a scheme, e.g. 127.0.0.1:8000"),
+        (["--http", "8000"], "expected HOST:PORT"),
+        (
+            ["--zenoh-listen", "0.0.0.0:7447"],
+            "names no protocol: a Zenoh endpoint is PROTOCOL/ADDRESS, e.g. tcp/0.0.0.0:7447",
+        ),
+        (["--zenoh-connect", "tcp/router"], "expected tcp/HOST:PORT"),
+        (["--zenoh-listen", "tpc/0.0.0.0:7447"], "unknown Zenoh protocol 'tpc'"),
+        (["--ckpt", "no/such/policy.ckpt"], "--ckpt no/such/policy.ckpt: no such checkpoint file"),
+    ],
+    ids=["http-url", "http-port-only", "zenoh-no-protocol", "zenoh-no-port", "zenoh-typo", "missing-ckpt"],
+)
+def test_rise_serve_refuses_a_wrong_address_at_once(tmp_path, args, says):
+    line = one_clear_line(run([*SERVE, *args], tmp_path), "rise-serve")
+    assert says in line, line
+    assert not any(tmp_path.iterdir()), "nothing may load before the arguments are checked"
+
+
+def test_a_busy_http_port_is_one_line_before_the_model_loads(tmp_path, busy_port):
+    line = one_clear_line(run([*SERVE, "--no-zenoh", "--http", f"127.0.0.1:{busy_port}"], tmp_path), "rise-serve")
+    assert f"cannot listen for HTTP on 127.0.0.1:{busy_port}: Address already in use" in line, line
+    assert "choose another port" in line
+    assert not any(tmp_path.iterdir())
+
+
+def test_a_busy_zenoh_port_is_one_line_before_the_model_loads(tmp_path, busy_port):
+    command = [*SERVE, "--http", f"127.0.0.1:{free_port()}", "--zenoh-listen", f"tcp/127.0.0.1:{busy_port}"]
+    line = one_clear_line(run(command, tmp_path), "rise-serve")
+    assert f"cannot listen for Zenoh on tcp/127.0.0.1:{busy_port}: Address already in use" in line, line
+    assert not any(tmp_path.iterdir())
+
+
+def test_an_unreachable_router_is_one_line(tmp_path):
+    line = one_clear_line(
+        run([*SERVE, "--no-http", "--zenoh-connect", f"tcp/127.0.0.1:{free_port()}"], tmp_path), "rise-serve"
+    )
+    assert "cannot reach the Zenoh router" in line and "rise-router" in line, line
+
+
+def test_cuda_without_a_cuda_torch_is_one_line(tmp_path):
+    import torch
+
+    if torch.version.cuda is not None:
+        pytest.skip("this torch is a CUDA build: the error under test cannot happen here")
+    line = one_clear_line(
+        run([*SERVE, "--no-zenoh", "--http", f"127.0.0.1:{free_port()}", "--device", "cuda"], tmp_path), "rise-serve"
+    )
+    assert "needs a CUDA build of PyTorch" in line and "--device cpu" in line, line
+    assert not any(tmp_path.iterdir()), "the device is checked before the demo model is written or exported"
+
+
+def test_rise_router_names_the_flag(tmp_path):
+    result = run([sys.executable, "-m", "rise_serve.server.router", "--listen", "0.0.0.0:7447"], tmp_path)
+    assert "--listen '0.0.0.0:7447' names no protocol" in one_clear_line(result, "rise-router")
+
+
+@pytest.fixture
+def junk_ckpt(tmp_path) -> Path:
+    """A checkpoint that fails to load: if rise-infer loaded it first, its error would come instead."""
+    path = tmp_path / "junk.ckpt"
+    path.write_text("not a checkpoint\n")
+    return path
+
+
+def one_frame_folder(into: Path, with_intrinsics: bool = True) -> Path:
+    """A recorded-frame folder with frame 0 only (a small synthetic scene)."""
+    depth = np.full((48, 64), 600, np.uint16)
+    frame = RGBD(np.zeros((48, 64, 3), np.uint8), depth, Intrinsics(60.0, 60.0, 32.0, 24.0), capture_time=1.0)
+    with FrameRecorder(into) as recorder:
+        recorder.add(frame)
+    if not with_intrinsics:
+        (into / "intrinsics.json").unlink()
+    return into
+
+
+def test_rise_infer_checks_its_input_before_the_model(tmp_path, junk_ckpt):
+    out = ["--out", str(tmp_path / "chunk.npz")]
+    no_intrinsics = one_frame_folder(tmp_path / "bare", with_intrinsics=False)
+    one_frame = one_frame_folder(tmp_path / "one")
+    cases = {
+        "no folder": (["--frames", str(tmp_path / "missing")], "is not a folder: a recorded-frame folder has"),
+        "no intrinsics": (["--frames", str(no_intrinsics)], "intrinsics.json not found"),
+        "bad index": (["--frames", str(one_frame), "--index", "7"], "000007.png not found (frames available: 0..0)"),
+        "no cloud": (["--cloud", str(tmp_path / "cloud.npy")], "--cloud"),
+    }
+    for name, (args, says) in cases.items():
+        line = one_clear_line(run([*INFER, "--ckpt", str(junk_ckpt), *out, *args], tmp_path / "cache"), "rise-infer")
+        assert says in line, (name, line)
+        assert "junk.ckpt" not in line, f"{name}: the input is checked before the checkpoint is read"
+
+
+def test_rise_infer_says_what_is_wrong_with_the_checkpoint(tmp_path, junk_ckpt):
+    one_frame = one_frame_folder(tmp_path / "one")
+    result = run(
+        [*INFER, "--ckpt", str(junk_ckpt), "--out", str(tmp_path / "c.npz"), "--frames", str(one_frame)],
+        tmp_path / "cache",
+    )
+    line = one_clear_line(result, "rise-infer")
+    assert "junk.ckpt is not a torch checkpoint: it is a text file (starting 'not a checkpoint')" in line, line
+    assert "weights_only" not in line
