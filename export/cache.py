@@ -1,4 +1,8 @@
-"""Raw checkpoint -> cached bundle, so only the first start from a checkpoint pays for the export."""
+"""Raw checkpoint -> cached bundle, so only the first start from a checkpoint pays for the export.
+
+Entries are written like any bundle (export/publish.py): beside their place, then moved in, so
+a start that dies mid-export leaves no half-written entry for the next start to trust.
+"""
 
 from __future__ import annotations
 
@@ -48,5 +52,10 @@ def resolve_bundle(
             return bundle
         except BundleError as exc:
             log.warning("cached bundle unusable (%s); exporting again", exc)
-    log.info("exporting %s to %s (first start from this checkpoint)", path.name, target)
+    log.info(
+        "exporting %s to %s: the first start from this checkpoint exports it to ONNX and checks parity "
+        "(about a minute on a CPU); later starts load the cached bundle",
+        path.name,
+        target,
+    )
     return export_bundle(path, target, settings, progress=progress)

@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 from ..protocol.arguments import add_options, build_config
+from ..protocol.command_line import EXIT_USAGE, configure_logging
 from .bundle import BundleError
 from .settings import ExportSettings
 
@@ -24,7 +25,13 @@ def build_parser() -> argparse.ArgumentParser:
         prog="rise-export", description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument("--ckpt", required=True, type=Path, help="official RISE checkpoint (a bare state_dict)")
-    p.add_argument("--out", required=True, type=Path, help="bundle directory to write, e.g. model.rise")
+    p.add_argument(
+        "--out",
+        required=True,
+        type=Path,
+        help="bundle directory to write, e.g. model.rise: a new or empty folder, or an earlier bundle (replaced once "
+        "the new one is complete)",
+    )
     add_options(p, ExportSettings)
     p.add_argument("--quiet", action="store_true", help="no progress display")
     return p
@@ -32,6 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    configure_logging("WARNING" if args.quiet else "INFO")  # progress lines when stderr is not a terminal
     start = time.perf_counter()
     try:
         settings = build_config(ExportSettings, args)
@@ -56,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _fail(exc: Exception) -> int:
     print(f"rise-export: error: {exc}", file=sys.stderr)
-    return 2
+    return EXIT_USAGE
 
 
 if __name__ == "__main__":

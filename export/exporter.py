@@ -3,18 +3,21 @@
 from __future__ import annotations
 
 import datetime
+import logging
 import shutil
-import tempfile
+import sys
+import time
 import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import asdict
 from importlib import metadata
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from ..model.checkpoint import CheckpointError, build_policy, read_state_dict
 from ..model.postprocess import ACTION_LAYOUT
@@ -32,7 +35,10 @@ from .bundle import (
 )
 from .graphs import SamplerGraph, TransformerGraph, UnetStepGraph
 from .parity import PARITY_TOLERANCE, parity_report
+from .publish import check_destination, publish, work_folder
 from .settings import ExportSettings
+
+log = logging.getLogger(__name__)
 
 
 class ExportError(RuntimeError):
@@ -40,22 +46,39 @@ class ExportError(RuntimeError):
 
 
 class Progress:
-    """A one-line-per-stage progress display (tqdm bar when interactive)."""
+    """Export stages: a tqdm bar on a terminal; anywhere else (a log file, systemd, docker) one log line each.
 
-    def __init__(self, stages: int, enabled: bool):
-        from tqdm import tqdm
+    A bar redrawn with carriage returns turns a log into one long line of repeats.
+    """
 
+    def __init__(self, stages: int, enabled: bool, stream: TextIO | None = None):
+        stream = stream or sys.stderr
+        self.total, self.done = stages, 0
+        self.logged = enabled and not stream.isatty()
+        self.started = time.monotonic()
         self.bar = tqdm(
-            total=stages, disable=not enabled, unit="stage", bar_format="{desc:<34}{bar:20} {n}/{total} {elapsed}"
+            total=stages,
+            disable=not enabled or self.logged,
+            file=stream,
+            unit="stage",
+            bar_format="{desc:<34}{bar:20} {n}/{total} {elapsed}",
         )
 
     @contextmanager
     def stage(self, name: str) -> Iterator[None]:
         self.bar.set_description_str(name)
+        if self.logged:
+            log.info("export %d/%d: %s (%.0f s so far)", self.done + 1, self.total, name, self.elapsed())
         yield
+        self.done += 1
         self.bar.update(1)
 
+    def elapsed(self) -> float:
+        return time.monotonic() - self.started
+
     def close(self) -> None:
+        if self.logged and self.done == self.total:
+            log.info("export finished in %.0f s", self.elapsed())
         self.bar.set_description_str("done")
         self.bar.close()
 
@@ -88,17 +111,21 @@ def _export_onnx(
 def export_bundle(
     checkpoint: str | Path, out: str | Path, settings: ExportSettings | None = None, progress: bool = False
 ) -> Bundle:
-    """Export `checkpoint` to the bundle directory `out` (replaced atomically) and verify it."""
+    """Export `checkpoint` to the bundle directory `out` and verify it.
+
+    `out` may be new, an empty folder or an earlier bundle, which stays intact until the new one
+    is complete and then is swapped for it (export/publish.py); anything else is refused at once.
+    """
     settings = settings or ExportSettings()
     checkpoint, out = Path(checkpoint), Path(out)
     if not checkpoint.is_file():
         raise CheckpointError(f"checkpoint {checkpoint} does not exist")
+    check_destination(out)  # before the slow part: refuse a folder that is not ours to replace
     bar = Progress(stages=5, enabled=progress)
     with bar.stage("loading checkpoint"):
         checkpoint_sha256 = sha256_file(checkpoint)
         policy = build_policy(read_state_dict(checkpoint), **settings.model_overrides())
-    out.parent.mkdir(parents=True, exist_ok=True)
-    work = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    work = work_folder(out)
     try:
         with torch.no_grad():
             with bar.stage("writing encoder weights"):
@@ -162,10 +189,7 @@ def export_bundle(
                     f"exported bundle departs from the eager model by {report['max_abs_diff_normalized']:.2e} "
                     f"(tolerance {PARITY_TOLERANCE:.0e}) in normalised actions; try another --opset or --diffusion"
                 )
-        if out.exists():
-            shutil.rmtree(out)
-        work.chmod(0o755)  # mkdtemp makes it private; a served model is often read by another user
-        work.rename(out)
+        publish(work, out)
     finally:
         if work.exists():
             shutil.rmtree(work)

@@ -6,6 +6,8 @@ are meaningless; metadata and logs say so.
 
 from __future__ import annotations
 
+import os
+import tempfile
 from pathlib import Path
 
 import torch
@@ -28,7 +30,9 @@ def demo_checkpoint(folder: Path) -> Path:
             model = RISE()
         finally:
             torch.random.set_rng_state(generator_state)
-        tmp = path.with_suffix(".tmp")
+        # a private temporary name: two servers starting at once must not write into one file
+        handle, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=folder)
+        os.close(handle)
         save_checkpoint(model, tmp)
-        tmp.rename(path)
+        Path(tmp).rename(path)
     return path

@@ -6,13 +6,16 @@ import json
 import shutil
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
 
+from rise_serve.export import publish as publish_module
 from rise_serve.export.bundle import BUNDLE_FORMAT_VERSION, BundleError, load_bundle, sha256_file
 from rise_serve.export.cache import cache_key, resolve_bundle
 from rise_serve.export.exporter import ExportSettings, export_bundle
+from rise_serve.export.publish import OutputInUse
 from rise_serve.export.runtime import OnnxPipeline
 from rise_serve.model.config import ProcessingConfig
 from rise_serve.model.inference import EagerPipeline, noise_from_seed
@@ -70,8 +73,12 @@ def test_parity_with_eager_on_every_real_frame(onnx_pipeline, golden_policy, fra
 
 
 def test_step_design_matches_unrolled(golden_ckpt, golden_bundle, tmp_path, frames_dir):
-    step = export_bundle(golden_ckpt, tmp_path / "step.rise", ExportSettings(design="step"))
+    # exported over an unrolled bundle: that one is replaced whole, nothing of it is left
+    target = shutil.copytree(golden_bundle.root, tmp_path / "step.rise")
+    step = export_bundle(golden_ckpt, target, ExportSettings(design="step"))
     assert step.diffusion_design == "step" and (step.root / "unet.onnx").exists()
+    assert not (step.root / "diffusion.onnx").exists()
+    assert [p.name for p in tmp_path.iterdir()] == ["step.rise"], "no work folder is left beside it"
     frame = RecordedFrames(frames_dir).frame(5)
     a, b = OnnxPipeline(step), OnnxPipeline(golden_bundle)
     noise = noise_from_seed(5, 20, 10)[None]
@@ -177,13 +184,18 @@ def test_a_damaged_cache_entry_is_exported_again(golden_ckpt, golden_bundle, tmp
 def test_export_cli(golden_ckpt, tmp_path):
     out = tmp_path / "cli.rise"
     result = subprocess.run(
-        [sys.executable, "-m", "rise_serve.export.cli", "--ckpt", str(golden_ckpt), "--out", str(out), "--quiet"],
+        [sys.executable, "-m", "rise_serve.export.cli", "--ckpt", str(golden_ckpt), "--out", str(out)],
         capture_output=True,
         text=True,
         timeout=600,
     )
     assert result.returncode == 0, result.stderr
     assert "parity" in result.stdout
+    # stderr is a pipe here, as in a log file: one line per stage, no bar redrawn with carriage returns
+    assert "\r" not in result.stderr
+    stages = [line.split("export ", 1)[1] for line in result.stderr.splitlines() if " export " in line]
+    assert [s.split(":")[0] for s in stages[:5]] == ["1/5", "2/5", "3/5", "4/5", "5/5"], stages
+    assert len(stages) == 6 and stages[5].startswith("finished in"), stages
     assert load_bundle(out).manifest["parity"]["max_abs_diff_normalized"] <= 1e-4
     bad = subprocess.run(
         [
@@ -200,3 +212,85 @@ def test_export_cli(golden_ckpt, tmp_path):
         timeout=120,
     )
     assert bad.returncode == 2 and "does not exist" in bad.stderr
+
+
+# ---------------------------------------------------------------- --out: never delete what is not ours
+
+
+def junk_checkpoint(tmp_path):
+    """A checkpoint that cannot load: a refusal naming the output proves the output was checked first."""
+    path = tmp_path / "junk.ckpt"
+    path.write_text("not a checkpoint\n")
+    return path
+
+
+def test_a_folder_that_is_not_a_bundle_is_refused_untouched(tmp_path):
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep me")
+    result = subprocess.run(
+        [sys.executable, "-m", "rise_serve.export.cli", "--ckpt", str(junk_checkpoint(tmp_path)), "--out", str(mine)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode == 2
+    assert result.stderr.strip().splitlines()[-1] == (
+        f"rise-export: error: {mine} is not empty and is not a model bundle (no rise-bundle manifest.json): "
+        "rise-export replaces only bundles it wrote; choose a new or empty folder (nothing was changed)"
+    )
+    assert [p.name for p in mine.iterdir()] == ["notes.txt"] and (mine / "notes.txt").read_text() == "keep me"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["junk.ckpt", "mine"], "no work folder was made"
+
+
+def test_a_bundle_with_someone_elses_files_is_refused(golden_bundle, tmp_path):
+    target = copy_bundle(golden_bundle, tmp_path)
+    (target / "calibration.yaml").write_text("matrix: []")
+    with pytest.raises(OutputInUse, match=r"also holds files that are not part of it \(calibration\.yaml\)"):
+        export_bundle(junk_checkpoint(tmp_path), target)
+    assert (target / "calibration.yaml").exists() and load_bundle(target).model_id == golden_bundle.model_id
+    with pytest.raises(OutputInUse, match="is a file"):
+        export_bundle(junk_checkpoint(tmp_path), target / "calibration.yaml")
+
+
+def test_a_crash_mid_export_leaves_the_old_bundle_intact(golden_ckpt, golden_bundle, tmp_path):
+    target = copy_bundle(golden_bundle, tmp_path)
+    before = {p.name: sha256_file(p) for p in target.iterdir()}
+    process = subprocess.Popen(
+        [sys.executable, "-m", "rise_serve.export.cli", "--ckpt", str(golden_ckpt), "--out", str(target), "--quiet"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 300
+        # the new bundle is being written beside the old one: kill the export there
+        while not list(tmp_path.glob(".copy.rise.partial-*/encoder.pt")):
+            assert process.poll() is None and time.monotonic() < deadline, "the export never got under way"
+            time.sleep(0.05)
+    finally:
+        process.kill()
+        process.wait()
+    assert {p.name: sha256_file(p) for p in target.iterdir()} == before
+    assert load_bundle(target).model_id == golden_bundle.model_id
+
+
+def fake_bundle(root, content: bytes):
+    """The smallest folder publish() treats as a bundle: a manifest and the one file it lists."""
+    root.mkdir()
+    (root / "weights.bin").write_bytes(content)
+    (root / "manifest.json").write_text(json.dumps({"format": "rise-bundle", "files": {"weights.bin": {}}}))
+    return root
+
+
+@pytest.mark.parametrize("atomic_swap", [True, False], ids=["renameat2", "two-renames"])
+def test_publish_replaces_a_bundle_and_leaves_nothing_behind(tmp_path, monkeypatch, atomic_swap):
+    if not atomic_swap:  # a system without renameat2(RENAME_EXCHANGE)
+        monkeypatch.setattr(publish_module, "_exchange", lambda a, b: False)
+    out = fake_bundle(tmp_path / "model.rise", b"old")
+    work = publish_module.work_folder(out)
+    (work / "weights.bin").write_bytes(b"new")
+    (work / "manifest.json").write_text((out / "manifest.json").read_text())
+    publish_module.publish(work, out)
+    assert (out / "weights.bin").read_bytes() == b"new"
+    assert [p.name for p in tmp_path.iterdir()] == ["model.rise"]
+    assert oct(out.stat().st_mode & 0o777) == "0o755"
