@@ -16,6 +16,7 @@ from typing import Any
 
 import torch
 
+from .checkpoint_file import describe_content, describe_unreadable
 from .config import RiseConfig
 from .policy import RISE
 
@@ -36,9 +37,10 @@ def read_state_dict(path: str | Path) -> StateDict:
     try:
         loaded = torch.load(path, map_location="cpu", weights_only=True)
     except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, OSError) as exc:
-        raise CheckpointError(f"{path} is not a weights-only torch checkpoint: {exc}") from exc
+        # from None: torch's message (and its weights_only=False advice) is not for our users
+        raise CheckpointError(describe_unreadable(path, exc)) from None
     if not isinstance(loaded, Mapping) or not all(isinstance(v, torch.Tensor) for v in loaded.values()):
-        raise CheckpointError(f"{path} does not hold a bare state_dict (a mapping of names to tensors)")
+        raise CheckpointError(describe_content(path, loaded))
     return strip_module_prefix(dict(loaded))
 
 
