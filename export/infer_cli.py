@@ -9,17 +9,18 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import numpy as np
-
 from ..protocol.arguments import add_options, build_config
+from ..protocol.command_line import EXIT_USAGE, configure_logging
 from ..protocol.options import OneOf, option, section
-from ..protocol.recordings.reader import RecordedFrames
 from .bundle import BundleError, is_bundle
 from .runtime_options import RuntimeOptions
 from .settings import ExportSettings
 
-if TYPE_CHECKING:
+if TYPE_CHECKING:  # numpy, Pillow and the model load after the arguments are checked: --help stays fast
+    import numpy as np
+
     from ..model.inference import Pipeline
+    from ..protocol.frames import RGBD
 
 DESCRIPTION = """\
 Run a RISE checkpoint on one RGB-D frame (or a point cloud) and write the action chunk.
@@ -84,12 +85,46 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def load_noise(path: Path, horizon: int, action_dim: int) -> np.ndarray:
-    noise = np.load(path)
-    if noise.ndim == 3 and noise.shape[0] == 1:
-        noise = noise[0]
-    if noise.shape != (horizon, action_dim) or noise.dtype != np.float32:
-        raise ValueError(f"{path}: noise must be float32 [{horizon}, {action_dim}], got {noise.dtype} {noise.shape}")
+def read_input(config: InferConfig) -> tuple[RGBD | np.ndarray, np.ndarray | None]:
+    """The frame (or cloud) and the noise file, read before any model loads, so a wrong path,
+    intrinsics.json or --index fails in a second rather than after the model has loaded."""
+    import numpy as np
+
+    from ..protocol.recordings.reader import RecordedFrames
+
+    if not config.ckpt.exists():
+        raise FileNotFoundError(f"--ckpt {config.ckpt}: no such checkpoint file or bundle directory")
+    source: RGBD | np.ndarray
+    if config.frames is not None:
+        source = RecordedFrames(config.frames).frame(config.index)
+    else:
+        assert config.cloud is not None  # InferConfig requires one of the two
+        source = _load_npy(config.cloud, "--cloud")
+        if source.dtype != np.float32 or source.ndim != 2 or source.shape[1] != 6:
+            raise ValueError(f"--cloud {config.cloud}: expected float32 [N, 6], got {source.dtype} {source.shape}")
+    noise = None
+    if config.noise is not None:
+        noise = _load_npy(config.noise, "--noise")
+        noise = noise[0] if noise.ndim == 3 and noise.shape[0] == 1 else noise
+        if noise.dtype != np.float32 or noise.ndim != 2:
+            raise ValueError(f"--noise {config.noise}: expected float32 [T, 10], got {noise.dtype} {noise.shape}")
+    return source, noise
+
+
+def _load_npy(path: Path, flag: str) -> np.ndarray:
+    import numpy as np
+
+    if not path.is_file():
+        raise FileNotFoundError(f"{flag} {path}: no such file")
+    try:
+        return np.load(path, allow_pickle=False)
+    except (ValueError, OSError) as exc:
+        raise ValueError(f"{flag} {path} is not a .npy array ({exc})") from None
+
+
+def check_noise_shape(noise: np.ndarray, path: Path | None, horizon: int, action_dim: int) -> np.ndarray:
+    if noise.shape != (horizon, action_dim):
+        raise ValueError(f"--noise {path}: this model needs float32 [{horizon}, {action_dim}], got {noise.shape}")
     return noise
 
 
@@ -109,44 +144,51 @@ def build_pipeline(config: InferConfig) -> Pipeline:
             torch.set_num_threads(runtime.threads)
         policy = load_policy(config.ckpt, **settings.model_overrides())
         return EagerPipeline(policy, settings.processing, device=runtime.device)
-    bundle = resolve_bundle(config.ckpt, settings, progress=sys.stderr.isatty())
+    bundle = resolve_bundle(config.ckpt, settings, progress=True)  # a bar on a terminal, lines in a log
     return OnnxPipeline(bundle, runtime)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    configure_logging("INFO")  # a first use of a checkpoint exports it: say so
     try:
         config = build_config(InferConfig, args)
-    except ValueError as exc:
+        source, noise = read_input(config)
+    except (FileNotFoundError, ValueError) as exc:
         return _fail(exc)
-    # torch, onnxruntime and open3d only once the arguments are valid
+    # torch, onnxruntime and open3d only once the arguments and the input are known to be good
     from ..model.checkpoint import CheckpointError
     from ..model.inference import noise_from_seed
     from ..model.policy import EmptyCloudError
+    from .devices import DeviceError, require_device
     from .exporter import ExportError
 
     try:
+        require_device(config.runtime.device)
         pipeline = build_pipeline(config)
         model = pipeline.config
-        if config.noise is not None:
-            noise = load_noise(config.noise, model.num_action, model.action_dim)
+        if noise is not None:
+            noise = check_noise_shape(noise, config.noise, model.num_action, model.action_dim)
         else:
             noise = noise_from_seed(config.seed, model.num_action, model.action_dim)
         start = time.perf_counter()
-        if config.frames is not None:
-            source = RecordedFrames(config.frames).frame(config.index)
-        else:
-            assert config.cloud is not None  # InferConfig requires one of the two
-            source = np.load(config.cloud)
-            if source.dtype != np.float32:
-                raise ValueError(f"{config.cloud}: point cloud must be float32 [N, 6], got {source.dtype}")
         cloud = pipeline.prepare(source)
         preprocess_ms = (time.perf_counter() - start) * 1e3
         out = pipeline.run([cloud], noise[None])
-    except (CheckpointError, BundleError, ExportError, EmptyCloudError, FileNotFoundError, ValueError) as exc:
+    except (
+        CheckpointError,
+        BundleError,
+        DeviceError,
+        ExportError,
+        EmptyCloudError,
+        FileNotFoundError,
+        ValueError,
+    ) as exc:
         return _fail(exc)
     chunk = out.chunks[0]
     config.out.parent.mkdir(parents=True, exist_ok=True)
+    import numpy as np
+
     np.savez(
         config.out, actions=chunk.actions, actions_normalized=chunk.actions_normalized, num_tokens=chunk.num_tokens
     )
@@ -167,7 +209,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _fail(exc: Exception) -> int:
     print(f"rise-infer: error: {exc}", file=sys.stderr)
-    return 2
+    return EXIT_USAGE
 
 
 if __name__ == "__main__":

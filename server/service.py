@@ -63,14 +63,12 @@ class InferenceService:
         return hmac.compare_digest(given, self._token)  # constant time
 
     def unauthorized_reason(self, token: str | bytes | None) -> str:
-        return (
-            (
-                "missing access token: send 'Authorization: Bearer <token>' (HTTP) or the token as the query "
-                "attachment (Zenoh)"
-            )
-            if token is None
-            else "wrong access token"
+        # the Python fix first: most callers are RiseClient or rise-load, not hand-written requests
+        fix = (
+            "pass the server's token: ClientConfig(token=...) in Python, --token (or $RISE_SERVE_TOKEN) for "
+            "rise-load; on the wire, 'Authorization: Bearer <token>' (HTTP) or the query attachment (Zenoh)"
         )
+        return f"missing access token: {fix}" if token is None else f"wrong access token: {fix}"
 
     def metadata_body(self, token: str | bytes | None) -> Outcome:
         if not self.authorized(token):

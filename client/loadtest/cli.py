@@ -7,12 +7,13 @@ import sys
 from pathlib import Path
 
 from ...protocol.arguments import add_options, build_config
+from ...protocol.status_line import StatusLine
 from ..transport import TransportError
 from .config import LoadConfig, Objectives
 from .connect import ConnectError, Target, connect
 from .payloads import load_templates
 from .plot import PlotUnavailable, plot_runs, require_matplotlib
-from .progress import StatusLine, header_line, run_line
+from .progress import header_line, run_line
 from .report import RunResult, build_report, check_slo
 from .samples import Sample
 from .sweep import run_one

@@ -5,10 +5,11 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 
+from ...protocol.status_line import StatusLine
 from .config import LoadConfig
 from .connect import Target
 from .payloads import PayloadTemplate
-from .progress import StatusLine, describe
+from .progress import describe
 from .report import RunResult, robots_label, summarise
 from .runner import LoadRun, RunPlan, settle
 from .samples import Sample

@@ -10,6 +10,7 @@ from pathlib import Path
 
 from ..arguments import add_options, build_config
 from ..options import option, section
+from ..status_line import StatusLine
 from .realsense import RealSenseCamera, RealSenseConfig, RealSenseError, RealSenseUnavailable
 from .writer import FrameRecorder, RecordingError
 
@@ -64,22 +65,23 @@ def main(argv: list[str] | None = None) -> int:
         print(f"rise-record: error: {exc}", file=sys.stderr)
         return 2
     interrupted = False
+    status = StatusLine()
     try:
         with recorder, camera:
             start = time.monotonic()
             for count in range(1, config.frames + 1):
                 recorder.add(camera.read())
                 rate = count / max(time.monotonic() - start, 1e-9)
-                line = f"\rrecording {count}/{config.frames} frames ({rate:.1f} fps) -> {config.out}"
-                print(line, end="", file=sys.stderr)
-            print(f"\nwriting the last {len(recorder) - recorder.frames_written} frames ...", file=sys.stderr)
+                line = f"recording {count}/{config.frames} frames ({rate:.1f} fps) -> {config.out}"
+                status.show(line, force=count == config.frames)
+            status.done(f"writing the last {len(recorder) - recorder.frames_written} frames ...")
     except KeyboardInterrupt:
         interrupted = True  # the with-block has closed the recorder: what was recorded is kept
     except RealSenseError as exc:
-        print(f"\nrise-record: camera error: {exc}", file=sys.stderr)
+        status.done(f"rise-record: camera error: {exc}")
         return 2
     except RecordingError as exc:
-        print(f"\nrise-record: {exc}", file=sys.stderr)
+        status.done(f"rise-record: {exc}")
         return 1
     print(f"{'stopped: ' if interrupted else ''}{recorder.frames_written} frames in {config.out}", file=sys.stderr)
     return 130 if interrupted else 0

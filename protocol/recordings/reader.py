@@ -12,6 +12,8 @@ from PIL import Image
 from ..frames import RGBD, Intrinsics
 from ..images import as_uint16
 
+LAYOUT = "color/NNNNNN.png, depth/NNNNNN.png (16-bit) and intrinsics.json"
+
 
 class RecordedFrames:
     """Random access to a recorded-frame folder; frames load lazily."""
@@ -19,12 +21,19 @@ class RecordedFrames:
     def __init__(self, root: str | Path):
         self.root = Path(root)
         meta_path = self.root / "intrinsics.json"
+        if not self.root.is_dir():
+            raise FileNotFoundError(f"{self.root} is not a folder: a recorded-frame folder has {LAYOUT}")
         if not meta_path.is_file():
-            raise FileNotFoundError(f"{meta_path} not found: a recorded-frame folder needs intrinsics.json")
-        meta = json.loads(meta_path.read_text())
-        missing = [k for k in ("fx", "fy", "cx", "cy", "depth_scale") if k not in meta]
+            raise FileNotFoundError(f"{meta_path} not found: a recorded-frame folder has {LAYOUT}")
+        try:
+            meta = json.loads(meta_path.read_text())
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ValueError(f"{meta_path} is not valid JSON ({exc})") from None
+        missing = [k for k in ("fx", "fy", "cx", "cy", "depth_scale") if not isinstance(meta, dict) or k not in meta]
         if missing:
-            raise ValueError(f"{meta_path} lacks {missing}")
+            raise ValueError(
+                f"{meta_path} lacks {missing} (fx, fy, cx, cy in pixels; depth_scale in metres per depth unit)"
+            )
         self.intrinsics = Intrinsics(float(meta["fx"]), float(meta["fy"]), float(meta["cx"]), float(meta["cy"]))
         self.depth_scale = float(meta["depth_scale"])
         self.capture_times: dict[int, float] = {
