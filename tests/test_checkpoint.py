@@ -87,25 +87,80 @@ def test_shape_mismatch_is_named(golden_state_dict):
         build_policy(broken)
 
 
-def test_not_a_state_dict(tmp_path):
-    path = tmp_path / "junk.ckpt"
-    path.write_bytes(b"not a checkpoint")
-    with pytest.raises(CheckpointError):
-        load_policy(path)
-    torch.save({"epoch": 3, "state": [1, 2]}, tmp_path / "dict.ckpt")
-    with pytest.raises(CheckpointError, match="bare state_dict"):
-        load_policy(tmp_path / "dict.ckpt")
+def truncated(tmp_path):
+    path = tmp_path / "truncated.ckpt"
+    torch.save({"w": torch.zeros(1000)}, path)
+    path.write_bytes(path.read_bytes()[:2000])  # an interrupted copy: the zip's directory is at the end
+    return path
+
+
+BAD_FILES = {
+    "truncated": (
+        truncated,
+        r"is a damaged or truncated torch checkpoint \(2000 bytes; its zip archive is incomplete\)",
+    ),
+    "empty": (lambda d: write(d / "empty.ckpt", b""), r"is empty \(0 bytes\)"),
+    "text": (
+        lambda d: write(d / "notes.ckpt", b"not a checkpoint\n"),
+        r"it is a text file \(starting 'not a checkpoint'\)",
+    ),
+    "html": (
+        lambda d: write(d / "page.ckpt", b"<!DOCTYPE html><html><body>Sign in</body></html>"),
+        r"it is a web page \(HTML\)",
+    ),
+    "git-lfs": (
+        lambda d: write(d / "lfs.ckpt", b"version https://git-lfs.github.com/spec/v1\noid sha256:00\nsize 204134795\n"),
+        r"a Git LFS pointer, not the weights: fetch them with `git lfs pull`",
+    ),
+    "numpy": (lambda d: write(d / "cloud.ckpt", npy_bytes()), r"it is a NumPy \.npy array"),
+    "pickled-object": (
+        lambda d: save(d / "evil.ckpt", {"x": Payload()}),
+        r"holds pickled Python objects \(such as test_checkpoint\.Payload\), not only tensors",
+    ),
+    "training-checkpoint": (
+        lambda d: save(d / "train.ckpt", {"epoch": 3, "model": {"w": torch.zeros(2)}, "optimizer": {"lr": 0.1}}),
+        r"is not a bare state_dict: besides tensors it holds 'epoch', 'model', 'optimizer'; .* weights under 'model'",
+    ),
+    "a-list": (lambda d: save(d / "list.ckpt", [torch.zeros(1)]), r"holds a list, not a state_dict"),
+}
 
 
 class Payload:
     """Any class: a weights-only load must refuse to construct it."""
 
 
-def test_pickled_objects_are_refused(tmp_path):
-    path = tmp_path / "evil.ckpt"
-    torch.save({"x": Payload()}, path)
-    with pytest.raises(CheckpointError, match="weights-only"):
+def write(path, data: bytes):
+    path.write_bytes(data)
+    return path
+
+
+def save(path, value):
+    torch.save(value, path)
+    return path
+
+
+def npy_bytes() -> bytes:
+    import io
+
+    import numpy as np
+
+    buffer = io.BytesIO()
+    np.save(buffer, np.zeros(3, np.float32))
+    return buffer.getvalue()
+
+
+@pytest.mark.parametrize("kind", list(BAD_FILES))
+def test_a_bad_file_is_described_not_passed_to_torch_advice(tmp_path, kind):
+    make, says = BAD_FILES[kind]
+    path = make(tmp_path)
+    with pytest.raises(CheckpointError) as err:
         load_policy(path)
+    message = str(err.value)
+    assert re.search(says, message), message
+    assert message.startswith(str(path)), "the message names the file"
+    assert "weights_only=False" not in message and "weights_only` set to `False" not in message
+    shown_context = err.value.__context__ is not None and not err.value.__suppress_context__
+    assert err.value.__cause__ is None and not shown_context, "torch's own advice is not chained either"
 
 
 def test_sizes_are_inferred_from_shapes():

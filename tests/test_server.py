@@ -15,8 +15,9 @@ import pytest
 import zenoh
 from helpers import ServerProcess, metric
 
+from rise_serve.client import ClientConfig, RiseClient
 from rise_serve.client.policy_client import PolicyClient
-from rise_serve.client.transport import HttpTransport, ZenohTransport
+from rise_serve.client.transport import HttpTransport, TransportError, ZenohTransport
 from rise_serve.protocol.frames import RGBD
 from rise_serve.protocol.recordings.reader import RecordedFrames
 from rise_serve.protocol.wire import (
@@ -203,7 +204,8 @@ def test_every_error_code_from_a_real_bad_request(server, frames, transport):
         assert reply.code is code, f"expected {code}, got {reply.code}: {reply.message}"
         assert reply.message, "errors say what to fix"
     missing = raw_call(server, transport, request_bytes(small), None)
-    assert missing.code is ErrorCode.UNAUTHORIZED and "token" in missing.message
+    assert missing.code is ErrorCode.UNAUTHORIZED and missing.message.startswith("missing access token")
+    assert "ClientConfig(token=...)" in missing.message, "the Python fix, not only the wire-level one"
     # shapes and fields are validated one by one
     for bad in (
         {"depth_scale": -1.0},
@@ -226,6 +228,26 @@ def test_http_status_codes(server, frames):
     assert httpx.get(f"{server.url}/v1/metadata").status_code == 401
     big = httpx.post(f"{server.url}/v1/infer", content=b"\0" * (7 << 20), headers=headers)
     assert big.status_code == 413 and decode_reply(big.content).code is ErrorCode.PAYLOAD_TOO_LARGE
+
+
+def test_a_wrong_prefix_is_told_which_prefixes_answer(server, frames):
+    transport = ZenohTransport("rise/policy_last", (server.zenoh_endpoint,), TOKEN)
+    try:
+        with pytest.raises(TransportError) as err:
+            transport.metadata(10)
+    finally:
+        transport.close()
+    assert "rise-serve answers here under rise/golden, not rise/policy_last" in str(err.value)
+    # and RiseClient's status carries it while it holds the arm
+    config = ClientConfig(endpoint=server.zenoh_endpoint, key_prefix="rise/policy_last", token=TOKEN)
+    frame = frames.frame(0)
+    with RiseClient(config) as client:
+        deadline = time.monotonic() + 30
+        while client.status.error is None and time.monotonic() < deadline:
+            assert not client.step(frame).is_move
+            time.sleep(0.05)
+        error = client.status.error
+    assert error is not None and "under rise/golden" in error and "key_prefix" in error, error
 
 
 def test_zenoh_queries_never_hang(server):
@@ -288,7 +310,10 @@ def test_graceful_shutdown_finishes_in_flight_work(golden_ckpt, golden_bundle, f
     result = {}
     worker = threading.Thread(target=lambda: result.setdefault("r", client.infer(frames.frame(4), seed=4)))
     worker.start()
-    time.sleep(0.15)  # the request is admitted and computing
+    deadline = time.monotonic() + 60
+    while metric(process, "rise_queue_depth") < 1:  # wait until the request is admitted (however busy the CPU)
+        assert worker.is_alive() and time.monotonic() < deadline, "the request was never admitted"
+        time.sleep(0.01)
     code = process.stop()
     worker.join(60)
     client.close()
@@ -308,4 +333,8 @@ def test_without_a_checkpoint_the_demo_model_is_served_and_labelled(tmp_path, fr
         process.stop()
     assert meta.untrained is True and meta.model_name == "rise-demo-untrained"
     assert isinstance(result.reply, InferReply) and result.reply.chunk.model_id == meta.model_id
-    assert "DEMO model" in process.log() and "untrained" in process.log()
+    log = process.log()
+    assert "DEMO model" in log and "untrained" in log
+    # the first start exported the demo model: a log gets one line per stage, not a redrawn bar
+    assert "\r" not in log
+    assert "about a minute on a CPU" in log and "export 5/5: verifying parity" in log and "export finished" in log
