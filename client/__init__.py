@@ -7,6 +7,7 @@ See README.md for a complete control loop.
 
 from ..protocol.frames import RGBD, Intrinsics
 from ..protocol.recordings.reader import RecordedFrames
+from ..protocol.recordings.realsense import RealSenseCamera, RealSenseConfig
 from ..protocol.recordings.writer import FrameRecorder
 from .actions import Command
 from .arm import Arm, FlexivArm, SimulatedArm
@@ -25,6 +26,8 @@ __all__ = [
     "FlexivArm",
     "FrameRecorder",
     "Intrinsics",
+    "RealSenseCamera",
+    "RealSenseConfig",
     "RecordedFrames",
     "RiseClient",
     "SafetyConfig",

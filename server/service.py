@@ -62,7 +62,8 @@ class InferenceService:
         given = token.encode() if isinstance(token, str) else token
         return hmac.compare_digest(given, self._token)  # constant time
 
-    def unauthorized_reason(self, token: str | bytes | None) -> str:
+    @staticmethod
+    def unauthorized_reason(token: str | bytes | None) -> str:
         # the Python fix first: most callers are RiseClient or rise-load, not hand-written requests
         fix = (
             "pass the server's token: ClientConfig(token=...) in Python, --token (or $RISE_SERVE_TOKEN) for "

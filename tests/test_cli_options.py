@@ -3,6 +3,7 @@ shows the dataclass's default, and parsing no options gives the dataclass's defa
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import subprocess
 import sys
@@ -130,6 +131,20 @@ def test_no_options_give_the_dataclass_defaults(name, module, configs, required,
             if default_of(f) is dataclasses.MISSING or f.metadata.get("one_of") is not None
         }
         assert built == config(**given), f"{name}: a flag's default differs from {config.__name__}'s"
+
+
+@pytest.mark.parametrize(("name", "module", "configs", "required"), CLIS, ids=IDS)
+def test_every_flag_has_help_and_shows_the_default_it_has(name, module, configs, required, monkeypatch):
+    """Also the flags added by hand (--log-level, --quiet, rise-export's --ckpt/--out)."""
+    monkeypatch.delenv("RISE_SERVE_TOKEN", raising=False)
+    for action in module.build_parser()._actions:
+        if not action.option_strings or action.dest == "help":
+            continue
+        flag = action.option_strings[0]
+        assert action.help and len(action.help) > 10, f"{name} {flag} has no help"
+        if action.nargs == 0 or action.default in (None, (), [], False, argparse.SUPPRESS):
+            continue  # a switch, or nothing to show
+        assert "(default: " in action.help, f"{name} {flag}: --help does not say its default {action.default!r}"
 
 
 def serve(*argv: str) -> serve_cli.ServeConfig:
