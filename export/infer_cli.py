@@ -143,7 +143,7 @@ def build_pipeline(config: InferConfig) -> Pipeline:
         if runtime.threads:
             torch.set_num_threads(runtime.threads)
         policy = load_policy(config.ckpt, **settings.model_overrides())
-        return EagerPipeline(policy, settings.processing, device=runtime.device)
+        return EagerPipeline(policy, settings.processing, device=runtime.device, preprocess=runtime.preprocess)
     bundle = resolve_bundle(config.ckpt, settings, progress=True)  # a bar on a terminal, lines in a log
     return OnnxPipeline(bundle, runtime)
 
