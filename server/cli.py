@@ -57,6 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     configure_logging(args.log_level)
     try:
         config = config_from_args(args)
+        config.check_files()
         listeners = open_listeners(config)  # before the model loads: a busy port fails in a second
     except (ValueError, ListenError) as exc:
         return _fail(exc)

@@ -76,16 +76,12 @@ class ServeConfig:
     legacy_ranges: bool = option(LEGACY_RANGES_HELP, False)
 
     def __post_init__(self) -> None:
-        if self.ckpt is not None and not self.ckpt.exists():
-            raise ValueError(f"--ckpt {self.ckpt}: no such checkpoint file or bundle directory")
         if self.http is not None:
             parse_host_port(self.http, "--http")
         for endpoint in self.zenoh_listen:
             check_zenoh_endpoint(endpoint, "--zenoh-listen")
         for endpoint in self.zenoh_connect:
             check_zenoh_endpoint(endpoint, "--zenoh-connect")
-        if self.zenoh_config is not None and not self.zenoh_config.is_file():
-            raise ValueError(f"--zenoh-config {self.zenoh_config}: no such file")
         if not self.zenoh and self.http is None:
             raise ValueError("nothing to serve on: enable HTTP or Zenoh")
         if self.zenoh and not (self.zenoh_listen or self.zenoh_connect or self.zenoh_config):
@@ -96,6 +92,13 @@ class ServeConfig:
             raise ValueError(f"key prefix {self.key_prefix!r} must be a plain key expression (no wildcards)")
         if self.token is not None and not self.token:
             raise ValueError("an empty token would accept everyone; omit it instead")
+
+    def check_files(self) -> None:
+        """The files it names exist here (apart from __post_init__: a container's config names its own paths)."""
+        if self.ckpt is not None and not self.ckpt.exists():
+            raise ValueError(f"--ckpt {self.ckpt}: no such checkpoint file or bundle directory")
+        if self.zenoh_config is not None and not self.zenoh_config.is_file():
+            raise ValueError(f"--zenoh-config {self.zenoh_config}: no such file")
 
     @property
     def model_name(self) -> str:
