@@ -69,7 +69,7 @@ def main() -> int:
                 before.append(help_seconds(module, base))
                 after.append(help_seconds(module, None))
             b, a = statistics.median(before), statistics.median(after)
-            print(f"| `{name} --help` | {b:.2f} | {a:.2f} | {b / a:.0f}x |")
+            print(f"| `{name} --help` | {b:.2f} | {a:.2f} | {b / a:.1f}x |")
     return 0
 
 
