@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-DEVICES = ("cpu", "cuda")
+from .runtime_options import DEVICES
 
 
 class DeviceError(RuntimeError):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -42,7 +42,7 @@ examples:
 """
 
 
-ENGINES = ("onnx", "eager")
+ENGINES = ("onnx", "torch", "eager")
 SOURCE = OneOf("source", required=True)
 NOISE = OneOf("noise")
 
@@ -54,7 +54,10 @@ class InferConfig:
     ckpt: Path = option("official RISE checkpoint, or a bundle directory")
     out: Path = option("output .npz", metavar="FILE")
     engine: str = option(
-        "onnx: the exported bundle; eager: the PyTorch model (reference, checkpoints only)", "onnx", choices=ENGINES
+        "onnx: the exported bundle in ONNX Runtime; torch: the bundle in PyTorch (CUDA graphs on cuda); "
+        "eager: the PyTorch model (reference, checkpoints only)",
+        "onnx",
+        choices=ENGINES,
     )
     frames: Path | None = option(
         "recorded-frame folder (color/, depth/, intrinsics.json)", None, metavar="DIR", one_of=SOURCE
@@ -75,6 +78,8 @@ class InferConfig:
             raise ValueError(f"engine must be one of {ENGINES}, got {self.engine!r}")
         if (self.frames is None) == (self.cloud is None):
             raise ValueError("give exactly one input: --frames DIR or --cloud FILE.npy")
+        if self.engine != "eager" and self.runtime.backend not in ("auto", self.engine):
+            raise ValueError(f"--engine {self.engine} and --backend {self.runtime.backend} disagree: give one of them")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -133,8 +138,9 @@ def build_pipeline(config: InferConfig) -> Pipeline:
 
     from ..model.checkpoint import load_policy
     from ..model.inference import EagerPipeline
+    from .backends import create_pipeline
     from .cache import resolve_bundle
-    from .runtime import OnnxPipeline
+    from .devices import require_device
 
     settings, runtime = config.export, config.runtime
     if config.engine == "eager":
@@ -143,9 +149,12 @@ def build_pipeline(config: InferConfig) -> Pipeline:
         if runtime.threads:
             torch.set_num_threads(runtime.threads)
         policy = load_policy(config.ckpt, **settings.model_overrides())
-        return EagerPipeline(policy, settings.processing, device=runtime.device, preprocess=runtime.preprocess)
+        device = str(require_device(runtime.device))
+        return EagerPipeline(policy, settings.processing, device=device, preprocess=runtime.preprocess)
+    runtime = replace(runtime, backend=config.engine)
+    require_device(runtime.device)  # before a first-use export, which takes a while
     bundle = resolve_bundle(config.ckpt, settings, progress=True)  # a bar on a terminal, lines in a log
-    return OnnxPipeline(bundle, runtime)
+    return create_pipeline(bundle, runtime)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -160,11 +169,21 @@ def main(argv: list[str] | None = None) -> int:
     from ..model.checkpoint import CheckpointError
     from ..model.inference import noise_from_seed
     from ..model.policy import EmptyCloudError
-    from .devices import DeviceError, require_device
+    from .devices import DeviceError
     from .exporter import ExportError
 
+    # what a user can fix (a wrong path, file, device or argument): one line on stderr, exit code 2
+    user_errors = (
+        CheckpointError,
+        BundleError,
+        DeviceError,
+        ExportError,
+        EmptyCloudError,
+        FileNotFoundError,
+        ValueError,
+    )
+
     try:
-        require_device(config.runtime.device)
         pipeline = build_pipeline(config)
         model = pipeline.config
         if noise is not None:
@@ -175,15 +194,7 @@ def main(argv: list[str] | None = None) -> int:
         cloud = pipeline.prepare(source)
         preprocess_ms = (time.perf_counter() - start) * 1e3
         out = pipeline.run([cloud], noise[None])
-    except (
-        CheckpointError,
-        BundleError,
-        DeviceError,
-        ExportError,
-        EmptyCloudError,
-        FileNotFoundError,
-        ValueError,
-    ) as exc:
+    except user_errors as exc:
         return _fail(exc)
     chunk = out.chunks[0]
     config.out.parent.mkdir(parents=True, exist_ok=True)

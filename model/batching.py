@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from .preprocess import Cloud
-from .sparse import SparseTensor, quantize
+from .sparse import SparseTensor
 
 
 def collate(clouds: Sequence[Cloud], device: torch.device | str = "cpu") -> SparseTensor:
@@ -20,8 +20,7 @@ def collate(clouds: Sequence[Cloud], device: torch.device | str = "cpu") -> Spar
     if not clouds:
         raise ValueError("cannot collate an empty batch")
     batch = np.concatenate([np.full(len(c), i, dtype=np.int64) for i, c in enumerate(clouds)])
-    coords = np.concatenate([c.coords for c in clouds]).astype(np.int64)
-    coords = torch.from_numpy(np.concatenate([batch[:, None], coords], axis=1))
-    feats = torch.from_numpy(np.concatenate([c.feats for c in clouds]))
-    keep = quantize(coords).unique_rows
-    return SparseTensor.from_unique(coords[keep].to(device), feats[keep].to(device))
+    coords = np.concatenate([batch[:, None], np.concatenate([c.coords for c in clouds]).astype(np.int64)], axis=1)
+    feats = np.concatenate([c.feats for c in clouds])
+    # Duplicate removal runs where the network runs (plain torch on either device).
+    return SparseTensor.from_points(torch.from_numpy(coords).to(device), torch.from_numpy(feats).to(device))

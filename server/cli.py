@@ -62,14 +62,13 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, ListenError) as exc:
         return _fail(exc)
     # heavy imports (torch, onnxruntime) only once the arguments are valid and the addresses ours
-    from ..export.devices import DeviceError, require_device
+    from ..export.devices import DeviceError
     from ..export.exporter import ExportError
     from ..model.checkpoint import CheckpointError
     from .app import RiseServer
 
     try:
-        require_device(config.runtime.device)
-        server = RiseServer(config, listeners)
+        server = RiseServer(config, listeners)  # checks --device first, then loads (or exports) the model
     except (CheckpointError, BundleError, DeviceError, ExportError, FileNotFoundError, ValueError, RuntimeError) as exc:
         listeners.close()
         return _fail(exc)
