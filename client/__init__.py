@@ -7,6 +7,7 @@ See README.md for a complete control loop.
 
 from ..protocol.frames import RGBD, Intrinsics
 from ..protocol.recordings.reader import RecordedFrames
+from ..protocol.recordings.realsense import RealSenseCamera, RealSenseConfig
 from ..protocol.recordings.writer import FrameRecorder
 from .actions import Command, Pose
 from .arm import Arm, FlexivArm, SimulatedArm
@@ -26,6 +27,8 @@ __all__ = [
     "FrameRecorder",
     "Intrinsics",
     "Pose",
+    "RealSenseCamera",
+    "RealSenseConfig",
     "RecordedFrames",
     "RiseClient",
     "SafetyConfig",
