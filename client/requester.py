@@ -18,6 +18,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Protocol
 
+from ..protocol.diagnostics import Diagnostics, InputWarning
 from ..protocol.frames import RGBD
 from ..protocol.wire import ErrorReply, ProtocolError, ServerTimings
 from .config import ClientConfig
@@ -50,6 +51,12 @@ class LinkStatus:
     consecutive_failures: int = 0
     request_lead_s: float | None = None  # a request goes out when less than this remains covered
     frame_error: str | None = None  # why the last frame was refused before sending (e.g. another clock)
+    diagnostics: Diagnostics | None = None  # the server's numbers for the last answered frame
+
+    @property
+    def warnings(self) -> tuple[InputWarning, ...]:
+        """The server's warnings about the last answered frame (depth scale, workspace, ...)."""
+        return self.diagnostics.warnings if self.diagnostics is not None else ()
 
 
 @dataclass(frozen=True)
@@ -94,6 +101,7 @@ class Requester:
         )
         self._connection = SharedConnection(self._connect)
         self._logged: set[str] = set()
+        self._warned: set[str] = set()  # warning codes already logged: each once per client (one robot)
         self._closed = False
         self._threads = [
             threading.Thread(target=self._work_loop, name=f"rise-client-{config.robot_id}-{i}", daemon=True)
@@ -192,8 +200,11 @@ class Requester:
             self._failed(f"server unreachable: {exc}", unreachable=True)
             return
         arrival = self.clock()
+        self._log_new_warnings(result.reply.diagnostics)
         if isinstance(result.reply, ErrorReply):
-            self._failed(f"server error {result.reply.code.value}: {result.reply.message}")
+            self._failed(
+                f"server error {result.reply.code.value}: {result.reply.message}", diagnostics=result.reply.diagnostics
+            )
             return
         chunk = timed_chunk(
             result.reply.chunk,
@@ -217,8 +228,19 @@ class Requester:
                 dropped_on_arrival=admission.dropped,
                 request_lead_s=self._planner.lead(),
                 frame_error=self._status.frame_error,
+                diagnostics=result.reply.diagnostics,
             )
             self._retry_at = -math.inf
+
+    def _log_new_warnings(self, diagnostics: Diagnostics | None) -> None:
+        if diagnostics is None:
+            return
+        for warning in diagnostics.warnings:
+            with self._lock:
+                new = warning.code not in self._warned and len(self._warned) < MAX_LOGGED_ERRORS
+                self._warned.add(warning.code)
+            if new:
+                log.warning("robot %s: the server warns %s: %s", self.config.robot_id, warning.code, warning.message)
 
     def _connect(self) -> PolicyClient:
         c = self.config
@@ -237,7 +259,14 @@ class Requester:
             log.error("robot %s: %s", self.config.robot_id, reason, exc_info=exc)
         self._failed(reason, client_side=True, quiet=first)
 
-    def _failed(self, reason: str, unreachable: bool = False, client_side: bool = False, quiet: bool = False) -> None:
+    def _failed(
+        self,
+        reason: str,
+        unreachable: bool = False,
+        client_side: bool = False,
+        quiet: bool = False,
+        diagnostics: Diagnostics | None = None,
+    ) -> None:
         with self._lock:
             if self._closed:
                 return  # close() cut the transport under a request still out
@@ -248,6 +277,7 @@ class Requester:
                 unreachable=unreachable,
                 client_side=client_side,
                 consecutive_failures=failures,
+                diagnostics=diagnostics or self._status.diagnostics,
             )
             delay = min(self.config.backoff_max_s, self.config.backoff_min_s * 2 ** (failures - 1))
             self._retry_at = self.clock() + delay

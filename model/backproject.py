@@ -23,7 +23,7 @@ import numpy as np
 from ..protocol.frames import RGBD
 from .voxel_grid import BLOCK_POINTS
 
-__all__ = ["FrameBlocks", "backproject", "float32_below"]
+__all__ = ["FrameBlocks", "backproject", "float32_below", "valid_depth_units"]
 
 _PIXEL = np.dtype((np.void, 3))  # one RGB pixel as a single item, so a mask picks whole pixels
 
@@ -45,7 +45,7 @@ class FrameBlocks:
 
     def __init__(self, frame: RGBD, depth_trunc: float, block_points: int = BLOCK_POINTS):
         self.depth, self.scale, self.k = frame.depth, frame.depth_scale, frame.intrinsics
-        low, high = _valid_units(frame.depth_scale, depth_trunc)
+        low, high = valid_depth_units(frame.depth_scale, depth_trunc)
         # 0 < metres < depth_trunc is a range of uint16 values (metres grows with the value);
         # the subtraction wraps values below `low` past the top of that range.
         if low <= high:
@@ -124,7 +124,7 @@ def backproject(frame: RGBD, depth_trunc: float) -> tuple[np.ndarray, np.ndarray
 
 
 @lru_cache(maxsize=16)
-def _valid_units(depth_scale: float, depth_trunc: float) -> tuple[int, int]:
+def valid_depth_units(depth_scale: float, depth_trunc: float) -> tuple[int, int]:
     """The uint16 depth values that open3d keeps: float32 metres in (0, depth_trunc)."""
     metres = (np.arange(2**16, dtype=np.float64) * depth_scale).astype(np.float32)
     kept = np.flatnonzero((metres > 0) & float32_below(metres, depth_trunc))

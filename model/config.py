@@ -60,6 +60,11 @@ class RiseConfig:
         if len(self.down_dims) < 1:
             raise ValueError("down_dims needs at least one level")
 
+    @property
+    def encoder_stride(self) -> int:
+        """Voxels per encoder output cell along each axis: the stem's sum pool and each ResNet14 block halve."""
+        return 2 * 2 ** len(self.encoder_planes)
+
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 

@@ -17,6 +17,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from .diagnostics import Diagnostics
 from .frames import RGBD, Intrinsics
 from .images import COLOR_ENCODINGS, DEPTH_ENCODINGS, decode_image, encode_image
 
@@ -65,9 +66,12 @@ _HTTP_STATUS = {
 class ProtocolError(Exception):
     """A request or reply that cannot be used, with the code the peer should see."""
 
-    def __init__(self, code: ErrorCode, message: str, request_id: str | None = None):
+    def __init__(
+        self, code: ErrorCode, message: str, request_id: str | None = None, diagnostics: Diagnostics | None = None
+    ):
         super().__init__(message)
         self.code, self.message, self.request_id = code, message, request_id
+        self.diagnostics = diagnostics  # what the server measured, for errors about the frame (empty_workspace)
 
 
 @dataclass(frozen=True)
@@ -120,6 +124,7 @@ class InferReply:
     timings: ServerTimings = field(default_factory=ServerTimings)
     server_receive_time: float = 0.0  # server wall clock (unix seconds), for logs only
     server_send_time: float = 0.0
+    diagnostics: Diagnostics | None = None  # telemetry about the input frame, beside timings
 
 
 @dataclass(frozen=True)
@@ -127,6 +132,7 @@ class ErrorReply:
     code: ErrorCode
     message: str
     request_id: str | None = None
+    diagnostics: Diagnostics | None = None
 
 
 @dataclass(frozen=True)
@@ -374,20 +380,32 @@ def encode_reply(reply: InferReply, fields: dict[str, Any] | None = None) -> byt
     message["timings"] = asdict(reply.timings)
     message["server_receive_time"] = reply.server_receive_time
     message["server_send_time"] = reply.server_send_time
+    if reply.diagnostics is not None:
+        message["diagnostics"] = reply.diagnostics.to_message()
     return msgpack.packb(message, use_bin_type=True)
 
 
 def encode_error(error: ErrorReply) -> bytes:
-    return msgpack.packb(
-        {
-            "v": PROTOCOL_VERSION,
-            "type": "error",
-            "request_id": error.request_id,
-            "code": error.code.value,
-            "message": error.message,
-        },
-        use_bin_type=True,
-    )
+    message: dict[str, Any] = {
+        "v": PROTOCOL_VERSION,
+        "type": "error",
+        "request_id": error.request_id,
+        "code": error.code.value,
+        "message": error.message,
+    }
+    if error.diagnostics is not None:
+        message["diagnostics"] = error.diagnostics.to_message()
+    return msgpack.packb(message, use_bin_type=True)
+
+
+def _diagnostics(message: dict[str, Any]) -> Diagnostics | None:
+    value = message.get("diagnostics")
+    if value is None:
+        return None
+    try:
+        return Diagnostics.from_message(value)
+    except ValueError as exc:
+        raise ProtocolError(ErrorCode.BAD_REQUEST, f"malformed reply diagnostics ({exc})") from None
 
 
 def decode_reply(payload: bytes) -> InferReply | ErrorReply:
@@ -399,7 +417,12 @@ def decode_reply(payload: bytes) -> InferReply | ErrorReply:
             code = ErrorCode(message.get("code"))
         except ValueError:
             code = ErrorCode.INTERNAL
-        return ErrorReply(code=code, message=str(message.get("message", "")), request_id=message.get("request_id"))
+        return ErrorReply(
+            code=code,
+            message=str(message.get("message", "")),
+            request_id=message.get("request_id"),
+            diagnostics=_diagnostics(message),
+        )
     if kind != "chunk":
         raise ProtocolError(ErrorCode.BAD_REQUEST, f"expected a 'chunk' or 'error' reply, got {kind!r}")
     try:
@@ -422,6 +445,7 @@ def decode_reply(payload: bytes) -> InferReply | ErrorReply:
         timings=timings,
         server_receive_time=float(message.get("server_receive_time", 0)),
         server_send_time=float(message.get("server_send_time", 0)),
+        diagnostics=_diagnostics(message),
     )
 
 

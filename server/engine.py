@@ -18,9 +18,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..model.diagnostics import add_model_counts, measure_input
 from ..model.inference import Chunk, Pipeline, noise_from_seed
 from ..model.policy import EmptyCloudError
 from ..model.preprocess import Cloud
+from ..protocol.diagnostics import Diagnostics
 from ..protocol.wire import ErrorCode, InferRequest, ProtocolError, ServerTimings
 from .config import EngineConfig
 from .metrics import ServerMetrics
@@ -32,6 +34,7 @@ log = logging.getLogger(__name__)
 class EngineResult:
     chunk: Chunk
     timings: ServerTimings
+    diagnostics: Diagnostics | None = None
 
 
 @dataclass
@@ -44,6 +47,7 @@ class _Job:
     ready_at: float = 0.0
     preprocess_ms: float = 0.0
     prep_wait_ms: float = 0.0
+    diagnostics: Diagnostics | None = None  # the input's numbers, measured with preprocessing
 
     def prepared_cloud(self) -> Cloud:
         if self.cloud is None:
@@ -53,9 +57,9 @@ class _Job:
     def expired(self, now: float) -> bool:
         return self.request.deadline_ms is not None and (now - self.received) * 1e3 > self.request.deadline_ms
 
-    def fail(self, code: ErrorCode, message: str) -> None:
+    def fail(self, code: ErrorCode, message: str, diagnostics: Diagnostics | None = None) -> None:
         if not self.future.done():
-            self.future.set_exception(ProtocolError(code, message, self.request.request_id))
+            self.future.set_exception(ProtocolError(code, message, self.request.request_id, diagnostics))
 
 
 class Engine:
@@ -150,9 +154,11 @@ class Engine:
             job.fail(ErrorCode.DEADLINE_EXCEEDED, f"deadline of {job.request.deadline_ms} ms passed while queued")
             return
         try:
+            job.diagnostics = measure_input(job.request.frame, self.pipeline.processing)
             job.cloud = self.pipeline.prepare(job.request.frame)
         except EmptyCloudError as exc:
-            job.fail(ErrorCode.EMPTY_WORKSPACE, str(exc))
+            measured = job.diagnostics and add_model_counts(job.diagnostics, voxels=0, tokens=None)
+            job.fail(ErrorCode.EMPTY_WORKSPACE, str(exc), measured)
             return
         except Exception as exc:
             log.exception("request_id=%s preprocessing failed", job.request.request_id)
@@ -221,7 +227,9 @@ class Engine:
                 diffusion=t.diffusion,
                 batch_size=len(batch),
             )
-            job.future.set_result(EngineResult(chunk=chunk, timings=timings))
+            voxels = len(job.prepared_cloud())
+            measured = job.diagnostics and add_model_counts(job.diagnostics, voxels, chunk.num_tokens)
+            job.future.set_result(EngineResult(chunk=chunk, timings=timings, diagnostics=measured))
 
     @staticmethod
     def _noise(job: _Job, horizon: int, action_dim: int) -> np.ndarray:

@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import threading
+from dataclasses import dataclass, field
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 
+from ..protocol.diagnostics import Diagnostics, WarningCode
+
 STAGES = ("queue_wait", "decode", "preprocess", "encoder", "transformer", "diffusion", "encode", "total")
+MAX_ROBOT_LABELS = 100  # robots beyond this many share the label "other": series stay bounded
+_KNOWN_CODES = frozenset(code.value for code in WarningCode)
 _LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
 
 
@@ -19,6 +24,17 @@ class ServerMetrics:
     batch_size: Histogram
     ready: Gauge
     model_info: Gauge
+    input_warnings: Counter
+    robot_labels: BoundedLabels = field(default_factory=lambda: BoundedLabels(MAX_ROBOT_LABELS))
+
+    def count_warnings(self, robot_id: str, diagnostics: Diagnostics | None) -> tuple[str, ...]:
+        """Count a reply's input warnings per code and robot; returns the codes (for the log line)."""
+        if diagnostics is None or not diagnostics.warnings:
+            return ()
+        robot = self.robot_labels(robot_id)
+        for code in diagnostics.codes:
+            self.input_warnings.labels(code if code in _KNOWN_CODES else "other", robot).inc()
+        return diagnostics.codes
 
     @classmethod
     def create(cls, max_batch: int) -> ServerMetrics:
@@ -49,7 +65,32 @@ class ServerMetrics:
             model_info=Gauge(
                 "rise_model_info", "The served model", ["model_id", "model_name", "untrained"], registry=registry
             ),
+            input_warnings=Counter(
+                "rise_input_warnings",
+                f"Input warnings in replies (docs/protocol.md) by code and robot (the first {MAX_ROBOT_LABELS} "
+                "robots by name, the rest as 'other')",
+                ["code", "robot"],
+                registry=registry,
+            ),
         )
 
     def render(self) -> bytes:
         return generate_latest(self.registry)
+
+
+class BoundedLabels:
+    """Label values as given until `limit` distinct ones were seen, then "other" for new ones."""
+
+    def __init__(self, limit: int):
+        self.limit = limit
+        self._seen: set[str] = set()
+        self._lock = threading.Lock()
+
+    def __call__(self, value: str) -> str:
+        with self._lock:
+            if value in self._seen:
+                return value
+            if len(self._seen) < self.limit:
+                self._seen.add(value)
+                return value
+            return "other"

@@ -13,6 +13,7 @@ from concurrent.futures import Future
 from dataclasses import dataclass, replace
 
 from ..model.postprocess import ACTION_LAYOUT
+from ..protocol.diagnostics import Diagnostics
 from ..protocol.wire import (
     ActionChunk,
     ErrorCode,
@@ -117,7 +118,7 @@ class InferenceService:
         error = result.exception()
         if error is not None:
             if isinstance(error, ProtocolError):
-                return self._error(error.code, error.message, request_id, transport, robot_id)
+                return self._error(error.code, error.message, request_id, transport, robot_id, error.diagnostics)
             log.error("request_id=%s robot=%s unexpected failure: %r", request_id, robot_id, error)
             return self._error(
                 ErrorCode.INTERNAL, f"unexpected server error: {type(error).__name__}", request_id, transport, robot_id
@@ -135,14 +136,21 @@ class InferenceService:
         fields = chunk_fields(chunk)  # the reply's payload; packing the small envelope below is not timed
         timings = replace(outcome.timings, encode=(time.monotonic() - encode_start) * 1e3)
         body = encode_reply(
-            InferReply(chunk=chunk, timings=timings, server_receive_time=received_wall, server_send_time=time.time()),
+            InferReply(
+                chunk=chunk,
+                timings=timings,
+                server_receive_time=received_wall,
+                server_send_time=time.time(),
+                diagnostics=outcome.diagnostics,
+            ),
             fields,
         )
         total = time.monotonic() - received
         self._observe(timings, total)
         self.metrics.requests.labels(transport, "ok").inc()
+        warnings = self.metrics.count_warnings(robot_id, outcome.diagnostics)
         log.info(
-            "request_id=%s robot=%s ok batch=%d tokens=%d queue=%.0fms compute=%.0fms total=%.0fms",
+            "request_id=%s robot=%s ok batch=%d tokens=%d queue=%.0fms compute=%.0fms total=%.0fms%s",
             request_id,
             robot_id,
             timings.batch_size,
@@ -150,6 +158,7 @@ class InferenceService:
             timings.queue_wait,
             timings.encoder + timings.transformer + timings.diffusion,
             total * 1e3,
+            f" warnings={','.join(warnings)}" if warnings else "",
         )
         return Outcome(body)
 
@@ -159,9 +168,25 @@ class InferenceService:
             self.metrics.stage_seconds.labels(stage).observe(seconds)
 
     def _error(
-        self, code: ErrorCode, message: str, request_id: str | None, transport: str, robot_id: str | None = None
+        self,
+        code: ErrorCode,
+        message: str,
+        request_id: str | None,
+        transport: str,
+        robot_id: str | None = None,
+        diagnostics: Diagnostics | None = None,
     ) -> Outcome:
         self.metrics.requests.labels(transport, code.value).inc()
+        warnings = self.metrics.count_warnings(robot_id, diagnostics) if robot_id is not None else ()
         level = logging.ERROR if code is ErrorCode.INTERNAL else logging.WARNING
-        log.log(level, "request_id=%s robot=%s %s: %s", request_id, robot_id, code.value, message)
-        return Outcome(encode_error(ErrorReply(code=code, message=message, request_id=request_id)), code)
+        log.log(
+            level,
+            "request_id=%s robot=%s %s: %s%s",
+            request_id,
+            robot_id,
+            code.value,
+            message,
+            f" warnings={','.join(warnings)}" if warnings else "",
+        )
+        reply = ErrorReply(code=code, message=message, request_id=request_id, diagnostics=diagnostics)
+        return Outcome(encode_error(reply), code)

@@ -296,3 +296,20 @@ def test_the_first_move_is_limited_from_where_the_arm_is(server, frames):
     positions = np.array([start] + [m.position for m in moves])
     assert np.linalg.norm(np.diff(positions, axis=0), axis=1).max() <= 0.03 + 1e-9
     assert positions[-1][1] > start[1], "heading into the workspace"
+
+
+def test_server_warnings_are_logged_once_and_kept_in_the_status(server, frames, caplog):
+    # depth in units of 10 um read as metres x 1e-5: a cloud 3-6 mm from the lens, still answered
+    tiny = [RGBD(f.color, f.depth, f.intrinsics, depth_scale=1e-5) for f in frames[:2]]
+    with caplog.at_level("WARNING", logger="rise_serve.client"), RiseClient(config_for(server, "http")) as client:
+        deadline = time.monotonic() + 60
+        answered = 0
+        while answered < 2 and time.monotonic() < deadline:
+            before = client.status.round_trip_ms
+            run_loop(client, tiny, seconds=0.5)
+            answered += client.status.round_trip_ms is not None and client.status.round_trip_ms != before
+        status = client.status
+    assert status.diagnostics is not None and "depth_scale" in [w.code for w in status.warnings]
+    assert status.diagnostics.depth_median_m is not None and status.diagnostics.depth_median_m < 0.05
+    logged = [r for r in caplog.records if "the server warns depth_scale" in r.getMessage()]
+    assert len(logged) == 1 and "robot-http" in logged[0].getMessage()

@@ -338,3 +338,20 @@ def test_without_a_checkpoint_the_demo_model_is_served_and_labelled(tmp_path, fr
     # the first start exported the demo model: a log gets one line per stage, not a redrawn bar
     assert "\r" not in log
     assert "about a minute on a CPU" in log and "export 5/5: verifying parity" in log and "export finished" in log
+
+
+def test_replies_carry_input_diagnostics_and_metrics_count_warnings(server, both, frames):
+    frame = frames.frame(0)
+    reply = both["http"].infer(frame, seed=1).reply
+    assert isinstance(reply, InferReply) and reply.diagnostics is not None
+    d = reply.diagnostics
+    assert d.pixels_with_depth == np.count_nonzero(frame.depth) and d.pixels == frame.depth.size
+    assert d.tokens == reply.chunk.num_tokens and d.voxels is not None and d.voxels > d.tokens
+    assert d.warnings == ()
+    before = metric(server, "rise_input_warnings_total", code="depth_scale", robot="robot-a")
+    millimetres_as_metres = RGBD(frame.color, frame.depth, frame.intrinsics, depth_scale=1.0)
+    error = both["zenoh"].infer(millimetres_as_metres, seed=1).reply
+    assert isinstance(error, ErrorReply) and error.code is ErrorCode.EMPTY_WORKSPACE
+    assert error.diagnostics is not None and error.diagnostics.codes == ("depth_scale",)
+    assert error.diagnostics.tokens is None and error.diagnostics.depth_median_m > 100
+    assert metric(server, "rise_input_warnings_total", code="depth_scale", robot="robot-a") == before + 1

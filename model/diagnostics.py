@@ -1,0 +1,115 @@
+"""Per-frame input diagnostics: the numbers a person checks first when a policy misbehaves.
+
+Pure numpy over the frame (or raw cloud) and the processing constants, cheap enough for every
+request (a few vectorised passes over the depth image). The warnings name the usual causes: a
+depth scale off by 1000, a workspace / extrinsic / normalisation preset that does not match
+the camera, intrinsics of another resolution. (Colour and depth of different sizes cannot reach
+this point: `RGBD` refuses them, and nothing on our path resizes an image.)
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from ..protocol.diagnostics import Diagnostics, InputWarning, WarningCode
+from ..protocol.frames import RGBD
+from .backproject import valid_depth_units
+from .config import ProcessingConfig
+
+__all__ = ["FEW_TOKENS", "MIN_WORKSPACE_FRACTION", "add_model_counts", "measure_input"]
+
+MIN_WORKSPACE_FRACTION = 0.01
+FEW_TOKENS = 5  # below this the transformer reads out almost nothing
+DEPTH_MEDIAN_RANGE_M = (0.05, 10.0)
+PRINCIPAL_POINT_SLACK = 0.25  # of the image size, from the centre
+
+
+def measure_input(frame: RGBD | np.ndarray, processing: ProcessingConfig) -> Diagnostics:
+    """The input's numbers and warnings, before the model runs (voxels and tokens unset)."""
+    if isinstance(frame, np.ndarray):
+        xyz = frame[:, :3]
+        inside = _in_box(xyz[:, 0], xyz[:, 1], xyz[:, 2], processing)
+        return _with_input_warnings(Diagnostics(points=len(frame), points_in_workspace=int(inside.sum())), None)
+    depth = frame.depth
+    nonzero = depth[depth > 0]
+    metres = nonzero.astype(np.float64) * frame.depth_scale
+    low, high = valid_depth_units(frame.depth_scale, processing.depth_trunc)
+    kept = (depth >= low) & (depth <= high)  # the pixels the back-projection keeps
+    diagnostics = Diagnostics(
+        points=int(kept.sum()),
+        points_in_workspace=_pixels_in_workspace(frame, kept, processing),
+        pixels=int(depth.size),
+        pixels_with_depth=int(nonzero.size),
+        depth_median_m=float(np.median(metres)) if metres.size else None,
+        depth_min_m=float(metres.min()) if metres.size else None,
+        depth_max_m=float(metres.max()) if metres.size else None,
+    )
+    return _with_input_warnings(diagnostics, frame)
+
+
+def add_model_counts(diagnostics: Diagnostics, voxels: int, tokens: int | None) -> Diagnostics:
+    """Add what preprocessing and the encoder produced (tokens None: the model did not run)."""
+    warnings = list(diagnostics.warnings)
+    if tokens is not None and tokens < FEW_TOKENS and WarningCode.FEW_POINTS_IN_WORKSPACE not in diagnostics.codes:
+        warnings.append(
+            InputWarning(
+                WarningCode.FEW_TOKENS.value,
+                f"the encoder made only {tokens} tokens from {voxels} voxels: the scene barely overlaps the "
+                "workspace box, or the depth scale or camera intrinsics are wrong",
+            )
+        )
+    return replace(diagnostics, voxels=voxels, tokens=tokens, warnings=tuple(warnings))
+
+
+def _pixels_in_workspace(frame: RGBD, kept: np.ndarray, processing: ProcessingConfig) -> int:
+    k = frame.intrinsics
+    z = np.where(kept, frame.depth.astype(np.float32) * np.float32(frame.depth_scale), np.float32(np.nan))
+    x = z * ((np.arange(frame.width, dtype=np.float32) - np.float32(k.cx)) / np.float32(k.fx))
+    y = z * ((np.arange(frame.height, dtype=np.float32) - np.float32(k.cy)) / np.float32(k.fy))[:, None]
+    return int(np.count_nonzero(_in_box(x, y, z, processing)))  # NaN compares False: dropped pixels stay out
+
+
+def _in_box(x: np.ndarray, y: np.ndarray, z: np.ndarray, processing: ProcessingConfig) -> np.ndarray:
+    (x0, y0, z0), (x1, y1, z1) = processing.workspace_min, processing.workspace_max
+    return (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1) & (z >= z0) & (z <= z1)
+
+
+def _with_input_warnings(d: Diagnostics, frame: RGBD | None) -> Diagnostics:
+    warnings: list[InputWarning] = []
+    if frame is not None and not d.pixels_with_depth:
+        warnings.append(
+            InputWarning(WarningCode.NO_DEPTH.value, "no pixel has a depth value: is the depth stream running?")
+        )
+    median = d.depth_median_m
+    if median is not None and not DEPTH_MEDIAN_RANGE_M[0] <= median <= DEPTH_MEDIAN_RANGE_M[1]:
+        hint = "send depth_scale 0.001 for millimetre depth" if median > 10 else "check depth_scale"
+        warnings.append(
+            InputWarning(
+                WarningCode.DEPTH_SCALE.value,
+                f"the depth median is {median:.4g} m (expected {DEPTH_MEDIAN_RANGE_M[0]}-{DEPTH_MEDIAN_RANGE_M[1]} m): "
+                f"the depth scale is likely wrong; {hint}",
+            )
+        )
+    if d.points and d.workspace_fraction < MIN_WORKSPACE_FRACTION:
+        warnings.append(
+            InputWarning(
+                WarningCode.FEW_POINTS_IN_WORKSPACE.value,
+                f"only {d.points_in_workspace} of {d.points} points ({100 * d.workspace_fraction:.2g} %) lie in the "
+                "workspace box: the workspace preset, the camera extrinsic or the normalisation preset likely "
+                "does not match this camera (the box is in the camera frame)",
+            )
+        )
+    if frame is not None:
+        k, w, h = frame.intrinsics, frame.width, frame.height
+        if abs(k.cx - w / 2) > PRINCIPAL_POINT_SLACK * w or abs(k.cy - h / 2) > PRINCIPAL_POINT_SLACK * h:
+            warnings.append(
+                InputWarning(
+                    WarningCode.INTRINSICS_SIZE.value,
+                    f"the principal point ({k.cx:.0f}, {k.cy:.0f}) px is far from the centre of the {w}x{h} image: "
+                    "the intrinsics are likely for another resolution; use the colour stream's intrinsics at the "
+                    "streamed size",
+                )
+            )
+    return replace(d, warnings=tuple(warnings))
