@@ -10,6 +10,7 @@ this point: `RGBD` refuses them, and nothing on our path resizes an image.)
 from __future__ import annotations
 
 from dataclasses import replace
+from typing import Any
 
 import numpy as np
 
@@ -32,19 +33,27 @@ def measure_input(frame: RGBD | np.ndarray, processing: ProcessingConfig) -> Dia
         xyz = frame[:, :3]
         inside = _in_box(xyz[:, 0], xyz[:, 1], xyz[:, 2], processing)
         return _with_input_warnings(Diagnostics(points=len(frame), points_in_workspace=int(inside.sum())), None)
-    depth = frame.depth
-    nonzero = depth[depth > 0]
-    metres = nonzero.astype(np.float64) * frame.depth_scale
-    low, high = valid_depth_units(frame.depth_scale, processing.depth_trunc)
-    kept = (depth >= low) & (depth <= high)  # the pixels the back-projection keeps
+    # one histogram of the uint16 depth values gives the counts, the range and the exact median
+    counts = np.bincount(frame.depth.ravel(), minlength=1 << 16)
+    counts[0] = 0  # no measurement
+    with_depth = int(counts.sum())
+    low, high = valid_depth_units(frame.depth_scale, processing.depth_trunc)  # what back-projection keeps
+    stats: dict[str, Any] = {"depth_median_m": None, "depth_min_m": None, "depth_max_m": None}
+    if with_depth:
+        present = np.flatnonzero(counts)
+        cumulative = np.cumsum(counts)
+        lower, upper = (np.searchsorted(cumulative, k, side="right") for k in ((with_depth - 1) // 2, with_depth // 2))
+        stats = {
+            "depth_median_m": float((lower + upper) / 2 * frame.depth_scale),  # np.median's midpoint for even counts
+            "depth_min_m": float(present[0] * frame.depth_scale),
+            "depth_max_m": float(present[-1] * frame.depth_scale),
+        }
     diagnostics = Diagnostics(
-        points=int(kept.sum()),
-        points_in_workspace=_pixels_in_workspace(frame, kept, processing),
-        pixels=int(depth.size),
-        pixels_with_depth=int(nonzero.size),
-        depth_median_m=float(np.median(metres)) if metres.size else None,
-        depth_min_m=float(metres.min()) if metres.size else None,
-        depth_max_m=float(metres.max()) if metres.size else None,
+        points=int(counts[low : high + 1].sum()) if low <= high else 0,
+        points_in_workspace=_pixels_in_workspace(frame, (low, high), processing),
+        pixels=int(frame.depth.size),
+        pixels_with_depth=with_depth,
+        **stats,
     )
     return _with_input_warnings(diagnostics, frame)
 
@@ -63,12 +72,41 @@ def add_model_counts(diagnostics: Diagnostics, voxels: int, tokens: int | None) 
     return replace(diagnostics, voxels=voxels, tokens=tokens, warnings=tuple(warnings))
 
 
-def _pixels_in_workspace(frame: RGBD, kept: np.ndarray, processing: ProcessingConfig) -> int:
-    k = frame.intrinsics
-    z = np.where(kept, frame.depth.astype(np.float32) * np.float32(frame.depth_scale), np.float32(np.nan))
-    x = z * ((np.arange(frame.width, dtype=np.float32) - np.float32(k.cx)) / np.float32(k.fx))
-    y = z * ((np.arange(frame.height, dtype=np.float32) - np.float32(k.cy)) / np.float32(k.fy))[:, None]
-    return int(np.count_nonzero(_in_box(x, y, z, processing)))  # NaN compares False: dropped pixels stay out
+def _pixels_in_workspace(frame: RGBD, kept: tuple[int, int], processing: ProcessingConfig) -> int:
+    """Kept pixels whose point lies in the box, as a depth-unit interval per pixel.
+
+    x = (u - cx) / fx * z is inside [x0, x1] for z in an interval that depends on the column
+    only, and likewise y on the row; so a pixel is inside when its depth lies between the larger
+    of its row's and column's lower bounds and the smaller of their upper bounds (exact up to
+    rounding at the box's faces), which costs a few integer passes over the image.
+    """
+    k, scale = frame.intrinsics, frame.depth_scale
+    (x0, y0, z0), (x1, y1, z1) = processing.workspace_min, processing.workspace_max
+    column_lo, column_hi = _depth_interval((np.arange(frame.width) - k.cx) / k.fx, x0, x1)
+    row_lo, row_hi = _depth_interval((np.arange(frame.height) - k.cy) / k.fy, y0, y1)
+    top = 1 << 16
+
+    def units_at_least(metres: np.ndarray) -> np.ndarray:
+        return np.clip(np.ceil(np.maximum(metres, z0) / scale), max(kept[0], 0), top).astype(np.int32)
+
+    def units_at_most(metres: np.ndarray) -> np.ndarray:
+        return np.clip(np.floor(np.minimum(metres, z1) / scale), -1, kept[1]).astype(np.int32)
+
+    lo = np.maximum(units_at_least(row_lo)[:, None], units_at_least(column_lo)[None, :])
+    hi = np.minimum(units_at_most(row_hi)[:, None], units_at_most(column_hi)[None, :])
+    depth = frame.depth
+    return int(np.count_nonzero((depth >= lo) & (depth <= hi)))
+
+
+def _depth_interval(slope: np.ndarray, low: float, high: float) -> tuple[np.ndarray, np.ndarray]:
+    """For each slope a, the depths z > 0 with low <= a * z <= high, as [lo, hi] (empty: lo > hi)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a, b = low / slope, high / slope
+    positive, negative = slope > 0, slope < 0
+    zero_inside = low <= 0 <= high
+    lo = np.where(positive, a, np.where(negative, b, 0.0 if zero_inside else np.inf))
+    hi = np.where(positive, b, np.where(negative, a, np.inf if zero_inside else -np.inf))
+    return lo, hi
 
 
 def _in_box(x: np.ndarray, y: np.ndarray, z: np.ndarray, processing: ProcessingConfig) -> np.ndarray:

@@ -16,7 +16,7 @@ import pytest
 from rise_serve.client.loadtest import cli as load_cli
 from rise_serve.client.loadtest.config import LoadConfig, Objectives
 from rise_serve.export import cli as export_cli
-from rise_serve.export import infer_cli
+from rise_serve.export import infer_cli, view_cli
 from rise_serve.export.settings import ExportSettings
 from rise_serve.protocol.recordings import cli as record_cli
 from rise_serve.server import cli as serve_cli
@@ -27,6 +27,7 @@ CLIS = [
     ("rise-serve", serve_cli, [serve_cli.ServeConfig], []),
     ("rise-export", export_cli, [ExportSettings], ["--ckpt", "a.ckpt", "--out", "a.rise"]),
     ("rise-infer", infer_cli, [infer_cli.InferConfig], ["--ckpt", "a.ckpt", "--out", "o.npz", "--frames", "f"]),
+    ("rise-view", view_cli, [view_cli.ViewConfig], ["--ckpt", "a.ckpt", "--out", "v.png", "--frames", "f"]),
     ("rise-load", load_cli, [LoadConfig, Objectives], ["--frames", "f", "--transport", "zenoh"]),
     ("rise-router", router, [router.RouterConfig], []),
     ("rise-record", record_cli, [record_cli.RecordConfig], ["--out", "d", "--frames", "3"]),

@@ -51,6 +51,14 @@ def test_numbers_of_a_real_frame(frame):
     assert d.warnings == ()  # a good tabletop frame: nothing to say
 
 
+@pytest.mark.parametrize("box", [((-0.1, -0.1, 0.4), (0.2, 0.1, 0.55)), ((0.1, -0.5, 0.0), (0.5, 0.0, 0.5))])
+def test_a_box_through_the_scene_counts_as_a_direct_back_projection(frame, box):
+    config = ProcessingConfig(workspace_min=box[0], workspace_max=box[1])
+    inside = direct_counts(frame, config)[1]
+    assert 1000 < inside < 0.8 * frame.depth.size  # the box really cuts the scene
+    assert abs(measure_input(frame, config).points_in_workspace - inside) <= 1e-4 * inside
+
+
 def test_millimetres_sent_as_metres_warn_about_the_depth_scale(frame):
     d = measure_input(rescaled(frame, 1.0), OFFICIAL)
     assert d.depth_median_m == pytest.approx(np.median(frame.depth[frame.depth > 0]))  # hundreds of "metres"

@@ -82,6 +82,7 @@ def help_flags(program: str) -> set[str]:
         "rise-serve": "rise_serve.server.cli",
         "rise-export": "rise_serve.export.cli",
         "rise-infer": "rise_serve.export.infer_cli",
+        "rise-view": "rise_serve.export.view_cli",
         "rise-load": "rise_serve.client.loadtest.cli",
         "rise-record": "rise_serve.protocol.recordings.cli",
         "rise-router": "rise_serve.server.router",
@@ -95,7 +96,7 @@ def help_flags(program: str) -> set[str]:
 DOCS = {"README.md": README, **{f"docs/{p.name}": p.read_text() for p in (REPO / "docs").glob("*.md")}}
 
 
-PROGRAMS = ("rise-serve", "rise-export", "rise-infer", "rise-load", "rise-record", "rise-router")
+PROGRAMS = ("rise-serve", "rise-export", "rise-infer", "rise-view", "rise-load", "rise-record", "rise-router")
 
 
 def invocations(command: str) -> list[tuple[str, str]]:
