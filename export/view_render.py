@@ -51,7 +51,10 @@ BASE_VIEWS = (
 
 def render_png(scene: ViewScene, dpi: int = 90) -> bytes:
     """The view as PNG bytes."""
-    import matplotlib
+    try:
+        import matplotlib
+    except ImportError as exc:
+        raise RuntimeError(f"drawing a view needs matplotlib ({exc}): pip install 'rise-serve[server]'") from exc
 
     matplotlib.use("Agg", force=False)
     from matplotlib.figure import Figure  # a Figure without pyplot: no global state, thread-safe enough

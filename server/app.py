@@ -20,12 +20,14 @@ from ..export.devices import require_device
 from ..export.exporter import ExportSettings
 from ..export.parity import synthetic_scene
 from .config import ServeConfig
+from .debug import debug_router
 from .demo import demo_checkpoint
 from .engine import Engine
 from .http_app import create_app
 from .listeners import Listeners
 from .metadata import build_metadata
 from .metrics import ServerMetrics
+from .robot_log import RobotLog
 from .service import InferenceService
 
 if TYPE_CHECKING:  # start() imports it, only when Zenoh is served
@@ -53,7 +55,10 @@ class RiseServer:
         self.pipeline = create_pipeline(self.bundle, config.runtime)
         self.engine = Engine(self.pipeline, config.engine, self.metrics)
         metadata = build_metadata(self.bundle, config.model_name, untrained, config.max_payload_bytes)
-        self.service = InferenceService(self.engine, metadata, self.metrics, config.token, config.max_payload_bytes)
+        self.robots = RobotLog(keep_views=config.debug_views)
+        self.service = InferenceService(
+            self.engine, metadata, self.metrics, config.token, config.max_payload_bytes, robots=self.robots
+        )
         self.ready = threading.Event()
         self.stopping = threading.Event()
         self.zenoh_server: ZenohServer | None = None
@@ -130,7 +135,9 @@ class RiseServer:
 
     def _run_http(self, sock: socket.socket) -> None:
         host, port = sock.getsockname()[:2]
-        app = create_app(self.service, self.ready.is_set, title=f"rise-serve: {self.service.metadata.model_name}")
+        title = f"rise-serve: {self.service.metadata.model_name}"
+        debug = debug_router(self.service, self.robots, self.pipeline)
+        app = create_app(self.service, self.ready.is_set, title=title, routers=[debug])
         server = _DrainingUvicorn(
             uvicorn.Config(
                 app,

@@ -74,6 +74,11 @@ class ServeConfig:
     )
     max_payload_mb: float = option("largest accepted request body, MiB", 16.0, metavar="MIB", group="security")
     legacy_ranges: bool = option(LEGACY_RANGES_HELP, False)
+    debug_views: bool = option(
+        "keep each robot's last frame (at most 16 in memory) so GET /debug/robots/<id>/view.png can draw it",
+        False,
+        group="security",
+    )
 
     def __post_init__(self) -> None:
         if self.http is not None:

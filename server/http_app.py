@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import asyncio
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
-from fastapi import FastAPI, Request
+from fastapi import APIRouter, FastAPI, Request
 from fastapi.responses import JSONResponse, Response
 
 from ..protocol.wire import CONTENT_TYPE
@@ -50,8 +50,15 @@ async def _read_capped(request: Request, limit: int) -> bytes | None:
     return b"".join(chunks)
 
 
-def create_app(service: InferenceService, is_ready: Callable[[], bool], title: str = "rise-serve") -> FastAPI:
+def create_app(
+    service: InferenceService,
+    is_ready: Callable[[], bool],
+    title: str = "rise-serve",
+    routers: Sequence[APIRouter] = (),
+) -> FastAPI:
     app = FastAPI(title=title, description=DESCRIPTION, version="1")
+    for router in routers:  # e.g. /debug (server/debug.py)
+        app.include_router(router)
 
     @app.post(
         "/v1/infer",

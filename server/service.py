@@ -14,6 +14,7 @@ from dataclasses import dataclass, replace
 
 from ..model.postprocess import ACTION_LAYOUT
 from ..protocol.diagnostics import Diagnostics
+from ..protocol.frames import RGBD
 from ..protocol.wire import (
     ActionChunk,
     ErrorCode,
@@ -29,6 +30,7 @@ from ..protocol.wire import (
 )
 from .engine import Engine, EngineResult
 from .metrics import STAGES, ServerMetrics
+from .robot_log import RobotLog
 
 log = logging.getLogger("rise_serve.server")
 
@@ -47,8 +49,10 @@ class InferenceService:
         metrics: ServerMetrics,
         token: str | None = None,
         max_payload_bytes: int = 16 << 20,
+        robots: RobotLog | None = None,
     ):
         self.engine, self.metadata, self.metrics = engine, metadata, metrics
+        self.robots = robots  # what /debug shows
         self._token = token.encode() if token else None
         self.max_payload_bytes = max_payload_bytes
         self._metadata_body = encode_metadata(metadata)
@@ -107,13 +111,20 @@ class InferenceService:
             return done
         pending.add_done_callback(
             lambda f: done.set_result(
-                self._finish(f, request.request_id, request.robot_id, received, received_wall, transport)
+                self._finish(f, request.request_id, request.robot_id, received, received_wall, transport, request.frame)
             )
         )
         return done
 
     def _finish(
-        self, result: Future, request_id: str, robot_id: str, received: float, received_wall: float, transport: str
+        self,
+        result: Future,
+        request_id: str,
+        robot_id: str,
+        received: float,
+        received_wall: float,
+        transport: str,
+        frame: RGBD | None = None,
     ) -> Outcome:
         error = result.exception()
         if error is not None:
@@ -149,6 +160,10 @@ class InferenceService:
         self._observe(timings, total)
         self.metrics.requests.labels(transport, "ok").inc()
         warnings = self.metrics.count_warnings(robot_id, outcome.diagnostics)
+        if self.robots is not None:
+            self.robots.record(
+                robot_id, request_id, transport, total * 1e3, timings, outcome.diagnostics, frame, chunk.actions
+            )
         log.info(
             "request_id=%s robot=%s ok batch=%d tokens=%d queue=%.0fms compute=%.0fms total=%.0fms%s",
             request_id,

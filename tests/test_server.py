@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
 import threading
@@ -53,6 +54,7 @@ def server(golden_ckpt, golden_bundle, tmp_path_factory):
         "150",
         "--preprocess-threads",
         "2",
+        "--debug-views",
     )
     with process:
         yield process
@@ -355,3 +357,78 @@ def test_replies_carry_input_diagnostics_and_metrics_count_warnings(server, both
     assert error.diagnostics is not None and error.diagnostics.codes == ("depth_scale",)
     assert error.diagnostics.tokens is None and error.diagnostics.depth_median_m > 100
     assert metric(server, "rise_input_warnings_total", code="depth_scale", robot="robot-a") == before + 1
+
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+CHROMIUM_FLAGS = (
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+)
+
+
+def chromium(tmp_path, *args: str) -> subprocess.CompletedProcess:
+    profile = tmp_path / f"profile-{len(list(tmp_path.iterdir()))}"
+    command = [CHROMIUM, *CHROMIUM_FLAGS, f"--user-data-dir={profile}", "--window-size=1400,900", *args]
+    return subprocess.run(command, capture_output=True, text=True, timeout=180)
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="Chromium is not installed (apt-get install -y chromium; .ci/run does)")
+def test_the_debug_page_in_a_real_browser_while_two_robots_send_frames(server, frames, tmp_path):
+    from PIL import Image
+
+    stop = threading.Event()
+    answered: dict[str, int] = {"arm-left": 0, "arm-right": 0}
+    robots = [
+        PolicyClient(HttpTransport(server.url, TOKEN), "arm-left", timeout=60),
+        PolicyClient(ZenohTransport(PREFIX, (server.zenoh_endpoint,), TOKEN), "arm-right", timeout=60),
+    ]
+
+    def send(client: PolicyClient) -> None:
+        while not stop.is_set():
+            if isinstance(client.infer(frames.frame(answered[client.robot_id] % 3), seed=0).reply, InferReply):
+                answered[client.robot_id] += 1
+
+    threads = [threading.Thread(target=send, args=(robot,), daemon=True) for robot in robots]
+    for thread in threads:
+        thread.start()
+    try:
+        deadline = time.monotonic() + 120
+        while min(answered.values()) == 0 and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert min(answered.values()) > 0, answered
+        # the token in the address once: the page moves it into a cookie and redirects
+        dom = chromium(tmp_path, "--dump-dom", f"{server.url}/debug?token={TOKEN}")
+        assert dom.returncode == 0, dom.stderr[-2000:]
+        for robot in answered:
+            assert f'data-robot="{robot}"' in dom.stdout, dom.stdout[-3000:]
+            assert f'href="/debug/robots/{robot}/view.png"' in dom.stdout
+        assert TOKEN not in dom.stdout
+        shot = tmp_path / "page.png"
+        result = chromium(tmp_path, f"--screenshot={shot}", f"{server.url}/debug?token={TOKEN}")
+        assert result.returncode == 0 and shot.stat().st_size > 10_000, result.stderr[-2000:]
+        # the view as the browser shows it: a drawing with the orange token cells
+        view_shot = tmp_path / "view.png"
+        result = chromium(
+            tmp_path, f"--screenshot={view_shot}", f"{server.url}/debug/robots/arm-right/view.png?token={TOKEN}"
+        )
+        assert result.returncode == 0, result.stderr[-2000:]
+        pixels = np.asarray(Image.open(view_shot).convert("RGB")).astype(int)
+        r, g, b = pixels[..., 0], pixels[..., 1], pixels[..., 2]
+        assert np.count_nonzero((r > 200) & (g > 80) & (g < 200) & (b < 110) & (r - b > 120)) > 200
+    finally:
+        stop.set()
+        for thread in threads:
+            thread.join(60)
+        for robot in robots:
+            robot.close()
+    assert httpx.get(f"{server.url}/debug", timeout=10).status_code == 401
+    assert httpx.get(f"{server.url}/debug?token=wrong", timeout=10).status_code == 401
+    page = httpx.get(f"{server.url}/debug", headers={"Authorization": f"Bearer {TOKEN}"}, timeout=10)
+    assert page.status_code == 200 and "arm-left" in page.text and "<script" not in page.text
+    assert "http://" not in page.text.replace(server.url, "") and "https://" not in page.text  # nothing external
