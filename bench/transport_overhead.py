@@ -19,9 +19,9 @@ from pathlib import Path
 
 from common import Server, default_frames, golden_checkpoint, percentile
 from rise_serve.client.policy_client import PolicyClient
-from rise_serve.client.transport import HttpTransport, ZenohTransport
 from rise_serve.protocol.images import decode_image, encode_image
 from rise_serve.protocol.recordings.reader import RecordedFrames
+from rise_serve.protocol.transport import HttpTransport, ZenohTransport
 from rise_serve.protocol.wire import InferReply
 
 PREFIX = "rise/golden"

@@ -26,10 +26,10 @@ import zenoh
 
 from ..protocol.defaults import LOCAL_ZENOH_ENDPOINT
 from ..protocol.keys import replica_prefix
+from ..protocol.transport import TransportError, ZenohTransport
 from ..protocol.wire import ErrorCode, ErrorReply, ProtocolError, decode_reply
 from ..protocol.zenoh_config import zenoh_config
 from .replica_tracker import ReplicaTracker
-from .transport import TransportError, ZenohTransport
 
 log = logging.getLogger(__name__)
 

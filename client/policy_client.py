@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..protocol.frames import RGBD
+from ..protocol.transport import Transport
 from ..protocol.wire import (
     ErrorReply,
     InferReply,
@@ -19,7 +20,6 @@ from ..protocol.wire import (
     decode_reply,
     encode_request,
 )
-from .transport import Transport
 
 
 @dataclass(frozen=True)

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 from ..protocol.frames import RGBD
+from ..protocol.transport import HttpTransport, Transport, TransportError, ZenohTransport
 from ..protocol.wire import ErrorReply, ProtocolError, ServerTimings
 from .actions import Command
 from .arm import Arm
@@ -26,7 +27,6 @@ from .ensemble import combine, ensembler
 from .execution import ChunkBuffer, timed_chunk
 from .policy_client import PolicyClient
 from .safety import SafetyFilter
-from .transport import HttpTransport, Transport, TransportError, ZenohTransport
 
 log = logging.getLogger(__name__)
 

@@ -28,3 +28,16 @@ def test_model_imports_without_the_client():
     result = subprocess.run([sys.executable, "-c", check], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == "[]", result.stdout
+
+
+def test_kernel_transports_load_their_network_library_only_when_made():
+    # rise-view and other tools import the kernel's transports; a tool that never opens one pays nothing
+    check = (
+        "import sys, rise_serve.protocol.transport as t; "
+        "print(sorted(m for m in ('httpx', 'zenoh') if m in sys.modules)); "
+        "t.HttpTransport('http://127.0.0.1:9').close(); "
+        "print(sorted(m for m in ('httpx', 'zenoh') if m in sys.modules))"
+    )
+    result = subprocess.run([sys.executable, "-c", check], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.split() == ["[]", "['httpx']"], result.stdout

@@ -24,9 +24,9 @@ from rise_serve.client.fleet import FleetConfig, FleetZenohTransport
 from rise_serve.client.policy_client import PolicyClient
 from rise_serve.client.rendezvous import rank
 from rise_serve.client.replica_tracker import ReplicaTracker
-from rise_serve.client.transport import TransportError
 from rise_serve.protocol.frames import RGBD, Intrinsics
 from rise_serve.protocol.recordings.reader import RecordedFrames
+from rise_serve.protocol.transport import TransportError
 from rise_serve.protocol.wire import InferReply
 from rise_serve.protocol.zenoh_config import zenoh_config
 

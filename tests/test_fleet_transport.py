@@ -23,7 +23,7 @@ from helpers import free_port
 from rise_serve.client.fleet import FleetConfig, FleetZenohTransport
 from rise_serve.client.rendezvous import rank
 from rise_serve.client.replica_tracker import ReplicaTracker
-from rise_serve.client.transport import TransportError
+from rise_serve.protocol.transport import TransportError
 from rise_serve.protocol.wire import ErrorCode, ErrorReply, decode_reply, encode_error
 from rise_serve.protocol.zenoh_config import zenoh_config
 

@@ -16,9 +16,9 @@ import zenoh
 from helpers import ServerProcess, metric
 
 from rise_serve.client.policy_client import PolicyClient
-from rise_serve.client.transport import HttpTransport, ZenohTransport
 from rise_serve.protocol.frames import RGBD
 from rise_serve.protocol.recordings.reader import RecordedFrames
+from rise_serve.protocol.transport import HttpTransport, ZenohTransport
 from rise_serve.protocol.wire import (
     CONTENT_TYPE,
     ErrorCode,

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from ...protocol.arguments import add_options, build_config
-from ..transport import TransportError
+from ...protocol.transport import TransportError
 from .config import LoadConfig, Objectives
 from .connect import ConnectError, Target, connect
 from .payloads import load_templates

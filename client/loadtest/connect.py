@@ -18,8 +18,8 @@ from typing import Any
 
 from ...protocol.defaults import LOCAL_ZENOH_ENDPOINT
 from ...protocol.keys import DISCOVERY_KEY, metadata_key, prefix_of_metadata_key
+from ...protocol.transport import HttpTransport, Transport, TransportError, ZenohTransport
 from ...protocol.wire import ErrorCode, ModelMetadata, ProtocolError, decode_metadata
-from ..transport import HttpTransport, Transport, TransportError, ZenohTransport
 from .config import LoadConfig
 
 

@@ -18,8 +18,8 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
+from ...protocol.transport import Transport, TransportError
 from ...protocol.wire import ErrorCode, ErrorReply, InferReply, ProtocolError, decode_reply
-from ..transport import Transport, TransportError
 from .payloads import PayloadTemplate
 from .samples import BAD_REPLY, OK, TIMEOUT, TRANSPORT, Sample
 from .schedule import Due, make_schedules, merged

@@ -1,0 +1,44 @@
+"""HTTP byte transport: POST /v1/infer and GET /v1/metadata on one keep-alive connection pool."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from ..wire import CONTENT_TYPE
+from .base import TransportError
+
+if TYPE_CHECKING:
+    import httpx
+
+
+class HttpTransport:
+    """Thread-safe (httpx.Client is). The token travels as `Authorization: Bearer <token>`."""
+
+    def __init__(self, url: str, token: str | None = None):
+        import httpx
+
+        headers = {"content-type": CONTENT_TYPE, "accept": CONTENT_TYPE}
+        if token:
+            headers["authorization"] = f"Bearer {token}"
+        self.url = url.rstrip("/")
+        self._client: httpx.Client = httpx.Client(base_url=self.url, headers=headers)
+
+    def infer(self, payload: bytes, timeout: float) -> bytes:
+        return self._call("POST", "/v1/infer", payload, timeout)
+
+    def metadata(self, timeout: float) -> bytes:
+        return self._call("GET", "/v1/metadata", None, timeout)
+
+    def _call(self, method: str, path: str, payload: bytes | None, timeout: float) -> bytes:
+        import httpx
+
+        try:
+            response = self._client.request(method, path, content=payload, timeout=timeout)
+        except httpx.HTTPError as exc:
+            raise TransportError(f"{self.url}{path}: {type(exc).__name__}: {exc}") from exc
+        if response.headers.get("content-type", "").split(";")[0] != CONTENT_TYPE:
+            raise TransportError(f"{self.url}{path}: HTTP {response.status_code} without a msgpack body")
+        return response.content
+
+    def close(self) -> None:
+        self._client.close()
