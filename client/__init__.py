@@ -15,6 +15,7 @@ from .config import ClientConfig
 from .ensemble import available_modes
 from .rise_client import RiseClient
 from .safety import SafetyConfig
+from .transports import available_transports
 
 __all__ = [
     "RGBD",
@@ -30,6 +31,7 @@ __all__ = [
     "SafetyConfig",
     "SimulatedArm",
     "available_modes",
+    "available_transports",
     "load_calibration",
     "load_official_calibration",
 ]

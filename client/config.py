@@ -7,19 +7,22 @@ from dataclasses import dataclass, field
 
 from ..protocol.defaults import DEMO_PREFIX, LOCAL_ZENOH_ENDPOINT
 from ..protocol.images import COLOR_ENCODINGS, DEPTH_ENCODINGS
-from ..protocol.options import option
+from ..protocol.options import option, section
 from .calibration import Calibration
 from .ensemble import available_modes
+from .fleet_config import FleetConfig
 from .safety import SafetyConfig
-
-TRANSPORTS = ("zenoh", "http")
+from .transports import available_transports, check_transport
 
 
 @dataclass(frozen=True)
 class ClientConfig:
-    transport: str = option("'zenoh' or 'http'", "zenoh")
-    endpoint: str = option("zenoh: the server or router endpoint; http: the server URL", LOCAL_ZENOH_ENDPOINT)
-    key_prefix: str = option("zenoh key prefix of the served model", DEMO_PREFIX)
+    transport: str = option(f"how to reach the server, one of {available_transports()} (client/transports.py)", "zenoh")
+    endpoint: str = option(
+        "zenoh, fleet: the server or router endpoint (tcp/host:7447); http: the server URL", LOCAL_ZENOH_ENDPOINT
+    )
+    key_prefix: str = option("zenoh key prefix of the served model (zenoh, fleet)", DEMO_PREFIX)
+    fleet: FleetConfig = section("failover and discovery of the 'fleet' transport", FleetConfig)
     token: str | None = option("access token, if the server requires one", None)
     robot_id: str = option("identifies this robot in server logs and metrics", "robot")
     calibration: Calibration = field(default_factory=Calibration, metadata={"help": "camera -> base transform"})
@@ -39,10 +42,7 @@ class ClientConfig:
     safety: SafetyConfig = field(default_factory=SafetyConfig, metadata={"help": "limits applied before the arm"})
 
     def __post_init__(self) -> None:
-        if self.transport not in TRANSPORTS:
-            raise ValueError(f"transport must be one of {TRANSPORTS}, got {self.transport!r}")
-        if self.transport == "http" and not self.endpoint.startswith(("http://", "https://")):
-            raise ValueError(f"an http endpoint is a URL like http://host:8000, got {self.endpoint!r}")
+        check_transport(self)
         if self.ensemble not in available_modes():
             raise ValueError(f"unknown ensembling mode {self.ensemble!r}; choose one of {available_modes()}")
         for name in (

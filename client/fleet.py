@@ -11,6 +11,8 @@ to the shared `<prefix>/infer` key. Design and failure bounds: docs/deploy.md.
     transport = FleetZenohTransport("rise/my-policy", "arm-3", connect=("tcp/router:7447",))
     client = PolicyClient(transport, "arm-3")     # use the same robot id in both
 
+A RiseClient gets one with `ClientConfig(transport="fleet", ...)` (client/transports.py).
+
 Inference requests are idempotent (the model is stateless; the seed or noise travels with
 the request), so sending one again to another replica is safe.
 """
@@ -20,7 +22,6 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from dataclasses import dataclass
 
 import zenoh
 
@@ -29,34 +30,10 @@ from ..protocol.keys import replica_prefix
 from ..protocol.transport import TransportError, ZenohTransport
 from ..protocol.wire import ErrorCode, ErrorReply, ProtocolError, decode_reply
 from ..protocol.zenoh_config import zenoh_config
+from .fleet_config import FleetConfig
 from .replica_tracker import ReplicaTracker
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class FleetConfig:
-    """How hard a fleet transport tries before it gives up on a replica."""
-
-    # One replica's turn. A dead replica's queries end at once (its router finalises them);
-    # this bound is for a replica that is connected but does not answer. Keep it above the
-    # slowest good answer under load, and below the robot's own timeout so a second replica
-    # still gets a turn.
-    attempt_timeout_s: float = 3.0
-    # How long a replica that failed stays at the end of every ranking.
-    quarantine_s: float = 5.0
-    # How long the constructor waits for the router's list of live replicas.
-    discovery_timeout_s: float = 2.0
-    # A draining or full replica answers 'overloaded'; try the robot's next replica then.
-    spill_on_overload: bool = True
-
-    def __post_init__(self) -> None:
-        if not self.attempt_timeout_s > 0:
-            raise ValueError("attempt_timeout_s must be positive")
-        if self.quarantine_s < 0:
-            raise ValueError("quarantine_s must be >= 0")
-        if not self.discovery_timeout_s > 0:
-            raise ValueError("discovery_timeout_s must be positive")
 
 
 class FleetZenohTransport:

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 from ..protocol.frames import RGBD
-from ..protocol.transport import HttpTransport, Transport, TransportError, ZenohTransport
+from ..protocol.transport import Transport, TransportError
 from ..protocol.wire import ErrorReply, ProtocolError, ServerTimings
 from .actions import Command
 from .arm import Arm
@@ -27,6 +27,7 @@ from .ensemble import combine, ensembler
 from .execution import ChunkBuffer, timed_chunk
 from .policy_client import PolicyClient
 from .safety import SafetyFilter
+from .transports import make_transport
 
 log = logging.getLogger(__name__)
 
@@ -49,13 +50,10 @@ class LinkStatus:
     consecutive_failures: int = 0
 
 
-def make_transport(config: ClientConfig) -> Transport:
-    if config.transport == "http":
-        return HttpTransport(config.endpoint, config.token)
-    return ZenohTransport(config.key_prefix, (config.endpoint,), config.token)
-
-
 class RiseClient:
+    """`config.transport` names the transport (client/transports.py). `transport_factory` replaces
+    how it is made, e.g. to wrap the named one: `lambda c: Recorded(make_transport(c))`."""
+
     def __init__(
         self,
         config: ClientConfig,

@@ -12,7 +12,10 @@ from helpers import ServerProcess
 from rise_serve.client.arm import SimulatedArm
 from rise_serve.client.calibration import Calibration
 from rise_serve.client.config import ClientConfig
+from rise_serve.client.fleet import FleetZenohTransport
+from rise_serve.client.fleet_config import FleetConfig
 from rise_serve.client.rise_client import RiseClient
+from rise_serve.client.transports import make_transport
 from rise_serve.protocol.frames import RGBD
 from rise_serve.protocol.recordings.reader import RecordedFrames
 
@@ -103,6 +106,26 @@ def test_commands_flow_at_the_control_rate_while_inference_runs(server, frames, 
     steps = np.linalg.norm(np.diff([m.position for m in moves], axis=0), axis=1)
     assert steps.max() <= 0.03 + 1e-9, "per-tick translation limit"
     assert status.server_timings is not None and status.server_timings.diffusion > 0
+
+
+def test_fleet_is_picked_by_name_and_goes_to_the_replica_keys(server, frames):
+    made = []
+
+    def keep(config: ClientConfig):  # the named transport, kept so the test can look at it
+        made.append(make_transport(config))
+        return made[-1]
+
+    config = config_for(server, "fleet", fleet=FleetConfig(attempt_timeout_s=20.0), request_timeout_s=30.0)
+    with RiseClient(config, transport_factory=keep) as client:
+        deadline = time.monotonic() + 60
+        while client.status.server_timings is None and time.monotonic() < deadline:
+            run_loop(client, frames, seconds=0.5)  # until a chunk arrived (moves need a fast machine)
+        status = client.status
+    assert status.server_timings is not None and status.error is None
+    transport = made[0]
+    assert isinstance(transport, FleetZenohTransport) and transport.config.attempt_timeout_s == 20.0
+    # the answer came from the server's own replica keys (its id is in the server's log), not the shared key
+    assert transport.last_replica is not None and f"replica {transport.last_replica}" in server.log()
 
 
 def test_stale_actions_are_dropped_under_an_injected_delay(server, frames):

@@ -1,0 +1,31 @@
+"""How hard a fleet transport tries before it gives up on a replica (ClientConfig.fleet)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from ..protocol.options import option
+
+
+@dataclass(frozen=True)
+class FleetConfig:
+    attempt_timeout_s: float = option(
+        # A dead replica's queries end at once (its router finalises them); this bound is for one
+        # that is connected but does not answer.
+        "one replica's turn, s: above the slowest good answer under load, below the robot's own timeout "
+        "so a second replica still gets a turn",
+        3.0,
+    )
+    quarantine_s: float = option("how long a replica that failed stays at the end of every ranking, s", 5.0)
+    discovery_timeout_s: float = option("how long the transport waits for the router's list of live replicas, s", 2.0)
+    spill_on_overload: bool = option(
+        "a draining or full replica answers 'overloaded': try the robot's next replica then", True
+    )
+
+    def __post_init__(self) -> None:
+        if not self.attempt_timeout_s > 0:
+            raise ValueError("attempt_timeout_s must be positive")
+        if self.quarantine_s < 0:
+            raise ValueError("quarantine_s must be >= 0")
+        if not self.discovery_timeout_s > 0:
+            raise ValueError("discovery_timeout_s must be positive")
