@@ -1,35 +1,29 @@
-"""Assembles a running server: bundle -> pipeline -> engine -> service -> HTTP and Zenoh."""
+"""Assembles a running server: bundle -> pipeline -> engine -> service -> front-ends.
+
+The front-ends (HTTP, Zenoh, openpi's WebSocket: server/frontends/) each listen from start();
+they are told when the model is ready, and on a stop signal the server drains: every front-end
+withdraws its readiness, the engine refuses new work and finishes what it admitted, then the
+front-ends close.
+"""
 
 from __future__ import annotations
 
-import importlib.util
 import logging
 import signal
 import threading
-from collections.abc import Callable
 from pathlib import Path
-from types import FrameType
-from typing import TYPE_CHECKING
-
-import uvicorn
 
 from ..export.cache import cache_root, resolve_bundle
 from ..export.exporter import ExportSettings
 from ..export.parity import synthetic_scene
 from ..export.runtime import OnnxPipeline
-from ..protocol.zenoh_config import zenoh_config
-from .config import ServeConfig, parse_host_port
+from .config import ServeConfig
 from .demo import demo_checkpoint
 from .engine import Engine
-from .http_app import create_app
+from .frontends import FrontEnd, build_frontends
 from .metadata import build_metadata
 from .metrics import ServerMetrics
 from .service import InferenceService
-
-if TYPE_CHECKING:  # start() imports them, only when Zenoh is served
-    import zenoh
-
-    from .zenoh_server import ZenohServer
 
 log = logging.getLogger("rise_serve.server")
 
@@ -51,47 +45,32 @@ class RiseServer:
         self.engine = Engine(self.pipeline, config.engine, self.metrics)
         metadata = build_metadata(self.bundle, config.model_name, untrained, config.max_payload_bytes)
         self.service = InferenceService(self.engine, metadata, self.metrics, config.token, config.max_payload_bytes)
+        self.frontends: list[FrontEnd] = build_frontends(config, self.service)
         self.ready = threading.Event()
         self.stopping = threading.Event()
-        self.zenoh_session: zenoh.Session | None = None
-        self.zenoh_server: ZenohServer | None = None
+        self._readiness = threading.Lock()  # warm-up's "ready" and a drain's "not ready" do not interleave
+        self._started: list[FrontEnd] = []
 
     # ------------------------------------------------------------ lifecycle
     def start(self) -> None:
+        """Start the engine and every front-end (FrontEndError if one cannot listen), then warm up."""
         self.engine.start()
-        if self.config.zenoh:
-            import zenoh
-
-            from .zenoh_server import ZenohServer
-
-            c = self.config
-            self.zenoh_session = zenoh.open(
-                zenoh_config(
-                    c.zenoh_mode,
-                    c.zenoh_listen,
-                    c.zenoh_connect,
-                    config_file=str(c.zenoh_config) if c.zenoh_config else None,
-                )
-            )
-            self.zenoh_server = ZenohServer(self.service, self.zenoh_session, c.prefix)
-            log.info(
-                "zenoh %s mode on %s, keys %s/{infer,metadata}, replica %s",
-                c.zenoh_mode,
-                ", ".join(c.zenoh_listen or c.zenoh_connect),
-                c.prefix,
-                self.zenoh_server.replica_id,
-            )
+        for frontend in self.frontends:
+            frontend.start()
+            self._started.append(frontend)
+        log.info("front-ends: %s", ", ".join(f.name for f in self.frontends))
         threading.Thread(target=self._warm_up, name="rise-warmup", daemon=True).start()
 
     def _warm_up(self) -> None:
         scenes = [synthetic_scene(seed) for seed in range(min(2, self.config.engine.max_batch))]
         self.engine.warm_up(scenes)
-        if self.stopping.is_set():
-            return
-        self.ready.set()
-        self.metrics.ready.set(1)
-        if self.zenoh_server is not None:
-            self.zenoh_server.set_ready(True)
+        with self._readiness:
+            if self.stopping.is_set():
+                return
+            self.ready.set()
+            self.metrics.ready.set(1)
+            for frontend in self._started:
+                frontend.set_ready(True)
         log.info(
             "ready: model %s (%s), max batch %d",
             self.service.metadata.model_name,
@@ -100,77 +79,34 @@ class RiseServer:
         )
 
     def begin_drain(self) -> None:
-        """Stop being ready: withdraw liveliness and refuse new work; admitted work finishes."""
-        if self.stopping.is_set():
-            return
-        self.stopping.set()
-        self.ready.clear()
-        self.metrics.ready.set(0)
-        if self.zenoh_server is not None:
-            self.zenoh_server.set_ready(False)
+        """Stop being ready: every front-end withdraws its readiness, the engine refuses new work."""
+        with self._readiness:
+            if self.stopping.is_set():
+                return
+            self.stopping.set()
+            self.ready.clear()
+            self.metrics.ready.set(0)
+            for frontend in self._started:
+                frontend.set_ready(False)
         self.engine.stop_accepting()
         log.info("draining: finishing %d admitted request(s)", self.engine.pending)
 
     def stop(self) -> None:
         self.begin_drain()
-        self.engine.shutdown()
-        if self.zenoh_server is not None:
-            self.zenoh_server.close()
-        if self.zenoh_session is not None:
-            self.zenoh_session.close()
+        self.engine.shutdown()  # admitted work is answered before any front-end closes
+        for frontend in reversed(self._started):
+            frontend.stop()
+        self._started.clear()
         log.info("stopped")
 
     # ------------------------------------------------------------ main loop
     def serve_forever(self) -> None:
-        self.start()
-        try:
-            if self.config.http is not None:
-                self._run_http(self.config.http)
-            else:
-                self._wait_for_signal()
-        finally:
-            self.stop()
-
-    def _wait_for_signal(self) -> None:
+        """Serve until SIGINT or SIGTERM, then drain and stop."""
         done = threading.Event()
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: done.set())
-        done.wait()
-
-    def _run_http(self, address: str) -> None:
-        host, port = parse_host_port(address)
-        app = create_app(self.service, self.ready.is_set, title=f"rise-serve: {self.service.metadata.model_name}")
-        server = _DrainingUvicorn(
-            uvicorn.Config(
-                app,
-                host=host,
-                port=port,
-                log_level="warning",
-                loop=_best("uvloop", "auto"),
-                http=_best("httptools", "auto"),
-                timeout_graceful_shutdown=30,
-            ),
-            on_exit=self.begin_drain,
-        )
-        log.info("http on http://%s:%d (docs at /docs)", host, port)
-        # uvicorn re-raises the stop signal after its own shutdown, through the handler that was
-        # installed before it started: make that one drain, so stop() still runs and exits 0.
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: self.begin_drain())
-        server.run()
-
-
-def _best(module: str, fallback: str) -> str:
-    return module if importlib.util.find_spec(module) else fallback
-
-
-class _DrainingUvicorn(uvicorn.Server):
-    """uvicorn that tells the server to drain as soon as a stop signal arrives."""
-
-    def __init__(self, config: uvicorn.Config, on_exit: Callable[[], None]):
-        super().__init__(config)
-        self._on_exit = on_exit
-
-    def handle_exit(self, sig: int, frame: FrameType | None) -> None:
-        self._on_exit()
-        super().handle_exit(sig, frame)
+        try:
+            self.start()
+            done.wait()
+        finally:
+            self.stop()

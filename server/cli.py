@@ -1,4 +1,4 @@
-"""rise-serve: serve a RISE policy to robots over Zenoh and HTTP."""
+"""rise-serve: serve a RISE policy to robots over Zenoh, HTTP and (openpi's) WebSocket."""
 
 from __future__ import annotations
 
@@ -24,13 +24,15 @@ The queue is bounded (--queue): beyond it requests are refused with 'overloaded'
 
 EPILOG = f"""\
 endpoints:
-  HTTP   POST /v1/infer, GET /v1/metadata, /healthz, /readyz, /metrics, /docs
-  Zenoh  <prefix>/infer, <prefix>/metadata (queryables), <prefix>/alive/<id> (liveliness)
+  HTTP       POST /v1/infer, GET /v1/metadata, /healthz, /readyz, /metrics, /docs
+  Zenoh      <prefix>/infer, <prefix>/metadata (queryables), <prefix>/alive/<id> (liveliness)
+  WebSocket  openpi's policy server protocol and /healthz, with --websocket HOST:PORT
 
 examples:
   rise-serve                                   # demo model, HTTP {LOCAL_HTTP_ADDRESS}, Zenoh {LOCAL_ZENOH_ENDPOINT}
   rise-serve --ckpt policy_last.ckpt --http 0.0.0.0:8000 --zenoh-listen tcp/0.0.0.0:7447
   rise-serve --ckpt model.rise --no-http --zenoh-connect tcp/router:7447   # behind a Zenoh router
+  rise-serve --ckpt model.rise --websocket 0.0.0.0:8001   # openpi clients: WebsocketClientPolicy(host, 8001)
   RISE_SERVE_TOKEN=secret rise-serve --ckpt model.rise
 """
 
@@ -61,12 +63,16 @@ def main(argv: list[str] | None = None) -> int:
     from ..export.exporter import ExportError
     from ..model.checkpoint import CheckpointError
     from .app import RiseServer
+    from .frontends import FrontEndError
 
     try:
         server = RiseServer(config)
     except (CheckpointError, BundleError, ExportError, FileNotFoundError, ValueError, RuntimeError) as exc:
         return _fail(exc)
-    server.serve_forever()
+    try:
+        server.serve_forever()
+    except FrontEndError as exc:  # e.g. a port that is taken
+        return _fail(exc)
     return 0
 
 

@@ -50,6 +50,13 @@ class ServeConfig:
         "HTTP address", LOCAL_HTTP_ADDRESS, metavar="HOST:PORT", off="do not serve HTTP", group=TRANSPORTS
     )
     zenoh: bool = option("serve over Zenoh", True, off="do not serve Zenoh", group=TRANSPORTS)
+    websocket: str | None = option(
+        "serve openpi's WebSocket policy protocol here too (openpi_client.WebsocketClientPolicy connects "
+        "unmodified; docs/protocol.md)",
+        None,
+        metavar="HOST:PORT",
+        group=TRANSPORTS,
+    )
     zenoh_listen: tuple[str, ...] = option(
         "Zenoh endpoint to listen on, peer mode (repeatable; not listened on by default when --zenoh-connect is given)",
         (LOCAL_ZENOH_ENDPOINT,),
@@ -82,10 +89,13 @@ class ServeConfig:
     legacy_ranges: bool = option(LEGACY_RANGES_HELP, False)
 
     def __post_init__(self) -> None:
-        if self.http is not None:
-            parse_host_port(self.http)
-        if not self.zenoh and self.http is None:
-            raise ValueError("nothing to serve on: enable HTTP or Zenoh")
+        addresses = {
+            flag: parse_host_port(a) for flag, a in (("--http", self.http), ("--websocket", self.websocket)) if a
+        }
+        if len(addresses) == 2 and addresses["--http"][1] == addresses["--websocket"][1] != 0:
+            raise ValueError("--http and --websocket need a port each (openpi's clients connect to their own)")
+        if not self.zenoh and not addresses:
+            raise ValueError("nothing to serve on: enable HTTP, Zenoh or the WebSocket")
         if self.zenoh and not (self.zenoh_listen or self.zenoh_connect or self.zenoh_config):
             raise ValueError("Zenoh needs a listen or connect endpoint (or a config file)")
         if not 0 < self.max_payload_mb <= 1024:

@@ -87,6 +87,10 @@ class InferenceService:
             transport,
         )
 
+    def refuse(self, error: ProtocolError, transport: str, robot_id: str | None = None) -> Outcome:
+        """The structured error for a request a front-end could not translate, logged and counted."""
+        return self._error(error.code, error.message, error.request_id, transport, robot_id)
+
     # ------------------------------------------------------------ infer
     def infer(self, payload: bytes, token: str | bytes | None, transport: str) -> Future:
         """Future[Outcome]; always completes, with a chunk or a structured error."""
