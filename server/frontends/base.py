@@ -50,7 +50,7 @@ def bound_socket(host: str, port: int, what: str, flag: str) -> socket.socket:
     except OSError as exc:
         sock.close()
         raise FrontEndError(
-            f"{what}: cannot listen on {host}:{port} ({exc.strerror}); pick another with {flag}"
+            f"{what}: cannot listen on {host}:{port} ({exc.strerror}); use another HOST:PORT with {flag}"
         ) from exc
     sock.setblocking(False)
     return sock

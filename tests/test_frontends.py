@@ -1,0 +1,101 @@
+"""Server front-ends: their options, the openpi codec against openpi's own, a port that is taken."""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+
+import msgpack
+import numpy as np
+import pytest
+
+from rise_serve.protocol.wire import ErrorCode, ProtocolError
+from rise_serve.server.config import ServeConfig
+from rise_serve.server.frontends import FRONTENDS
+from rise_serve.server.frontends.openpi_codec import packb, unpackb
+
+
+def test_every_front_end_is_registered_and_the_websocket_is_off_by_default():
+    assert list(FRONTENDS) == ["http", "zenoh", "websocket"]
+    assert ServeConfig().websocket is None
+
+
+def test_front_end_options_are_validated():
+    with pytest.raises(ValueError, match="--http and --websocket need a port each"):
+        ServeConfig(http="127.0.0.1:8000", websocket="0.0.0.0:8000")
+    with pytest.raises(ValueError, match="HOST:PORT"):
+        ServeConfig(websocket="8001")
+    with pytest.raises(ValueError, match="nothing to serve on"):
+        ServeConfig(http=None, zenoh=False)
+    only_openpi = ServeConfig(http=None, zenoh=False, websocket="127.0.0.1:8001")
+    assert only_openpi.websocket == "127.0.0.1:8001"
+
+
+VALUES = {
+    "image": np.arange(4 * 5 * 3, dtype=np.uint8).reshape(4, 5, 3),
+    "depth": np.arange(20, dtype=">u2").reshape(4, 5),  # byte order travels in the dtype string
+    "actions": np.linspace(-1, 1, 200, dtype=np.float32).reshape(20, 10),
+    "mask": np.array([True, False]),
+    "empty": np.zeros((0, 3), np.float64),
+    "scalar": np.float32(0.25),
+    "count": np.int64(-7),
+    "nested": {"list": [1, "two", 3.0], "text": "ok"},
+}
+
+
+def assert_same(got, want) -> None:
+    if isinstance(want, dict):
+        assert isinstance(got, dict) and set(got) == set(want)
+        for key in want:
+            assert_same(got[key], want[key])
+    elif isinstance(want, np.ndarray | np.generic):
+        assert type(got) is type(want) and got.dtype == want.dtype and np.array_equal(got, want)
+    else:
+        assert got == want
+
+
+def test_our_codec_and_openpis_read_each_other():
+    openpi = pytest.importorskip("openpi_client.msgpack_numpy", reason="pip install --no-deps openpi-client==0.1.2")
+    assert_same(unpackb(openpi.packb(VALUES)), VALUES)
+    assert_same(openpi.unpackb(packb(VALUES)), VALUES)
+    image = unpackb(openpi.packb(VALUES))["image"]
+    assert not image.flags.writeable, "a view of the received frame, not a copy"
+
+
+def marked(**fields) -> bytes:
+    array = {b"__ndarray__": True, b"data": b"\0" * 8, b"dtype": "<f4", b"shape": [2]}
+    array.update({key.encode(): value for key, value in fields.items()})
+    return msgpack.packb({"x": array}, use_bin_type=True)
+
+
+@pytest.mark.parametrize(
+    ("frame", "says"),
+    [
+        (marked(dtype="|O"), "not accepted"),  # objects would mean pickle
+        (marked(dtype="c16"), "not accepted"),
+        (marked(dtype=None), "dtype"),
+        (marked(dtype="no-such-type"), "dtype"),
+        (marked(shape=[3]), "does not make"),
+        (marked(shape=[-2]), "non-negative"),
+        (marked(data="text"), "does not make"),
+        (b"\xc1", "not openpi msgpack"),
+    ],
+)
+def test_bad_frames_are_bad_requests(frame, says):
+    with pytest.raises(ProtocolError) as caught:
+        unpackb(frame)
+    assert caught.value.code is ErrorCode.BAD_REQUEST and says in caught.value.message
+
+
+def test_a_taken_port_stops_rise_serve_at_start_with_the_flag_to_change(golden_ckpt, golden_bundle):
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        args = ["--ckpt", str(golden_ckpt), "--no-http", "--no-zenoh", "--websocket", f"127.0.0.1:{port}"]
+        result = subprocess.run(
+            [sys.executable, "-m", "rise_serve.server.cli", *args], capture_output=True, text=True, timeout=300
+        )
+    assert result.returncode == 2, result.stderr
+    assert f"websocket: cannot listen on 127.0.0.1:{port}" in result.stderr and "--websocket" in result.stderr
