@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 
+from ..model.preprocess import DEFAULT_PREPROCESS, PREPROCESS_HELP, PREPROCESSORS
 from ..protocol.options import option
 
 DEVICES = ("cpu", "cuda")
@@ -24,6 +25,7 @@ class RuntimeOptions:
     providers: tuple[str, ...] = option(
         "ONNX Runtime providers in priority order; none given: chosen from --device", (), choices=tuple(_PROVIDERS)
     )
+    preprocess: str = option(PREPROCESS_HELP, DEFAULT_PREPROCESS, choices=tuple(PREPROCESSORS))
 
     def __post_init__(self) -> None:
         if self.device not in DEVICES:
@@ -33,6 +35,8 @@ class RuntimeOptions:
         unknown = [p for p in self.providers if p not in _PROVIDERS]
         if unknown:
             raise ValueError(f"unknown providers {unknown}; choose from {sorted(_PROVIDERS)}")
+        if self.preprocess not in PREPROCESSORS:
+            raise ValueError(f"unknown preprocess {self.preprocess!r}; choose from {sorted(PREPROCESSORS)}")
 
     def resolved_threads(self) -> int:
         return self.threads or os.cpu_count() or 1

@@ -1,0 +1,201 @@
+"""open3d 0.20 `PointCloud.voxel_down_sample`, bit for bit and in its row order, in numpy.
+
+What open3d computes (cpp/open3d/geometry/PointCloud.cpp, VoxelDownSample):
+
+* `min_bound - voxel_size * 0.5` is the grid origin (min over the whole cloud, per axis);
+  a point's voxel is `int(floor((p - origin) / voxel_size))` per axis, in float64;
+* each voxel accumulates its points and colours in point order (`sum += p`, from 0) and
+  emits `sum / double(count)`;
+* voxels come out in the iteration order of its hash map (`stl_hash_order`), which
+  depends on the voxel keys' first-occurrence order.
+
+The cloud is walked in blocks of ~40 k points, small enough to stay in cache, twice:
+
+1. voxel keys, run-length encoded (neighbouring pixels mostly share a voxel: frame 0's
+   919 k points are 137 k runs); one sort over the runs then numbers the voxels by first
+   occurrence;
+2. the sums: `np.add.at` adds one point at a time in point order into each voxel's running
+   sum, exactly open3d's sequential accumulation, continued block after block (computing
+   the block's coordinates again is cheaper than reading them back from memory).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from .stl_hash_order import hash_eigen3, unordered_map_order
+
+__all__ = ["BLOCK_POINTS", "ArrayBlocks", "Grid", "PointBlocks", "VoxelMeans", "voxel_down_sample", "voxel_means"]
+
+BLOCK_POINTS = 40_960  # points per block: a block's dozen float64 temporaries fit in L2
+_INT_MAX = 2**31 - 1
+_EXACT_FLOAT_INT = 2**53  # every integer below this is exact in float64
+
+
+@dataclass(frozen=True)
+class VoxelMeans:
+    """Voxel averages in open3d's row order. points, colors: float64 [M, 3]."""
+
+    points: np.ndarray
+    colors: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+
+class Grid:
+    """open3d's voxel grid over one cloud, given the cloud's per-axis min and max."""
+
+    def __init__(self, low: np.ndarray, high: np.ndarray, voxel_size: float):
+        half = voxel_size * 0.5
+        self.origin = np.asarray(low, dtype=np.float64) - half
+        if voxel_size * _INT_MAX < float(np.max(np.asarray(high) + half - self.origin)):
+            raise ValueError(f"voxel_size {voxel_size} is too small for a cloud this wide (open3d refuses it too)")
+        self.voxel_size = voxel_size
+        # floor is monotone, so the highest point has the largest index
+        nx, self.ny, self.nz = (int(np.floor((high[a] - self.origin[a]) / voxel_size)) + 1 for a in range(3))
+        if nx * self.ny * self.nz >= _EXACT_FLOAT_INT:
+            raise ValueError(
+                f"a {nx} x {self.ny} x {self.nz} voxel grid is too large for the exact replay's packed keys; "
+                "use --preprocess open3d for a cloud this wide"
+            )
+
+    def keys(self, xyz: np.ndarray) -> np.ndarray:
+        """(ix * ny + iy) * nz + iz of each point (xyz: float64 [3, b]), packed in float64 (exact)."""
+        key = self._index(xyz[0], 0)
+        key *= self.ny
+        key += self._index(xyz[1], 1)
+        key *= self.nz
+        key += self._index(xyz[2], 2)
+        return key
+
+    def decode(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """int64 keys -> (ix, iy, iz)."""
+        rest, iz = np.divmod(keys, self.nz)
+        ix, iy = np.divmod(rest, self.ny)
+        return ix, iy, iz
+
+    def _index(self, values: np.ndarray, axis: int) -> np.ndarray:
+        index = np.subtract(values, self.origin[axis])
+        index /= self.voxel_size
+        return np.floor(index, out=index)
+
+
+class PointBlocks(Protocol):
+    """A cloud in point order, cut into consecutive blocks."""
+
+    def __len__(self) -> int: ...
+
+    def xyz(self, block: int) -> np.ndarray:
+        """float64 [3, b]: the block's coordinates."""
+        ...
+
+    def values(self, block: int) -> np.ndarray:
+        """float64 [6, b]: the block's coordinates and colours (r, g, b)."""
+        ...
+
+
+class ArrayBlocks:
+    """PointBlocks over float64 [3, N] points and colours held in memory."""
+
+    def __init__(self, points: np.ndarray, colors: np.ndarray, block: int = BLOCK_POINTS):
+        self.points, self.colors = points, colors
+        self.starts = range(0, points.shape[1], block)
+        self.block = block
+
+    def __len__(self) -> int:
+        return len(self.starts)
+
+    def xyz(self, block: int) -> np.ndarray:
+        return self.points[:, self._slice(block)]
+
+    def values(self, block: int) -> np.ndarray:
+        part = self._slice(block)
+        return np.concatenate([self.points[:, part], self.colors[:, part]])
+
+    def _slice(self, block: int) -> slice:
+        return slice(self.starts[block], self.starts[block] + self.block)
+
+
+def voxel_down_sample(points: np.ndarray, colors: np.ndarray, voxel_size: float) -> VoxelMeans:
+    """points, colors: float64 [3, N] (one contiguous row per axis / channel), in point order."""
+    if points.shape[1] == 0:
+        return VoxelMeans(points=np.zeros((0, 3)), colors=np.zeros((0, 3)))
+    grid = Grid(points.min(axis=1), points.max(axis=1), voxel_size)
+    return voxel_means(ArrayBlocks(points, colors), grid)
+
+
+def voxel_means(blocks: PointBlocks, grid: Grid) -> VoxelMeans:
+    """Per-voxel means of a cloud (at least one point) in open3d's row order."""
+    # Pass 1: run-length encoded voxel keys, block by block (runs never span blocks).
+    starts, keys, offset = [], [], 0
+    for block in range(len(blocks)):
+        key = grid.keys(blocks.xyz(block))
+        first = _run_starts(key)
+        starts.append(first + offset)
+        keys.append(key[first].astype(np.int64))
+        offset += len(key)
+    run_starts, run_keys = np.concatenate(starts), np.concatenate(keys)
+    run_lengths = np.diff(np.append(run_starts, offset))
+    run_voxel, first_runs = _first_occurrence(run_keys)
+
+    # Pass 2: sums in point order, continued block by block.
+    n_voxels = len(first_runs)
+    sums, counts = np.zeros((6, n_voxels)), np.zeros(n_voxels)
+    block_runs = np.cumsum([0, *(len(s) for s in starts)])  # each block's first run
+    for block in range(len(blocks)):
+        runs = slice(block_runs[block], block_runs[block + 1])
+        _accumulate(sums, counts, run_voxel[runs], run_lengths[runs], blocks.values(block))
+    sums /= counts
+
+    order = unordered_map_order(hash_eigen3(*grid.decode(run_keys[first_runs])))
+    means = sums[:, order]
+    return VoxelMeans(points=means[:3].T.copy(), colors=means[3:].T.copy())
+
+
+def _accumulate(sums: np.ndarray, counts: np.ndarray, voxel: np.ndarray, lengths: np.ndarray, values: np.ndarray):
+    """Add one block's points (values [6, b], in runs of `voxel` ids) to the running sums.
+
+    `np.add.at` adds one element at a time in index order: open3d's `sum += p` loop.
+    """
+    point_voxel = np.repeat(voxel, lengths)
+    for row in range(6):
+        np.add.at(sums[row], point_voxel, values[row])
+    np.add.at(counts, voxel, lengths)  # integers: exact in any order
+
+
+def _run_starts(key: np.ndarray) -> np.ndarray:
+    """Indices where a run of equal consecutive keys begins."""
+    change = np.empty(len(key), dtype=bool)
+    change[0] = True
+    np.not_equal(key[1:], key[:-1], out=change[1:])
+    return np.flatnonzero(change)
+
+
+def _first_occurrence(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Number the distinct keys 0, 1, ... in order of first occurrence.
+
+    Returns (each entry's number, each number's first entry).
+    """
+    n = len(keys)
+    entry = np.arange(n, dtype=np.int64)
+    if int(keys.max()) < np.iinfo(np.int64).max // n:
+        # key * n + entry is unique, so the fast unstable sort keeps equal keys in entry order
+        by_key = np.argsort(keys * n + entry)
+    else:
+        by_key = np.argsort(keys, kind="stable")
+    sorted_keys = keys[by_key]
+    starts_group = np.concatenate([[True], sorted_keys[1:] != sorted_keys[:-1]])
+    group = np.cumsum(starts_group) - 1
+    firsts = by_key[starts_group]  # each group's first entry, groups in key order
+    is_first = np.zeros(n, dtype=bool)
+    is_first[firsts] = True
+    number = (np.cumsum(is_first) - 1)[firsts]  # each group's first-occurrence number
+    numbers = np.empty(n, dtype=np.int64)
+    numbers[by_key] = number[group]
+    first_entries = np.empty(len(firsts), dtype=np.int64)
+    first_entries[number] = firsts
+    return numbers, first_entries
