@@ -40,6 +40,36 @@ def golden_checkpoint(path: Path) -> Path:
     return path
 
 
+def cpu_flags() -> str:
+    """The SIMD-relevant flags of this machine's CPU (from /proc/cpuinfo), for benchmark tables."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return "unknown (no /proc/cpuinfo)"
+    flags = next((line.split(":", 1)[1].split() for line in text.splitlines() if line.startswith("flags")), [])
+    model = next((line.split(":", 1)[1].strip() for line in text.splitlines() if line.startswith("model name")), "?")
+    wanted = [f for f in flags if f.startswith(("avx", "amx", "fma", "f16c")) or f in ("sse4_2",)]
+    return f"{model}, {os.cpu_count()} cpus: {' '.join(wanted)}"
+
+
+def end_to_end(pipeline, frames: list, noise) -> dict[str, float]:
+    """One batch, RGB-D in -> chunks out: ms per stage and in total (preprocessing timed here)."""
+    import time
+
+    start = time.perf_counter()
+    clouds = [pipeline.prepare(f) for f in frames]
+    prep = (time.perf_counter() - start) * 1e3
+    t = pipeline.run(clouds, noise).times
+    total = (time.perf_counter() - start) * 1e3
+    return {
+        "preprocess": prep,
+        "encoder": t.encoder,
+        "transformer": t.transformer,
+        "diffusion": t.diffusion,
+        "total": total,
+    }
+
+
 def median(values: list[float]) -> float:
     return statistics.median(values)
 
@@ -50,7 +80,11 @@ def percentile(values: list[float], q: float) -> float:
 
 
 class Server:
-    """A rise-serve process on free loopback ports (for benchmarks); ckpt None serves the demo model."""
+    """A rise-serve process on free loopback ports (for benchmarks); ckpt None serves the demo model.
+
+    nice > 0 runs it at a lower CPU priority, e.g. so that a robot-side loop on the same machine
+    is measured as if the server ran elsewhere.
+    """
 
     def __init__(
         self,
@@ -58,6 +92,7 @@ class Server:
         *extra: str,
         log: Path = Path("/tmp/rise-bench/server.log"),
         ready_timeout: float = 1800,
+        nice: int = 0,
     ):
         import socket
         import subprocess
@@ -72,6 +107,7 @@ class Server:
         self.log = log
         log.parent.mkdir(parents=True, exist_ok=True)
         args = [
+            *(["nice", "-n", str(nice)] if nice else []),
             sys.executable,
             "-m",
             "rise_serve.server.cli",
@@ -110,13 +146,3 @@ class Server:
     def stop(self) -> None:
         self.process.terminate()
         self.process.wait(60)
-
-
-def cpu_summary() -> str:
-    """CPU model, core count and the SIMD flags that matter for these kernels (/proc/cpuinfo)."""
-    info = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
-    model = next((line.split(":", 1)[1].strip() for line in info.splitlines() if line.startswith("model name")), "?")
-    flags = next((line.split(":", 1)[1].split() for line in info.splitlines() if line.startswith("flags")), [])
-    wanted = ("avx2", "fma", "avx512", "amx", "vnni", "bf16")
-    simd = sorted(f for f in flags if f.startswith(wanted) or any(w in f for w in ("vnni", "bf16", "amx")))
-    return f"{model}, {os.cpu_count()} logical CPUs; flags: {' '.join(simd) or 'none of ' + ', '.join(wanted)}"

@@ -19,6 +19,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+from ..protocol.addresses import check_zenoh_endpoint
 from ..protocol.transport import HttpTransport, Transport, ZenohTransport
 
 if TYPE_CHECKING:
@@ -39,8 +40,10 @@ _REGISTRY: dict[str, _Entry] = {}
 
 
 def _zenoh_endpoint(config: ClientConfig) -> str | None:
-    if config.endpoint.startswith(("http://", "https://")) or "/" not in config.endpoint:
-        return f"the endpoint must be a Zenoh endpoint like tcp/host:7447, got {config.endpoint!r}"
+    try:
+        check_zenoh_endpoint(config.endpoint, "ClientConfig.endpoint")
+    except ValueError as exc:
+        return str(exc)
     return None
 
 

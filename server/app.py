@@ -1,7 +1,8 @@
 """Assembles a running server: bundle -> pipeline -> engine -> service -> front-ends.
 
-The front-ends (HTTP, Zenoh, openpi's WebSocket: server/frontends/) each listen from start();
-they are told when the model is ready, and on a stop signal the server drains: every front-end
+The front-ends (HTTP, Zenoh, openpi's WebSocket: server/frontends/) claim their addresses
+before the model loads (rise-serve's main); they serve from start(), are told when the model
+is ready, and on a stop signal the server drains: every front-end
 withdraws its readiness, the engine refuses new work and finishes what it admitted, then the
 front-ends close.
 """
@@ -13,14 +14,15 @@ import signal
 import threading
 from pathlib import Path
 
+from ..export.backends import create_pipeline
 from ..export.cache import cache_root, resolve_bundle
+from ..export.devices import require_device
 from ..export.exporter import ExportSettings
 from ..export.parity import synthetic_scene
-from ..export.runtime import OnnxPipeline
 from .config import ServeConfig
 from .demo import demo_checkpoint
 from .engine import Engine
-from .frontends import FrontEnd, build_frontends
+from .frontends import FrontEnd, close_frontends
 from .metadata import build_metadata
 from .metrics import ServerMetrics
 from .service import InferenceService
@@ -29,8 +31,11 @@ log = logging.getLogger("rise_serve.server")
 
 
 class RiseServer:
-    def __init__(self, config: ServeConfig):
-        self.config = config
+    """The model behind `frontends`, which the caller opened first (frontends.open_frontends) and this stops."""
+
+    def __init__(self, config: ServeConfig, frontends: list[FrontEnd]):
+        self.config, self.frontends = config, frontends
+        require_device(config.runtime.device)  # before a first-start export, which takes a while
         untrained = config.ckpt is None
         source = config.ckpt if config.ckpt is not None else demo_checkpoint(cache_root() / "demo")
         settings = ExportSettings(preset="legacy-2024" if config.legacy_ranges else "official")
@@ -41,23 +46,20 @@ class RiseServer:
                 "meaningless; pass --ckpt for a real policy"
             )
         self.metrics = ServerMetrics.create(config.engine.max_batch)
-        self.pipeline = OnnxPipeline(self.bundle, config.runtime)
+        self.pipeline = create_pipeline(self.bundle, config.runtime)
         self.engine = Engine(self.pipeline, config.engine, self.metrics)
         metadata = build_metadata(self.bundle, config.model_name, untrained, config.max_payload_bytes)
         self.service = InferenceService(self.engine, metadata, self.metrics, config.token, config.max_payload_bytes)
-        self.frontends: list[FrontEnd] = build_frontends(config, self.service)
         self.ready = threading.Event()
         self.stopping = threading.Event()
         self._readiness = threading.Lock()  # warm-up's "ready" and a drain's "not ready" do not interleave
-        self._started: list[FrontEnd] = []
 
     # ------------------------------------------------------------ lifecycle
     def start(self) -> None:
-        """Start the engine and every front-end (FrontEndError if one cannot listen), then warm up."""
+        """Start the engine and serve on every front-end, then warm up."""
         self.engine.start()
         for frontend in self.frontends:
-            frontend.start()
-            self._started.append(frontend)
+            frontend.start(self.service)
         log.info("front-ends: %s", ", ".join(f.name for f in self.frontends))
         threading.Thread(target=self._warm_up, name="rise-warmup", daemon=True).start()
 
@@ -69,7 +71,7 @@ class RiseServer:
                 return
             self.ready.set()
             self.metrics.ready.set(1)
-            for frontend in self._started:
+            for frontend in self.frontends:
                 frontend.set_ready(True)
         log.info(
             "ready: model %s (%s), max batch %d",
@@ -86,7 +88,7 @@ class RiseServer:
             self.stopping.set()
             self.ready.clear()
             self.metrics.ready.set(0)
-            for frontend in self._started:
+            for frontend in self.frontends:
                 frontend.set_ready(False)
         self.engine.stop_accepting()
         log.info("draining: finishing %d admitted request(s)", self.engine.pending)
@@ -94,9 +96,8 @@ class RiseServer:
     def stop(self) -> None:
         self.begin_drain()
         self.engine.shutdown()  # admitted work is answered before any front-end closes
-        for frontend in reversed(self._started):
-            frontend.stop()
-        self._started.clear()
+        frontends, self.frontends = self.frontends, []  # stopped once
+        close_frontends(frontends)
         log.info("stopped")
 
     # ------------------------------------------------------------ main loop

@@ -29,13 +29,14 @@ def test_an_unknown_transport_lists_the_registered_names():
     ("transport", "endpoint", "hint"),
     [
         ("http", "tcp/127.0.0.1:7447", "http://host:8000"),
-        ("zenoh", "http://127.0.0.1:8000", "tcp/host:7447"),
-        ("fleet", "router-host", "tcp/host:7447"),
+        ("zenoh", "http://127.0.0.1:8000", "e.g. tcp/0.0.0.0:7447"),
+        ("fleet", "router-host", "e.g. tcp/HOST:PORT"),
     ],
 )
 def test_an_endpoint_of_the_wrong_kind_says_what_to_give(transport, endpoint, hint):
-    with pytest.raises(ValueError, match=f"transport '{transport}'.*{hint}.*{endpoint}"):
+    with pytest.raises(ValueError, match=f"transport '{transport}'") as caught:
         ClientConfig(transport=transport, endpoint=endpoint)
+    assert hint in str(caught.value) and repr(endpoint) in str(caught.value)
 
 
 def test_a_registered_transport_is_picked_by_name(monkeypatch):

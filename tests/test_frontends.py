@@ -1,10 +1,6 @@
-"""Server front-ends: their options, the openpi codec against openpi's own, a port that is taken."""
+"""Server front-ends: their options, the openpi codec against openpi's own (a taken port: test_cli_mistakes.py)."""
 
 from __future__ import annotations
-
-import socket
-import subprocess
-import sys
 
 import msgpack
 import numpy as np
@@ -86,16 +82,3 @@ def test_bad_frames_are_bad_requests(frame, says):
     with pytest.raises(ProtocolError) as caught:
         unpackb(frame)
     assert caught.value.code is ErrorCode.BAD_REQUEST and says in caught.value.message
-
-
-def test_a_taken_port_stops_rise_serve_at_start_with_the_flag_to_change(golden_ckpt, golden_bundle):
-    with socket.socket() as taken:
-        taken.bind(("127.0.0.1", 0))
-        taken.listen()
-        port = taken.getsockname()[1]
-        args = ["--ckpt", str(golden_ckpt), "--no-http", "--no-zenoh", "--websocket", f"127.0.0.1:{port}"]
-        result = subprocess.run(
-            [sys.executable, "-m", "rise_serve.server.cli", *args], capture_output=True, text=True, timeout=300
-        )
-    assert result.returncode == 2, result.stderr
-    assert f"websocket: cannot listen on 127.0.0.1:{port}" in result.stderr and "--websocket" in result.stderr

@@ -52,20 +52,20 @@ def server(golden_ckpt, golden_bundle, tmp_path_factory):
     process.ws_port = port  # type: ignore[attr-defined]
     process.start(wait_ready=False)
     # Until the model is warm the WebSocket port refuses connections (openpi's server only listens
-    # once its policy is loaded), while HTTP already answers /readyz with 503.
+    # once its policy is loaded), while HTTP holds requests while it loads, then answers /readyz with 503.
     process.seen_while_warming = []  # type: ignore[attr-defined]
-    deadline = time.monotonic() + 300
-    while time.monotonic() < deadline:
-        ws = _healthz(f"http://127.0.0.1:{port}/healthz")
-        ready = _healthz(f"{process.url}/readyz")
-        if ws == 200:
-            assert ready == 200, "the WebSocket listened before the server was ready"
-            break
-        process.seen_while_warming.append((ws, ready))  # type: ignore[attr-defined]
-        time.sleep(0.05)
-    else:
-        raise TimeoutError(process.log())
     try:
+        deadline = time.monotonic() + 300
+        while time.monotonic() < deadline:
+            ws = _healthz(f"http://127.0.0.1:{port}/healthz")
+            ready = _healthz(f"{process.url}/readyz")
+            if ws == 200:
+                assert ready == 200, "the WebSocket listened before the server was ready"
+                break
+            process.seen_while_warming.append((ws, ready))  # type: ignore[attr-defined]
+            time.sleep(0.05)
+        else:
+            raise TimeoutError(process.log())
         yield process
     finally:
         process.stop()
@@ -76,6 +76,8 @@ def _healthz(url: str) -> int | str:
         return httpx.get(url, timeout=2).status_code
     except httpx.ConnectError:
         return "refused"
+    except httpx.TimeoutException:  # HTTP listens before the model loads: the request waits in the backlog
+        return "waiting"
 
 
 @pytest.fixture(scope="module")

@@ -1,8 +1,9 @@
 """The server's front-ends by name: each turns one way of reaching it into calls on the service.
 
-A new front-end is one file here (a class with name, start, set_ready and stop, see base.py,
-and a factory that builds it from ServeConfig, or returns None when the config leaves it off),
-one entry in FRONTENDS and its option in ServeConfig. docs/architecture.md walks through it.
+A new front-end is one file here (a class with name, listen, start, set_ready and stop, see
+base.py, and a factory that builds it from ServeConfig, or returns None when the config leaves
+it off), one entry in FRONTENDS and its option in ServeConfig. docs/architecture.md walks
+through it.
 """
 
 from __future__ import annotations
@@ -10,13 +11,12 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from ..config import ServeConfig
-from ..service import InferenceService
-from .base import FrontEnd, FrontEndError
+from .base import FrontEnd
 from .http_frontend import http_frontend
 from .websocket_frontend import websocket_frontend
 from .zenoh_frontend import zenoh_frontend
 
-FrontEndFactory = Callable[[ServeConfig, InferenceService], FrontEnd | None]
+FrontEndFactory = Callable[[ServeConfig], FrontEnd | None]
 
 FRONTENDS: dict[str, FrontEndFactory] = {
     "http": http_frontend,
@@ -25,10 +25,28 @@ FRONTENDS: dict[str, FrontEndFactory] = {
 }
 
 
-def build_frontends(config: ServeConfig, service: InferenceService) -> list[FrontEnd]:
-    """The front-ends `config` turns on, in FRONTENDS order."""
-    made = (factory(config, service) for factory in FRONTENDS.values())
-    return [frontend for frontend in made if frontend is not None]
+def open_frontends(config: ServeConfig) -> list[FrontEnd]:
+    """The front-ends `config` turns on, in FRONTENDS order, each with its address claimed.
+
+    ListenError (server/listeners.py) if one cannot listen; those already listening are closed.
+    """
+    opened: list[FrontEnd] = []
+    try:
+        for factory in FRONTENDS.values():
+            frontend = factory(config)
+            if frontend is not None:
+                frontend.listen()
+                opened.append(frontend)
+    except BaseException:
+        close_frontends(opened)
+        raise
+    return opened
 
 
-__all__ = ["FRONTENDS", "FrontEnd", "FrontEndError", "FrontEndFactory", "build_frontends"]
+def close_frontends(frontends: list[FrontEnd]) -> None:
+    """Stop them in reverse order of opening."""
+    for frontend in reversed(frontends):
+        frontend.stop()
+
+
+__all__ = ["FRONTENDS", "FrontEnd", "FrontEndFactory", "close_frontends", "open_frontends"]

@@ -1,56 +1,34 @@
-"""What every front-end offers the server: a name, start, readiness, stop.
+"""What every front-end offers the server: a name, listen, start, readiness, stop.
 
 A front-end turns one way of reaching the server (HTTP, Zenoh, openpi's WebSocket) into calls
 on the shared `InferenceService`; admission, auth, validation, metrics and logs stay there.
-The server drives each one the same way:
+rise-serve drives each one the same way:
 
-    start()            listen (a port taken or a session refused fails here, before warm-up)
+    listen()           before the model loads: claim the address (server/listeners.py), so a
+                       port that is taken fails in a second with one ListenError line
+    start(service)     the model is loaded: serve its requests
     set_ready(True)    the model is warm: announce it (readiness, liveliness, accepting)
     set_ready(False)   draining: withdraw the announcement; admitted work still finishes
-    stop()             after the engine has answered its admitted work: close and release
+    stop()             after the engine has answered its admitted work (or after listen() alone,
+                       when loading failed): close and release the address
 """
 
 from __future__ import annotations
 
-import socket
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
-
-class FrontEndError(RuntimeError):
-    """A front-end could not start (e.g. its port is taken); the message names the flag to change."""
+if TYPE_CHECKING:
+    from ..service import InferenceService
 
 
 class FrontEnd(Protocol):
     @property
     def name(self) -> str: ...
 
-    def start(self) -> None: ...
+    def listen(self) -> None: ...
+
+    def start(self, service: InferenceService) -> None: ...
 
     def set_ready(self, ready: bool) -> None: ...
 
     def stop(self) -> None: ...
-
-
-def bound_socket(host: str, port: int, what: str, flag: str) -> socket.socket:
-    """A TCP socket bound to host:port, not yet listening: a taken port fails at start, not later.
-
-    Until the front-end listens on it, connections are refused (a client that retries on
-    'connection refused', as openpi's does, waits for the server that way).
-    """
-    try:
-        family, kind, proto, _, address = socket.getaddrinfo(
-            host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE
-        )[0]
-        sock = socket.socket(family, kind, proto)
-    except OSError as exc:
-        raise FrontEndError(f"{what}: cannot resolve {host}:{port} ({exc}); check {flag}") from exc
-    try:
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # restart while old connections linger
-        sock.bind(address)
-    except OSError as exc:
-        sock.close()
-        raise FrontEndError(
-            f"{what}: cannot listen on {host}:{port} ({exc.strerror}); use another HOST:PORT with {flag}"
-        ) from exc
-    sock.setblocking(False)
-    return sock

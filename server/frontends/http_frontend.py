@@ -4,14 +4,17 @@ from __future__ import annotations
 
 import importlib.util
 import logging
+import socket
 import threading
+from typing import TYPE_CHECKING
 
-import uvicorn
+from ..config import ServeConfig
+from ..listeners import bind_tcp
 
-from ..config import ServeConfig, parse_host_port
-from ..http_app import create_app
-from ..service import InferenceService
-from .base import bound_socket
+if TYPE_CHECKING:
+    import uvicorn
+
+    from ..service import InferenceService
 
 log = logging.getLogger("rise_serve.server")
 
@@ -22,9 +25,23 @@ GRACEFUL_SHUTDOWN_S = 30
 class HttpFrontEnd:
     name = "http"
 
-    def __init__(self, service: InferenceService, host: str, port: int):
-        self.host, self.port = host, port
+    def __init__(self, address: str):
+        self.address = address
         self._ready = threading.Event()
+        self._sock: socket.socket | None = None
+        self._server: uvicorn.Server | None = None
+        self._thread: threading.Thread | None = None
+
+    def listen(self) -> None:
+        # listening at once: requests that arrive while the model loads wait in the backlog
+        self._sock = bind_tcp(self.address, "HTTP", "--http")
+
+    def start(self, service: InferenceService) -> None:
+        import uvicorn
+
+        from ..http_app import create_app
+
+        assert self._sock is not None, "listen() first"
         app = create_app(service, self._ready.is_set, title=f"rise-serve: {service.metadata.model_name}")
         self._server = uvicorn.Server(
             uvicorn.Config(
@@ -36,14 +53,11 @@ class HttpFrontEnd:
                 timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S,
             )
         )
-        self._thread: threading.Thread | None = None
-
-    def start(self) -> None:
-        sock = bound_socket(self.host, self.port, "http", "--http")
         # uvicorn installs no signal handlers off the main thread: the server's main loop owns them
-        self._thread = threading.Thread(target=self._server.run, kwargs={"sockets": [sock]}, name="rise-http")
+        self._thread = threading.Thread(target=self._server.run, kwargs={"sockets": [self._sock]}, name="rise-http")
         self._thread.start()
-        log.info("http on http://%s:%d (docs at /docs)", self.host, self.port)
+        host, port = self._sock.getsockname()[:2]
+        log.info("http on http://%s (docs at /docs)", f"[{host}]:{port}" if ":" in host else f"{host}:{port}")
 
     def set_ready(self, ready: bool) -> None:
         if ready:
@@ -52,15 +66,16 @@ class HttpFrontEnd:
             self._ready.clear()
 
     def stop(self) -> None:
-        self._server.should_exit = True
+        if self._server is not None:
+            self._server.should_exit = True
         if self._thread is not None:
             self._thread.join(GRACEFUL_SHUTDOWN_S + 5)
+        if self._sock is not None:
+            self._sock.close()
 
 
-def http_frontend(config: ServeConfig, service: InferenceService) -> HttpFrontEnd | None:
-    if config.http is None:
-        return None
-    return HttpFrontEnd(service, *parse_host_port(config.http))
+def http_frontend(config: ServeConfig) -> HttpFrontEnd | None:
+    return HttpFrontEnd(config.http) if config.http is not None else None
 
 
 def _best(module: str, fallback: str) -> str:

@@ -5,7 +5,7 @@ tools built on it talk to rise-serve unmodified:
 
 - one port carries `GET /healthz` (200 "OK" while ready, 503 while draining) and the WebSocket;
 - it listens only once the model is warm, so a client that waits on 'connection refused'
-  (as openpi's did) waits for the model, and a port that is taken fails at start;
+  (as openpi's does) waits for the model, and a port that is taken fails before it loads;
 - on connect the server sends the model's metadata (our `metadata` message) as the first frame;
 - each binary frame is one observation in openpi's msgpack-numpy format (openpi_codec.py),
   mapped onto our request (openpi_mapping.py) and handed to the same InferenceService as HTTP
@@ -23,6 +23,7 @@ from __future__ import annotations
 import asyncio
 import itertools
 import logging
+import socket
 import threading
 from collections.abc import Coroutine
 from concurrent.futures import Future
@@ -35,9 +36,9 @@ from websockets.datastructures import Headers
 from websockets.exceptions import ConnectionClosed
 
 from ...protocol.wire import ErrorCode, ErrorReply, ProtocolError, decode_reply, encode_request
-from ..config import ServeConfig, parse_host_port
+from ..config import ServeConfig
+from ..listeners import bind_tcp
 from ..service import InferenceService, Outcome
-from .base import bound_socket
 from .openpi_codec import packb, unpackb
 from .openpi_mapping import error_text, to_request, to_result
 
@@ -59,21 +60,30 @@ def token_of(headers: Headers) -> str | None:
 class WebSocketFrontEnd:
     name = "websocket"
 
-    def __init__(self, service: InferenceService, host: str, port: int):
-        self.service, self.host, self.port = service, host, port
+    def __init__(self, address: str, max_payload_bytes: int):
+        self.address, self.max_payload_bytes = address, max_payload_bytes
+        self.service: InferenceService  # from start()
         self._loop = asyncio.new_event_loop()
         self._thread = threading.Thread(target=self._loop.run_forever, name="rise-websocket", daemon=True)
+        self._sock: socket.socket | None = None
         self._server: Server | None = None
         self._ready = threading.Event()
         self._listening = False
         self._connections = itertools.count(1)
 
     # ------------------------------------------------------------ lifecycle (server's thread)
-    def start(self) -> None:
-        sock = bound_socket(self.host, self.port, "websocket", "--websocket")
+    def listen(self) -> None:
+        # bound, not listening: connections are refused until the model is warm, as openpi's server does
+        self._sock = bind_tcp(self.address, "the WebSocket", "--websocket", listening=False)
+        self._sock.setblocking(False)
+
+    def start(self, service: InferenceService) -> None:
+        assert self._sock is not None, "listen() first"
+        self.service = service
         self._thread.start()
-        self._server = self._run(self._open(sock))
-        log.info("websocket (openpi) on ws://%s:%d, listening once the model is ready", self.host, self.port)
+        self._server = self._run(self._open(self._sock))
+        host, port = self._sock.getsockname()[:2]
+        log.info("websocket (openpi) on ws://%s:%d, listening once the model is ready", host, port)
 
     def set_ready(self, ready: bool) -> None:
         if not ready:
@@ -87,10 +97,13 @@ class WebSocketFrontEnd:
     def stop(self) -> None:
         if self._server is not None:
             self._run(self._close(self._server))
-        self._loop.call_soon_threadsafe(self._loop.stop)
-        self._thread.join(5)
+        if self._thread.is_alive():
+            self._loop.call_soon_threadsafe(self._loop.stop)
+            self._thread.join(5)
         if not self._thread.is_alive():
             self._loop.close()
+        if self._sock is not None:
+            self._sock.close()  # already closed with the server when it started; a no-op then
 
     def _run(self, coroutine: Coroutine[Any, Any, T]) -> T:
         return asyncio.run_coroutine_threadsafe(coroutine, self._loop).result()
@@ -104,7 +117,7 @@ class WebSocketFrontEnd:
             compression=None,  # frames are mostly raw image bytes, as with openpi
             # above the payload limit a frame still gets its structured 'payload_too_large';
             # far above it the connection is closed (1009) before the frame is buffered
-            max_size=2 * self.service.max_payload_bytes,
+            max_size=2 * self.max_payload_bytes,
         )
 
     @staticmethod
@@ -176,7 +189,7 @@ def _frame(outcome: Outcome) -> str | bytes:
     return error_text(reply) if isinstance(reply, ErrorReply) else packb(to_result(reply))
 
 
-def websocket_frontend(config: ServeConfig, service: InferenceService) -> WebSocketFrontEnd | None:
+def websocket_frontend(config: ServeConfig) -> WebSocketFrontEnd | None:
     if config.websocket is None:
         return None
-    return WebSocketFrontEnd(service, *parse_host_port(config.websocket))
+    return WebSocketFrontEnd(config.websocket, config.max_payload_bytes)

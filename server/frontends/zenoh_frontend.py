@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import logging
+from typing import TYPE_CHECKING
 
-import zenoh
-
-from ...protocol.zenoh_config import zenoh_config
 from ..config import ServeConfig
-from ..service import InferenceService
-from ..zenoh_server import ZenohServer
-from .base import FrontEndError
+from ..listeners import open_zenoh
+
+if TYPE_CHECKING:
+    import zenoh
+
+    from ..service import InferenceService
+    from ..zenoh_server import ZenohServer
 
 log = logging.getLogger("rise_serve.server")
 
@@ -18,28 +20,20 @@ log = logging.getLogger("rise_serve.server")
 class ZenohFrontEnd:
     name = "zenoh"
 
-    def __init__(self, service: InferenceService, config: ServeConfig):
-        self.service, self.config = service, config
+    def __init__(self, config: ServeConfig):
+        self.config = config
         self._session: zenoh.Session | None = None
         self._server: ZenohServer | None = None
 
-    def start(self) -> None:
+    def listen(self) -> None:
+        self._session = open_zenoh(self.config)  # listening (or connected to the router) from here on
+
+    def start(self, service: InferenceService) -> None:
+        from ..zenoh_server import ZenohServer
+
+        assert self._session is not None, "listen() first"
         c = self.config
-        try:
-            self._session = zenoh.open(
-                zenoh_config(
-                    c.zenoh_mode,
-                    c.zenoh_listen,
-                    c.zenoh_connect,
-                    config_file=str(c.zenoh_config) if c.zenoh_config else None,
-                )
-            )
-        except zenoh.ZError as exc:
-            endpoints = ", ".join(c.zenoh_listen or c.zenoh_connect) or str(c.zenoh_config)
-            raise FrontEndError(
-                f"zenoh: cannot open a session on {endpoints} ({exc}); check --zenoh-listen / --zenoh-connect"
-            ) from exc
-        self._server = ZenohServer(self.service, self._session, c.prefix)
+        self._server = ZenohServer(service, self._session, c.prefix)
         log.info(
             "zenoh %s mode on %s, keys %s/{infer,metadata}, replica %s",
             c.zenoh_mode,
@@ -59,5 +53,5 @@ class ZenohFrontEnd:
             self._session.close()
 
 
-def zenoh_frontend(config: ServeConfig, service: InferenceService) -> ZenohFrontEnd | None:
-    return ZenohFrontEnd(service, config) if config.zenoh else None
+def zenoh_frontend(config: ServeConfig) -> ZenohFrontEnd | None:
+    return ZenohFrontEnd(config) if config.zenoh else None
