@@ -1,4 +1,4 @@
-"""rise-serve: serve a RISE policy to robots over Zenoh and HTTP."""
+"""rise-serve: serve a RISE policy to robots over Zenoh, HTTP and (openpi's) WebSocket."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from ..protocol.arguments import add_options, build_config
 from ..protocol.command_line import EXIT_USAGE, add_log_level, configure_logging
 from ..protocol.defaults import LOCAL_HTTP_ADDRESS, LOCAL_ZENOH_ENDPOINT
 from .config import ServeConfig
-from .listeners import ListenError, open_listeners
+from .listeners import ListenError
 
 DESCRIPTION = """\
 Serve a RISE policy: each RGB-D frame in, a 20-step action chunk (camera frame) out.
@@ -25,13 +25,15 @@ The queue is bounded (--queue): beyond it requests are refused with 'overloaded'
 
 EPILOG = f"""\
 endpoints:
-  HTTP   POST /v1/infer, GET /v1/metadata, /healthz, /readyz, /metrics, /docs
-  Zenoh  <prefix>/infer, <prefix>/metadata (queryables), <prefix>/alive/<id> (liveliness)
+  HTTP       POST /v1/infer, GET /v1/metadata, /healthz, /readyz, /metrics, /docs
+  Zenoh      <prefix>/infer, <prefix>/metadata (queryables), <prefix>/alive/<id> (liveliness)
+  WebSocket  openpi's policy server protocol and /healthz, with --websocket HOST:PORT
 
 examples:
   rise-serve                                   # demo model, HTTP {LOCAL_HTTP_ADDRESS}, Zenoh {LOCAL_ZENOH_ENDPOINT}
   rise-serve --ckpt policy_last.ckpt --http 0.0.0.0:8000 --zenoh-listen tcp/0.0.0.0:7447
   rise-serve --ckpt model.rise --no-http --zenoh-connect tcp/router:7447   # behind a Zenoh router
+  rise-serve --ckpt model.rise --websocket 0.0.0.0:8001   # openpi clients: WebsocketClientPolicy(host, 8001)
   RISE_SERVE_TOKEN=secret rise-serve --ckpt model.rise
 """
 
@@ -58,8 +60,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         config = config_from_args(args)
         config.check_files()
-        listeners = open_listeners(config)  # before the model loads: a busy port fails in a second
-    except (ValueError, ListenError) as exc:
+    except ValueError as exc:
+        return _fail(exc)
+    from .frontends import close_frontends, open_frontends
+
+    try:
+        frontends = open_frontends(config)  # before the model loads: a busy port fails in a second
+    except ListenError as exc:
         return _fail(exc)
     # heavy imports (torch, onnxruntime) only once the arguments are valid and the addresses ours
     from ..export.devices import DeviceError
@@ -68,9 +75,9 @@ def main(argv: list[str] | None = None) -> int:
     from .app import RiseServer
 
     try:
-        server = RiseServer(config, listeners)  # checks --device first, then loads (or exports) the model
+        server = RiseServer(config, frontends)  # checks --device first, then loads (or exports) the model
     except (CheckpointError, BundleError, DeviceError, ExportError, FileNotFoundError, ValueError, RuntimeError) as exc:
-        listeners.close()
+        close_frontends(frontends)
         return _fail(exc)
     server.serve_forever()
     return 0
