@@ -20,13 +20,13 @@ from typing import Protocol
 
 from ..protocol.diagnostics import Diagnostics, InputWarning
 from ..protocol.frames import RGBD
+from ..protocol.transport import Transport, TransportError
 from ..protocol.wire import ErrorReply, ProtocolError, ServerTimings
 from .config import ClientConfig
 from .connections import SharedConnection
 from .execution import ChunkBuffer, timed_chunk
 from .policy_client import PolicyClient
 from .timing import PRIOR_CHUNK_STEPS, RequestPlanner, usable_span
-from .transport import Transport, TransportError
 
 log = logging.getLogger(__name__)
 MAX_LOGGED_ERRORS = 64  # distinct client-side errors logged with a traceback, per client

@@ -20,6 +20,7 @@ from dataclasses import replace
 import numpy as np
 
 from ..protocol.frames import RGBD
+from ..protocol.transport import Transport
 from ..protocol.wire import ServerTimings
 from .actions import Command, Pose
 from .arm import Arm
@@ -28,7 +29,7 @@ from .ensemble import combine, ensembler
 from .execution import ChunkBuffer
 from .requester import FrameSink, LinkStatus, Requester
 from .safety import SafetyFilter
-from .transport import HttpTransport, Transport, ZenohTransport
+from .transports import make_transport
 
 log = logging.getLogger(__name__)
 
@@ -38,12 +39,6 @@ POSE_UNKNOWN = (
     "the arm's pose is unknown, so the first move cannot be limited from it: use an arm whose current_pose() "
     "reports it (e.g. FlexivArm(..., read_tcp_pose=...)) or pass start_pose= to RiseClient() or reset()"
 )
-
-
-def make_transport(config: ClientConfig) -> Transport:
-    if config.transport == "http":
-        return HttpTransport(config.endpoint, config.token)
-    return ZenohTransport(config.key_prefix, (config.endpoint,), config.token)
 
 
 def clock_mismatch(skew_s: float, tolerance_s: float) -> str:
@@ -56,6 +51,9 @@ def clock_mismatch(skew_s: float, tolerance_s: float) -> str:
 
 
 class RiseClient:
+    """`config.transport` names the transport (client/transports.py). `transport_factory` replaces
+    how it is made, e.g. to wrap the named one: `lambda c: Recorded(make_transport(c))`."""
+
     def __init__(
         self,
         config: ClientConfig,

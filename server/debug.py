@@ -31,8 +31,9 @@ VIEW_DPI = 60
 STAGES = ("queue_wait", "decode", "preprocess", "encoder", "transformer", "diffusion", "encode")
 
 
-def debug_router(service: InferenceService, robots: RobotLog, pipeline: Pipeline) -> APIRouter:
+def debug_router(service: InferenceService, robots: RobotLog) -> APIRouter:
     router = APIRouter(include_in_schema=False)
+    pipeline = service.engine.pipeline
 
     def token_of(request: Request) -> str | None:
         header = request.headers.get("authorization", "")

@@ -1,66 +1,26 @@
-"""Byte transports to a rise-serve server: HTTP (httpx) and Zenoh (queries).
-
-A transport moves encoded messages; `PolicyClient` (policy_client.py) encodes and decodes.
-Network failures raise `TransportError`; a server's structured error is a normal reply.
-"""
+"""Zenoh byte transport: queries on <prefix>/infer and <prefix>/metadata."""
 
 from __future__ import annotations
 
-from typing import Protocol
+from typing import TYPE_CHECKING
 
-import httpx
-
-from ..protocol.defaults import LOCAL_ZENOH_ENDPOINT
-from ..protocol.keys import infer_key, metadata_key
-from ..protocol.wire import CONTENT_TYPE
+from ..defaults import LOCAL_ZENOH_ENDPOINT
+from ..keys import infer_key, metadata_key
+from .base import TransportError
 from .discovery import discover, wrong_prefix_hint
+
+if TYPE_CHECKING:
+    import zenoh
 
 DISCOVERY_TIMEOUT_S = 1.0  # servers on the network answer metadata at once
 
 
-class TransportError(ConnectionError):
-    """The server could not be reached or did not answer in time."""
-
-
-class Transport(Protocol):
-    def infer(self, payload: bytes, timeout: float) -> bytes: ...
-
-    def metadata(self, timeout: float) -> bytes: ...
-
-    def close(self) -> None: ...
-
-
-class HttpTransport:
-    """POST /v1/infer and GET /v1/metadata on one keep-alive connection pool."""
-
-    def __init__(self, url: str, token: str | None = None):
-        headers = {"content-type": CONTENT_TYPE, "accept": CONTENT_TYPE}
-        if token:
-            headers["authorization"] = f"Bearer {token}"
-        self.url = url.rstrip("/")
-        self._client = httpx.Client(base_url=self.url, headers=headers)
-
-    def infer(self, payload: bytes, timeout: float) -> bytes:
-        return self._call("POST", "/v1/infer", payload, timeout)
-
-    def metadata(self, timeout: float) -> bytes:
-        return self._call("GET", "/v1/metadata", None, timeout)
-
-    def _call(self, method: str, path: str, payload: bytes | None, timeout: float) -> bytes:
-        try:
-            response = self._client.request(method, path, content=payload, timeout=timeout)
-        except httpx.HTTPError as exc:
-            raise TransportError(f"{self.url}{path}: {type(exc).__name__}: {exc}") from exc
-        if response.headers.get("content-type", "").split(";")[0] != CONTENT_TYPE:
-            raise TransportError(f"{self.url}{path}: HTTP {response.status_code} without a msgpack body")
-        return response.content
-
-    def close(self) -> None:
-        self._client.close()
-
-
 class ZenohTransport:
-    """Queries <prefix>/infer and <prefix>/metadata; the token rides as the query attachment."""
+    """Thread-safe (a zenoh session is). The token rides as the query attachment.
+
+    Pass `session` to share one session between several transports (e.g. one per replica of a
+    fleet); the transport then leaves closing it to the caller.
+    """
 
     def __init__(
         self,
@@ -68,11 +28,11 @@ class ZenohTransport:
         connect: tuple[str, ...] = (LOCAL_ZENOH_ENDPOINT,),
         token: str | None = None,
         mode: str = "client",
-        session=None,
+        session: zenoh.Session | None = None,
     ):
         import zenoh
 
-        from ..protocol.zenoh_config import zenoh_config, zenoh_error_text
+        from ..zenoh_config import zenoh_config, zenoh_error_text
 
         self.prefix = prefix.rstrip("/")
         self._owns_session = session is None
@@ -92,7 +52,7 @@ class ZenohTransport:
     def _query(self, key: str, payload: bytes, timeout: float) -> bytes:
         import zenoh
 
-        from ..protocol.zenoh_config import zenoh_error_text
+        from ..zenoh_config import zenoh_error_text
 
         try:
             replies = self._session.get(key, payload=payload, attachment=self._token, timeout=timeout)

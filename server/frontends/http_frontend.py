@@ -1,0 +1,86 @@
+"""The HTTP front-end: the FastAPI app (server/http_app.py) under uvicorn, on its own thread."""
+
+from __future__ import annotations
+
+import importlib.util
+import logging
+import socket
+import threading
+from typing import TYPE_CHECKING
+
+from ..config import ServeConfig
+from ..listeners import bind_tcp
+
+if TYPE_CHECKING:
+    import uvicorn
+
+    from ..service import InferenceService
+
+log = logging.getLogger("rise_serve.server")
+
+# in-flight responses get this long after a stop; the engine has answered its admitted work by then
+GRACEFUL_SHUTDOWN_S = 30
+
+
+class HttpFrontEnd:
+    name = "http"
+
+    def __init__(self, address: str):
+        self.address = address
+        self._ready = threading.Event()
+        self._sock: socket.socket | None = None
+        self._server: uvicorn.Server | None = None
+        self._thread: threading.Thread | None = None
+
+    def listen(self) -> None:
+        # listening at once: requests that arrive while the model loads wait in the backlog
+        self._sock = bind_tcp(self.address, "HTTP", "--http")
+
+    def start(self, service: InferenceService) -> None:
+        import uvicorn
+
+        from ..debug import debug_router
+        from ..http_app import create_app
+
+        assert self._sock is not None, "listen() first"
+        routers = [debug_router(service, service.robots)] if service.robots is not None else []
+        app = create_app(
+            service, self._ready.is_set, title=f"rise-serve: {service.metadata.model_name}", routers=routers
+        )
+        self._server = uvicorn.Server(
+            uvicorn.Config(
+                app,
+                log_level="warning",
+                loop=_best("uvloop", "auto"),
+                http=_best("httptools", "auto"),
+                ws="none",  # no WebSocket routes here; openpi's WebSocket is its own front-end
+                timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S,
+            )
+        )
+        # uvicorn installs no signal handlers off the main thread: the server's main loop owns them
+        self._thread = threading.Thread(target=self._server.run, kwargs={"sockets": [self._sock]}, name="rise-http")
+        self._thread.start()
+        host, port = self._sock.getsockname()[:2]
+        log.info("http on http://%s (docs at /docs)", f"[{host}]:{port}" if ":" in host else f"{host}:{port}")
+
+    def set_ready(self, ready: bool) -> None:
+        if ready:
+            self._ready.set()
+        else:
+            self._ready.clear()
+
+    def stop(self) -> None:
+        if self._server is not None:
+            self._server.should_exit = True
+        if self._thread is not None:
+            self._thread.join(GRACEFUL_SHUTDOWN_S + 5)
+        if self._sock is not None:
+            self._sock.close()
+
+
+def http_frontend(config: ServeConfig) -> HttpFrontEnd | None:
+    return HttpFrontEnd(config.http) if config.http is not None else None
+
+
+def _best(module: str, fallback: str) -> str:
+    return module if importlib.util.find_spec(module) else fallback
