@@ -106,9 +106,9 @@ def render_page(service: InferenceService, recent: list[LastRequest], keep_views
     )
     stage_heads = "".join(f"<th>{s}</th>" for s in STAGES)
     views_note = (
-        "views are drawn on demand from each robot's last frame"
+        "Views are drawn on demand from each robot's last frame"
         if keep_views
-        else "start rise-serve with --debug-views to see each robot's latest view"
+        else "Start rise-serve with --debug-views to see each robot's latest view"
     )
     e = html.escape
     return f"""<!doctype html>
@@ -118,7 +118,7 @@ def render_page(service: InferenceService, recent: list[LastRequest], keep_views
 body {{ font-family: sans-serif; margin: 1.5em; color: #222; }}
 table {{ border-collapse: collapse; font-size: 14px; }}
 th, td {{ border: 1px solid #ccc; padding: 4px 8px; text-align: right; }}
-th {{ background: #f0f0f0; }} td.name, td.warn {{ text-align: left; }}
+th {{ background: #f0f0f0; }} td.name, td.warn {{ text-align: left; }} td.name, td.seen {{ white-space: nowrap; }}
 td.warn {{ color: #b00000; max-width: 32em; }} .ok {{ color: #2a7a2a; }}
 </style></head><body>
 <h1>rise-serve: {e(meta.model_name)}</h1>
@@ -153,7 +153,8 @@ def _row(last: LastRequest, keep_views: bool) -> str:
     )
     return (
         f'<tr class="robot" data-robot="{e(last.robot_id)}"><td class="name">{e(last.robot_id)}</td>'
-        f"<td>{e(last.transport)}</td><td>{time.time() - last.seen_at:.0f} s ago</td><td>{last.requests}</td>"
+        f"<td>{e(last.transport)}</td><td class='seen'>{time.time() - last.seen_at:.0f} s ago</td>"
+        f"<td>{last.requests}</td>"
         f"<td>{last.server_ms:.0f}</td>{stages}<td>{t.batch_size}</td><td>{d.tokens if d else '-'}</td>"
         f'<td>{workspace}</td><td class="warn">{warnings}</td><td>{link}</td></tr>'
     )
