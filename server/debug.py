@@ -33,7 +33,6 @@ STAGES = ("queue_wait", "decode", "preprocess", "encoder", "transformer", "diffu
 
 def debug_router(service: InferenceService, robots: RobotLog) -> APIRouter:
     router = APIRouter(include_in_schema=False)
-    pipeline = service.engine.pipeline
 
     def token_of(request: Request) -> str | None:
         header = request.headers.get("authorization", "")
@@ -70,7 +69,7 @@ def debug_router(service: InferenceService, robots: RobotLog) -> APIRouter:
         if last is None or last.frame is None or last.actions is None:
             why = "start rise-serve with --debug-views" if not robots.keep_views else "no frame kept for this robot"
             return Response(f"no view for robot {robot_id!r}: {why}\n", status_code=404, media_type="text/plain")
-        png = await run_in_threadpool(draw, last, pipeline)  # seconds of CPU: off the event loop
+        png = await run_in_threadpool(draw, last, service.engine.pipeline)  # seconds of CPU: off the event loop
         return Response(png, media_type="image/png", headers={"Cache-Control": "no-store"})
 
     return router
