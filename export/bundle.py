@@ -24,6 +24,12 @@ from ..model.config import ProcessingConfig, RiseConfig
 
 BUNDLE_FORMAT = "rise-bundle"
 BUNDLE_FORMAT_VERSION = 1
+# What rise-export writes inside a format: bump it when the graphs change but their inputs and
+# outputs do not. The export cache keys on it, so cached bundles are exported again; a bundle
+# directory of an older revision still loads and gives the same actions, only more slowly.
+#   1: transformer and diffusion traced from torch
+#   2: transformer and unrolled diffusion written directly (transformer_graph, sampler_graph)
+GRAPH_REVISION = 2
 MANIFEST = "manifest.json"
 ENCODER_FILE = "encoder.pt"
 TORCH_FILE = "torch.pt"
@@ -67,6 +73,11 @@ class Bundle:
     @property
     def diffusion_design(self) -> str:
         return str(self.manifest["diffusion"]["design"])
+
+    @property
+    def graph_revision(self) -> int:
+        """Which exporter graphs the bundle holds (bundles from before the field are revision 1)."""
+        return int(self.manifest.get("export", {}).get("graph_revision", 1))
 
     @property
     def source_checkpoint_sha256(self) -> str:

@@ -9,7 +9,7 @@ import os
 from dataclasses import asdict
 from pathlib import Path
 
-from .bundle import BUNDLE_FORMAT_VERSION, Bundle, BundleError, is_bundle, load_bundle, sha256_file
+from .bundle import BUNDLE_FORMAT_VERSION, GRAPH_REVISION, Bundle, BundleError, is_bundle, load_bundle, sha256_file
 from .exporter import ExportSettings, export_bundle
 
 log = logging.getLogger(__name__)
@@ -25,7 +25,9 @@ def cache_root() -> Path:
 
 def cache_key(checkpoint_sha256: str, settings: ExportSettings) -> str:
     """The checkpoint's content hash plus everything that changes the export."""
-    described = json.dumps({"format": BUNDLE_FORMAT_VERSION, **asdict(settings)}, sort_keys=True)
+    described = json.dumps(
+        {"format": BUNDLE_FORMAT_VERSION, "graphs": GRAPH_REVISION, **asdict(settings)}, sort_keys=True
+    )
     return f"{checkpoint_sha256[:16]}-{hashlib.sha256(described.encode()).hexdigest()[:12]}"
 
 

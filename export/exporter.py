@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import onnx
 import torch
 
 from ..model.checkpoint import CheckpointError, build_policy, read_state_dict
@@ -24,6 +25,7 @@ from .bundle import (
     DIFFUSION_FILES,
     ENCODER_FILE,
     ENCODER_PREFIX,
+    GRAPH_REVISION,
     TORCH_FILE,
     TRANSFORMER_FILE,
     Bundle,
@@ -32,9 +34,11 @@ from .bundle import (
     sha256_file,
     write_manifest,
 )
-from .graphs import SamplerGraph, TransformerGraph, UnetStepGraph
+from .graphs import UnetStepGraph
 from .parity import PARITY_TOLERANCE, parity_report
+from .sampler_graph import sampler_graph
 from .settings import ExportSettings
+from .transformer_graph import transformer_graph
 
 
 class ExportError(RuntimeError):
@@ -111,42 +115,21 @@ def export_bundle(
                 }
                 torch.save(rest, work / TORCH_FILE)
             config = policy.config
-            batch, tokens, width = 2, 40, config.hidden_dim  # batch > 1 so nothing specialises on size 1
             with bar.stage("exporting transformer"):
-                mask = torch.zeros(batch, tokens, dtype=torch.bool)
-                mask[1, tokens // 2 :] = True
-                _export_onnx(
-                    TransformerGraph(policy),
-                    (torch.randn(batch, tokens, width), torch.randn(batch, tokens, width), mask),
-                    work / TRANSFORMER_FILE,
-                    ["tokens", "pos", "padding_mask"],
-                    ["readout"],
-                    {
-                        "tokens": {0: "batch", 1: "tokens"},
-                        "pos": {0: "batch", 1: "tokens"},
-                        "padding_mask": {0: "batch", 1: "tokens"},
-                        "readout": {0: "batch"},
-                    },
-                    settings.opset,
-                )
+                graph = transformer_graph(policy.transformer, policy.readout_embed.weight, settings.opset)
+                onnx.save(graph, work / TRANSFORMER_FILE)
             with bar.stage(f"exporting diffusion ({settings.design})"):
-                readout = torch.randn(batch, width)
-                sample = torch.randn(batch, config.num_action, config.action_dim)
                 diffusion_file = DIFFUSION_FILES[settings.design]
                 if settings.design == "unrolled":
-                    _export_onnx(
-                        SamplerGraph(policy),
-                        (readout, sample),
-                        work / diffusion_file,
-                        ["readout", "noise"],
-                        ["actions"],
-                        {"readout": {0: "batch"}, "noise": {0: "batch"}, "actions": {0: "batch"}},
-                        settings.opset,
-                    )
+                    decoder = policy.action_decoder
+                    graph = sampler_graph(decoder.model, decoder.schedule, config.num_action, settings.opset)
+                    onnx.save(graph, work / diffusion_file)
                 else:
+                    batch = 2  # > 1 so that the trace specialises nothing on size 1
+                    sample = torch.randn(batch, config.num_action, config.action_dim)
                     _export_onnx(
                         UnetStepGraph(policy),
-                        (sample, torch.tensor([0]), readout),
+                        (sample, torch.tensor([0]), torch.randn(batch, config.hidden_dim)),
                         work / diffusion_file,
                         ["sample", "timestep", "readout"],
                         ["eps"],
@@ -229,7 +212,9 @@ def _manifest(
         "source": {"checkpoint": checkpoint.name, "checkpoint_sha256": checkpoint_sha256},
         "files": files,
         "export": {
-            "exporter": "torchscript",
+            "exporter": "rise-serve graph writer"
+            + ("" if settings.design == "unrolled" else " + torchscript (U-Net step)"),
+            "graph_revision": GRAPH_REVISION,
             "opset": settings.opset,
             "settings": asdict(settings),
             "versions": _versions(),

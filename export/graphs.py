@@ -1,4 +1,8 @@
-"""The exportable pieces of RISE: small nn.Modules with plain tensor inputs and outputs."""
+"""The exportable pieces of RISE traced from torch: small nn.Modules with plain tensor inputs and outputs.
+
+The shipped diffusion graph is written directly instead (`sampler_graph`); `SamplerGraph`
+traces the model's own sampler, for comparison with it.
+"""
 
 from __future__ import annotations
 
@@ -7,7 +11,6 @@ from torch import nn
 
 from ..model.diffusion import DDIMSampler
 from ..model.policy import RISE
-from .fused_sampler import FusedSampler
 
 
 class TransformerGraph(nn.Module):
@@ -34,18 +37,12 @@ class UnetStepGraph(nn.Module):
 
 
 class SamplerGraph(nn.Module):
-    """(readout [B, C], noise [B, T, A]) -> normalised actions [B, T, A]: every DDIM step in one graph.
+    """(readout [B, C], noise [B, T, A]) -> normalised actions [B, T, A]: the model's sampler as traced."""
 
-    `fused` uses the rewrite in `fused_sampler` (same arithmetic, conditioning hoisted out
-    of the loop); `fused=False` traces the model's own sampler, for comparison.
-    """
-
-    def __init__(self, policy: RISE, fused: bool = True):
+    def __init__(self, policy: RISE):
         super().__init__()
         decoder = policy.action_decoder
-        self.sampler: nn.Module = (
-            FusedSampler(decoder.model, decoder.schedule) if fused else DDIMSampler(decoder.model, decoder.schedule)
-        )
+        self.sampler = DDIMSampler(decoder.model, decoder.schedule)
 
     def forward(self, readout: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         return self.sampler(readout, noise)

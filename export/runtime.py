@@ -5,6 +5,7 @@ A batch of B frames is one encoder call and one call per ONNX model.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Sequence
 
 import numpy as np
@@ -16,8 +17,10 @@ from ..model.encoder import Sparse3DEncoder, require_tokens
 from ..model.inference import BatchOutput, Stopwatch, batch_output, check_noise, prepare_checked
 from ..model.preprocess import Cloud, make_preprocessor
 from ..protocol.frames import RGBD
-from .bundle import DIFFUSION_FILES, ENCODER_FILE, TRANSFORMER_FILE, Bundle, BundleError
+from .bundle import DIFFUSION_FILES, ENCODER_FILE, GRAPH_REVISION, TRANSFORMER_FILE, Bundle, BundleError
 from .runtime_options import RuntimeOptions
+
+log = logging.getLogger(__name__)
 
 
 def _session(path, options: RuntimeOptions):
@@ -37,6 +40,14 @@ class OnnxPipeline:
     def __init__(self, bundle: Bundle, options: RuntimeOptions | None = None):
         self.options = options or RuntimeOptions()
         self.bundle = bundle
+        if bundle.graph_revision < GRAPH_REVISION:
+            log.warning(
+                "%s holds graphs of exporter revision %d (current: %d); they give the same actions but run "
+                "slower: export the checkpoint again with rise-export",
+                bundle.root,
+                bundle.graph_revision,
+                GRAPH_REVISION,
+            )
         self.config = bundle.config
         self.processing = bundle.processing
         self.device = torch.device(self.options.device)

@@ -16,7 +16,7 @@ DESIGNS = tuple(DIFFUSION_FILES)
 class ExportSettings:
     """Everything that changes what rise-export writes (and so keys the export cache)."""
 
-    opset: int = option("ONNX opset for the TorchScript exporter", 17)
+    opset: int = option("ONNX opset of the exported graphs (17-20)", 17)
     preset: str = option(
         "normalisation preset: 'legacy-2024' for checkpoints trained before Feb 2025",
         "official",
@@ -34,8 +34,8 @@ class ExportSettings:
     num_action: int | None = option("action horizon, when the checkpoint was not trained with the default 20", None)
 
     def __post_init__(self) -> None:
-        if not 13 <= self.opset <= 20:
-            raise ValueError(f"opset must be between 13 and 20, got {self.opset}")
+        if not 17 <= self.opset <= 20:  # 17 brings LayerNormalization
+            raise ValueError(f"opset must be between 17 and 20, got {self.opset}")
         processing_preset(self.preset)
         if self.steps < 1:
             raise ValueError(f"steps must be positive, got {self.steps}")

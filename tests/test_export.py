@@ -10,7 +10,8 @@ import sys
 import numpy as np
 import pytest
 
-from rise_serve.export.bundle import BUNDLE_FORMAT_VERSION, BundleError, load_bundle, sha256_file
+from rise_serve.export import cache
+from rise_serve.export.bundle import BUNDLE_FORMAT_VERSION, GRAPH_REVISION, BundleError, load_bundle, sha256_file
 from rise_serve.export.cache import cache_key, resolve_bundle
 from rise_serve.export.exporter import ExportSettings, export_bundle
 from rise_serve.export.runtime import OnnxPipeline
@@ -37,6 +38,7 @@ def test_manifest_describes_the_model(golden_bundle, golden_ckpt):
         assert entry["sha256"] == sha256_file(golden_bundle.root / name)
     assert {"torch", "onnx", "onnxruntime"} <= set(m["export"]["versions"])
     assert m["export"]["opset"] == 17
+    assert m["export"]["graph_revision"] == golden_bundle.graph_revision == GRAPH_REVISION
     assert m["parity"]["max_abs_diff_normalized"] <= m["parity"]["tolerance"] == 1e-4
     assert len(m["parity"]["cases"]) >= 3
 
@@ -158,10 +160,29 @@ def test_cache_key_covers_checkpoint_and_settings():
     for changed in (
         ExportSettings(preset="legacy-2024"),
         ExportSettings(steps=10),
-        ExportSettings(opset=16),
+        ExportSettings(opset=18),
         ExportSettings(design="step"),
     ):
         assert cache_key("a" * 64, changed) != base
+
+
+def test_cache_key_covers_the_graph_revision(monkeypatch):
+    # cached bundles from an older exporter are exported again rather than reused
+    base = cache_key("a" * 64, ExportSettings())
+    monkeypatch.setattr(cache, "GRAPH_REVISION", GRAPH_REVISION + 1)
+    assert cache_key("a" * 64, ExportSettings()) != base
+
+
+def test_a_bundle_of_an_older_graph_revision_loads_with_a_warning(golden_bundle, tmp_path, caplog):
+    target = copy_bundle(golden_bundle, tmp_path)
+    manifest = json.loads((target / "manifest.json").read_text())
+    del manifest["export"]["graph_revision"]  # as written before the field existed
+    (target / "manifest.json").write_text(json.dumps(manifest))
+    old = load_bundle(target)
+    assert old.graph_revision == 1
+    with caplog.at_level("WARNING", logger="rise_serve.export.runtime"):
+        OnnxPipeline(old)
+    assert "export the checkpoint again" in caplog.text
 
 
 def test_a_damaged_cache_entry_is_exported_again(golden_ckpt, golden_bundle, tmp_path):
