@@ -1,10 +1,20 @@
-"""Exported (ONNX) pipeline versus the eager PyTorch model, end to end on a real frame.
+"""The exported bundle against the eager PyTorch pipeline, and every model stage against its floor.
 
-    python bench/pipeline_speed.py [--runs 10] [--batches 1 2 4 8]
+    python bench/pipeline_speed.py [--runs 9] [--threads 1 2] [--batch 8]
 
-Everything is measured in one process with the engines interleaved run by run, so the
-ratios are fair on a noisy machine. Prints markdown tables: per-stage medians at batch 1,
-throughput per batch size, bundle load time, and peak memory (one subprocess per engine).
+Everything is measured in one process, configurations interleaved run by run, medians
+reported, so the ratios are fair on a shared, noisy machine. Prints the CPU and four tables:
+
+1. End to end at batch 1 (real 1280x720 frame 0, RGB-D in -> chunk out, exact preprocessing):
+   eager and bundle at every thread count, per stage; the best thread count of each and the
+   bundle's total as a share of eager's.
+2. Floors: each model stage's arithmetic, the sgemm rate this machine reaches on exactly those
+   products right now, the floor that gives and the bundle's measured / floor (floors.py says
+   what is counted).
+3. Batching: bundle frames/s at batch 1 and --batch, for the model stages (what a server batch
+   runs; preprocessing happens per request as frames arrive) and end to end, against the
+   ceiling that the same products give sgemm.
+4. Bundle load time and peak memory (one subprocess per engine).
 """
 
 from __future__ import annotations
@@ -14,166 +24,228 @@ import json
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
-from common import default_frames, end_to_end, golden_checkpoint, median
-from rise_serve.export.bundle import load_bundle
-from rise_serve.export.exporter import ExportSettings, export_bundle
+from common import cpu_flags, default_frames, golden_checkpoint, median
+from floors import Floor, encoder_gemms, floor, transformer_gemms, unet_gemms
+from rise_serve.export.bundle import Bundle, load_bundle
+from rise_serve.export.cache import resolve_bundle
 from rise_serve.export.runtime import OnnxPipeline, RuntimeOptions
 from rise_serve.model.checkpoint import load_policy
 from rise_serve.model.config import ProcessingConfig
-from rise_serve.model.inference import EagerPipeline, noise_from_seed
+from rise_serve.model.inference import EagerPipeline, Pipeline, noise_from_seed
 from rise_serve.protocol.recordings.reader import RecordedFrames
 
 WORK = Path("/tmp/rise-bench")
+STAGES = ("preprocess", "encoder", "transformer", "diffusion")
+TARGETS = {"encoder": 3.0, "transformer": 2.0, "diffusion": 1.5}
 
 
-def bundles(ckpt: Path) -> dict[str, Path]:
-    out = {}
-    for design in ("unrolled", "step"):
-        path = WORK / f"golden-{design}.rise"
-        if not path.exists():
-            export_bundle(ckpt, path, ExportSettings(design=design), progress=True)
-        out[design] = path
-    return out
+@dataclass
+class Engine:
+    name: str
+    pipeline: Pipeline
+    threads: int
+
+    def run(self, frames: list, noise: np.ndarray, clouds: list | None = None) -> dict[str, float]:
+        """Stage milliseconds; with `clouds`, the model stages only (no preprocessing)."""
+        torch.set_num_threads(self.threads)  # process-wide: set before every run of this engine
+        start = time.perf_counter()
+        prep = 0.0
+        if clouds is None:
+            clouds = [self.pipeline.prepare(f) for f in frames]
+            prep = (time.perf_counter() - start) * 1e3
+        out = self.pipeline.run(clouds, noise)
+        t = out.times
+        total = (time.perf_counter() - start) * 1e3
+        return {
+            "preprocess": prep,
+            "encoder": t.encoder,
+            "transformer": t.transformer,
+            "diffusion": t.diffusion,
+            "total": total,
+            "tokens": max(c.num_tokens for c in out.chunks),
+        }
 
 
-def make_engine(name: str, ckpt: Path, paths: dict[str, Path], threads: int):
-    if name == "eager":
-        import torch
-
-        torch.set_num_threads(threads)
-        return EagerPipeline(load_policy(ckpt), ProcessingConfig())
-    return OnnxPipeline(load_bundle(paths[name.split("-")[1]]), RuntimeOptions(threads=threads))
+def medians(rows: list[dict[str, float]]) -> dict[str, float]:
+    return {k: median([r[k] for r in rows]) for k in rows[0]}
 
 
-def diffusion_designs(ckpt: Path, engines: dict, runs: int) -> None:
-    """Diffusion stage alone at batch 1: the candidate designs, interleaved."""
-    import torch
+def interleaved(engines: list[Engine], runs: int, frames, noise, clouds=None) -> dict[str, dict[str, float]]:
+    rows: dict[str, list] = {e.name: [] for e in engines}
+    for run in range(runs + 1):
+        for e in engines:
+            row = e.run(frames, noise, clouds)
+            if run:  # the first round warms up
+                rows[e.name].append(row)
+    return {name: medians(r) for name, r in rows.items()}
 
-    from rise_serve.export.exporter import _export_onnx
-    from rise_serve.export.graphs import SamplerGraph
-    from rise_serve.export.runtime import _session
 
-    plain = WORK / "plain-unrolled.onnx"
-    if not plain.exists():  # the model's own sampler traced as is, without the conditioning rewrite
-        policy = load_policy(ckpt)
-        _export_onnx(
-            SamplerGraph(policy, fused=False),
-            (torch.randn(2, 512), torch.randn(2, 20, 10)),
-            plain,
-            ["readout", "noise"],
-            ["actions"],
-            {"readout": {0: "b"}, "noise": {0: "b"}, "actions": {0: "b"}},
-            17,
-        )
-    plain_session = _session(plain, engines["onnx-unrolled"].options)
-    readout = np.random.default_rng(0).standard_normal((1, 512)).astype(np.float32)
-    noise = noise_from_seed(0, 20, 10)[None]
-    candidates = {
-        "eager torch (model's sampler)": lambda: engines["eager"].policy.action_decoder.predict_action(
-            torch.from_numpy(readout), torch.from_numpy(noise)
-        ),
-        "ONNX, U-Net step graph + DDIM loop in Python": lambda: engines["onnx-step"]._sample(readout, noise),
-        "ONNX, unrolled sampler as traced": lambda: plain_session.run(None, {"readout": readout, "noise": noise}),
-        "ONNX, unrolled sampler, conditioning hoisted (shipped)": lambda: engines["onnx-unrolled"]._sample(
-            readout, noise
-        ),
+def end_to_end_table(engines: list[Engine], runs: int, frames, noise) -> tuple[dict[str, Engine], dict]:
+    stats = interleaved(engines, runs, frames[:1], noise[:1])
+    best = {}
+    for kind in ("eager", "bundle"):
+        candidates = [e for e in engines if e.name.startswith(kind)]
+        best[kind] = min(candidates, key=lambda e: stats[e.name]["total"])
+    eager_total = stats[best["eager"].name]["total"]
+    print(f"\n### 1. End to end, batch 1, frame 0: median ms over {runs} interleaved runs\n")
+    print("| engine | threads | " + " | ".join(STAGES) + " | total | share of eager (best) |")
+    print("|---|---|" + "---|" * (len(STAGES) + 2))
+    for e in engines:
+        s = stats[e.name]
+        mark = " (best)" if e in best.values() else ""
+        cells = " | ".join(f"{s[k]:.1f}" for k in STAGES)
+        print(f"| {e.name}{mark} | {e.threads} | {cells} | {s['total']:.1f} | {100 * s['total'] / eager_total:.0f} % |")
+    b, ea = stats[best["bundle"].name], stats[best["eager"].name]
+    print(
+        f"\nBest of each: bundle {b['total']:.1f} ms = {100 * b['total'] / ea['total']:.0f} % of eager "
+        f"{ea['total']:.1f} ms ({ea['total'] / b['total']:.2f}x); target <= 30 %."
+    )
+    return best, stats
+
+
+def stage_floors(bundle_engine: Engine, policy, frames, noise, batch: int) -> tuple[dict[str, Floor], float]:
+    """Floors of the three model stages for the first `batch` frames, at the engine's threads."""
+    pipeline = bundle_engine.pipeline
+    clouds = [pipeline.prepare(f) for f in frames[:batch]]
+    tokens = {}
+
+    def drive() -> None:
+        out = pipeline.run(clouds, noise[:batch])
+        tokens["max"] = max(c.num_tokens for c in out.chunks)
+
+    torch.set_num_threads(bundle_engine.threads)
+    encoder, fill = encoder_gemms(pipeline.encoder, drive)
+    readout = torch.randn(batch, policy.config.hidden_dim)
+    gemms = {
+        "encoder": encoder,
+        "transformer": transformer_gemms(policy.config, batch, tokens["max"]),
+        "diffusion": unet_gemms(policy.action_decoder, readout, torch.from_numpy(noise[:batch])),
     }
-    times: dict[str, list[float]] = {k: [] for k in candidates}
-    with torch.inference_mode():
+    return {name: floor(g, bundle_engine.threads) for name, g in gemms.items()}, fill["map_fill"]
+
+
+def floor_table(bundle_engine: Engine, measured: dict[str, float], floors: dict[str, Floor], fill: float) -> None:
+    print(f"\n### 2. Model stages against their floors, batch 1, {bundle_engine.threads} thread(s)\n")
+    print(
+        "| stage | GFLOP | sgemm GFLOP/s on these products (engine) | floor ms | bundle ms | measured / floor "
+        "| target | hot-cache sgemm GFLOP/s | measured / hot floor |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
+    for name, f in floors.items():
+        ms = measured[name]
+        print(
+            f"| {name} | {f.gflop:.3f} | {f.rate:.0f} ({f.engine}) | {f.ms:.1f} | {ms:.1f} | "
+            f"{ms / f.ms:.2f} | <= {TARGETS[name]:.1f} | {f.hot_rate:.0f} | {ms / f.hot_ms:.2f} |"
+        )
+    print(f"\nThe encoder's 3x3x3 kernel maps are {100 * fill:.0f} % full (pairs present / output voxels x 27).")
+
+
+def batching_table(engine: Engine, frames, noise, batch: int, runs: int, floors1, floors_b) -> None:
+    clouds = [engine.pipeline.prepare(f) for f in frames[:batch]]
+    model, e2e = {}, {}
+    for size in (1, batch):
+        times, full = [], []
         for run in range(runs + 1):
-            for name, fn in candidates.items():
-                start = time.perf_counter()
-                fn()
-                if run:
-                    times[name].append((time.perf_counter() - start) * 1e3)
-    print(f"\n### Diffusion head alone, batch 1: median ms over {runs} runs (interleaved)\n")
-    print("| design | ms |")
-    print("|---|---|")
-    for name, values in times.items():
-        print(f"| {name} | {median(values):.1f} |")
+            t = engine.run(frames[:size], noise[:size], clouds[:size])["total"]
+            f = engine.run(frames[:size], noise[:size])["total"]
+            if run:
+                times.append(t)
+                full.append(f)
+        model[size] = size / (median(times) / 1e3)
+        e2e[size] = size / (median(full) / 1e3)
+    ceiling = batch * sum(f.ms for f in floors1.values()) / sum(f.ms for f in floors_b.values())
+    ratio = model[batch] / model[1]
+    print(f"\n### 3. Batching, bundle, {engine.threads} thread(s): frames/s (median of {runs} runs)\n")
+    print(f"| measured | batch 1 | batch {batch} | batch {batch} / batch 1 |")
+    print("|---|---|---|---|")
+    print(f"| model stages (encoder + transformer + diffusion) | {model[1]:.2f} | {model[batch]:.2f} | {ratio:.2f}x |")
+    print(f"| end to end, preprocessing included | {e2e[1]:.2f} | {e2e[batch]:.2f} | {e2e[batch] / e2e[1]:.2f}x |")
+    print(f"| sgemm alone on the same products (ceiling) | | | {ceiling:.2f}x |")
+    print(
+        f"\nModel stages reach {ratio:.2f}x = {100 * ratio / ceiling:.0f} % of the {ceiling:.2f}x sgemm ceiling "
+        "(target 1.6x)."
+    )
 
 
-def memory_child(name: str, ckpt: Path, paths: dict[str, Path], threads: int) -> None:
-    engine = make_engine(name, ckpt, paths, threads)
+def memory_child(name: str, ckpt: Path, bundle: Bundle, threads: int) -> None:
+    engine = make_engines([name], ckpt, bundle, [threads])[0]
     frame = RecordedFrames(default_frames()).frame(0)
     for _ in range(3):
-        end_to_end(engine, [frame], noise_from_seed(0, 20, 10)[None])
+        engine.run([frame], noise_from_seed(0, 20, 10)[None])
     # VmHWM is per address space, so unlike ru_maxrss it does not inherit the parent's peak.
     status = Path("/proc/self/status").read_text()
     hwm_kb = next(int(line.split()[1]) for line in status.splitlines() if line.startswith("VmHWM"))
     print(json.dumps({"peak_rss_mb": hwm_kb / 1024}))
 
 
+def make_engines(kinds: list[str], ckpt: Path, bundle: Bundle, threads: list[int]) -> list[Engine]:
+    engines = []
+    policy = load_policy(ckpt) if "eager" in kinds else None
+    for kind in kinds:
+        for t in threads:
+            if kind == "eager":
+                pipeline = EagerPipeline(policy, ProcessingConfig())
+            else:
+                pipeline = OnnxPipeline(bundle, RuntimeOptions(threads=t))
+            engines.append(Engine(f"{kind}-{t}t", pipeline, t))
+    return engines
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--runs", type=int, default=10)
-    p.add_argument("--batches", type=int, nargs="+", default=[1, 2, 4, 8])
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--engines", nargs="+", default=["eager", "onnx-unrolled", "onnx-step"])
+    p.add_argument("--runs", type=int, default=9, help="measured runs per configuration (after one warm-up)")
+    p.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="thread counts to try for each engine")
+    p.add_argument("--batch", type=int, default=8, help="batch size compared with batch 1")
+    p.add_argument("--no-memory", action="store_true", help="skip the peak-memory subprocesses")
     p.add_argument("--memory-child", help=argparse.SUPPRESS)
     args = p.parse_args()
     ckpt = golden_checkpoint(WORK / "golden.ckpt")
-    paths = bundles(ckpt)
+    # The cache key includes the exporter's graph revision, so a stale bundle is exported again.
+    bundle = resolve_bundle(ckpt, cache=WORK / "bundles", progress=True)
     if args.memory_child:
-        memory_child(args.memory_child, ckpt, paths, args.threads)
+        memory_child(args.memory_child, ckpt, bundle, args.threads[0])
         return
 
-    load_ms = {}
-    for design, path in paths.items():
-        start = time.perf_counter()
-        OnnxPipeline(load_bundle(path), RuntimeOptions(threads=args.threads))
-        load_ms[design] = (time.perf_counter() - start) * 1e3
-    engines = {name: make_engine(name, ckpt, paths, args.threads) for name in args.engines}
+    print(f"CPU: {cpu_flags()}")
+    print(
+        f"torch {torch.__version__}, bundle {bundle.root.name} (graph revision "
+        f"{bundle.manifest['export'].get('graph_revision', 1)})"
+    )
+    start = time.perf_counter()
+    load_bundle(bundle.root)
+    OnnxPipeline(bundle, RuntimeOptions(threads=args.threads[-1]))
+    load_ms = (time.perf_counter() - start) * 1e3
+
+    engines = make_engines(["eager", "bundle"], ckpt, bundle, args.threads)
     recorded = RecordedFrames(default_frames())
-    frames = [recorded.frame(i) for i in recorded.indices[:8]]
-    noise = np.stack([noise_from_seed(i, 20, 10) for i in range(8)])
+    frames = [recorded.frame(i) for i in recorded.indices[: args.batch]]
+    noise = np.stack([noise_from_seed(i, 20, 10) for i in range(args.batch)])
+    best, stats = end_to_end_table(engines, args.runs, frames, noise)
 
-    # batch 1, interleaved
-    stats = {name: [] for name in engines}
-    for run in range(args.runs + 1):
-        for name, engine in engines.items():
-            row = end_to_end(engine, frames[:1], noise[:1])
-            if run:
-                stats[name].append(row)
-    print(f"\n### Batch 1, frame 0, {args.threads} threads: median ms over {args.runs} runs (interleaved)\n")
-    print("| engine | preprocess | encoder | transformer | diffusion | total | speed-up vs eager |")
-    print("|---|---|---|---|---|---|---|")
-    eager_total = median([r["total"] for r in stats["eager"]]) if "eager" in stats else None
-    for name, rows in stats.items():
-        med = {k: median([r[k] for r in rows]) for k in rows[0]}
-        ratio = f"{eager_total / med['total']:.2f}x" if eager_total else "-"
-        print(f"| {name} | " + " | ".join(f"{med[k]:.1f}" for k in med) + f" | {ratio} |")
+    policy = best["eager"].pipeline.policy
+    bundle_engine = best["bundle"]
+    floors1, fill = stage_floors(bundle_engine, policy, frames, noise, 1)
+    floor_table(bundle_engine, stats[bundle_engine.name], floors1, fill)
+    floors_b, _ = stage_floors(bundle_engine, policy, frames, noise, args.batch)
+    batching_table(bundle_engine, frames, noise, args.batch, max(3, args.runs // 2), floors1, floors_b)
 
-    print("\n### Throughput (frames/s, median of runs; one encoder call and one call per ONNX model per batch)\n")
-    print("| engine | " + " | ".join(f"batch {b}" for b in args.batches) + " |")
-    print("|---|" + "---|" * len(args.batches))
-    batch_runs = max(3, args.runs // 3)
-    for name, engine in engines.items():
-        cells = []
-        for b in args.batches:
-            times = [end_to_end(engine, frames[:b], noise[:b])["total"] for _ in range(batch_runs + 1)][1:]
-            cells.append(f"{b / (median(times) / 1e3):.2f}")
-        print(f"| {name} | " + " | ".join(cells) + " |")
-
-    diffusion_designs(ckpt, engines, args.runs)
-
-    print("\n### Bundle load (hash verification + sessions + encoder), ms\n")
-    for design, ms in load_ms.items():
-        print(f"- {design}: {ms:.0f} ms")
-
-    print("\n### Peak resident memory after 3 inferences (separate process per engine)\n")
-    for name in engines:
-        out = subprocess.run(
-            [sys.executable, __file__, "--memory-child", name, "--threads", str(args.threads)],
-            capture_output=True,
-            text=True,
-            check=True,
-        )
-        print(f"- {name}: {json.loads(out.stdout.strip().splitlines()[-1])['peak_rss_mb']:.0f} MB")
+    print(f"\n### 4. Bundle load (hashes + sessions + encoder): {load_ms:.0f} ms")
+    if not args.no_memory:
+        print("\nPeak resident memory after 3 inferences (separate process per engine):\n")
+        for kind in ("eager", "bundle"):
+            out = subprocess.run(
+                [sys.executable, __file__, "--memory-child", kind, "--threads", str(bundle_engine.threads)],
+                capture_output=True,
+                text=True,
+                check=True,
+            )
+            print(f"- {kind}: {json.loads(out.stdout.strip().splitlines()[-1])['peak_rss_mb']:.0f} MB")
 
 
 if __name__ == "__main__":

@@ -1,0 +1,267 @@
+"""Each stage's arithmetic as a list of matrix products, and the time sgemm alone needs for it.
+
+A stage's floor is the time the fastest sgemm on this machine (torch/MKL or ONNX Runtime's
+MLAS, measured now) takes for exactly the stage's products, run back to back with a separate
+weight matrix per layer as the stage has them, so the weights stream through the caches as
+they must in the real stage. The "hot" floor runs each shape with one weight that stays in
+cache: the rate a GEMM reaches when memory is not the limit.
+
+- diffusion: every Conv1d / ConvTranspose1d call of the U-Net over all DDIM steps, taken
+  from the eager model with forward hooks, plus the once-per-request FiLM product of the
+  readout. The step-embedding MLP and the timestep half of the FiLM are input independent
+  (computed at export), so they are not counted.
+- transformer: the encoder layers' projections, attention products and FFN for the frame's
+  token count, and the decoder's products that depend on the input (its target starts at
+  zero, so its self-attention and query are constants).
+- encoder: 2 * pairs * C_in * C_out for every sparse convolution, counting only the kernel
+  map pairs whose input voxel exists, from the frame's actual coordinates.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+
+@dataclass(frozen=True)
+class Gemm:
+    """C[batch, m, n] = A[batch, m, k] @ B[batch, k, n]; `weight` says B is a layer's parameter."""
+
+    m: int
+    k: int
+    n: int
+    batch: int = 1
+    weight: bool = True  # False: B is an activation (attention), not a parameter
+    layer: object = None  # products naming the same layer share one weight matrix
+
+    @property
+    def flops(self) -> int:
+        return 2 * self.batch * self.m * self.k * self.n
+
+
+def total_flops(gemms: Sequence[Gemm]) -> int:
+    return sum(g.flops for g in gemms)
+
+
+# ---- what each stage computes -------------------------------------------------------------
+
+
+def unet_gemms(decoder, readout: torch.Tensor, noise: torch.Tensor) -> list[Gemm]:
+    """The U-Net's convolution products over a whole chunk, recorded from one eager run."""
+    recorded: list[Gemm] = []
+
+    def conv_hook(module: nn.Module, inputs: tuple[torch.Tensor, ...], output: torch.Tensor) -> None:
+        batch, cin, length = inputs[0].shape
+        if isinstance(module, nn.ConvTranspose1d):  # every input row times [C_in, k * C_out]
+            recorded.append(Gemm(batch * length, cin, module.kernel_size[0] * module.out_channels, layer=id(module)))
+        else:
+            k = module.kernel_size[0]
+            recorded.append(Gemm(batch * output.shape[2], cin * k, module.out_channels, layer=id(module)))
+
+    handles = [
+        m.register_forward_hook(conv_hook)
+        for m in decoder.model.modules()
+        if isinstance(m, nn.Conv1d | nn.ConvTranspose1d)
+    ]
+    try:
+        with torch.inference_mode():
+            decoder.predict_action(readout, noise)
+    finally:
+        for handle in handles:
+            handle.remove()
+    step_dim = decoder.model.diffusion_step_encoder[1].in_features
+    film = [m[1] for m in decoder.model.modules() if isinstance(m, nn.Sequential) and _is_film(m)]
+    readout_width = film[0].in_features - step_dim
+    recorded.append(Gemm(readout.shape[0], readout_width, sum(lin.out_features for lin in film), layer="film"))
+    return recorded
+
+
+def _is_film(module: nn.Sequential) -> bool:
+    return len(module) == 2 and isinstance(module[0], nn.Mish) and isinstance(module[1], nn.Linear)
+
+
+def transformer_gemms(config, batch: int, tokens: int) -> list[Gemm]:
+    e, f, h = config.hidden_dim, config.dim_feedforward, config.nheads
+    d, rows = e // h, batch * tokens
+    gemms = []
+    for i in range(config.num_encoder_layers):
+        gemms += [
+            Gemm(rows, e, 2 * e, layer=(i, "qk")),  # queries and keys (same input)
+            Gemm(rows, e, e, layer=(i, "v")),
+            Gemm(tokens, d, tokens, batch * h, weight=False),  # scores
+            Gemm(tokens, tokens, d, batch * h, weight=False),  # weighted values
+            Gemm(rows, e, e, layer=(i, "out")),
+            Gemm(rows, e, f, layer=(i, "ffn1")),
+            Gemm(rows, f, e, layer=(i, "ffn2")),
+        ]
+    for i in range(config.num_decoder_layers):
+        gemms += [
+            Gemm(rows, e, h, layer=(i, "dec-scores")),  # scores against the constant query
+            Gemm(h, tokens, e, batch, weight=False),  # attention-weighted memory per head
+            Gemm(batch, e, d, h, layer=(i, "dec-v")),  # value projection of the pooled memory
+            Gemm(batch, e, e, layer=(i, "dec-out")),
+            Gemm(batch, e, f, layer=(i, "dec-ffn1")),
+            Gemm(batch, f, e, layer=(i, "dec-ffn2")),
+        ]
+    return gemms
+
+
+def encoder_gemms(encoder: nn.Module, run: Callable[[], object]) -> tuple[list[Gemm], dict[str, float]]:
+    """Products of every sparse convolution over the kernel-map pairs present, recorded while
+    `run()` drives the encoder; also how full the 3x3x3 maps are (present / all pairs)."""
+    recorded: list[Gemm] = []
+    present_total, possible_total = 0, 0
+
+    def hook(module: nn.Module, inputs: tuple, output) -> None:
+        nonlocal present_total, possible_total
+        source, k = inputs[0], module.kernel_size
+        pairs = _present_pairs(source.coords, output.coords, source.stride, k)
+        for offset, count in enumerate(pairs.tolist()):
+            if count:
+                recorded.append(Gemm(count, module.in_channels, module.out_channels, layer=(id(module), offset)))
+        if k > 1:
+            present_total += int(pairs.sum())
+            possible_total += len(output.coords) * k**3
+
+    convs = [m for m in encoder.modules() if type(m).__name__ == "SparseConv3d"]
+    handles = [m.register_forward_hook(hook) for m in convs]
+    try:
+        run()
+    finally:
+        for handle in handles:
+            handle.remove()
+    return recorded, {"map_fill": present_total / max(possible_total, 1)}
+
+
+def _present_pairs(source: torch.Tensor, target: torch.Tensor, stride: int, kernel: int) -> np.ndarray:
+    """For each kernel offset, how many target voxels find a source voxel there (ME semantics:
+    odd kernels are centred, even ones start at 0; offsets are in units of the input stride)."""
+    start = -(kernel // 2) if kernel % 2 else 0
+    axis = np.arange(start, start + kernel)
+    offsets = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3) * stride
+    src, dst = source.cpu().numpy().astype(np.int64), target.cpu().numpy().astype(np.int64)
+    keys = np.sort(_keys(src))
+    counts = np.zeros(len(offsets), dtype=np.int64)
+    for j, offset in enumerate(offsets):
+        query = dst.copy()
+        query[:, 1:] += offset
+        q = _keys(query)
+        pos = np.minimum(np.searchsorted(keys, q), len(keys) - 1)
+        counts[j] = int((keys[pos] == q).sum())
+    return counts
+
+
+def _keys(coords: np.ndarray) -> np.ndarray:
+    """(batch, x, y, z) -> one int64; 20 bits per coordinate (|c| < 2^18), batch above."""
+    if np.abs(coords[:, 1:]).max(initial=0) >= 1 << 18 or coords[:, 0].max(initial=0) >= 1 << 3:
+        raise ValueError("coordinates beyond +-2^18 or more than 8 samples: widen the key fields")
+    shifted = coords[:, 1:] + (1 << 18)
+    return (coords[:, 0] << 60) | (shifted[:, 0] << 40) | (shifted[:, 1] << 20) | shifted[:, 2]
+
+
+# ---- how long sgemm needs for them --------------------------------------------------------
+
+
+def _operands(gemms: Sequence[Gemm], hot: bool) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Inputs are shared per shape (activations are small and stay in cache); weights are one
+    array per layer (`hot=False`, as the stage streams them) or one per shape (`hot=True`)."""
+    rng = np.random.default_rng(0)
+    inputs: dict[tuple, np.ndarray] = {}
+    weights: dict[tuple, np.ndarray] = {}
+    out = []
+    for g in gemms:
+        a = inputs.setdefault((g.batch, g.m, g.k), rng.standard_normal((g.batch, g.m, g.k)).astype(np.float32))
+        shape = (g.batch, g.k, g.n)
+        key = (shape,) if hot or not g.weight else (shape, g.layer)
+        b = weights.setdefault(key, (rng.standard_normal(shape) * 0.02).astype(np.float32))
+        out.append((a, b))
+    return out
+
+
+def torch_ms(operands: list[tuple[np.ndarray, np.ndarray]], threads: int, repeats: int) -> float:
+    torch.set_num_threads(threads)
+    pairs = [
+        (torch.from_numpy(a[0] if len(a) == 1 else a), torch.from_numpy(b[0] if len(b) == 1 else b))
+        for a, b in operands
+    ]
+
+    def once() -> None:
+        for a, b in pairs:
+            torch.matmul(a, b)
+
+    return _median_ms(once, repeats)
+
+
+def ort_ms(operands: list[tuple[np.ndarray, np.ndarray]], threads: int, repeats: int) -> float:
+    """The same products as one ONNX Runtime graph of independent MatMuls (weights as initializers)."""
+    import onnxruntime as ort
+    from onnx import TensorProto, helper, numpy_helper
+
+    nodes, inputs, outputs, inits, feed = [], [], [], [], {}
+    names: dict[int, str] = {}
+    for i, (a, b) in enumerate(operands):
+        for array, prefix, store in ((a, "x", None), (b, "w", inits)):
+            if id(array) not in names:
+                names[id(array)] = f"{prefix}{len(names)}"
+                value = array[0] if len(array) == 1 else array
+                if store is None:
+                    feed[names[id(array)]] = value
+                    inputs.append(helper.make_tensor_value_info(names[id(array)], TensorProto.FLOAT, list(value.shape)))
+                else:
+                    store.append(numpy_helper.from_array(value, names[id(array)]))
+        nodes.append(helper.make_node("MatMul", [names[id(a)], names[id(b)]], [f"y{i}"]))
+        outputs.append(helper.make_tensor_value_info(f"y{i}", TensorProto.FLOAT, None))
+    model = helper.make_model(
+        helper.make_graph(nodes, "gemms", inputs, outputs, inits), opset_imports=[helper.make_opsetid("", 17)]
+    )
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    options.inter_op_num_threads = 1
+    session = ort.InferenceSession(model.SerializeToString(), options, providers=["CPUExecutionProvider"])
+    return _median_ms(lambda: session.run(None, feed), repeats)
+
+
+def _median_ms(fn: Callable[[], object], repeats: int) -> float:
+    fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - start) * 1e3)
+    return float(np.median(times))
+
+
+@dataclass(frozen=True)
+class Floor:
+    gflop: float
+    ms: float  # fastest engine, each layer's own weight (streamed as in the stage)
+    engine: str
+    hot_ms: float  # fastest engine, one weight per shape (stays in cache)
+
+    @property
+    def rate(self) -> float:
+        """GFLOP/s."""
+        return self.gflop / self.ms * 1e3
+
+    @property
+    def hot_rate(self) -> float:
+        return self.gflop / self.hot_ms * 1e3
+
+
+ENGINES: dict[str, Callable[[list[tuple[np.ndarray, np.ndarray]], int, int], float]] = {
+    "torch": torch_ms,
+    "onnxruntime": ort_ms,
+}
+
+
+def floor(gemms: Sequence[Gemm], threads: int, repeats: int = 5) -> Floor:
+    streamed, hot = _operands(gemms, hot=False), _operands(gemms, hot=True)
+    timed = {name: fn(streamed, threads, repeats) for name, fn in ENGINES.items()}
+    hot_ms = min(fn(hot, threads, repeats) for fn in ENGINES.values())
+    engine = min(timed, key=timed.__getitem__)
+    return Floor(gflop=total_flops(gemms) / 1e9, ms=timed[engine], engine=engine, hot_ms=hot_ms)
