@@ -167,7 +167,10 @@ def _keys(coords: np.ndarray) -> np.ndarray:
 # ---- how long sgemm needs for them --------------------------------------------------------
 
 
-def _operands(gemms: Sequence[Gemm], hot: bool) -> list[tuple[np.ndarray, np.ndarray]]:
+Operands = list[tuple[np.ndarray, np.ndarray, bool]]  # A, B, B is a parameter
+
+
+def _operands(gemms: Sequence[Gemm], hot: bool) -> Operands:
     """Inputs are shared per shape (activations are small and stay in cache); weights are one
     array per layer (`hot=False`, as the stage streams them) or one per shape (`hot=True`)."""
     rng = np.random.default_rng(0)
@@ -179,36 +182,38 @@ def _operands(gemms: Sequence[Gemm], hot: bool) -> list[tuple[np.ndarray, np.nda
         shape = (g.batch, g.k, g.n)
         key = (shape,) if hot or not g.weight else (shape, g.layer)
         b = weights.setdefault(key, (rng.standard_normal(shape) * 0.02).astype(np.float32))
-        out.append((a, b))
+        out.append((a, b, g.weight))
     return out
 
 
-def torch_ms(operands: list[tuple[np.ndarray, np.ndarray]], threads: int, repeats: int) -> float:
-    torch.set_num_threads(threads)
-    pairs = [
-        (torch.from_numpy(a[0] if len(a) == 1 else a), torch.from_numpy(b[0] if len(b) == 1 else b))
-        for a, b in operands
-    ]
+def _squeeze(array: np.ndarray) -> np.ndarray:
+    return array[0] if len(array) == 1 else array
+
+
+def torch_runner(operands: Operands, threads: int) -> Callable[[], None]:
+    pairs = [(torch.from_numpy(_squeeze(a)), torch.from_numpy(_squeeze(b))) for a, b, _ in operands]
 
     def once() -> None:
+        torch.set_num_threads(threads)
         for a, b in pairs:
             torch.matmul(a, b)
 
-    return _median_ms(once, repeats)
+    return once
 
 
-def ort_ms(operands: list[tuple[np.ndarray, np.ndarray]], threads: int, repeats: int) -> float:
-    """The same products as one ONNX Runtime graph of independent MatMuls (weights as initializers)."""
+def ort_runner(operands: Operands, threads: int) -> Callable[[], None]:
+    """The same products as one ONNX Runtime graph of independent MatMuls: parameters are
+    initializers (pre-packed, as the bundle's weights are); session options as the bundle's."""
     import onnxruntime as ort
     from onnx import TensorProto, helper, numpy_helper
 
     nodes, inputs, outputs, inits, feed = [], [], [], [], {}
     names: dict[int, str] = {}
-    for i, (a, b) in enumerate(operands):
-        for array, prefix, store in ((a, "x", None), (b, "w", inits)):
+    for i, (a, b, parameter) in enumerate(operands):
+        for array, prefix, store in ((a, "x", None), (b, "w", inits if parameter else None)):
             if id(array) not in names:
                 names[id(array)] = f"{prefix}{len(names)}"
-                value = array[0] if len(array) == 1 else array
+                value = _squeeze(array)
                 if store is None:
                     feed[names[id(array)]] = value
                     inputs.append(helper.make_tensor_value_info(names[id(array)], TensorProto.FLOAT, list(value.shape)))
@@ -222,18 +227,12 @@ def ort_ms(operands: list[tuple[np.ndarray, np.ndarray]], threads: int, repeats:
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads
     options.inter_op_num_threads = 1
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     session = ort.InferenceSession(model.SerializeToString(), options, providers=["CPUExecutionProvider"])
-    return _median_ms(lambda: session.run(None, feed), repeats)
+    return lambda: session.run(None, feed)
 
 
-def _median_ms(fn: Callable[[], object], repeats: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append((time.perf_counter() - start) * 1e3)
-    return float(np.median(times))
+ENGINES: dict[str, Callable[[Operands, int], Callable[[], None]]] = {"torch": torch_runner, "onnxruntime": ort_runner}
 
 
 @dataclass(frozen=True)
@@ -253,15 +252,33 @@ class Floor:
         return self.gflop / self.hot_ms * 1e3
 
 
-ENGINES: dict[str, Callable[[list[tuple[np.ndarray, np.ndarray]], int, int], float]] = {
-    "torch": torch_ms,
-    "onnxruntime": ort_ms,
-}
+class FloorTimer:
+    """Runs a stage's products alone, each engine with weights streamed (one per layer, as in
+    the stage) and hot (one per shape, stays in cache); call `once()` between runs of the stage
+    itself so that both see the same machine, then read `result()`."""
 
+    def __init__(self, gemms: Sequence[Gemm], threads: int):
+        self.gflop = total_flops(gemms) / 1e9
+        streamed, hot = _operands(gemms, hot=False), _operands(gemms, hot=True)
+        self.runners = {
+            (engine, mode): make(operands, threads)
+            for engine, make in ENGINES.items()
+            for mode, operands in (("streamed", streamed), ("hot", hot))
+        }
+        self.times: dict[tuple[str, str], list[float]] = {key: [] for key in self.runners}
+        for run in self.runners.values():
+            run()  # warm-up: ONNX Runtime pre-packs on the first run
 
-def floor(gemms: Sequence[Gemm], threads: int, repeats: int = 5) -> Floor:
-    streamed, hot = _operands(gemms, hot=False), _operands(gemms, hot=True)
-    timed = {name: fn(streamed, threads, repeats) for name, fn in ENGINES.items()}
-    hot_ms = min(fn(hot, threads, repeats) for fn in ENGINES.values())
-    engine = min(timed, key=timed.__getitem__)
-    return Floor(gflop=total_flops(gemms) / 1e9, ms=timed[engine], engine=engine, hot_ms=hot_ms)
+    def once(self, modes: tuple[str, ...] = ("streamed", "hot")) -> None:
+        for key, run in self.runners.items():
+            if key[1] in modes:
+                start = time.perf_counter()
+                run()
+                self.times[key].append((time.perf_counter() - start) * 1e3)
+
+    def result(self) -> Floor:
+        medians = {key: float(np.median(t)) for key, t in self.times.items() if t}
+        streamed = {engine: ms for (engine, mode), ms in medians.items() if mode == "streamed"}
+        hot = [ms for (_, mode), ms in medians.items() if mode == "hot"]
+        engine = min(streamed, key=streamed.__getitem__)
+        return Floor(self.gflop, streamed[engine], engine, min(hot) if hot else float("nan"))

@@ -9,11 +9,11 @@ reported, so the ratios are fair on a shared, noisy machine. Prints the CPU and 
    eager and bundle at every thread count, per stage; the best thread count of each and the
    bundle's total as a share of eager's.
 2. Floors: each model stage's arithmetic, the sgemm rate this machine reaches on exactly those
-   products right now, the floor that gives and the bundle's measured / floor (floors.py says
-   what is counted).
+   products, the floor that gives and the bundle's measured / floor (floors.py says what is
+   counted). The products run alone interleaved with the stages, so both see the same load.
 3. Batching: bundle frames/s at batch 1 and --batch, for the model stages (what a server batch
    runs; preprocessing happens per request as frames arrive) and end to end, against the
-   ceiling that the same products give sgemm.
+   ceiling that the same products give sgemm (also interleaved).
 4. Bundle load time and peak memory (one subprocess per engine).
 """
 
@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from common import cpu_flags, default_frames, golden_checkpoint, median
-from floors import Floor, encoder_gemms, floor, transformer_gemms, unet_gemms
+from floors import Floor, FloorTimer, Gemm, encoder_gemms, transformer_gemms, unet_gemms
 from rise_serve.export.bundle import Bundle, load_bundle
 from rise_serve.export.cache import resolve_bundle
 from rise_serve.export.runtime import OnnxPipeline, RuntimeOptions
@@ -86,7 +86,7 @@ def interleaved(engines: list[Engine], runs: int, frames, noise, clouds=None) ->
     return {name: medians(r) for name, r in rows.items()}
 
 
-def end_to_end_table(engines: list[Engine], runs: int, frames, noise) -> tuple[dict[str, Engine], dict]:
+def end_to_end_table(engines: list[Engine], runs: int, frames, noise) -> dict[str, Engine]:
     stats = interleaved(engines, runs, frames[:1], noise[:1])
     best = {}
     for kind in ("eager", "bundle"):
@@ -106,67 +106,87 @@ def end_to_end_table(engines: list[Engine], runs: int, frames, noise) -> tuple[d
         f"\nBest of each: bundle {b['total']:.1f} ms = {100 * b['total'] / ea['total']:.0f} % of eager "
         f"{ea['total']:.1f} ms ({ea['total'] / b['total']:.2f}x); target <= 30 %."
     )
-    return best, stats
+    return best
 
 
-def stage_floors(bundle_engine: Engine, policy, frames, noise, batch: int) -> tuple[dict[str, Floor], float]:
-    """Floors of the three model stages for the first `batch` frames, at the engine's threads."""
-    pipeline = bundle_engine.pipeline
-    clouds = [pipeline.prepare(f) for f in frames[:batch]]
+def stage_gemms(engine: Engine, policy, clouds, noise) -> tuple[dict[str, list[Gemm]], float]:
+    """Each model stage's products for these clouds, and how full the encoder's 3x3x3 maps are."""
     tokens = {}
 
     def drive() -> None:
-        out = pipeline.run(clouds, noise[:batch])
-        tokens["max"] = max(c.num_tokens for c in out.chunks)
+        tokens["max"] = engine.run([], noise, clouds)["tokens"]
 
-    torch.set_num_threads(bundle_engine.threads)
-    encoder, fill = encoder_gemms(pipeline.encoder, drive)
+    encoder, fill = encoder_gemms(engine.pipeline.encoder, drive)
+    batch = len(clouds)
     readout = torch.randn(batch, policy.config.hidden_dim)
-    gemms = {
+    return {
         "encoder": encoder,
-        "transformer": transformer_gemms(policy.config, batch, tokens["max"]),
+        "transformer": transformer_gemms(policy.config, batch, int(tokens["max"])),
         "diffusion": unet_gemms(policy.action_decoder, readout, torch.from_numpy(noise[:batch])),
-    }
-    return {name: floor(g, bundle_engine.threads) for name, g in gemms.items()}, fill["map_fill"]
+    }, fill["map_fill"]
 
 
-def floor_table(bundle_engine: Engine, measured: dict[str, float], floors: dict[str, Floor], fill: float) -> None:
-    print(f"\n### 2. Model stages against their floors, batch 1, {bundle_engine.threads} thread(s)\n")
+def floor_table(engine: Engine, policy, frames, noise, runs: int) -> dict[str, Floor]:
+    """The model stages at batch 1, run interleaved with their products run alone."""
+    clouds = [engine.pipeline.prepare(frames[0])]
+    gemms, fill = stage_gemms(engine, policy, clouds, noise[:1])
+    timers = {name: FloorTimer(g, engine.threads) for name, g in gemms.items()}
+    stage_ms: dict[str, list[float]] = {name: [] for name in timers}
+    for run in range(runs + 1):
+        row = engine.run([], noise[:1], clouds)
+        for name, timer in timers.items():
+            timer.once()
+            if run:
+                stage_ms[name].append(row[name])
+    floors = {name: timer.result() for name, timer in timers.items()}
+    print(f"\n### 2. Model stages against their floors, batch 1, {engine.threads} thread(s), {runs} interleaved runs\n")
     print(
         "| stage | GFLOP | sgemm GFLOP/s on these products (engine) | floor ms | bundle ms | measured / floor "
         "| target | hot-cache sgemm GFLOP/s | measured / hot floor |"
     )
     print("|---|---|---|---|---|---|---|---|---|")
     for name, f in floors.items():
-        ms = measured[name]
+        ms = median(stage_ms[name])
         print(
             f"| {name} | {f.gflop:.3f} | {f.rate:.0f} ({f.engine}) | {f.ms:.1f} | {ms:.1f} | "
             f"{ms / f.ms:.2f} | <= {TARGETS[name]:.1f} | {f.hot_rate:.0f} | {ms / f.hot_ms:.2f} |"
         )
     print(f"\nThe encoder's 3x3x3 kernel maps are {100 * fill:.0f} % full (pairs present / output voxels x 27).")
+    return floors
 
 
-def batching_table(engine: Engine, frames, noise, batch: int, runs: int, floors1, floors_b) -> None:
+def batching_table(engine: Engine, policy, frames, noise, batch: int, runs: int) -> None:
+    """Batch 1 against `batch`, model stages and end to end, interleaved with the products alone."""
     clouds = [engine.pipeline.prepare(f) for f in frames[:batch]]
-    model, e2e = {}, {}
-    for size in (1, batch):
-        times, full = [], []
-        for run in range(runs + 1):
-            t = engine.run(frames[:size], noise[:size], clouds[:size])["total"]
+    sizes = (1, batch)
+    timers = {}
+    for size in sizes:
+        gemms, _ = stage_gemms(engine, policy, clouds[:size], noise[:size])
+        timers[size] = [FloorTimer(g, engine.threads) for g in gemms.values()]
+    model: dict[int, list[float]] = {size: [] for size in sizes}
+    e2e: dict[int, list[float]] = {size: [] for size in sizes}
+    for run in range(runs + 1):
+        for size in sizes:
+            t = engine.run([], noise[:size], clouds[:size])["total"]
             f = engine.run(frames[:size], noise[:size])["total"]
+            for timer in timers[size]:
+                timer.once(modes=("streamed",))
             if run:
-                times.append(t)
-                full.append(f)
-        model[size] = size / (median(times) / 1e3)
-        e2e[size] = size / (median(full) / 1e3)
-    ceiling = batch * sum(f.ms for f in floors1.values()) / sum(f.ms for f in floors_b.values())
-    ratio = model[batch] / model[1]
-    print(f"\n### 3. Batching, bundle, {engine.threads} thread(s): frames/s (median of {runs} runs)\n")
+                model[size].append(t)
+                e2e[size].append(f)
+    fps = {size: size / (median(model[size]) / 1e3) for size in sizes}
+    fps_e2e = {size: size / (median(e2e[size]) / 1e3) for size in sizes}
+    floor_ms = {size: sum(t.result().ms for t in timers[size]) for size in sizes}
+    ceiling = batch * floor_ms[1] / floor_ms[batch]
+    ratio = fps[batch] / fps[1]
+    print(f"\n### 3. Batching, bundle, {engine.threads} thread(s): frames/s, median of {runs} interleaved runs\n")
     print(f"| measured | batch 1 | batch {batch} | batch {batch} / batch 1 |")
     print("|---|---|---|---|")
-    print(f"| model stages (encoder + transformer + diffusion) | {model[1]:.2f} | {model[batch]:.2f} | {ratio:.2f}x |")
-    print(f"| end to end, preprocessing included | {e2e[1]:.2f} | {e2e[batch]:.2f} | {e2e[batch] / e2e[1]:.2f}x |")
-    print(f"| sgemm alone on the same products (ceiling) | | | {ceiling:.2f}x |")
+    print(f"| model stages (encoder + transformer + diffusion) | {fps[1]:.2f} | {fps[batch]:.2f} | {ratio:.2f}x |")
+    e2e_ratio = fps_e2e[batch] / fps_e2e[1]
+    print(f"| end to end, preprocessing included | {fps_e2e[1]:.2f} | {fps_e2e[batch]:.2f} | {e2e_ratio:.2f}x |")
+    sgemm = {size: size / (floor_ms[size] / 1e3) for size in sizes}
+    print(f"| sgemm alone on the same products (ceiling) | {sgemm[1]:.2f} | {sgemm[batch]:.2f} | {ceiling:.2f}x |")
     print(
         f"\nModel stages reach {ratio:.2f}x = {100 * ratio / ceiling:.0f} % of the {ceiling:.2f}x sgemm ceiling "
         "(target 1.6x)."
@@ -226,14 +246,12 @@ def main() -> None:
     recorded = RecordedFrames(default_frames())
     frames = [recorded.frame(i) for i in recorded.indices[: args.batch]]
     noise = np.stack([noise_from_seed(i, 20, 10) for i in range(args.batch)])
-    best, stats = end_to_end_table(engines, args.runs, frames, noise)
+    best = end_to_end_table(engines, args.runs, frames, noise)
 
     policy = best["eager"].pipeline.policy
     bundle_engine = best["bundle"]
-    floors1, fill = stage_floors(bundle_engine, policy, frames, noise, 1)
-    floor_table(bundle_engine, stats[bundle_engine.name], floors1, fill)
-    floors_b, _ = stage_floors(bundle_engine, policy, frames, noise, args.batch)
-    batching_table(bundle_engine, frames, noise, args.batch, max(3, args.runs // 2), floors1, floors_b)
+    floor_table(bundle_engine, policy, frames, noise, args.runs)
+    batching_table(bundle_engine, policy, frames, noise, args.batch, max(3, args.runs // 2))
 
     print(f"\n### 4. Bundle load (hashes + sessions + encoder): {load_ms:.0f} ms")
     if not args.no_memory:

@@ -31,6 +31,8 @@ def _session(path, options: RuntimeOptions):
     so.inter_op_num_threads = 1
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    # Two sessions and torch's pool share the cores; a spinning pool steals them from the next stage.
+    so.add_session_config_entry("session.intra_op.allow_spinning", "1" if options.spin else "0")
     return ort.InferenceSession(str(path), so, providers=options.ort_providers())
 
 

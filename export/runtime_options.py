@@ -33,6 +33,11 @@ class RuntimeOptions:
         "ONNX Runtime providers in priority order; none given: chosen from --device", (), choices=tuple(_PROVIDERS)
     )
     preprocess: str = option(PREPROCESS_HELP, DEFAULT_PREPROCESS, choices=tuple(PREPROCESSORS))
+    spin: bool = option(
+        "let ONNX Runtime's worker threads busy-wait between operators: slightly lower latency on cores nothing "
+        "else uses, several times higher when other processes or the encoder's threads share them",
+        False,
+    )
 
     def __post_init__(self) -> None:
         if self.device not in DEVICES:

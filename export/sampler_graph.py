@@ -51,6 +51,7 @@ class _Linear:
     pad: int
     width: int  # taps * in
     out_len: int
+    out_channels: int
 
 
 @dataclass(frozen=True)
@@ -100,9 +101,8 @@ class _Writer:
         if k > 1 or pad or stride > 1:
             rows = np.arange(out_len)[:, None] * stride + np.arange(k)[None, :]
             taps = self.g.weight(rows.astype(np.int64), "taps")
-        return _Linear(
-            self.g.weight(weight), self.g.weight(_array(conv.bias), "b"), taps, pad, k * conv.in_channels, out_len
-        )
+        bias = self.g.weight(_array(conv.bias), "b")
+        return _Linear(self.g.weight(weight), bias, taps, pad, k * conv.in_channels, out_len, conv.out_channels)
 
     def _upsample(self, conv: nn.ConvTranspose1d, length: int) -> _Linear:
         """ConvTranspose1d(C, C, 4, stride 2, padding 1): out[2j] = x[j] W1 + x[j-1] W3 and
@@ -122,6 +122,7 @@ class _Writer:
             1,
             3 * conv.in_channels,
             length,
+            conv.out_channels,
         )
 
     def _norm(self, norm: nn.GroupNorm) -> _Norm:
@@ -190,9 +191,9 @@ class _Writer:
         for first, second, sample, length in self.up:
             x = g.op("Concat", x, skips.pop(), axis=2)
             x = self.residual(second, self.residual(first, x, *next(film)), *next(film))
-            if sample:
-                channels = sample.width // 3
-                x = g.op("Reshape", self.linear(sample, x), g.const([-1, 2 * length, channels], np.int64))
+            if sample:  # [B, T, even | odd] -> [B, 2T, C]
+                interleave = g.const([-1, 2 * length, sample.out_channels], np.int64)
+                x = g.op("Reshape", self.linear(sample, x), interleave)
         return self.linear(self.last, self.conv_block(self.head, x))
 
     def ddim_step(self, index: int, sample: str, eps: str) -> str:

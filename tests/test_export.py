@@ -43,6 +43,12 @@ def test_manifest_describes_the_model(golden_bundle, golden_ckpt):
     assert len(m["parity"]["cases"]) >= 3
 
 
+def test_worker_threads_do_not_spin_by_default(onnx_pipeline):
+    # a spinning pool keeps a core busy after its stage and slows the next one on shared cores
+    for session in (onnx_pipeline.transformer, onnx_pipeline.diffusion):
+        assert session.get_session_options().get_session_config_entry("session.intra_op.allow_spinning") == "0"
+
+
 def test_unrolled_graph_shares_weights(golden_bundle):
     # 20 U-Net evaluations in one graph must not store 20 copies of its 19.6 M parameters.
     size = (golden_bundle.root / "diffusion.onnx").stat().st_size
