@@ -34,11 +34,11 @@ from .bundle import (
     sha256_file,
     write_manifest,
 )
-from .graphs import UnetStepGraph
+from .graphs import TransformerGraph, UnetStepGraph
 from .parity import PARITY_TOLERANCE, parity_report
 from .sampler_graph import sampler_graph
 from .settings import ExportSettings
-from .transformer_graph import transformer_graph
+from .transformer_graph import is_writable, transformer_graph
 
 
 class ExportError(RuntimeError):
@@ -91,6 +91,27 @@ def _export_onnx(
         )
 
 
+def _export_transformer(policy, path: Path, opset: int) -> None:
+    """Trace the transformer (for configurations the graph writer does not cover)."""
+    batch, tokens, width = 2, 40, policy.config.hidden_dim  # batch > 1 so nothing specialises on size 1
+    mask = torch.zeros(batch, tokens, dtype=torch.bool)
+    mask[1, tokens // 2 :] = True
+    _export_onnx(
+        TransformerGraph(policy),
+        (torch.randn(batch, tokens, width), torch.randn(batch, tokens, width), mask),
+        path,
+        ["tokens", "pos", "padding_mask"],
+        ["readout"],
+        {
+            "tokens": {0: "batch", 1: "tokens"},
+            "pos": {0: "batch", 1: "tokens"},
+            "padding_mask": {0: "batch", 1: "tokens"},
+            "readout": {0: "batch"},
+        },
+        opset,
+    )
+
+
 def export_bundle(
     checkpoint: str | Path, out: str | Path, settings: ExportSettings | None = None, progress: bool = False
 ) -> Bundle:
@@ -116,8 +137,11 @@ def export_bundle(
                 torch.save(rest, work / TORCH_FILE)
             config = policy.config
             with bar.stage("exporting transformer"):
-                graph = transformer_graph(policy.transformer, policy.readout_embed.weight, settings.opset)
-                onnx.save(graph, work / TRANSFORMER_FILE)
+                if is_writable(policy.transformer):
+                    graph = transformer_graph(policy.transformer, policy.readout_embed.weight, settings.opset)
+                    onnx.save(graph, work / TRANSFORMER_FILE)
+                else:
+                    _export_transformer(policy, work / TRANSFORMER_FILE, settings.opset)
             with bar.stage(f"exporting diffusion ({settings.design})"):
                 diffusion_file = DIFFUSION_FILES[settings.design]
                 if settings.design == "unrolled":

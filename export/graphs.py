@@ -1,7 +1,8 @@
 """The exportable pieces of RISE traced from torch: small nn.Modules with plain tensor inputs and outputs.
 
-The shipped diffusion graph is written directly instead (`sampler_graph`); `SamplerGraph`
-traces the model's own sampler, for comparison with it.
+The shipped graphs are written directly (`transformer_graph`, `sampler_graph`); these are
+traced for the U-Net step design, for transformers the writer does not cover (more than one
+decoder layer), and for comparison (`SamplerGraph`: the model's own sampler as traced).
 """
 
 from __future__ import annotations

@@ -114,9 +114,8 @@ class _Writer:
         values = g.op("Reshape", values, g.const([-1, 1, self.width], np.int64))  # [B, 1, H * D]
         values = g.op("Add", values, g.weight(_array(attn.in_proj_bias)[2 * self.width :], "b"))
         cross = self.linear(values, _array(attn.out_proj.weight), _array(attn.out_proj.bias))
-        tgt_name = g.op("Add", g.weight(_array(tgt[0]), "target"), cross)  # [B, 1, C]
-        tgt_name = self.layer_norm(tgt_name, layer.norm2)
-        return self.layer_norm(g.op("Add", tgt_name, self.ffn(layer, tgt_name)), layer.norm3)
+        out = self.layer_norm(g.op("Add", g.weight(_array(tgt[0]), "target"), cross), layer.norm2)  # [B, 1, C]
+        return self.layer_norm(g.op("Add", out, self.ffn(layer, out)), layer.norm3)
 
 
 def _attention_query(attn: MultiheadAttention, query: torch.Tensor) -> np.ndarray:
@@ -127,10 +126,15 @@ def _attention_query(attn: MultiheadAttention, query: torch.Tensor) -> np.ndarra
     return _array(q.reshape(attn.num_heads, attn.head_dim))
 
 
+def is_writable(transformer: Transformer) -> bool:
+    """The decoder rewrite assumes RISE's single decoder layer (its input is then a constant)."""
+    return len(transformer.decoder.layers) == 1
+
+
 def transformer_graph(transformer: Transformer, query_embed: torch.Tensor, opset: int) -> onnx.ModelProto:
     """The readout transformer as one ONNX model: tokens, pos, padding_mask -> readout."""
-    if len(transformer.decoder.layers) != 1:
-        raise ValueError("the written transformer graph supports exactly one decoder layer (RISE's configuration)")
+    if not is_writable(transformer):
+        raise ValueError("the written transformer graph needs exactly one decoder layer (RISE's configuration)")
     g = GraphBuilder("rise_transformer")
     writer = _Writer(g, transformer)
     width = writer.width

@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from rise_serve.export.sampler_graph import sampler_graph
-from rise_serve.export.transformer_graph import transformer_graph
+from rise_serve.export.transformer_graph import is_writable, transformer_graph
 from rise_serve.model.ddim import DDIMSchedule
 from rise_serve.model.diffusion import DDIMSampler
 from rise_serve.model.transformer import Transformer
@@ -97,3 +97,12 @@ def test_transformer_graph_matches_the_model_with_padding():
     # the same sample alone, without its padding, gives the same readout
     alone = session(model).run(None, {k: v[2:3, :2] for k, v in feed.items()})[0]
     np.testing.assert_allclose(alone, expected[2:3], atol=2e-5, rtol=0)
+
+
+def test_transformers_the_writer_does_not_cover_are_recognised():
+    # rise-export traces these instead (the decoder rewrite needs a constant decoder input)
+    two = Transformer(d_model=32, nhead=4, num_encoder_layers=1, num_decoder_layers=2, dim_feedforward=64)
+    assert not is_writable(two)
+    with pytest.raises(ValueError, match="one decoder layer"):
+        transformer_graph(two, torch.randn(1, 32), opset=17)
+    assert is_writable(Transformer(d_model=32, nhead=4, num_encoder_layers=1, num_decoder_layers=1))
