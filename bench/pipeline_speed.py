@@ -156,40 +156,45 @@ def floor_table(engine: Engine, policy, frames, noise, runs: int) -> dict[str, F
 
 
 def batching_table(engine: Engine, policy, frames, noise, batch: int, runs: int) -> None:
-    """Batch 1 against `batch`, model stages and end to end, interleaved with the products alone."""
+    """Batch 1 against `batch`, per stage and end to end, interleaved with the products alone."""
     clouds = [engine.pipeline.prepare(f) for f in frames[:batch]]
     sizes = (1, batch)
     timers = {}
     for size in sizes:
         gemms, _ = stage_gemms(engine, policy, clouds[:size], noise[:size])
-        timers[size] = [FloorTimer(g, engine.threads) for g in gemms.values()]
-    model: dict[int, list[float]] = {size: [] for size in sizes}
+        timers[size] = {name: FloorTimer(g, engine.threads) for name, g in gemms.items()}
+    model: dict[int, list[dict[str, float]]] = {size: [] for size in sizes}
     e2e: dict[int, list[float]] = {size: [] for size in sizes}
     for run in range(runs + 1):
         for size in sizes:
-            t = engine.run([], noise[:size], clouds[:size])["total"]
-            f = engine.run(frames[:size], noise[:size])["total"]
-            for timer in timers[size]:
+            row = engine.run([], noise[:size], clouds[:size])
+            full = engine.run(frames[:size], noise[:size])["total"]
+            for timer in timers[size].values():
                 timer.once(modes=("streamed",))
             if run:
-                model[size].append(t)
-                e2e[size].append(f)
-    fps = {size: size / (median(model[size]) / 1e3) for size in sizes}
-    fps_e2e = {size: size / (median(e2e[size]) / 1e3) for size in sizes}
-    floor_ms = {size: sum(t.result().ms for t in timers[size]) for size in sizes}
-    ceiling = batch * floor_ms[1] / floor_ms[batch]
-    ratio = fps[batch] / fps[1]
-    print(f"\n### 3. Batching, bundle, {engine.threads} thread(s): frames/s, median of {runs} interleaved runs\n")
-    print(f"| measured | batch 1 | batch {batch} | batch {batch} / batch 1 |")
-    print("|---|---|---|---|")
-    print(f"| model stages (encoder + transformer + diffusion) | {fps[1]:.2f} | {fps[batch]:.2f} | {ratio:.2f}x |")
-    e2e_ratio = fps_e2e[batch] / fps_e2e[1]
-    print(f"| end to end, preprocessing included | {fps_e2e[1]:.2f} | {fps_e2e[batch]:.2f} | {e2e_ratio:.2f}x |")
-    sgemm = {size: size / (floor_ms[size] / 1e3) for size in sizes}
-    print(f"| sgemm alone on the same products (ceiling) | {sgemm[1]:.2f} | {sgemm[batch]:.2f} | {ceiling:.2f}x |")
+                model[size].append(row)
+                e2e[size].append(full)
+    med = {size: medians(model[size]) for size in sizes}
+    floor_ms = {size: {name: t.result().ms for name, t in timers[size].items()} for size in sizes}
+    print(f"\n### 3. Batching, bundle, {engine.threads} thread(s): median of {runs} interleaved runs\n")
+    print(f"| | ms per frame, batch 1 | ms per frame, batch {batch} | speed-up | sgemm alone on the same products |")
+    print("|---|---|---|---|---|")
+
+    def row(label: str, one: float, many: float, floor_one: float | None, floor_many: float | None) -> float:
+        ceiling = f"{floor_one / floor_many * batch:.2f}x" if floor_one else ""
+        speedup = one / (many / batch)
+        print(f"| {label} | {one:.1f} | {many / batch:.1f} | {speedup:.2f}x | {ceiling} |")
+        return speedup
+
+    for name in ("encoder", "transformer", "diffusion"):
+        row(name, med[1][name], med[batch][name], floor_ms[1][name], floor_ms[batch][name])
+    floors1, floors_b = sum(floor_ms[1].values()), sum(floor_ms[batch].values())
+    ratio = row("model stages (a server batch)", med[1]["total"], med[batch]["total"], floors1, floors_b)
+    row("end to end, preprocessing included", median(e2e[1]), median(e2e[batch]), None, None)
+    ceiling = batch * floors1 / floors_b
     print(
-        f"\nModel stages reach {ratio:.2f}x = {100 * ratio / ceiling:.0f} % of the {ceiling:.2f}x sgemm ceiling "
-        "(target 1.6x)."
+        f"\nBundle frames/s at batch {batch} over batch 1 (model stages): {ratio:.2f}x = {100 * ratio / ceiling:.0f} % "
+        f"of the {ceiling:.2f}x that sgemm alone gets from batching the same products (target 1.6x)."
     )
 
 
