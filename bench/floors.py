@@ -1,10 +1,12 @@
 """Each stage's arithmetic as a list of matrix products, and the time sgemm alone needs for it.
 
-A stage's floor is the time the fastest sgemm on this machine (torch/MKL or ONNX Runtime's
-MLAS, measured now) takes for exactly the stage's products, run back to back with a separate
-weight matrix per layer as the stage has them, so the weights stream through the caches as
-they must in the real stage. The "hot" floor runs each shape with one weight that stays in
-cache: the rate a GEMM reaches when memory is not the limit.
+A stage's floor is the time the faster of two sgemm implementations (torch.matmul, i.e. MKL,
+and ONNX Runtime's MLAS MatMul with pre-packed weights) takes for exactly the stage's
+products, run back to back with a separate weight matrix per layer as the stage has them, so
+the weights stream through the caches as they must in the real stage (the U-Net reads its
+56 MB of convolution weights once per DDIM step). The "hot" floor shares one weight matrix
+per shape, far fewer distinct bytes: the rate these shapes reach when the weights stay in
+cache, which no fp32 implementation of the stage can have at batch 1.
 
 - diffusion: every Conv1d / ConvTranspose1d call of the U-Net over all DDIM steps, taken
   from the eager model with forward hooks, plus the once-per-request FiLM product of the
@@ -13,8 +15,9 @@ cache: the rate a GEMM reaches when memory is not the limit.
 - transformer: the encoder layers' projections, attention products and FFN for the frame's
   token count, and the decoder's products that depend on the input (its target starts at
   zero, so its self-attention and query are constants).
-- encoder: 2 * pairs * C_in * C_out for every sparse convolution, counting only the kernel
-  map pairs whose input voxel exists, from the frame's actual coordinates.
+- encoder: for every sparse convolution and kernel offset, one [pairs, C_in] x [C_in, C_out]
+  product over the kernel-map pairs whose input voxel exists, counted from the frame's actual
+  coordinates (independently of how model/sparse builds its maps).
 """
 
 from __future__ import annotations
