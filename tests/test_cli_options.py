@@ -173,7 +173,7 @@ def test_other_flags_keep_their_meaning(tmp_path):
 def test_bad_values_are_refused_with_the_dataclass_reason(tmp_path, capsys):
     out = tmp_path / "o.npz"
     assert infer_cli.main(["--ckpt", "a", "--out", str(out), "--frames", "f", "--opset", "3"]) == 2
-    assert "opset must be between 13 and 20" in capsys.readouterr().err
+    assert "opset must be between 17 and 20" in capsys.readouterr().err
     with pytest.raises(SystemExit) as stop:
         infer_cli.build_parser().parse_args(["--ckpt", "a", "--out", str(out)])
     assert stop.value.code == 2 and "--frames" in capsys.readouterr().err
