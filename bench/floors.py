@@ -16,8 +16,7 @@ cache, which no fp32 implementation of the stage can have at batch 1.
   token count, and the decoder's products that depend on the input (its target starts at
   zero, so its self-attention and query are constants).
 - encoder: for every sparse convolution and kernel offset, one [pairs, C_in] x [C_in, C_out]
-  product over the kernel-map pairs whose input voxel exists, counted from the frame's actual
-  coordinates (independently of how model/sparse builds its maps).
+  product over the kernel-map pairs present in the frame's coordinates (`conv_work`).
 """
 
 from __future__ import annotations
@@ -114,57 +113,23 @@ def transformer_gemms(config, batch: int, tokens: int) -> list[Gemm]:
     return gemms
 
 
-def encoder_gemms(encoder: nn.Module, run: Callable[[], object]) -> tuple[list[Gemm], dict[str, float]]:
-    """Products of every sparse convolution over the kernel-map pairs present, recorded while
-    `run()` drives the encoder; also how full the 3x3x3 maps are (present / all pairs)."""
-    recorded: list[Gemm] = []
-    present_total, possible_total = 0, 0
+def encoder_gemms(encoder: nn.Module, clouds: Sequence) -> tuple[list[Gemm], float]:
+    """One [pairs, C_in] x [C_in, C_out] product per sparse convolution and kernel offset, over
+    the kernel-map pairs present for these clouds (`model.sparse.flops.conv_work`), and how full
+    the 3x3x3 maps are (pairs present / output voxels x 27)."""
+    from rise_serve.model.batching import collate
+    from rise_serve.model.sparse.flops import conv_work
 
-    def hook(module: nn.Module, inputs: tuple, output) -> None:
-        nonlocal present_total, possible_total
-        source, k = inputs[0], module.kernel_size
-        pairs = _present_pairs(source.coords, output.coords, source.stride, k)
-        for offset, count in enumerate(pairs.tolist()):
-            if count:
-                recorded.append(Gemm(count, module.in_channels, module.out_channels, layer=(id(module), offset)))
-        if k > 1:
-            present_total += int(pairs.sum())
-            possible_total += len(output.coords) * k**3
-
-    convs = [m for m in encoder.modules() if type(m).__name__ == "SparseConv3d"]
-    handles = [m.register_forward_hook(hook) for m in convs]
-    try:
-        run()
-    finally:
-        for handle in handles:
-            handle.remove()
-    return recorded, {"map_fill": present_total / max(possible_total, 1)}
-
-
-def _present_pairs(source: torch.Tensor, target: torch.Tensor, stride: int, kernel: int) -> np.ndarray:
-    """For each kernel offset, how many target voxels find a source voxel there (ME semantics:
-    odd kernels are centred, even ones start at 0; offsets are in units of the input stride)."""
-    start = -(kernel // 2) if kernel % 2 else 0
-    axis = np.arange(start, start + kernel)
-    offsets = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3) * stride
-    src, dst = source.cpu().numpy().astype(np.int64), target.cpu().numpy().astype(np.int64)
-    keys = np.sort(_keys(src))
-    counts = np.zeros(len(offsets), dtype=np.int64)
-    for j, offset in enumerate(offsets):
-        query = dst.copy()
-        query[:, 1:] += offset
-        q = _keys(query)
-        pos = np.minimum(np.searchsorted(keys, q), len(keys) - 1)
-        counts[j] = int((keys[pos] == q).sum())
-    return counts
-
-
-def _keys(coords: np.ndarray) -> np.ndarray:
-    """(batch, x, y, z) -> one int64; 20 bits per coordinate (|c| < 2^18), batch above."""
-    if np.abs(coords[:, 1:]).max(initial=0) >= 1 << 18 or coords[:, 0].max(initial=0) >= 1 << 3:
-        raise ValueError("coordinates beyond +-2^18 or more than 8 samples: widen the key fields")
-    shifted = coords[:, 1:] + (1 << 18)
-    return (coords[:, 0] << 60) | (shifted[:, 0] << 40) | (shifted[:, 1] << 20) | shifted[:, 2]
+    work = conv_work(encoder, collate(clouds, torch.device("cpu")), len(clouds), [c.coords for c in clouds])
+    gemms = [
+        Gemm(m, k, n, layer=(w.name, offset))
+        for w in work
+        for offset, (m, k, n) in zip(w.offsets, w.gemm_shapes(), strict=True)
+        if m
+    ]
+    cubes = [w for w in work if w.kernel_size == 3]
+    fill = sum(w.num_pairs for w in cubes) / max(1, sum(w.num_out * 27 for w in cubes))
+    return gemms, fill
 
 
 # ---- how long sgemm needs for them --------------------------------------------------------

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from common import cpu_flags, default_frames, golden_checkpoint, median
+from common import cpu_flags, default_frames, end_to_end, golden_checkpoint, median
 from floors import Floor, FloorTimer, Gemm, encoder_gemms, transformer_gemms, unet_gemms
 from rise_serve.export.bundle import Bundle, load_bundle
 from rise_serve.export.cache import resolve_bundle
@@ -51,36 +51,29 @@ class Engine:
     pipeline: Pipeline
     threads: int
 
-    def run(self, frames: list, noise: np.ndarray, clouds: list | None = None) -> dict[str, float]:
-        """Stage milliseconds; with `clouds`, the model stages only (no preprocessing)."""
+    def end_to_end(self, frames: list, noise: np.ndarray) -> dict[str, float]:
+        """RGB-D in, chunks out: ms per stage and in total."""
         torch.set_num_threads(self.threads)  # process-wide: set before every run of this engine
+        return end_to_end(self.pipeline, frames, noise)
+
+    def model(self, clouds: list, noise: np.ndarray) -> dict[str, float]:
+        """The model stages alone on prepared clouds (what a server batch runs)."""
+        torch.set_num_threads(self.threads)
         start = time.perf_counter()
-        prep = 0.0
-        if clouds is None:
-            clouds = [self.pipeline.prepare(f) for f in frames]
-            prep = (time.perf_counter() - start) * 1e3
-        out = self.pipeline.run(clouds, noise)
-        t = out.times
+        t = self.pipeline.run(clouds, noise).times
         total = (time.perf_counter() - start) * 1e3
-        return {
-            "preprocess": prep,
-            "encoder": t.encoder,
-            "transformer": t.transformer,
-            "diffusion": t.diffusion,
-            "total": total,
-            "tokens": max(c.num_tokens for c in out.chunks),
-        }
+        return {"encoder": t.encoder, "transformer": t.transformer, "diffusion": t.diffusion, "total": total}
 
 
 def medians(rows: list[dict[str, float]]) -> dict[str, float]:
     return {k: median([r[k] for r in rows]) for k in rows[0]}
 
 
-def interleaved(engines: list[Engine], runs: int, frames, noise, clouds=None) -> dict[str, dict[str, float]]:
+def interleaved(engines: list[Engine], runs: int, frames, noise) -> dict[str, dict[str, float]]:
     rows: dict[str, list] = {e.name: [] for e in engines}
     for run in range(runs + 1):
         for e in engines:
-            row = e.run(frames, noise, clouds)
+            row = e.end_to_end(frames, noise)
             if run:  # the first round warms up
                 rows[e.name].append(row)
     return {name: medians(r) for name, r in rows.items()}
@@ -111,19 +104,16 @@ def end_to_end_table(engines: list[Engine], runs: int, frames, noise) -> dict[st
 
 def stage_gemms(engine: Engine, policy, clouds, noise) -> tuple[dict[str, list[Gemm]], float]:
     """Each model stage's products for these clouds, and how full the encoder's 3x3x3 maps are."""
-    tokens = {}
-
-    def drive() -> None:
-        tokens["max"] = engine.run([], noise, clouds)["tokens"]
-
-    encoder, fill = encoder_gemms(engine.pipeline.encoder, drive)
+    torch.set_num_threads(engine.threads)
+    tokens = max(c.num_tokens for c in engine.pipeline.run(clouds, noise[: len(clouds)]).chunks)
+    encoder, fill = encoder_gemms(engine.pipeline.encoder, clouds)
     batch = len(clouds)
     readout = torch.randn(batch, policy.config.hidden_dim)
     return {
         "encoder": encoder,
-        "transformer": transformer_gemms(policy.config, batch, int(tokens["max"])),
+        "transformer": transformer_gemms(policy.config, batch, tokens),
         "diffusion": unet_gemms(policy.action_decoder, readout, torch.from_numpy(noise[:batch])),
-    }, fill["map_fill"]
+    }, fill
 
 
 def floor_table(engine: Engine, policy, frames, noise, runs: int) -> dict[str, Floor]:
@@ -133,7 +123,7 @@ def floor_table(engine: Engine, policy, frames, noise, runs: int) -> dict[str, F
     timers = {name: FloorTimer(g, engine.threads) for name, g in gemms.items()}
     stage_ms: dict[str, list[float]] = {name: [] for name in timers}
     for run in range(runs + 1):
-        row = engine.run([], noise[:1], clouds)
+        row = engine.model(clouds, noise[:1])
         for name, timer in timers.items():
             timer.once()
             if run:
@@ -167,8 +157,8 @@ def batching_table(engine: Engine, policy, frames, noise, batch: int, runs: int)
     e2e: dict[int, list[float]] = {size: [] for size in sizes}
     for run in range(runs + 1):
         for size in sizes:
-            row = engine.run([], noise[:size], clouds[:size])
-            full = engine.run(frames[:size], noise[:size])["total"]
+            row = engine.model(clouds[:size], noise[:size])
+            full = engine.end_to_end(frames[:size], noise[:size])["total"]
             for timer in timers[size].values():
                 timer.once(modes=("streamed",))
             if run:
@@ -202,7 +192,7 @@ def memory_child(name: str, ckpt: Path, bundle: Bundle, threads: int) -> None:
     engine = make_engines([name], ckpt, bundle, [threads])[0]
     frame = RecordedFrames(default_frames()).frame(0)
     for _ in range(3):
-        engine.run([frame], noise_from_seed(0, 20, 10)[None])
+        engine.end_to_end([frame], noise_from_seed(0, 20, 10)[None])
     # VmHWM is per address space, so unlike ru_maxrss it does not inherit the parent's peak.
     status = Path("/proc/self/status").read_text()
     hwm_kb = next(int(line.split()[1]) for line in status.splitlines() if line.startswith("VmHWM"))
