@@ -87,7 +87,7 @@ def test_cli_reports_a_bad_checkpoint(tmp_path, frames_dir):
         "--ckpt", str(bad), "--engine", "eager", "--frames", str(frames_dir), "--out", str(tmp_path / "o.npz")
     )
     assert result.returncode == 2
-    assert "weights-only" in result.stderr and "Traceback" not in result.stderr
+    assert "is not a torch checkpoint" in result.stderr and "Traceback" not in result.stderr
 
 
 def test_real_frames_give_finite_deterministic_actions(pipeline, frames_dir):
