@@ -109,10 +109,13 @@ def test_cuda_without_cuda_torch_is_a_one_line_error():
 
 @no_cuda
 @pytest.mark.parametrize("cli", ["rise_serve.server.cli", "rise_serve.export.infer_cli"])
-def test_cli_device_cuda_without_cuda_fails_fast_in_one_line(cli, tmp_path):
+def test_cli_device_cuda_without_cuda_fails_fast_in_one_line(cli, tmp_path, frames_dir):
     args = ["--device", "cuda"]
     if cli.endswith("infer_cli"):
-        args += ["--ckpt", str(tmp_path / "none.ckpt"), "--frames", str(tmp_path), "--out", str(tmp_path / "o.npz")]
+        # rise-infer checks its checkpoint path and reads its input first; the device before the export
+        ckpt = tmp_path / "unread.ckpt"
+        ckpt.write_bytes(b"")
+        args += ["--ckpt", str(ckpt), "--frames", str(frames_dir), "--out", str(tmp_path / "o.npz")]
     result = subprocess.run([sys.executable, "-m", cli, *args], capture_output=True, text=True, timeout=120)
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()
