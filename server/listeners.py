@@ -1,9 +1,10 @@
 """The server's addresses, claimed before the model loads.
 
 Loading (and on a first start exporting) takes from seconds to a minute; a busy port or an
-address this machine does not have should not wait for it. `open_listeners` binds the HTTP
-socket and opens the Zenoh session (which starts listening) first, and raises `ListenError`
-with one line that says which address failed and what to do.
+address this machine does not have should not wait for it. `bind_tcp` binds a TCP
+socket and `open_zenoh` opens the Zenoh session (which starts listening); both raise `ListenError`
+with one line that says which address failed and what to do. Each front-end (server/frontends/)
+claims its address with these in its `listen()`, which rise-serve calls before loading.
 """
 
 from __future__ import annotations
@@ -11,7 +12,6 @@ from __future__ import annotations
 import errno
 import os
 import socket
-from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from ..protocol.addresses import parse_host_port
@@ -32,42 +32,31 @@ _ADVICE = {
 }
 
 
-@dataclass
-class Listeners:
-    http: socket.socket | None
-    zenoh: zenoh.Session | None
+def bind_tcp(address: str, what: str, flag: str, listening: bool = True) -> socket.socket:
+    """A TCP socket bound to `address` (HOST:PORT of `flag`); ListenError naming it if that fails.
 
-    def close(self) -> None:
-        if self.http is not None:
-            self.http.close()
-        if self.zenoh is not None:
-            self.zenoh.close()
-
-
-def open_listeners(config: ServeConfig) -> Listeners:
-    """Bind HTTP and open Zenoh as configured; ListenError naming the address if either fails."""
-    http = bind_http(config.http) if config.http is not None else None
-    try:
-        session = open_zenoh(config) if config.zenoh else None
-    except BaseException:
-        if http is not None:
-            http.close()
-        raise
-    return Listeners(http, session)
-
-
-def bind_http(address: str) -> socket.socket:
-    host, port = parse_host_port(address, "--http")
+    `listening`: connections that arrive while the model loads wait in the backlog. Otherwise
+    the socket is bound only, and clients are refused until its front-end listens on it.
+    """
+    host, port = parse_host_port(address, flag)
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     try:
-        # listening at once: connections that arrive while the model loads wait in the backlog
-        return socket.create_server((host, port), family=family, backlog=2048)
+        if listening:
+            return socket.create_server((host, port), family=family, backlog=2048)
+        sock = socket.socket(family, socket.SOCK_STREAM)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as create_server does
+            sock.bind((host, port))
+        except OSError:
+            sock.close()
+            raise
+        return sock
     except socket.gaierror as exc:
-        raise ListenError(f"cannot listen for HTTP on {address}: unknown host {host!r} ({exc.strerror})") from exc
+        raise ListenError(f"cannot listen for {what} on {address}: unknown host {host!r} ({exc.strerror})") from exc
     except OSError as exc:
-        advice = _ADVICE.get(exc.errno or 0, "check --http")
+        advice = _ADVICE.get(exc.errno or 0, f"check {flag}")
         reason = os.strerror(exc.errno) if exc.errno else str(exc)
-        raise ListenError(f"cannot listen for HTTP on {address}: {reason}; {advice}") from exc
+        raise ListenError(f"cannot listen for {what} on {address}: {reason}; {advice}") from exc
 
 
 def open_zenoh(config: ServeConfig) -> zenoh.Session:
