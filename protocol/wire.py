@@ -3,7 +3,11 @@
 Never pickle. Every message is a msgpack map with the protocol version `v` and a `type`.
 Arrays travel as {"dtype", "shape", "data"} maps and decode as zero-copy read-only views.
 Decoding validates every field and raises `ProtocolError` with a stable code and a message
-that says what to fix.
+that says what to fix (and never echoes a Python repr of what was sent: see `fields.describe`).
+
+A request decodes in two steps: `parse_request` checks every field and the images' declared
+type and shape without decoding a pixel (cheap: a server decides on admission with it), and
+`RequestEnvelope.decode` then decodes the images.
 """
 
 from __future__ import annotations
@@ -16,13 +20,23 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from .fields import MAX_ID_LENGTH as MAX_ID_LENGTH  # the wire's limits, re-exported
+from .fields import (
+    MAX_IMAGE_SIDE,
+    FieldError,
+    describe,
+    finite_number,
+    is_int,
+    optional_finite,
+    require_str,
+    short_str,
+)
 from .frames import RGBD, Intrinsics
-from .images import COLOR_ENCODINGS, DEPTH_ENCODINGS, decode_image, encode_image
+from .images import COLOR_ENCODINGS, DEPTH_ENCODINGS, ImageDecodeError, check_header, decode_image, encode_image
 
 PROTOCOL_VERSION = 1
 CONTENT_TYPE = "application/msgpack"
-MAX_IMAGE_SIDE = 8192
-MAX_ID_LENGTH = 128
+MAX_NOISE = 100.0  # |initial noise|: N(0, 1) draws never come near; 3e38 would overflow the sampler
 # The access token is transport metadata, not part of a message: HTTP sends it as
 # "Authorization: Bearer <token>", Zenoh as the query's attachment. It is checked before
 # the body is parsed.
@@ -62,11 +76,15 @@ _HTTP_STATUS = {
 
 
 class ProtocolError(Exception):
-    """A request or reply that cannot be used, with the code the peer should see."""
+    """A request or reply that cannot be used, with the code the peer should see.
 
-    def __init__(self, code: ErrorCode, message: str, request_id: str | None = None):
+    retry_after_ms: for retryable refusals, when trying again is worth it (a hint, not a promise).
+    """
+
+    def __init__(self, code: ErrorCode, message: str, request_id: str | None = None, retry_after_ms: int | None = None):
         super().__init__(message)
         self.code, self.message, self.request_id = code, message, request_id
+        self.retry_after_ms = retry_after_ms
 
 
 @dataclass(frozen=True)
@@ -121,6 +139,7 @@ class ErrorReply:
     code: ErrorCode
     message: str
     request_id: str | None = None
+    retry_after_ms: int | None = None  # overloaded / deadline_exceeded: when a retry may be admitted
 
 
 @dataclass(frozen=True)
@@ -146,24 +165,32 @@ class ModelMetadata:
 
 def pack_array(array: np.ndarray) -> dict[str, Any]:
     array = np.ascontiguousarray(array)
-    if array.dtype.kind not in "biuf":
-        raise ValueError(f"arrays of dtype {array.dtype} are not sent over the wire")
+    if array.dtype.str not in _ARRAY_DTYPES:
+        raise ValueError(f"arrays of dtype {array.dtype} are not sent over the wire (only {_ARRAY_DTYPES})")
     return {"dtype": array.dtype.str, "shape": list(array.shape), "data": array.tobytes()}
 
 
 def unpack_array(value: Any, name: str) -> np.ndarray:
     if not isinstance(value, dict) or not {"dtype", "shape", "data"} <= set(value):
         raise ProtocolError(ErrorCode.BAD_REQUEST, f"{name} must be an array map with dtype, shape and data")
-    try:
-        dtype = np.dtype(value["dtype"])
-        shape = tuple(int(d) for d in value["shape"])
-    except (TypeError, ValueError) as exc:
-        raise ProtocolError(ErrorCode.BAD_REQUEST, f"{name}: bad dtype or shape ({exc})") from None
-    if dtype.kind not in "biuf" or any(d < 0 for d in shape) or not isinstance(value["data"], bytes):
-        raise ProtocolError(ErrorCode.BAD_REQUEST, f"{name}: only numeric arrays with non-negative shapes are accepted")
-    if len(value["data"]) != math.prod(shape) * dtype.itemsize:
-        raise ProtocolError(ErrorCode.BAD_REQUEST, f"{name}: {len(value['data'])} bytes do not make {shape} {dtype}")
-    return np.frombuffer(value["data"], dtype=dtype).reshape(shape)
+    dtype, shape, data = value["dtype"], value["shape"], value["data"]
+    if not isinstance(dtype, str) or dtype not in _ARRAY_DTYPES:
+        allowed = ", ".join(_ARRAY_DTYPES)
+        raise ProtocolError(ErrorCode.BAD_REQUEST, f"{name}.dtype must be one of {allowed}, got {describe(dtype)}")
+    if not isinstance(shape, list) or len(shape) > 8 or not all(is_int(d) and 0 <= d < 2**31 for d in shape):
+        raise ProtocolError(ErrorCode.BAD_REQUEST, f"{name}.shape must be a list of non-negative integers")
+    if not isinstance(data, bytes | memoryview):
+        raise ProtocolError(ErrorCode.BAD_REQUEST, f"{name}.data must be binary, got {describe(data)}")
+    dt = np.dtype(dtype)
+    if len(data) != math.prod(shape) * dt.itemsize:
+        raise ProtocolError(ErrorCode.BAD_REQUEST, f"{name}: {len(data)} bytes do not make {shape} {dt.name}")
+    return np.frombuffer(data, dtype=dt).reshape(shape)
+
+
+# Little-endian numeric dtypes (numpy's dtype strings); nothing else is ever unpacked.
+_ARRAY_DTYPES = tuple(
+    np.dtype(t).str for t in ("uint8", "int8", "uint16", "int16", "uint32", "int32", "int64", "float32", "float64")
+)
 
 
 # ---------------------------------------------------------------- requests
@@ -199,118 +226,185 @@ def _image_field(array: np.ndarray, encoding: str) -> dict[str, Any]:
     }
 
 
-def _unpack_map(payload: bytes) -> dict[str, Any]:
+def _unpack_map(payload: bytes | memoryview) -> dict[str, Any]:
     try:
         message = msgpack.unpackb(payload, raw=False, strict_map_key=True)
-    except (msgpack.UnpackException, ValueError, TypeError) as exc:
-        raise ProtocolError(ErrorCode.BAD_REQUEST, f"body is not a msgpack message ({exc})") from None
+    except (msgpack.UnpackException, ValueError, TypeError):
+        # msgpack's own wording (offsets, internal names) does not help the sender
+        raise ProtocolError(ErrorCode.BAD_REQUEST, "the body is not one complete msgpack message") from None
     if not isinstance(message, dict):
-        raise ProtocolError(ErrorCode.BAD_REQUEST, "body must be a msgpack map")
+        raise ProtocolError(ErrorCode.BAD_REQUEST, f"the body must be a msgpack map, got {describe(message)}")
     version = message.get("v")
-    if version != PROTOCOL_VERSION:
+    if not (is_int(version) and version == PROTOCOL_VERSION):  # strict: true and 1.0 are not versions
         raise ProtocolError(
             ErrorCode.UNSUPPORTED_VERSION,
-            f"protocol version {version!r} is not supported; this server speaks version {PROTOCOL_VERSION}",
-            _short_str(message.get("request_id")),
+            f"protocol version (field v) must be the integer {PROTOCOL_VERSION}, got {describe(version)}",
+            short_str(message.get("request_id")),
         )
     return message
 
 
-def _short_str(value: Any) -> str | None:
-    return value if isinstance(value, str) and len(value) <= MAX_ID_LENGTH else None
+@dataclass(frozen=True)
+class EncodedImage:
+    """An image map as received: encoding, dtype and shape checked, pixels not yet decoded."""
+
+    encoding: str
+    dtype: np.dtype
+    shape: tuple[int, ...]
+    data: bytes | memoryview
+
+    @property
+    def pixels(self) -> int:
+        return self.shape[0] * self.shape[1]
+
+    def decode(self, name: str) -> np.ndarray:
+        try:
+            return decode_image(self.data, self.encoding, self.dtype, self.shape)
+        except ImageDecodeError as exc:
+            raise ProtocolError(ErrorCode.BAD_REQUEST, f"{name}: {exc}") from None
 
 
-def _require_str(message: dict[str, Any], key: str, limit: int = MAX_ID_LENGTH) -> str:
-    value = message.get(key)
-    if not isinstance(value, str) or not value or len(value) > limit:
-        raise ProtocolError(ErrorCode.BAD_REQUEST, f"{key} must be a non-empty string of at most {limit} characters")
-    return value
-
-
-def _finite_number(value: Any, name: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        raise ProtocolError(ErrorCode.BAD_REQUEST, f"{name} must be a finite number, got {value!r}")
-    return float(value)
-
-
-def _finite(message: dict[str, Any], key: str, optional: bool = False) -> float | None:
-    value = message.get(key)
-    return None if value is None and optional else _finite_number(value, key)
-
-
-def _decode_image(message: dict[str, Any], key: str, encodings: tuple[str, ...], dtype: str, ndim: int) -> np.ndarray:
+def _encoded_image(message: dict[str, Any], key: str, encodings: tuple[str, ...], dtype: str) -> EncodedImage:
     value = message.get(key)
     if not isinstance(value, dict):
-        raise ProtocolError(ErrorCode.BAD_REQUEST, f"{key} must be an image map (encoding, dtype, shape, data)")
-    encoding = value.get("encoding")
+        raise FieldError(f"{key} must be an image map (encoding, dtype, shape, data), got {describe(value)}")
+    encoding, declared, data = value.get("encoding"), value.get("dtype"), value.get("data")
     shape: Any = value.get("shape")  # checked below before it is used
     if encoding not in encodings:
-        raise ProtocolError(ErrorCode.BAD_REQUEST, f"{key}.encoding must be one of {encodings}, got {encoding!r}")
-    if value.get("dtype") != np.dtype(dtype).str:
-        raise ProtocolError(ErrorCode.BAD_REQUEST, f"{key} must be {np.dtype(dtype).name}, got {value.get('dtype')!r}")
-    valid_shape = (
-        isinstance(shape, list)
-        and len(shape) == ndim
-        and all(isinstance(d, int) and not isinstance(d, bool) for d in shape)
-    )
-    if not valid_shape or not all(1 <= d <= MAX_IMAGE_SIDE for d in shape[:2]) or (ndim == 3 and shape[2] != 3):
+        raise FieldError(f"{key}.encoding must be one of {', '.join(encodings)}, got {describe(encoding)}")
+    want = np.dtype(dtype)
+    if declared != want.str:
+        raise FieldError(f'{key}.dtype must be "{want.str}" ({want.name}), got {describe(declared)}')
+    ndim = 3 if key == "color" else 2
+    valid = isinstance(shape, list) and len(shape) == ndim and all(is_int(d) for d in shape)
+    if not valid or not all(1 <= d <= MAX_IMAGE_SIDE for d in shape[:2]) or (ndim == 3 and shape[2] != 3):
         expected = "[H, W, 3]" if ndim == 3 else "[H, W]"
-        raise ProtocolError(ErrorCode.BAD_REQUEST, f"{key}.shape must be {expected} with sides up to {MAX_IMAGE_SIDE}")
-    if not isinstance(value.get("data"), bytes):
-        raise ProtocolError(ErrorCode.BAD_REQUEST, f"{key}.data must be binary")
-    try:
-        return decode_image(value["data"], encoding, np.dtype(dtype), tuple(shape))
-    except (ValueError, OSError) as exc:  # PIL raises OSError for undecodable data
-        raise ProtocolError(ErrorCode.BAD_REQUEST, f"{key}: cannot decode {encoding} image ({exc})") from None
+        raise FieldError(f"{key}.shape must be {expected} with sides from 1 to {MAX_IMAGE_SIDE}")
+    if not isinstance(data, bytes | memoryview):
+        raise FieldError(f"{key}.data must be binary, got {describe(data)}")
+    try:  # the image's own header, before anything is admitted or decoded
+        check_header(data, encoding, want, tuple(shape))
+    except ImageDecodeError as exc:
+        raise FieldError(f"{key}: {exc}") from None
+    return EncodedImage(encoding=encoding, dtype=want, shape=tuple(shape), data=data)
 
 
-def decode_request(payload: bytes) -> InferRequest:
-    message = _unpack_map(payload)
-    request_id = _short_str(message.get("request_id"))
-    try:
-        if message.get("type") != "infer":
-            raise ProtocolError(ErrorCode.BAD_REQUEST, f"expected an 'infer' message, got type {message.get('type')!r}")
-        request_id = _require_str(message, "request_id")
-        robot_id = _require_str(message, "robot_id")
-        intrinsics = message.get("intrinsics")
-        if not isinstance(intrinsics, list) or len(intrinsics) != 4:
-            raise ProtocolError(ErrorCode.BAD_REQUEST, "intrinsics must be [fx, fy, cx, cy]")
-        names = ("fx", "fy", "cx", "cy")
-        values = {name: _finite_number(v, f"intrinsics.{name}") for name, v in zip(names, intrinsics, strict=True)}
-        color = _decode_image(message, "color", COLOR_ENCODINGS, "uint8", 3)
-        depth = _decode_image(message, "depth", DEPTH_ENCODINGS, "<u2", 2)
-        depth_scale = _finite_number(message.get("depth_scale"), "depth_scale")
-        if not 0 < depth_scale <= 1:
-            raise ProtocolError(
-                ErrorCode.BAD_REQUEST, f"depth_scale is metres per depth unit, in (0, 1]; got {depth_scale}"
-            )
+@dataclass(frozen=True)
+class RequestEnvelope:
+    """An infer request whose every field is checked, with its images still encoded.
+
+    Parsing costs no image decoding, so a server can admit or refuse the request first and
+    decode only what it admitted (`decode`).
+    """
+
+    request_id: str
+    robot_id: str
+    color: EncodedImage
+    depth: EncodedImage
+    intrinsics: Intrinsics
+    depth_scale: float
+    capture_time: float
+    seed: int | None = None
+    noise: np.ndarray | None = None
+    deadline_ms: float | None = None
+
+    @property
+    def height(self) -> int:
+        return self.depth.shape[0]
+
+    @property
+    def width(self) -> int:
+        return self.depth.shape[1]
+
+    def decode(self) -> InferRequest:
+        """The request with its images decoded; ProtocolError(bad_request) if an image is not what it claims."""
         try:
             frame = RGBD(
-                color=color,
-                depth=depth,
-                intrinsics=Intrinsics(**values),
-                depth_scale=depth_scale,
-                capture_time=_finite_number(message.get("capture_time"), "capture_time"),
+                color=self.color.decode("color"),
+                depth=self.depth.decode("depth"),
+                intrinsics=self.intrinsics,
+                depth_scale=self.depth_scale,
+                capture_time=self.capture_time,
             )
-        except ValueError as exc:
-            raise ProtocolError(ErrorCode.BAD_REQUEST, str(exc)) from None
-        seed = message.get("seed")
-        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**63):
-            raise ProtocolError(ErrorCode.BAD_REQUEST, "seed must be an integer in [0, 2^63)")
-        noise = message.get("noise")
-        if noise is not None:
-            noise = unpack_array(noise, "noise")
-            if noise.dtype != np.float32 or noise.ndim != 2 or not np.isfinite(noise).all():
-                raise ProtocolError(ErrorCode.BAD_REQUEST, "noise must be finite float32 [T, A]")
-        deadline = _finite(message, "deadline_ms", optional=True)
-        if deadline is not None and deadline <= 0:
-            raise ProtocolError(ErrorCode.BAD_REQUEST, "deadline_ms must be positive")
+        except ProtocolError as err:
+            err.request_id = self.request_id
+            raise
+        except ValueError as exc:  # RGBD's own checks, already ensured by parsing; kept as a backstop
+            raise ProtocolError(ErrorCode.BAD_REQUEST, str(exc), self.request_id) from None
         return InferRequest(
-            request_id=request_id, robot_id=robot_id, frame=frame, seed=seed, noise=noise, deadline_ms=deadline
+            request_id=self.request_id,
+            robot_id=self.robot_id,
+            frame=frame,
+            seed=self.seed,
+            noise=self.noise,
+            deadline_ms=self.deadline_ms,
         )
+
+
+def parse_request(payload: bytes | memoryview) -> RequestEnvelope:
+    """Check an infer request without decoding its images (see `RequestEnvelope`)."""
+    message = _unpack_map(payload)
+    request_id = short_str(message.get("request_id"))
+    try:
+        return _envelope(message)
+    except FieldError as exc:
+        raise ProtocolError(ErrorCode.BAD_REQUEST, str(exc), request_id) from None
     except ProtocolError as err:
         err.request_id = err.request_id or request_id
         raise
+
+
+def _envelope(message: dict[str, Any]) -> RequestEnvelope:
+    if message.get("type") != "infer":
+        raise FieldError(f"expected an 'infer' message, got type {describe(message.get('type'))}")
+    request_id = require_str(message, "request_id")
+    robot_id = require_str(message, "robot_id")
+    intrinsics = message.get("intrinsics")
+    if not isinstance(intrinsics, list) or len(intrinsics) != 4:
+        raise FieldError(f"intrinsics must be [fx, fy, cx, cy], got {describe(intrinsics)}")
+    names = ("fx", "fy", "cx", "cy")
+    values = {name: finite_number(v, f"intrinsics.{name}") for name, v in zip(names, intrinsics, strict=True)}
+    if values["fx"] <= 0 or values["fy"] <= 0:
+        raise FieldError(f"focal lengths must be positive, got fx={values['fx']:g}, fy={values['fy']:g}")
+    color = _encoded_image(message, "color", COLOR_ENCODINGS, "uint8")
+    depth = _encoded_image(message, "depth", DEPTH_ENCODINGS, "<u2")
+    if depth.shape != color.shape[:2]:
+        raise FieldError(
+            f"depth {list(depth.shape)} and color {list(color.shape[:2])} sizes differ: align depth to colour"
+        )
+    depth_scale = finite_number(message.get("depth_scale"), "depth_scale")
+    if not 0 < depth_scale <= 1:
+        raise FieldError(f"depth_scale is metres per depth unit, in (0, 1]; got {depth_scale:g}")
+    seed = message.get("seed")
+    if seed is not None and not (is_int(seed) and 0 <= seed < 2**63):
+        raise FieldError(f"seed must be an integer in [0, 2^63), got {describe(seed)}")
+    noise = message.get("noise")
+    if noise is not None:
+        noise = unpack_array(noise, "noise")
+        if noise.dtype != np.float32 or noise.ndim != 2 or not np.isfinite(noise).all():
+            raise FieldError("noise must be finite float32 [T, A]")
+        if np.abs(noise).max(initial=0.0) > MAX_NOISE:
+            raise FieldError(f"noise holds standard normal draws; values beyond +-{MAX_NOISE:g} are refused")
+    deadline = optional_finite(message, "deadline_ms")
+    if deadline is not None and deadline <= 0:
+        raise FieldError(f"deadline_ms must be positive, got {deadline:g}")
+    return RequestEnvelope(
+        request_id=request_id,
+        robot_id=robot_id,
+        color=color,
+        depth=depth,
+        intrinsics=Intrinsics(**values),
+        depth_scale=depth_scale,
+        capture_time=finite_number(message.get("capture_time"), "capture_time"),
+        seed=seed,
+        noise=noise,
+        deadline_ms=deadline,
+    )
+
+
+def decode_request(payload: bytes | memoryview) -> InferRequest:
+    """Parse and decode in one step (what a peer without admission control needs)."""
+    return parse_request(payload).decode()
 
 
 # ---------------------------------------------------------------- replies
@@ -340,19 +434,19 @@ def encode_reply(reply: InferReply, fields: dict[str, Any] | None = None) -> byt
 
 
 def encode_error(error: ErrorReply) -> bytes:
-    return msgpack.packb(
-        {
-            "v": PROTOCOL_VERSION,
-            "type": "error",
-            "request_id": error.request_id,
-            "code": error.code.value,
-            "message": error.message,
-        },
-        use_bin_type=True,
-    )
+    message: dict[str, Any] = {
+        "v": PROTOCOL_VERSION,
+        "type": "error",
+        "request_id": error.request_id,
+        "code": error.code.value,
+        "message": error.message,
+    }
+    if error.retry_after_ms is not None:  # additive to version 1: older clients ignore it
+        message["retry_after_ms"] = int(error.retry_after_ms)
+    return msgpack.packb(message, use_bin_type=True)
 
 
-def decode_reply(payload: bytes) -> InferReply | ErrorReply:
+def decode_reply(payload: bytes | memoryview) -> InferReply | ErrorReply:
     """A server's answer to an infer request: a chunk or a structured error."""
     message = _unpack_map(payload)
     kind = message.get("type")
@@ -361,9 +455,15 @@ def decode_reply(payload: bytes) -> InferReply | ErrorReply:
             code = ErrorCode(message.get("code"))
         except ValueError:
             code = ErrorCode.INTERNAL
-        return ErrorReply(code=code, message=str(message.get("message", "")), request_id=message.get("request_id"))
+        retry = message.get("retry_after_ms")
+        return ErrorReply(
+            code=code,
+            message=str(message.get("message", "")),
+            request_id=short_str(message.get("request_id")),
+            retry_after_ms=retry if isinstance(retry, int) and is_int(retry) and retry >= 0 else None,
+        )
     if kind != "chunk":
-        raise ProtocolError(ErrorCode.BAD_REQUEST, f"expected a 'chunk' or 'error' reply, got {kind!r}")
+        raise ProtocolError(ErrorCode.BAD_REQUEST, f"expected a 'chunk' or 'error' reply, got type {describe(kind)}")
     try:
         actions = unpack_array(message["actions"], "actions")
         timings = ServerTimings(**message.get("timings", {}))
@@ -397,7 +497,9 @@ def decode_metadata(payload: bytes) -> ModelMetadata:
     if message.get("type") == "error":
         raise ProtocolError(ErrorCode(message.get("code", "internal")), str(message.get("message", "")))
     if message.get("type") != "metadata":
-        raise ProtocolError(ErrorCode.BAD_REQUEST, f"expected a 'metadata' message, got {message.get('type')!r}")
+        raise ProtocolError(
+            ErrorCode.BAD_REQUEST, f"expected a 'metadata' message, got type {describe(message.get('type'))}"
+        )
     fields_ = {k: v for k, v in message.items() if k not in ("v", "type")}
     try:
         fields_["action_layout"] = tuple(fields_["action_layout"])

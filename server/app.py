@@ -1,4 +1,13 @@
-"""Assembles a running server: bundle -> pipeline -> engine -> service -> HTTP and Zenoh."""
+"""Assembles a running server: transports first, then bundle -> pipeline -> engine, warmed up.
+
+The transports come up before the model loads, so from the first second a client gets an
+answer: /healthz alive, /readyz 503 "starting", and every request (HTTP or Zenoh) a structured
+`overloaded` error with a retry hint, never a refused connection or an empty Zenoh reply. The
+liveliness token and /readyz 200 follow once the model is warmed up.
+
+A stop signal drains: the liveliness token goes, /readyz turns 503 "draining", new requests
+are answered `overloaded` on both transports, admitted ones finish; then the process exits.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +15,7 @@ import importlib.util
 import logging
 import signal
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 from types import FrameType
@@ -14,9 +24,9 @@ from typing import TYPE_CHECKING
 import uvicorn
 
 from ..export.cache import cache_root, resolve_bundle
-from ..export.exporter import ExportSettings
 from ..export.parity import synthetic_scene
 from ..export.runtime import OnnxPipeline
+from ..export.settings import ExportSettings
 from ..protocol.zenoh_config import zenoh_config
 from .config import ServeConfig, parse_host_port
 from .demo import demo_checkpoint
@@ -32,33 +42,31 @@ if TYPE_CHECKING:  # start() imports them, only when Zenoh is served
     from .zenoh_server import ZenohServer
 
 log = logging.getLogger("rise_serve.server")
+DRAIN_TIMEOUT_S = 30
 
 
 class RiseServer:
     def __init__(self, config: ServeConfig):
         self.config = config
-        untrained = config.ckpt is None
-        source = config.ckpt if config.ckpt is not None else demo_checkpoint(cache_root() / "demo")
-        settings = ExportSettings(preset="legacy-2024" if config.legacy_ranges else "official")
-        self.bundle = resolve_bundle(Path(source), settings, progress=True)
-        if untrained:
-            log.warning(
-                "serving the built-in DEMO model: untrained deterministic weights, its actions are "
-                "meaningless; pass --ckpt for a real policy"
-            )
         self.metrics = ServerMetrics.create(config.engine.max_batch)
-        self.pipeline = OnnxPipeline(self.bundle, config.runtime)
-        self.engine = Engine(self.pipeline, config.engine, self.metrics)
-        metadata = build_metadata(self.bundle, config.model_name, untrained, config.max_payload_bytes)
-        self.service = InferenceService(self.engine, metadata, self.metrics, config.token, config.max_payload_bytes)
+        self.service = InferenceService(self.metrics, config.token, config.max_payload_bytes, config.max_frame_pixels)
+        self.engine: Engine | None = None
         self.ready = threading.Event()
         self.stopping = threading.Event()
+        self.load_error: BaseException | None = None  # why loading failed; serve_forever re-raises it
+        self._loaded = threading.Event()  # loading ended, one way or the other
+        self._on_load_failure: Callable[[], None] = lambda: None
         self.zenoh_session: zenoh.Session | None = None
         self.zenoh_server: ZenohServer | None = None
 
     # ------------------------------------------------------------ lifecycle
+    def state(self) -> str:
+        if self.stopping.is_set():
+            return "draining"
+        return "ready" if self.ready.is_set() else "starting"
+
     def start(self) -> None:
-        self.engine.start()
+        """Transports up (answering 'starting'), then the model loads in the background."""
         if self.config.zenoh:
             import zenoh
 
@@ -81,11 +89,40 @@ class RiseServer:
                 c.prefix,
                 self.zenoh_server.replica_id,
             )
-        threading.Thread(target=self._warm_up, name="rise-warmup", daemon=True).start()
+        threading.Thread(target=self._load, name="rise-load-model", daemon=True).start()
 
-    def _warm_up(self) -> None:
-        scenes = [synthetic_scene(seed) for seed in range(min(2, self.config.engine.max_batch))]
-        self.engine.warm_up(scenes)
+    def _load(self) -> None:
+        try:
+            self._load_and_warm_up()
+        except BaseException as exc:  # reported by serve_forever, which exits with status 2
+            self.load_error = exc
+            self._on_load_failure()
+        finally:
+            self._loaded.set()
+
+    def _load_and_warm_up(self) -> None:
+        c = self.config
+        started = time.monotonic()
+        untrained = c.ckpt is None
+        source = c.ckpt if c.ckpt is not None else demo_checkpoint(cache_root() / "demo")
+        settings = ExportSettings(preset="legacy-2024" if c.legacy_ranges else "official")
+        bundle = resolve_bundle(Path(source), settings, progress=True)
+        if untrained:
+            log.warning(
+                "serving the built-in DEMO model: untrained deterministic weights, its actions are "
+                "meaningless; pass --ckpt for a real policy"
+            )
+        resolved = time.monotonic()
+        pipeline = OnnxPipeline(bundle, c.runtime)
+        loaded = time.monotonic()
+        engine = Engine(pipeline, c.engine, self.metrics)
+        engine.start()
+        self.engine = engine
+        if self.stopping.is_set():
+            return
+        engine.warm_up([synthetic_scene(seed) for seed in range(min(2, c.engine.max_batch))])
+        warmed = time.monotonic()
+        self.service.attach(engine, build_metadata(bundle, c.model_name, untrained, c.max_payload_bytes))
         if self.stopping.is_set():
             return
         self.ready.set()
@@ -93,10 +130,13 @@ class RiseServer:
         if self.zenoh_server is not None:
             self.zenoh_server.set_ready(True)
         log.info(
-            "ready: model %s (%s), max batch %d",
-            self.service.metadata.model_name,
-            self.bundle.model_id[:12],
-            self.config.engine.max_batch,
+            "ready: model %s (%s), max batch %d; bundle %.1f s, sessions %.1f s, warm-up %.1f s",
+            c.model_name,
+            bundle.model_id[:12],
+            c.engine.max_batch,
+            resolved - started,
+            loaded - resolved,
+            warmed - loaded,
         )
 
     def begin_drain(self) -> None:
@@ -108,12 +148,20 @@ class RiseServer:
         self.metrics.ready.set(0)
         if self.zenoh_server is not None:
             self.zenoh_server.set_ready(False)
-        self.engine.stop_accepting()
-        log.info("draining: finishing %d admitted request(s)", self.engine.pending)
+        if self.engine is not None:
+            self.engine.stop_accepting()
+            log.info("draining: finishing %d admitted request(s)", self.engine.pending)
+        else:
+            log.info("draining: no model loaded yet")
+
+    def wait_drained(self, timeout: float = DRAIN_TIMEOUT_S) -> None:
+        if self.engine is not None:
+            self.engine.wait_idle(timeout)
 
     def stop(self) -> None:
         self.begin_drain()
-        self.engine.shutdown()
+        if self.engine is not None:
+            self.engine.shutdown(DRAIN_TIMEOUT_S)
         if self.zenoh_server is not None:
             self.zenoh_server.close()
         if self.zenoh_session is not None:
@@ -122,6 +170,7 @@ class RiseServer:
 
     # ------------------------------------------------------------ main loop
     def serve_forever(self) -> None:
+        """Serve until a stop signal (then drain) or a failed model load (re-raised after stopping)."""
         self.start()
         try:
             if self.config.http is not None:
@@ -130,16 +179,21 @@ class RiseServer:
                 self._wait_for_signal()
         finally:
             self.stop()
+        if self.load_error is not None:
+            raise self.load_error
 
     def _wait_for_signal(self) -> None:
         done = threading.Event()
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: done.set())
-        done.wait()
+        self._on_load_failure = done.set
+        if self.load_error is None:
+            done.wait()
 
     def _run_http(self, address: str) -> None:
         host, port = parse_host_port(address)
-        app = create_app(self.service, self.ready.is_set, title=f"rise-serve: {self.service.metadata.model_name}")
+        title = f"rise-serve: {self.config.model_name}"
+        app = create_app(self.service, self.state, title=title, body_pause_s=self.config.body_timeout_s)
         server = _DrainingUvicorn(
             uvicorn.Config(
                 app,
@@ -148,16 +202,19 @@ class RiseServer:
                 log_level="warning",
                 loop=_best("uvloop", "auto"),
                 http=_best("httptools", "auto"),
-                timeout_graceful_shutdown=30,
+                timeout_graceful_shutdown=DRAIN_TIMEOUT_S,
             ),
-            on_exit=self.begin_drain,
+            drain=self.begin_drain,
+            drained=self.wait_drained,
         )
-        log.info("http on http://%s:%d (docs at /docs)", host, port)
+        self._on_load_failure = server.exit_now
+        log.info("http on http://%s:%d%s", host, port, "" if self.service.protected else " (docs at /docs)")
         # uvicorn re-raises the stop signal after its own shutdown, through the handler that was
         # installed before it started: make that one drain, so stop() still runs and exits 0.
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: self.begin_drain())
-        server.run()
+        if self.load_error is None:
+            server.run()
 
 
 def _best(module: str, fallback: str) -> str:
@@ -165,12 +222,30 @@ def _best(module: str, fallback: str) -> str:
 
 
 class _DrainingUvicorn(uvicorn.Server):
-    """uvicorn that tells the server to drain as soon as a stop signal arrives."""
+    """uvicorn that keeps accepting while the server drains, and stops once it has drained.
 
-    def __init__(self, config: uvicorn.Config, on_exit: Callable[[], None]):
+    On the first stop signal the server begins draining (new requests are answered
+    'overloaded', /readyz turns 503) while uvicorn keeps its listener open; once the admitted
+    requests are answered, uvicorn shuts down as usual. A second signal stops at once.
+    """
+
+    def __init__(self, config: uvicorn.Config, drain: Callable[[], None], drained: Callable[[], None]):
         super().__init__(config)
-        self._on_exit = on_exit
+        self._drain, self._drained = drain, drained
+        self._draining = False
 
     def handle_exit(self, sig: int, frame: FrameType | None) -> None:
-        self._on_exit()
-        super().handle_exit(sig, frame)
+        if self._draining:
+            super().handle_exit(sig, frame)
+            return
+        self._draining = True
+        self._drain()
+
+        def finish() -> None:
+            self._drained()
+            super(_DrainingUvicorn, self).handle_exit(sig, frame)
+
+        threading.Thread(target=finish, name="rise-drain", daemon=True).start()
+
+    def exit_now(self) -> None:
+        self.should_exit = True

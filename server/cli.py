@@ -18,8 +18,10 @@ Serve a RISE policy: each RGB-D frame in, a 20-step action chunk (camera frame) 
 made by rise-export. Without --ckpt a built-in DEMO model with untrained weights is served,
 so the quickstart works in one command; its actions are meaningless.
 
-Concurrent requests from many robots are batched dynamically (--max-batch, --max-delay-ms).
-The queue is bounded (--queue): beyond it requests are refused with 'overloaded' at once.
+Concurrent requests from many robots are batched dynamically (--max-batch). Admission keeps
+latency bounded: a request the server predicts it cannot answer within its deadline_ms (or
+--max-wait-ms, default 1 s) is refused 'overloaded' at once, before its images are decoded,
+with a retry hint; an overloaded server answers fewer requests, on time, instead of all late.
 """
 
 EPILOG = f"""\
@@ -62,11 +64,10 @@ def main(argv: list[str] | None = None) -> int:
     from ..model.checkpoint import CheckpointError
     from .app import RiseServer
 
-    try:
-        server = RiseServer(config)
+    try:  # the model loads while the transports already answer 'starting'; a load failure ends here
+        RiseServer(config).serve_forever()
     except (CheckpointError, BundleError, ExportError, FileNotFoundError, ValueError, RuntimeError) as exc:
         return _fail(exc)
-    server.serve_forever()
     return 0
 
 

@@ -9,6 +9,7 @@ from pathlib import Path
 from ..export.runtime_options import RuntimeOptions
 from ..export.settings import LEGACY_RANGES_HELP
 from ..protocol.defaults import DEMO_MODEL_NAME, LOCAL_HTTP_ADDRESS, LOCAL_ZENOH_ENDPOINT
+from ..protocol.fields import MAX_IMAGE_SIDE
 from ..protocol.keys import default_prefix
 from ..protocol.options import option, section
 
@@ -31,16 +32,32 @@ def model_name_for(path: Path | None) -> str:
 
 @dataclass(frozen=True)
 class EngineConfig:
+    max_wait_ms: float = option(
+        "latency budget of a request without deadline_ms: one the server predicts it cannot answer within "
+        "this many ms of receipt is refused 'overloaded' at once, with a retry hint (the latency knob)",
+        1000.0,
+        metavar="MS",
+    )
     max_batch: int = option("largest batch run at once", 8)
-    max_delay_ms: float = option("how long the first request of a batch waits for company, ms", 5.0)
-    queue_size: int = option("requests admitted but not finished; beyond it: 'overloaded'", 32, flag="--queue")
-    preprocess_threads: int = option("threads for RGB-D -> point cloud preprocessing", 1)
+    max_delay_ms: float = option(
+        "longest a ready batch waits for a request that is about to be ready to join it, ms "
+        "(a request that arrives alone never waits)",
+        5.0,
+    )
+    queue_size: int = option(
+        "most requests admitted and not yet answered (a memory bound; latency is --max-wait-ms's job)",
+        32,
+        flag="--queue",
+    )
+    preprocess_threads: int = option("threads that decode images and preprocess frames to point clouds", 1)
 
     def __post_init__(self) -> None:
         if self.max_batch < 1 or self.queue_size < 1 or self.preprocess_threads < 1:
             raise ValueError("max_batch, queue_size and preprocess_threads must be at least 1")
         if not 0 <= self.max_delay_ms <= 10_000:
             raise ValueError("max_delay_ms must be between 0 and 10000")
+        if not 0 < self.max_wait_ms <= 600_000:
+            raise ValueError("max_wait_ms must be in (0, 600000]")
 
 
 @dataclass(frozen=True)
@@ -79,6 +96,20 @@ class ServeConfig:
         group="security",
     )
     max_payload_mb: float = option("largest accepted request body, MiB", 16.0, metavar="MIB", group="security")
+    max_megapixels: float = option(
+        "largest accepted frame, millions of pixels (compressed images can declare far more than the body "
+        "holds; a larger frame is refused before decoding)",
+        16.8,
+        metavar="MPIX",
+        group="security",
+    )
+    body_timeout_s: float = option(
+        "HTTP: longest pause while a request body arrives; a body that stops short of its Content-Length "
+        "is answered 408 and its connection closed",
+        5.0,
+        metavar="S",
+        group="security",
+    )
     legacy_ranges: bool = option(LEGACY_RANGES_HELP, False)
 
     def __post_init__(self) -> None:
@@ -90,6 +121,10 @@ class ServeConfig:
             raise ValueError("Zenoh needs a listen or connect endpoint (or a config file)")
         if not 0 < self.max_payload_mb <= 1024:
             raise ValueError("max_payload_mb must be in (0, 1024]")
+        if not 0 < self.max_megapixels <= MAX_IMAGE_SIDE**2 / 1e6:
+            raise ValueError(f"max_megapixels must be in (0, {MAX_IMAGE_SIDE**2 / 1e6:g}]")
+        if not 0 < self.body_timeout_s <= 600:
+            raise ValueError("body_timeout_s must be in (0, 600]")
         if self.key_prefix is not None and (not self.key_prefix or any(c in self.key_prefix for c in "*$?#")):
             raise ValueError(f"key prefix {self.key_prefix!r} must be a plain key expression (no wildcards)")
         if self.token is not None and not self.token:
@@ -111,3 +146,7 @@ class ServeConfig:
     @property
     def max_payload_bytes(self) -> int:
         return int(self.max_payload_mb * (1 << 20))
+
+    @property
+    def max_frame_pixels(self) -> int:
+        return int(self.max_megapixels * 1e6)

@@ -1,31 +1,50 @@
-"""The inference engine: bounded admission, preprocessing off the I/O threads, dynamic batching.
+"""The inference engine: admission by predicted latency, decoding and preprocessing off the I/O
+threads, dynamic batching that keeps every admitted request's promise.
 
-Requests are admitted only while fewer than `queue_size` are pending, so an overloaded server
-answers `overloaded` at once instead of letting latency grow. Admitted requests are
-preprocessed on a small thread pool (overlapping the current batch's inference) and then
-batched by one worker thread that owns the pipeline: it takes the first ready request, waits
-at most `max_delay_ms` for more, up to `max_batch`, and runs them as one batch.
+A request arrives as a parsed envelope (fields checked, images still encoded). Admission
+predicts when it would be answered, from the engine's measured batch times (`ServiceTimes`)
+and the requests already waiting (`planner`), and refuses it `overloaded` at once, with a
+retry hint, if that is later than its `deadline_ms` (or --max-wait-ms without one); nothing is
+decoded for a refused request. An admitted request is decoded and preprocessed on a small
+thread pool while the current batch runs; one worker thread owns the pipeline and runs
+batches. A request that arrives alone runs at once: the batch window (--max-delay-ms) is
+spent only when another admitted request is expected to be ready within it.
 """
 
 from __future__ import annotations
 
 import logging
-import queue
+import math
 import threading
 import time
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
+from enum import Enum
 
 import numpy as np
 
 from ..model.inference import Chunk, Pipeline, noise_from_seed
 from ..model.policy import EmptyCloudError
 from ..model.preprocess import Cloud
-from ..protocol.wire import ErrorCode, InferRequest, ProtocolError, ServerTimings
+from ..protocol.wire import ErrorCode, InferRequest, ProtocolError, RequestEnvelope, ServerTimings
 from .config import EngineConfig
+from .frame_checks import check_projection
 from .metrics import ServerMetrics
+from .planner import Planned, finish_time, ready_times, take_batch
+from .service_times import ServiceTimes
 
 log = logging.getLogger(__name__)
+
+STARTING_RETRY_MS = 1000  # what a client is told while the model loads or the server drains
+_MAX_RETRY_MS = 60_000
+_MIN_WAIT_S = 0.0005  # a request due to be ready "now" is late: poll for it gently
+
+
+class State(str, Enum):
+    STARTING = "starting"
+    READY = "ready"
+    DRAINING = "draining"
 
 
 @dataclass(frozen=True)
@@ -36,37 +55,54 @@ class EngineResult:
 
 @dataclass
 class _Job:
-    request: InferRequest
-    received: float  # time.monotonic() at receipt
-    decode_ms: float
+    envelope: RequestEnvelope
+    received: float  # clock() at receipt
+    due: float  # the reply is promised by this time (deadline_ms or max_wait_ms after receipt)
     future: Future
-    cloud: Cloud | None = None
-    ready_at: float = 0.0
+    request: InferRequest | None = None  # once decoded
+    cloud: Cloud | None = None  # once preprocessed
+    admitted: float = 0.0  # clock() once parsed and admitted
+    started: float | None = None  # preparation began
+    ready_at: float | None = None  # preparation ended
+    decode_ms: float = 0.0
     preprocess_ms: float = 0.0
-    prep_wait_ms: float = 0.0
 
-    def prepared_cloud(self) -> Cloud:
-        if self.cloud is None:
-            raise RuntimeError(f"request {self.request.request_id} was batched before it was preprocessed")
-        return self.cloud
+    @property
+    def request_id(self) -> str:
+        return self.envelope.request_id
+
+    @property
+    def deadline(self) -> float | None:
+        """The client's own deadline: past it, the request is answered without being computed."""
+        ms = self.envelope.deadline_ms
+        return None if ms is None else self.received + ms / 1e3
 
     def expired(self, now: float) -> bool:
-        return self.request.deadline_ms is not None and (now - self.received) * 1e3 > self.request.deadline_ms
+        return self.deadline is not None and now > self.deadline
 
-    def fail(self, code: ErrorCode, message: str) -> None:
+    def fail(self, code: ErrorCode, message: str, retry_after_ms: int | None = None) -> None:
         if not self.future.done():
-            self.future.set_exception(ProtocolError(code, message, self.request.request_id))
+            self.future.set_exception(ProtocolError(code, message, self.request_id, retry_after_ms))
 
 
 class Engine:
-    """Owns the pipeline; `submit` is thread-safe and never blocks on inference."""
+    """Owns the pipeline; `submit` is thread-safe and never blocks on decoding or inference."""
 
-    def __init__(self, pipeline: Pipeline, config: EngineConfig, metrics: ServerMetrics):
-        self.pipeline, self.config, self.metrics = pipeline, config, metrics
-        self._ready: queue.Queue[_Job | None] = queue.Queue()
-        self._pending = 0
-        self._lock = threading.Lock()
-        self._accepting = False
+    def __init__(
+        self,
+        pipeline: Pipeline,
+        config: EngineConfig,
+        metrics: ServerMetrics,
+        clock: Callable[[], float] = time.monotonic,
+    ):
+        self.pipeline, self.config, self.metrics, self.clock = pipeline, config, metrics, clock
+        self.times = ServiceTimes()
+        self._cond = threading.Condition(threading.Lock())
+        self._waiting: list[_Job] = []  # admitted, not yet in a batch, in arrival order
+        self._pending = 0  # admitted, not yet answered
+        self._state = State.STARTING
+        self._stopping = False
+        self._worker_free = 0.0  # when the running batch is planned to end
         self._prep = ThreadPoolExecutor(config.preprocess_threads, thread_name_prefix="rise-preprocess")
         self._worker = threading.Thread(target=self._run_batches, name="rise-inference", daemon=True)
 
@@ -75,145 +111,251 @@ class Engine:
         self._worker.start()
 
     def warm_up(self, frames: list[np.ndarray]) -> None:
-        """Run the pipeline before serving, so the first robot does not pay for lazy setup."""
+        """Run the pipeline before serving, so the first robot does not pay for lazy setup, and
+        measure batch 1 and 2, so admission has service times from the first request on."""
         config = self.pipeline.config
         clouds = [self.pipeline.prepare(points) for points in frames]
-        for batch in sorted({1, min(len(clouds), self.config.max_batch)}):
-            noise = np.stack([noise_from_seed(i, config.num_action, config.action_dim) for i in range(batch)])
+        sizes = [1] + ([2] if self.config.max_batch >= 2 and len(clouds) >= 2 else [])
+        for i, batch in enumerate([1, *sizes]):  # the first run pays for lazy setup: not measured
+            noise = np.stack([noise_from_seed(k, config.num_action, config.action_dim) for k in range(batch)])
+            start = self.clock()
             self.pipeline.run(clouds[:batch], noise)
-        with self._lock:
-            self._accepting = True
+            if i > 0:
+                self.times.observe_batch(batch, self.clock() - start)
+        with self._cond:
+            if self._state is State.STARTING:
+                self._state = State.READY
 
     def stop_accepting(self) -> None:
-        with self._lock:
-            self._accepting = False
+        with self._cond:
+            self._state = State.DRAINING
+
+    def wait_idle(self, timeout: float) -> bool:
+        """Block until every admitted request is answered; False if `timeout` passed first."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while self._pending:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return False
+                self._cond.wait(remaining)
+        return True
 
     def shutdown(self, timeout: float = 30.0) -> None:
         """Refuse new work, finish what was admitted, stop the worker."""
         self.stop_accepting()
-        deadline = time.monotonic() + timeout
-        while self.pending and time.monotonic() < deadline:
-            time.sleep(0.01)
+        start = time.monotonic()
+        self.wait_idle(timeout)
         self._prep.shutdown(wait=True, cancel_futures=False)
-        self._ready.put(None)
-        self._worker.join(max(0.0, deadline - time.monotonic()))
+        with self._cond:
+            self._stopping = True
+            self._cond.notify_all()
+        self._worker.join(max(0.0, timeout - (time.monotonic() - start)))
+
+    @property
+    def state(self) -> State:
+        with self._cond:
+            return self._state
 
     @property
     def pending(self) -> int:
-        with self._lock:
+        with self._cond:
             return self._pending
 
     @property
     def accepting(self) -> bool:
-        with self._lock:
-            return self._accepting
+        return self.state is State.READY
 
     # ------------------------------------------------------------ admission
-    def submit(self, request: InferRequest, received: float, decode_ms: float) -> Future:
-        """Future of an EngineResult; fails with ProtocolError (overloaded, deadline, empty, internal)."""
-        config = self.pipeline.config
-        if request.noise is not None and request.noise.shape != (config.num_action, config.action_dim):
-            raise ProtocolError(
-                ErrorCode.BAD_REQUEST,
-                f"noise must be float32 [{config.num_action}, {config.action_dim}] for this model, "
-                f"got {list(request.noise.shape)}",
-                request.request_id,
-            )
-        with self._lock:
-            if not self._accepting:
-                raise ProtocolError(
-                    ErrorCode.OVERLOADED, "server is starting or shutting down; retry shortly", request.request_id
-                )
-            if self._pending >= self.config.queue_size:
-                raise ProtocolError(
-                    ErrorCode.OVERLOADED,
-                    f"{self._pending} requests are queued (limit {self.config.queue_size}); "
-                    "retry later or add replicas",
-                    request.request_id,
-                )
+    def submit(self, envelope: RequestEnvelope, received: float) -> Future:
+        """Future of an EngineResult, or ProtocolError raised at once (overloaded, bad_request).
+
+        The future fails with ProtocolError too (bad_request for images that do not decode,
+        empty_workspace, deadline_exceeded, internal).
+        """
+        self._check(envelope)
+        budget_ms = envelope.deadline_ms if envelope.deadline_ms is not None else self.config.max_wait_ms
+        job = _Job(envelope=envelope, received=received, due=received + budget_ms / 1e3, future=Future())
+        with self._cond:
+            self._admit(job)
+            job.admitted = self.clock()
             self._pending += 1
+            self._waiting.append(job)
             self.metrics.queue_depth.set(self._pending)
-        job = _Job(request=request, received=received, decode_ms=decode_ms, future=Future())
         job.future.add_done_callback(self._release)
         self._prep.submit(self._prepare, job)
         return job.future
 
+    def _check(self, envelope: RequestEnvelope) -> None:
+        config = self.pipeline.config
+        noise = envelope.noise
+        if noise is not None and noise.shape != (config.num_action, config.action_dim):
+            raise ProtocolError(
+                ErrorCode.BAD_REQUEST,
+                f"noise must be float32 [{config.num_action}, {config.action_dim}] for this model, "
+                f"got {list(noise.shape)}",
+                envelope.request_id,
+            )
+        check_projection(envelope.width, envelope.height, envelope.intrinsics, self.pipeline.processing)
+
+    def _admit(self, job: _Job) -> None:
+        """Raise ProtocolError(overloaded) unless `job` can be answered by its due time. Holds the lock."""
+        if self._state is not State.READY:
+            reason = "starting: the model is loading" if self._state is State.STARTING else "shutting down"
+            self._refuse(job, self._state.value, f"the server is {reason}; retry shortly or elsewhere",
+                         STARTING_RETRY_MS)  # fmt: skip
+        if self._pending >= self.config.queue_size:
+            retry = self._worker_free - self.clock()
+            self._refuse(
+                job,
+                "queue_full",
+                f"{self._pending} requests are admitted (limit {self.config.queue_size}); retry later or add replicas",
+                _retry_ms(retry),
+            )
+        finish = self._predict(job)
+        if finish > job.due:
+            budget = (job.due - job.received) * 1e3
+            whose = "its deadline_ms" if job.envelope.deadline_ms is not None else "the server's --max-wait-ms"
+            self._refuse(
+                job,
+                "predicted_wait",
+                f"the server would answer in about {(finish - job.received) * 1e3:.0f} ms, later than {whose} "
+                f"({budget:.0f} ms); retry after the hinted delay or send to another replica",
+                _retry_ms(finish - job.due),
+            )
+
+    def _refuse(self, job: _Job, reason: str, message: str, retry_after_ms: int) -> None:
+        self.metrics.refusals.labels(reason).inc()
+        raise ProtocolError(ErrorCode.OVERLOADED, message, job.request_id, retry_after_ms)
+
+    def _predict(self, job: _Job) -> float:
+        """When `job` would be answered, were it admitted now. Holds the lock."""
+        now = self.clock()
+        preparing = [j for j in self._waiting if j.ready_at is None]
+        expected = iter(
+            ready_times(now, [j.started for j in [*preparing, job]], self.config.preprocess_threads,
+                        self.times.prepare())
+        )  # fmt: skip
+        ready = {id(j): next(expected) for j in [*preparing, job]}
+        planned = [Planned(j.ready_at if j.ready_at is not None else ready[id(j)], j.due) for j in self._waiting]
+        planned.append(Planned(ready[id(job)], job.due))
+        batch_s = self.times.table(self.config.max_batch)
+        return finish_time(max(now, self._worker_free), planned, batch_s, self.config.max_batch, len(planned) - 1)
+
     def _release(self, _: Future) -> None:
-        with self._lock:
+        with self._cond:
             self._pending -= 1
             self.metrics.queue_depth.set(self._pending)
+            self._cond.notify_all()
 
+    # ------------------------------------------------------------ preparation (decode + preprocess)
     def _prepare(self, job: _Job) -> None:
-        start = time.monotonic()
-        job.prep_wait_ms = (start - job.received) * 1e3 - job.decode_ms  # receipt was before decoding
-        if job.expired(start):
-            job.fail(ErrorCode.DEADLINE_EXCEEDED, f"deadline of {job.request.deadline_ms} ms passed while queued")
-            return
+        start = self.clock()
+        with self._cond:
+            job.started = start
         try:
+            if job.expired(start):
+                raise ProtocolError(ErrorCode.DEADLINE_EXCEEDED, _expired_message(job), job.request_id)
+            job.request = job.envelope.decode()
+            decoded = self.clock()
+            job.decode_ms = (job.admitted - job.received + decoded - start) * 1e3  # parsing counts too
             job.cloud = self.pipeline.prepare(job.request.frame)
+            job.preprocess_ms = (self.clock() - decoded) * 1e3
+        except ProtocolError as err:
+            self._drop(job, err.code, err.message)
+            return
         except EmptyCloudError as exc:
-            job.fail(ErrorCode.EMPTY_WORKSPACE, str(exc))
+            self._drop(job, ErrorCode.EMPTY_WORKSPACE, str(exc))
             return
-        except Exception as exc:
-            log.exception("request_id=%s preprocessing failed", job.request.request_id)
-            job.fail(ErrorCode.INTERNAL, f"preprocessing failed: {type(exc).__name__}: {exc}")
+        except Exception:
+            log.exception("request_id=%s preprocessing failed", job.request_id)
+            self._drop(job, ErrorCode.INTERNAL, _internal_message("preprocessing", job))
             return
-        job.ready_at = time.monotonic()
-        job.preprocess_ms = (job.ready_at - start) * 1e3
-        self._ready.put(job)
+        self.times.observe_prepare(self.clock() - start)
+        with self._cond:
+            job.ready_at = self.clock()
+            self._cond.notify_all()
+
+    def _drop(self, job: _Job, code: ErrorCode, message: str) -> None:
+        with self._cond:
+            if job in self._waiting:
+                self._waiting.remove(job)
+        job.fail(code, message)
 
     # ------------------------------------------------------------ batching
-    def _collect(self, first: _Job) -> list[_Job]:
-        batch = [first]
-        until = first.ready_at + self.config.max_delay_ms / 1e3
-        while len(batch) < self.config.max_batch:
-            remaining = until - time.monotonic()
-            try:
-                job = self._ready.get(timeout=remaining) if remaining > 0 else self._ready.get_nowait()
-            except queue.Empty:
-                break
-            if job is None:  # shutdown marker: finish this batch first
-                self._ready.put(None)
-                break
-            batch.append(job)
-        return batch
-
     def _run_batches(self) -> None:
         while True:
-            first = self._ready.get()
-            if first is None:
+            batch, expired = self._next_batch()
+            for job in expired:  # answered outside the lock: replies go out from future callbacks
+                job.fail(ErrorCode.DEADLINE_EXCEEDED, _expired_message(job))
+            if batch is None:
                 return
-            batch = self._collect(first)
-            now = time.monotonic()
-            live = []
-            for job in batch:
-                if job.expired(now):
-                    job.fail(
-                        ErrorCode.DEADLINE_EXCEEDED, f"deadline of {job.request.deadline_ms} ms passed while queued"
-                    )
-                else:
-                    live.append(job)
-            if live:
-                self._infer(live, now)
+            if batch:
+                self._infer(batch)
 
-    def _infer(self, batch: list[_Job], start: float) -> None:
+    def _next_batch(self) -> tuple[list[_Job] | None, list[_Job]]:
+        """The next batch to run (None: stop), and the requests found past their deadline."""
+        window_end: float | None = None
+        with self._cond:
+            while True:
+                ready = [j for j in self._waiting if j.ready_at is not None]
+                if not ready:
+                    if self._stopping and not self._waiting:
+                        return None, []
+                    self._cond.wait(0.5)
+                    continue
+                now = self.clock()
+                expired = [j for j in ready if j.expired(now)]
+                if expired:
+                    self._waiting = [j for j in self._waiting if j not in expired]
+                    return [], expired
+                batch_s = self.times.table(self.config.max_batch)
+                chosen = [ready[i] for i in take_batch(now, [Planned(now, j.due) for j in ready], batch_s,
+                                                       self.config.max_batch)]  # fmt: skip
+                window_end = window_end if window_end is not None else now + self.config.max_delay_ms / 1e3
+                soon = self._joining_soon(chosen, now, window_end, batch_s)
+                if soon is not None:  # woken early when a preparation ends
+                    self._cond.wait(max(_MIN_WAIT_S, soon - now))
+                    continue
+                self._waiting = [j for j in self._waiting if j not in chosen]
+                self._worker_free = now + batch_s[len(chosen)]
+                return chosen, []
+
+    def _joining_soon(self, chosen: list[_Job], now: float, window_end: float, batch_s: list[float]) -> float | None:
+        """When a request still being prepared should be ready to join `chosen`, if that is within
+        the batch window and it would fit; None: run now. Holds the lock."""
+        if len(chosen) >= self.config.max_batch or now >= window_end:
+            return None
+        prepare_s = self.times.prepare()
+        due = min(j.due for j in chosen)
+        for job in self._waiting:
+            if job.ready_at is None and job.started is not None:
+                expected = max(now, job.started + prepare_s)
+                if expected <= window_end and expected + batch_s[len(chosen) + 1] <= min(due, job.due):
+                    return min(expected, window_end)
+        return None
+
+    def _infer(self, batch: list[_Job]) -> None:
         config = self.pipeline.config
+        start = self.clock()
         noise = np.stack([self._noise(job, config.num_action, config.action_dim) for job in batch])
         self.metrics.batch_size.observe(len(batch))
         try:
-            out = self.pipeline.run([job.prepared_cloud() for job in batch], noise)
-        except Exception as exc:
-            log.exception("batch of %d failed: %s", len(batch), [job.request.request_id for job in batch])
+            out = self.pipeline.run([_cloud(job) for job in batch], noise)
+        except Exception:
+            log.exception("batch of %d failed: %s", len(batch), [job.request_id for job in batch])
             for job in batch:
-                job.fail(ErrorCode.INTERNAL, f"inference failed: {type(exc).__name__}: {exc}")
+                job.fail(ErrorCode.INTERNAL, _internal_message("inference", job))
             return
+        self.times.observe_batch(len(batch), self.clock() - start)
         t = out.times
         for job, chunk in zip(batch, out.chunks, strict=True):
             if not np.isfinite(chunk.actions).all():
                 job.fail(ErrorCode.INTERNAL, "the model produced non-finite actions; check the initial noise")
                 continue
+            ready_at = job.ready_at if job.ready_at is not None else start
             timings = ServerTimings(
-                queue_wait=job.prep_wait_ms + (start - job.ready_at) * 1e3,
+                queue_wait=((job.started or job.admitted) - job.admitted + start - ready_at) * 1e3,
                 decode=job.decode_ms,
                 preprocess=job.preprocess_ms,
                 encoder=t.encoder,
@@ -225,8 +367,28 @@ class Engine:
 
     @staticmethod
     def _noise(job: _Job, horizon: int, action_dim: int) -> np.ndarray:
-        if job.request.noise is not None:
-            return job.request.noise
-        if job.request.seed is not None:
-            return noise_from_seed(job.request.seed, horizon, action_dim)
+        request = job.envelope
+        if request.noise is not None:
+            return request.noise
+        if request.seed is not None:
+            return noise_from_seed(request.seed, horizon, action_dim)
         return np.random.default_rng().standard_normal((horizon, action_dim)).astype(np.float32)
+
+
+def _cloud(job: _Job) -> Cloud:
+    if job.cloud is None:
+        raise RuntimeError(f"request {job.request_id} was batched before it was preprocessed")
+    return job.cloud
+
+
+def _retry_ms(seconds: float) -> int:
+    return int(min(_MAX_RETRY_MS, max(1, math.ceil(seconds * 1e3))))
+
+
+def _expired_message(job: _Job) -> str:
+    return f"deadline of {job.envelope.deadline_ms:g} ms passed while queued; the frame was not computed"
+
+
+def _internal_message(stage: str, job: _Job) -> str:
+    # The exception stays in the server log: its text (library messages, paths) is not for clients.
+    return f"{stage} failed on the server; its log has the details under request_id={job.request_id}"

@@ -1,25 +1,36 @@
-"""HTTP transport: FastAPI routes over the transport-independent service."""
+"""HTTP transport: FastAPI routes over the transport-independent service.
+
+The event loop only moves bytes: a request body is received there (with a pause limit, so a
+body shorter than its Content-Length cannot hold a connection), then parsed, admitted and
+decoded on threads, so /healthz, /readyz and /metrics answer at once however busy the
+server is. Under --token, /docs and /openapi.json are not served and /readyz names the model
+only to a caller with the token (docs/protocol.md, "What is public").
+"""
 
 from __future__ import annotations
 
 import asyncio
+import math
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse, Response
+from starlette.requests import ClientDisconnect
 
-from ..protocol.wire import CONTENT_TYPE
+from ..protocol.wire import CONTENT_TYPE, ErrorCode
 from .service import InferenceService, Outcome
 
 _MSGPACK_BODY = {"content": {CONTENT_TYPE: {"schema": {"type": "string", "format": "binary"}}}}
+INTAKE_THREADS = 2  # parsing and admission only: cheap, never behind decoding
 
 DESCRIPTION = """\
 RISE policy server. `POST /v1/infer` takes one RGB-D frame as a msgpack message and answers
 with a 20-step action chunk in the camera frame, or a structured error
 (`{"type": "error", "code": ..., "message": ...}`, code one of bad_request, unauthorized,
 payload_too_large, empty_workspace, overloaded, deadline_exceeded, unsupported_version,
-internal). Message layouts are in docs/protocol.md. When the server has a token, send
-`Authorization: Bearer <token>`.
+internal; `overloaded` carries `retry_after_ms` and a Retry-After header). Message layouts
+are in docs/protocol.md. When the server has a token, send `Authorization: Bearer <token>`.
 """
 
 
@@ -31,27 +42,66 @@ def _bearer(request: Request) -> str | None:
     return value.strip() if scheme.lower() == "bearer" else ""
 
 
-def _response(outcome: Outcome) -> Response:
-    status = 200 if outcome.error is None else outcome.error.http_status
-    return Response(content=outcome.body, media_type=CONTENT_TYPE, status_code=status)
+def _response(outcome: Outcome, status: int | None = None, close: bool = False) -> Response:
+    headers = {}
+    if outcome.retry_after_ms is not None:
+        headers["retry-after"] = str(max(1, math.ceil(outcome.retry_after_ms / 1e3)))  # whole seconds
+    if close:  # the rest of an unread body must not be taken for the next request
+        headers["connection"] = "close"
+    if status is None:
+        status = 200 if outcome.error is None else outcome.error.http_status
+    return Response(content=outcome.body, media_type=CONTENT_TYPE, status_code=status, headers=headers)
 
 
-async def _read_capped(request: Request, limit: int) -> bytes | None:
-    """The body, or None when it exceeds `limit` (checked before and while reading)."""
+class BodyTooLarge(Exception):
+    pass
+
+
+class BodyStalled(Exception):
+    def __init__(self, received: int):
+        self.received = received
+
+
+async def read_body(request: Request, limit: int, pause_s: float) -> bytes:
+    """The body; BodyTooLarge past `limit` (checked before and while reading), BodyStalled when no
+    part of it arrives for `pause_s` (a client that declared more than it sends)."""
     declared = request.headers.get("content-length")
     if declared is not None and declared.isdigit() and int(declared) > limit:
-        return None
-    chunks, size = [], 0
-    async for part in request.stream():
+        raise BodyTooLarge
+    parts: list[bytes] = []
+    size = 0
+    stream = request.stream().__aiter__()
+    while True:
+        try:
+            part = await asyncio.wait_for(stream.__anext__(), pause_s)
+        except StopAsyncIteration:
+            return b"".join(parts)
+        except asyncio.TimeoutError:
+            raise BodyStalled(size) from None
         size += len(part)
         if size > limit:
-            return None
-        chunks.append(part)
-    return b"".join(chunks)
+            raise BodyTooLarge
+        parts.append(part)
 
 
-def create_app(service: InferenceService, is_ready: Callable[[], bool], title: str = "rise-serve") -> FastAPI:
-    app = FastAPI(title=title, description=DESCRIPTION, version="1")
+def create_app(
+    service: InferenceService,
+    state: Callable[[], str],
+    title: str = "rise-serve",
+    body_pause_s: float = 5.0,
+) -> FastAPI:
+    """`state()` is the server's lifecycle state: starting, ready or draining."""
+    protected = service.protected
+    app = FastAPI(
+        title=title,
+        description=DESCRIPTION,
+        version="1",
+        docs_url=None if protected else "/docs",
+        redoc_url=None if protected else "/redoc",
+        openapi_url=None if protected else "/openapi.json",
+    )
+    intake = ThreadPoolExecutor(INTAKE_THREADS, thread_name_prefix="rise-http-intake")
+    app.router.add_event_handler("shutdown", lambda: intake.shutdown(wait=False, cancel_futures=True))
 
     @app.post(
         "/v1/infer",
@@ -62,20 +112,34 @@ def create_app(service: InferenceService, is_ready: Callable[[], bool], title: s
             200: {"description": "msgpack `chunk` message", **_MSGPACK_BODY},
             400: {"description": "bad_request / unsupported_version (msgpack `error`)"},
             401: {"description": "unauthorized"},
+            408: {"description": "bad_request: the body stopped arriving before its Content-Length"},
             413: {"description": "payload_too_large"},
             422: {"description": "empty_workspace"},
             500: {"description": "internal"},
-            503: {"description": "overloaded"},
+            503: {"description": "overloaded (with Retry-After)"},
             504: {"description": "deadline_exceeded"},
         },
     )
     async def infer(request: Request) -> Response:
         token = _bearer(request)
-        body = await _read_capped(request, service.max_payload_bytes)
-        if body is None:  # refused without buffering the rest
-            return _response(service.too_large("http"))
-        outcome = await asyncio.wrap_future(service.infer(body, token, "http"))
-        return _response(outcome)
+        if not service.authorized(token):  # before reading a body nobody may send
+            reason = service.unauthorized_reason(token)
+            return _response(service.error(ErrorCode.UNAUTHORIZED, reason, None, "http"), close=True)
+        try:
+            body = await read_body(request, service.max_payload_bytes, body_pause_s)
+        except BodyTooLarge:  # refused without buffering the rest
+            return _response(service.too_large("http"), close=True)
+        except BodyStalled as stalled:
+            message = (
+                f"the request body stopped arriving: {stalled.received} of {request.headers.get('content-length')} "
+                f"declared bytes, then nothing for {body_pause_s:g} s; send the whole body"
+            )
+            return _response(service.error(ErrorCode.BAD_REQUEST, message, None, "http"), status=408, close=True)
+        except ClientDisconnect:
+            return Response(status_code=400)  # nobody is listening any more
+        loop = asyncio.get_running_loop()
+        pending = await loop.run_in_executor(intake, service.infer, body, token, "http")
+        return _response(await asyncio.wrap_future(pending))
 
     @app.get(
         "/v1/metadata",
@@ -91,9 +155,12 @@ def create_app(service: InferenceService, is_ready: Callable[[], bool], title: s
         return {"status": "alive"}
 
     @app.get("/readyz", summary="Readiness: the model is loaded, warmed up and accepting requests")
-    async def readyz() -> JSONResponse:
-        ready = is_ready()
-        return JSONResponse({"ready": ready, "model_id": service.metadata.model_id}, status_code=200 if ready else 503)
+    async def readyz(request: Request) -> JSONResponse:
+        now = state()
+        body: dict[str, object] = {"ready": now == "ready", "state": now}
+        if service.metadata is not None and service.authorized(_bearer(request)):
+            body["model_id"] = service.metadata.model_id
+        return JSONResponse(body, status_code=200 if now == "ready" else 503)
 
     @app.get("/metrics", summary="Prometheus metrics", response_class=Response)
     async def metrics() -> Response:

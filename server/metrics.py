@@ -16,6 +16,7 @@ class ServerMetrics:
     requests: Counter
     stage_seconds: Histogram
     queue_depth: Gauge
+    refusals: Counter
     batch_size: Histogram
     ready: Gauge
     model_info: Gauge
@@ -39,6 +40,12 @@ class ServerMetrics:
                 registry=registry,
             ),
             queue_depth=Gauge("rise_queue_depth", "Requests admitted and not yet answered", registry=registry),
+            refusals=Counter(
+                "rise_refusals",
+                "Requests refused 'overloaded' at arrival, by reason (predicted_wait, queue_full, starting, draining)",
+                ["reason"],
+                registry=registry,
+            ),
             batch_size=Histogram(
                 "rise_batch_size",
                 "Frames per inference batch",

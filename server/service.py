@@ -1,7 +1,11 @@
-"""Transport-independent request handling: size cap, auth, decode, engine, encode, metrics, logs.
+"""Transport-independent request handling: size cap, auth, envelope, admission, encode, metrics, logs.
 
 Both transports hand raw bytes and the caller's token to `InferenceService.infer` and get back
-a future of `Outcome`: the encoded reply (a chunk or a structured error) and its error code.
+a future of `Outcome`: the encoded reply (a chunk or a structured error), its error code and
+retry hint. `infer` itself only parses the message envelope and asks the engine to admit it
+(no image is decoded on the caller's thread), so a refusal costs a millisecond or two.
+
+Until the model is loaded (`attach`), every request is answered `overloaded` ("starting").
 """
 
 from __future__ import annotations
@@ -20,13 +24,14 @@ from ..protocol.wire import (
     InferReply,
     ModelMetadata,
     ProtocolError,
+    RequestEnvelope,
     chunk_fields,
-    decode_request,
     encode_error,
     encode_metadata,
     encode_reply,
+    parse_request,
 )
-from .engine import Engine, EngineResult
+from .engine import STARTING_RETRY_MS, Engine, EngineResult
 from .metrics import STAGES, ServerMetrics
 
 log = logging.getLogger("rise_serve.server")
@@ -36,22 +41,36 @@ log = logging.getLogger("rise_serve.server")
 class Outcome:
     body: bytes
     error: ErrorCode | None = None  # None: a chunk
+    retry_after_ms: int | None = None
 
 
 class InferenceService:
     def __init__(
         self,
-        engine: Engine,
-        metadata: ModelMetadata,
         metrics: ServerMetrics,
         token: str | None = None,
         max_payload_bytes: int = 16 << 20,
+        max_frame_pixels: int = 4096 * 4096,
     ):
-        self.engine, self.metadata, self.metrics = engine, metadata, metrics
+        self.metrics = metrics
+        self.engine: Engine | None = None
+        self.metadata: ModelMetadata | None = None
         self._token = token.encode() if token else None
         self.max_payload_bytes = max_payload_bytes
+        self.max_frame_pixels = max_frame_pixels
+        self._metadata_body = b""
+
+    def attach(self, engine: Engine, metadata: ModelMetadata) -> None:
+        """Serve this engine's model from now on (called once it is loaded)."""
         self._metadata_body = encode_metadata(metadata)
-        metrics.model_info.labels(metadata.model_id, metadata.model_name, str(metadata.untrained).lower()).set(1)
+        if not self.protected:  # under a token the model's identity is for token holders only
+            labels = (metadata.model_id, metadata.model_name, str(metadata.untrained).lower())
+            self.metrics.model_info.labels(*labels).set(1)
+        self.metadata, self.engine = metadata, engine
+
+    @property
+    def protected(self) -> bool:
+        return self._token is not None
 
     # ------------------------------------------------------------ checks
     def authorized(self, token: str | bytes | None) -> bool:
@@ -74,12 +93,14 @@ class InferenceService:
 
     def metadata_body(self, token: str | bytes | None) -> Outcome:
         if not self.authorized(token):
-            return self._error(ErrorCode.UNAUTHORIZED, self.unauthorized_reason(token), None, "metadata")
+            return self.error(ErrorCode.UNAUTHORIZED, self.unauthorized_reason(token), None, "metadata")
+        if self.metadata is None:
+            return self._starting(None, "metadata")
         return Outcome(self._metadata_body)
 
     def too_large(self, transport: str, size: int | None = None) -> Outcome:
         got = f"{size} bytes" if size is not None else "larger than that"
-        return self._error(
+        return self.error(
             ErrorCode.PAYLOAD_TOO_LARGE,
             f"request is {got}, the limit is {self.max_payload_bytes} bytes; send PNG/JPEG-encoded "
             "images or raise the server's --max-payload-mb",
@@ -88,7 +109,7 @@ class InferenceService:
         )
 
     # ------------------------------------------------------------ infer
-    def infer(self, payload: bytes, token: str | bytes | None, transport: str) -> Future:
+    def infer(self, payload: bytes | memoryview, token: str | bytes | None, transport: str) -> Future:
         """Future[Outcome]; always completes, with a chunk or a structured error."""
         received, received_wall = time.monotonic(), time.time()
         done: Future = Future()
@@ -96,34 +117,63 @@ class InferenceService:
             done.set_result(self.too_large(transport, len(payload)))
             return done
         if not self.authorized(token):
-            done.set_result(self._error(ErrorCode.UNAUTHORIZED, self.unauthorized_reason(token), None, transport))
+            done.set_result(self.error(ErrorCode.UNAUTHORIZED, self.unauthorized_reason(token), None, transport))
             return done
+        request_id: str | None = None
         try:
-            request = decode_request(payload)
-            decode_ms = (time.monotonic() - received) * 1e3
-            pending = self.engine.submit(request, received, decode_ms)
+            envelope = parse_request(payload)
+            request_id = envelope.request_id
+            self._check_size(envelope)
+            if self.engine is None:
+                done.set_result(self._starting(request_id, transport))
+                return done
+            pending = self.engine.submit(envelope, received)
         except ProtocolError as err:
-            done.set_result(self._error(err.code, err.message, err.request_id, transport))
+            reply = self.error(err.code, err.message, err.request_id or request_id, transport, None, err.retry_after_ms)
+            done.set_result(reply)
             return done
         pending.add_done_callback(
-            lambda f: done.set_result(
-                self._finish(f, request.request_id, request.robot_id, received, received_wall, transport)
-            )
+            lambda f: done.set_result(self._finish(f, envelope, received, received_wall, transport))
         )
         return done
 
+    def _check_size(self, envelope: RequestEnvelope) -> None:
+        pixels = envelope.color.pixels
+        if pixels > self.max_frame_pixels:
+            raise ProtocolError(
+                ErrorCode.PAYLOAD_TOO_LARGE,
+                f"a {envelope.width}x{envelope.height} frame has {pixels} pixels, this server takes at most "
+                f"{self.max_frame_pixels} (--max-megapixels); send a smaller frame",
+                envelope.request_id,
+            )
+
+    def _starting(self, request_id: str | None, transport: str) -> Outcome:
+        return self.error(
+            ErrorCode.OVERLOADED,
+            "the server is starting: the model is loading; retry shortly",
+            request_id,
+            transport,
+            retry_after_ms=STARTING_RETRY_MS,
+        )
+
     def _finish(
-        self, result: Future, request_id: str, robot_id: str, received: float, received_wall: float, transport: str
+        self, result: Future, envelope: RequestEnvelope, received: float, received_wall: float, transport: str
     ) -> Outcome:
+        request_id, robot_id = envelope.request_id, envelope.robot_id
         error = result.exception()
         if error is not None:
             if isinstance(error, ProtocolError):
-                return self._error(error.code, error.message, request_id, transport, robot_id)
+                return self.error(error.code, error.message, request_id, transport, robot_id, error.retry_after_ms)
             log.error("request_id=%s robot=%s unexpected failure: %r", request_id, robot_id, error)
-            return self._error(
-                ErrorCode.INTERNAL, f"unexpected server error: {type(error).__name__}", request_id, transport, robot_id
+            return self.error(
+                ErrorCode.INTERNAL,
+                f"the server failed; its log has the details under request_id={request_id}",
+                request_id,
+                transport,
+                robot_id,
             )
         outcome: EngineResult = result.result()
+        assert self.metadata is not None  # an engine result implies an attached model
         encode_start = time.monotonic()
         chunk = ActionChunk(
             request_id=request_id,
@@ -159,10 +209,18 @@ class InferenceService:
             seconds = total_s if stage == "total" else getattr(timings, stage) / 1e3
             self.metrics.stage_seconds.labels(stage).observe(seconds)
 
-    def _error(
-        self, code: ErrorCode, message: str, request_id: str | None, transport: str, robot_id: str | None = None
+    def error(
+        self,
+        code: ErrorCode,
+        message: str,
+        request_id: str | None,
+        transport: str,
+        robot_id: str | None = None,
+        retry_after_ms: int | None = None,
     ) -> Outcome:
         self.metrics.requests.labels(transport, code.value).inc()
-        level = logging.ERROR if code is ErrorCode.INTERNAL else logging.WARNING
+        # refusals under load are expected and counted; client mistakes and failures stand out
+        level = {ErrorCode.INTERNAL: logging.ERROR, ErrorCode.OVERLOADED: logging.INFO}.get(code, logging.WARNING)
         log.log(level, "request_id=%s robot=%s %s: %s", request_id, robot_id, code.value, message)
-        return Outcome(encode_error(ErrorReply(code=code, message=message, request_id=request_id)), code)
+        reply = ErrorReply(code=code, message=message, request_id=request_id, retry_after_ms=retry_after_ms)
+        return Outcome(encode_error(reply), code, retry_after_ms)

@@ -1,0 +1,224 @@
+"""The engine in-process with a fake pipeline: admission, predicted-wait refusal, deadlines,
+batching, the batch window, draining, and what failures tell a client.
+
+Service times are set by hand (a fresh ServiceTimes with chosen observations), so what
+admission predicts follows from the test's numbers, not from this machine's speed; the fake
+pipeline holds batches at a gate, so "while a batch runs" is a state the test controls.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from concurrent.futures import Future
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from engine_fakes import FakePipeline, envelope, make_engine
+from malformed import leaks_internals
+
+from rise_serve.protocol.frames import Intrinsics
+from rise_serve.protocol.wire import ErrorCode, ProtocolError
+from rise_serve.server.engine import Engine, EngineResult
+from rise_serve.server.service_times import ServiceTimes
+
+
+def times(**batch_s: float) -> ServiceTimes:
+    """Planned batch times exactly as given: b1=1.0 means a batch of 1 takes 1 s."""
+    made = ServiceTimes()
+    for name, seconds in batch_s.items():
+        made.observe_batch(int(name[1:]), seconds)
+    return made
+
+
+def wait_until(condition, what: str, timeout: float = 10.0) -> None:
+    end = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > end:
+            raise AssertionError(f"not within {timeout} s: {what}")
+        time.sleep(0.002)
+
+
+def refusal(call) -> ProtocolError:
+    with pytest.raises(ProtocolError) as caught:
+        call()
+    return caught.value
+
+
+def failure(future: Future) -> ProtocolError:
+    error = future.exception(10)
+    assert isinstance(error, ProtocolError), error
+    return error
+
+
+@pytest.fixture
+def pipeline():
+    made = FakePipeline()
+    yield made
+    made.run_gate.open()
+    made.prepare_gate.open()
+
+
+@pytest.fixture
+def engines():
+    started: list[Engine] = []
+    yield started
+    for engine in started:
+        engine.shutdown(5)
+
+
+def running(pipeline: FakePipeline, count: int = 1) -> None:
+    wait_until(lambda: pipeline.run_gate.waiting == count, f"{count} batch(es) held at the gate")
+
+
+def test_a_lone_request_is_not_held_back_by_the_batch_window(pipeline, engines):
+    engines.append(engine := make_engine(pipeline, max_delay_ms=10_000))
+    result = engine.submit(envelope(1), time.monotonic()).result(5)  # a 10 s window would time this out
+    assert isinstance(result, EngineResult) and result.timings.batch_size == 1
+    assert pipeline.batches == [[1]]
+
+
+def test_the_window_waits_for_a_request_about_to_be_ready(pipeline, engines):
+    engines.append(engine := make_engine(pipeline, max_delay_ms=10_000, preprocess_threads=2))
+    pipeline.prepare_gate.close()
+    first, second = (engine.submit(envelope(tag), time.monotonic()) for tag in (1, 2))
+    wait_until(lambda: pipeline.prepare_gate.waiting == 2, "both requests in preparation")
+    pipeline.prepare_gate.open()
+    assert first.result(10).timings.batch_size == 2 and second.result(10).timings.batch_size == 2
+    assert pipeline.batches == [[1, 2]]
+
+
+def test_predicted_wait_beyond_max_wait_is_refused_at_arrival_before_decoding(pipeline, engines):
+    engines.append(engine := make_engine(pipeline, max_wait_ms=1500))
+    engine.times = times(b1=1.0)
+    pipeline.run_gate.close()
+    first = engine.submit(envelope(1), time.monotonic())  # predicted 1.0 s: admitted
+    running(pipeline)
+    # behind 1.0 s of running batch plus its own 1.0 s: refused, and never decoded (it would fail)
+    refused = refusal(lambda: engine.submit(envelope(2, damaged=True), time.monotonic()))
+    assert refused.code is ErrorCode.OVERLOADED and "--max-wait-ms" in refused.message
+    assert refused.retry_after_ms is not None and 0 < refused.retry_after_ms <= 500
+    # its own deadline_ms is its budget: one that allows 10 s is admitted behind the same batch
+    patient = engine.submit(envelope(3, deadline_ms=10_000), time.monotonic())
+    hurried = refusal(lambda: engine.submit(envelope(4, deadline_ms=100), time.monotonic()))
+    assert hurried.code is ErrorCode.OVERLOADED and "deadline_ms" in hurried.message
+    pipeline.run_gate.open()
+    assert isinstance(first.result(10), EngineResult) and isinstance(patient.result(10), EngineResult)
+    assert pipeline.batches == [[1], [3]], "refused requests never reached the pipeline"
+    assert engine.metrics.refusals.labels("predicted_wait")._value.get() == 2
+    # the same damaged request, admitted by an idle engine, is found out when decoded
+    error = failure(engine.submit(envelope(5, damaged=True, deadline_ms=10_000), time.monotonic()))
+    assert error.code is ErrorCode.BAD_REQUEST and error.message.startswith("depth: ")
+
+
+def test_a_full_queue_refuses_with_a_retry_hint(pipeline, engines):
+    engines.append(engine := make_engine(pipeline, queue_size=2))
+    pipeline.run_gate.close()
+    admitted = [engine.submit(envelope(tag), time.monotonic()) for tag in (1, 2)]
+    refused = refusal(lambda: engine.submit(envelope(3), time.monotonic()))
+    assert refused.code is ErrorCode.OVERLOADED and "limit 2" in refused.message
+    assert refused.retry_after_ms is not None and refused.retry_after_ms >= 1
+    pipeline.run_gate.open()
+    assert all(isinstance(f.result(10), EngineResult) for f in admitted)
+    assert engine.metrics.refusals.labels("queue_full")._value.get() == 1
+
+
+def test_waiting_requests_run_together_when_their_promises_allow(pipeline, engines):
+    engines.append(engine := make_engine(pipeline, max_batch=8))
+    engine.times = times(b1=1, b2=0.002)
+    pipeline.run_gate.close()
+    first = engine.submit(envelope(1), time.monotonic())
+    running(pipeline)
+    rest = [engine.submit(envelope(tag), time.monotonic()) for tag in (2, 3, 4, 5)]
+    wait_until(lambda: engine.pending == 5 and pipeline.prepare_gate.waiting == 0, "all prepared")
+    time.sleep(0.05)  # let the last preparation finish
+    pipeline.run_gate.open()
+    assert first.result(10).timings.batch_size == 1
+    assert [f.result(10).timings.batch_size for f in rest] == [4, 4, 4, 4]
+    assert pipeline.batches == [[1], [2, 3, 4, 5]]
+
+
+def test_a_batch_does_not_grow_past_a_members_deadline(pipeline, engines):
+    engines.append(engine := make_engine(pipeline, max_batch=8))
+    engine.times = times(b1=0.5, b2=5.0)  # a second member would take the batch to 5 s
+    pipeline.run_gate.close()
+    first = engine.submit(envelope(1), time.monotonic())
+    running(pipeline)
+    tight = engine.submit(envelope(2, deadline_ms=3000), time.monotonic())
+    loose = engine.submit(envelope(3), time.monotonic())
+    wait_until(lambda: pipeline.prepare_gate.waiting == 0 and engine.pending == 3, "both prepared")
+    time.sleep(0.05)
+    pipeline.run_gate.open()
+    for future in (first, tight, loose):
+        assert isinstance(future.result(10), EngineResult)
+    assert pipeline.batches == [[1], [2], [3]], "the 3 s deadline kept the 5 s batch from forming"
+
+
+def test_deadline_passed_while_queued_is_answered_not_computed(pipeline, engines):
+    engines.append(engine := make_engine(pipeline))
+    engine.times = times(b1=0.001)
+    pipeline.run_gate.close()
+    first = engine.submit(envelope(1), time.monotonic())
+    running(pipeline)
+    late = engine.submit(envelope(2, deadline_ms=200), time.monotonic())  # predicted 2 ms: admitted
+    time.sleep(0.3)  # past its deadline while the first batch is held
+    pipeline.run_gate.open()
+    assert isinstance(first.result(10), EngineResult)
+    error = failure(late)
+    assert error.code is ErrorCode.DEADLINE_EXCEEDED and error.request_id == "req-2"
+    assert pipeline.batches == [[1]]
+
+
+def test_before_warm_up_requests_are_refused_as_starting(pipeline, engines):
+    engines.append(engine := make_engine(pipeline, warm=False))
+    refused = refusal(lambda: engine.submit(envelope(1), time.monotonic()))
+    assert refused.code is ErrorCode.OVERLOADED and "starting" in refused.message
+    assert refused.retry_after_ms is not None
+
+
+def test_draining_refuses_new_requests_and_finishes_admitted_ones(pipeline, engines):
+    engines.append(engine := make_engine(pipeline))
+    pipeline.run_gate.close()
+    admitted = engine.submit(envelope(1), time.monotonic())
+    running(pipeline)
+    engine.stop_accepting()
+    refused = refusal(lambda: engine.submit(envelope(2), time.monotonic()))
+    assert refused.code is ErrorCode.OVERLOADED and "shutting down" in refused.message
+    assert refused.retry_after_ms is not None
+    assert not engine.wait_idle(0.05), "the admitted request is still running"
+    pipeline.run_gate.open()
+    assert isinstance(admitted.result(10), EngineResult)
+    assert engine.wait_idle(5) and engine.pending == 0
+
+
+def test_a_failing_pipeline_answers_internal_without_its_message(pipeline, engines, caplog):
+    engines.append(engine := make_engine(pipeline))
+    pipeline.fail_run = True
+    with caplog.at_level(logging.ERROR):
+        error = failure(engine.submit(envelope(7), time.monotonic()))
+    assert error.code is ErrorCode.INTERNAL and "request_id=req-7" in error.message
+    assert leaks_internals(error.message) == [] and "Open3D" not in error.message
+    assert "Open3D" in caplog.text, "the details stay in the server log"
+
+
+def test_an_empty_workspace_is_the_clients_error(pipeline, engines):
+    engines.append(engine := make_engine(pipeline))
+    pipeline.empty = True
+    assert failure(engine.submit(envelope(1), time.monotonic())).code is ErrorCode.EMPTY_WORKSPACE
+
+
+@pytest.mark.parametrize("intrinsics", [{"fx": 1e-6}, {"cy": 1e11}, {"fy": 1e-9, "cx": 1e300}])
+def test_absurd_intrinsics_are_refused_before_preprocessing(pipeline, engines, intrinsics):
+    engines.append(engine := make_engine(pipeline))
+    good = envelope(1)
+    bad = replace(good, intrinsics=Intrinsics(**{**vars(good.intrinsics), **intrinsics}))
+    refused = refusal(lambda: engine.submit(bad, time.monotonic()))
+    assert refused.code is ErrorCode.BAD_REQUEST and "intrinsics" in refused.message
+    assert pipeline.batches == []
+
+
+def test_noise_of_the_wrong_shape_is_refused(pipeline, engines):
+    engines.append(engine := make_engine(pipeline))
+    bad = replace(envelope(1), noise=np.zeros((3, 10), np.float32))
+    assert refusal(lambda: engine.submit(bad, time.monotonic())).code is ErrorCode.BAD_REQUEST
