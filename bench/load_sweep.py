@@ -3,7 +3,7 @@
 Starts rise-serve (the demo model, or --ckpt) on free loopback ports, waits until it is ready,
 then runs `rise-load --robots 1 2 4 8` once per (transport, rate), writing
 OUT/<transport>-<rate>hz.{json,png} (OUT defaults to out/load-sweep/, which git ignores),
-and finally OUT/summary.md: the p50/p99/achieved-rate table and the exact commands, ready to
+and finally OUT/summary.md: the goodput / refusals / answered-latency table and the exact commands, ready to
 paste into docs/benchmarks.md (copy the plots you reference next to it).
 
     python bench/load_sweep.py                          # demo model, full sweep (~25 min)
@@ -29,17 +29,18 @@ from common import REPO, Server, default_frames
 
 def table(rows: list[tuple[str, dict]]) -> str:
     lines = [
-        "| transport | Hz per robot | robots | offered req/s | achieved ok/s | p50 ms | p99 ms | errors "
-        "| deadline misses |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| transport | Hz per robot | robots | offered req/s | goodput ok/s | refused | refusal p99 ms "
+        "| answered p50 ms | answered p99 ms | other errors | deadline misses |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for transport, r in rows:
         lat = r["latency_ms"]
         p50, p99 = (f"{lat['p50']:.0f}", f"{lat['p99']:.0f}") if lat else ("-", "-")
-        errors = ", ".join(f"{code} {n}" for code, n in r["errors"].items()) or "0"
+        errors = ", ".join(f"{code} {n}" for code, n in r["errors"].items() if code != "overloaded") or "0"
+        refusal = f"{r['refusal_ms']['p99']:.0f}" if r["refusal_ms"] else "-"
         lines.append(
-            f"| {transport} | {r['hz']:g} | {r['robots']} | {r['offered_rate_hz']:.0f} | {r['achieved_rate_hz']:.1f} "
-            f"| {p50} | {p99} | {errors} | {r['deadline_misses']} of {r['sent']} |"
+            f"| {transport} | {r['hz']:g} | {r['robots']} | {r['offered_rate_hz']:.0f} | {r['goodput_hz']:.2f} "
+            f"| {r['refused']} | {refusal} | {p50} | {p99} | {errors} | {r['deadline_misses']} of {r['sent']} |"
         )
     return "\n".join(lines)
 

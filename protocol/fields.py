@@ -38,7 +38,7 @@ def describe(value: Any) -> str:
     if isinstance(value, list | tuple):
         return f"an array of {len(value)}"
     if isinstance(value, dict):
-        return f"a map of {len(value)} entries"
+        return f"a map of {len(value)} {'entry' if len(value) == 1 else 'entries'}"
     return "a value of an unsupported msgpack type"
 
 

@@ -54,7 +54,7 @@ class RiseServer:
         self.ready = threading.Event()
         self.stopping = threading.Event()
         self.load_error: BaseException | None = None  # why loading failed; serve_forever re-raises it
-        self._loaded = threading.Event()  # loading ended, one way or the other
+        self._drain_began = 0.0
         self._on_load_failure: Callable[[], None] = lambda: None
         self.zenoh_session: zenoh.Session | None = None
         self.zenoh_server: ZenohServer | None = None
@@ -97,8 +97,6 @@ class RiseServer:
         except BaseException as exc:  # reported by serve_forever, which exits with status 2
             self.load_error = exc
             self._on_load_failure()
-        finally:
-            self._loaded.set()
 
     def _load_and_warm_up(self) -> None:
         c = self.config
@@ -143,6 +141,7 @@ class RiseServer:
         """Stop being ready: withdraw liveliness and refuse new work; admitted work finishes."""
         if self.stopping.is_set():
             return
+        self._drain_began = time.monotonic()
         self.stopping.set()
         self.ready.clear()
         self.metrics.ready.set(0)
@@ -155,8 +154,10 @@ class RiseServer:
             log.info("draining: no model loaded yet")
 
     def wait_drained(self, timeout: float = DRAIN_TIMEOUT_S) -> None:
+        """Until admitted work is answered (at most `timeout`) and --drain-grace-s has passed."""
         if self.engine is not None:
             self.engine.wait_idle(timeout)
+        time.sleep(max(0.0, self._drain_began + self.config.drain_grace_s - time.monotonic()))
 
     def stop(self) -> None:
         self.begin_drain()
@@ -178,6 +179,9 @@ class RiseServer:
             else:
                 self._wait_for_signal()
         finally:
+            if self.load_error is None:
+                self.begin_drain()
+                self.wait_drained()  # Zenoh-only: keep answering 'overloaded' through the grace too
             self.stop()
         if self.load_error is not None:
             raise self.load_error

@@ -110,6 +110,12 @@ class ServeConfig:
         metavar="S",
         group="security",
     )
+    drain_grace_s: float = option(
+        "after a stop signal, keep answering (new requests 'overloaded', /readyz 503) at least this long, so "
+        "load balancers see the 503 before the listener closes (Kubernetes: a few seconds)",
+        0.0,
+        metavar="S",
+    )
     legacy_ranges: bool = option(LEGACY_RANGES_HELP, False)
 
     def __post_init__(self) -> None:
@@ -125,6 +131,8 @@ class ServeConfig:
             raise ValueError(f"max_megapixels must be in (0, {MAX_IMAGE_SIDE**2 / 1e6:g}]")
         if not 0 < self.body_timeout_s <= 600:
             raise ValueError("body_timeout_s must be in (0, 600]")
+        if not 0 <= self.drain_grace_s <= 600:
+            raise ValueError("drain_grace_s must be in [0, 600]")
         if self.key_prefix is not None and (not self.key_prefix or any(c in self.key_prefix for c in "*$?#")):
             raise ValueError(f"key prefix {self.key_prefix!r} must be a plain key expression (no wildcards)")
         if self.token is not None and not self.token:

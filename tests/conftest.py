@@ -81,6 +81,17 @@ def golden_ckpt(golden_state_dict, tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def golden_server(golden_ckpt, golden_bundle, tmp_path_factory):
+    """One rise-serve on the golden weights for every test file that needs a plain server
+    (helpers.GOLDEN_SERVER_FLAGS); golden_bundle is in the session's export cache, so it
+    starts without exporting."""
+    from helpers import GOLDEN_SERVER_FLAGS, ServerProcess
+
+    with ServerProcess(golden_ckpt, tmp_path_factory.mktemp("golden-server"), *GOLDEN_SERVER_FLAGS) as process:
+        yield process
+
+
+@pytest.fixture(scope="session")
 def golden_policy(golden_state_dict):
     from rise_serve.model.checkpoint import build_policy
 

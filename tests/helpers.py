@@ -12,6 +12,22 @@ from pathlib import Path
 
 import httpx
 
+GOLDEN_TOKEN = "s3cret-token"
+GOLDEN_PREFIX = "rise/golden"
+# The suite's shared server (conftest.golden_server). Admission by predicted wait is set out of
+# reach (--max-wait-ms 600000): tests check behaviour, not this machine's speed; the tests that
+# check admission bring their own budget (deadline_ms) or their own server.
+GOLDEN_SERVER_FLAGS = (
+    "--token", GOLDEN_TOKEN,
+    "--max-payload-mb", "6",
+    "--queue", "8",
+    "--max-batch", "4",
+    "--max-delay-ms", "150",
+    "--preprocess-threads", "2",
+    "--max-wait-ms", "600000",
+    "--body-timeout-s", "1",
+)  # fmt: skip
+
 
 def free_port() -> int:
     with socket.socket() as s:

@@ -4,7 +4,15 @@ Real processes throughout: the router and every replica are subprocesses on free
 robots are threads in this process, each with its own Zenoh session, sending recorded
 frames in a closed loop. Each test shows that both replicas serve, stops one (a drain on
 SIGTERM, or a crash on SIGKILL), and checks that every robot gets answers again within
-FAILOVER_BOUND_S, that only the stopped replica's robots move, and that no call fails.
+FAILOVER_BOUND_S plus what queueing on one replica costs, that only the stopped replica's
+robots move, and that no call fails.
+
+Time bounds follow this machine's own speed where the speed is not the point: the failover
+allowance adds twice the slowest answer seen while both replicas served (the survivor now
+serves twice the robots), and a replica is never given up for being slow (robots wait for it
+as long as it answers; a dead replica's queries end at once, a draining one answers
+'overloaded'). Replicas admit every request (--max-wait-ms out of reach): admission control
+has its own tests.
 """
 
 from __future__ import annotations
@@ -32,10 +40,11 @@ from rise_serve.protocol.zenoh_config import zenoh_config
 
 PREFIX = "rise/fleet-test"
 ROBOTS_PER_REPLICA = 3
-FAILOVER_BOUND_S = 15.0
+FAILOVER_BOUND_S = 15.0  # beyond queueing: failure detection and the move itself
 # Generous: two replicas and six robots share this machine's two cores.
 STARTUP_S = 240.0
-REPLICA_FLAGS = ("--threads", "1", "--max-delay-ms", "10")
+PATIENCE_S = 300.0  # a robot never gives up on a replica that is alive, however loaded
+REPLICA_FLAGS = ("--threads", "1", "--max-delay-ms", "10", "--max-wait-ms", "600000")
 
 
 @pytest.fixture(scope="module")
@@ -79,12 +88,13 @@ class Robot(threading.Thread):
     def __init__(self, robot_id: str, router: RouterProcess, frame: RGBD):
         super().__init__(name=robot_id, daemon=True)
         self.robot_id, self.frame = robot_id, frame
-        # attempt timeout well above a loaded replica's latency here: a dead one ends its queries at once
+        # no attempt timeout short of the robot's patience: a dead replica ends its queries at once
         self.transport = FleetZenohTransport(
-            PREFIX, robot_id, connect=(router.endpoint,), config=FleetConfig(attempt_timeout_s=20)
+            PREFIX, robot_id, connect=(router.endpoint,), config=FleetConfig(attempt_timeout_s=PATIENCE_S)
         )
-        self.client = PolicyClient(self.transport, robot_id, timeout=40)
+        self.client = PolicyClient(self.transport, robot_id, timeout=PATIENCE_S)
         self.answers: list[tuple[float, str | None]] = []  # (when answered, which replica)
+        self.round_trips: list[float] = []  # seconds, of the answered calls
         self.failures: list[str] = []
         self.halt = threading.Event()
 
@@ -99,6 +109,7 @@ class Robot(threading.Thread):
             else:
                 if isinstance(result.reply, InferReply):
                     self.answers.append((time.monotonic(), self.transport.last_replica))
+                    self.round_trips.append(result.round_trip_ms / 1e3)
                 else:
                     self.failures.append(f"{result.reply.code.value}: {result.reply.message}")
             self.halt.wait(0.2)
@@ -201,7 +212,7 @@ def serve_and_stop_one(fleet: Fleet, frames: list[RGBD], watcher: ReplicaTracker
     robots = fleet.start_robots(robots_for(zids, ROBOTS_PER_REPLICA), frames)
 
     # ---- both replicas serve, each exactly the robots that rendezvous hashing gives it
-    wait_until(lambda: all(len(r.answers) >= 3 for r in robots), 120, "three answers per robot")
+    wait_until(lambda: all(len(r.answers) >= 3 for r in robots), PATIENCE_S, "three answers per robot")
     home = {robot.robot_id: rank(robot.robot_id, zids)[0] for robot in robots}
     for robot in robots:
         assert robot.replicas_since(0) == {home[robot.robot_id]}, (robot.robot_id, robot.answers)
@@ -214,6 +225,7 @@ def serve_and_stop_one(fleet: Fleet, frames: list[RGBD], watcher: ReplicaTracker
     victim = replicas[0]
 
     # ---- stop one; every robot is answered by the survivor within the bound
+    bound = failover_bound(robots)
     stopped_at = time.monotonic()
     if crash:
         victim.kill()
@@ -221,14 +233,17 @@ def serve_and_stop_one(fleet: Fleet, frames: list[RGBD], watcher: ReplicaTracker
         assert victim.stop() == 0, victim.log()
     wait_until(
         lambda: all(r.answered_by(kept, stopped_at) is not None for r in robots),
-        FAILOVER_BOUND_S,
+        bound,
         "every robot answered by the surviving replica",
     )
     moved_at = {r.robot_id: r.answered_by(kept, stopped_at) for r in robots}
     worst = max(moved_at.values()) - stopped_at
-    print(f"\n{'crash' if crash else 'drain'}: every robot answered by the survivor {worst:.2f} s after the stop")
+    print(
+        f"\n{'crash' if crash else 'drain'}: every robot answered by the survivor {worst:.2f} s after the stop "
+        f"(bound {bound:.1f} s)"
+    )
     assert watcher.wait_for(lambda live: live == {kept}, 15), "the stopped replica's token is gone"
-    wait_until(lambda: all(len(r.answers) >= 2 for r in robots), 30, "robots keep going")
+    wait_until(lambda: all(len(r.answers) >= 2 for r in robots), bound, "robots keep going")
     for robot in robots:
         assert robot.failures == [], (robot.robot_id, robot.failures)
         if home[robot.robot_id] == kept:
@@ -236,6 +251,11 @@ def serve_and_stop_one(fleet: Fleet, frames: list[RGBD], watcher: ReplicaTracker
         else:
             assert robot.replicas_since(moved_at[robot.robot_id]) == {kept}, robot.answers
     return kept
+
+
+def failover_bound(robots: list[Robot]) -> float:
+    """FAILOVER_BOUND_S plus twice the slowest answer so far: the survivor serves twice the robots."""
+    return FAILOVER_BOUND_S + 2 * max(t for robot in robots for t in robot.round_trips)
 
 
 def test_drained_replica_hands_its_robots_over(fleet, frames, watcher):
@@ -252,10 +272,11 @@ def test_crashed_replica_is_replaced_and_a_new_one_takes_only_its_share(fleet, f
     fleet.start_replicas(1)
     assert watcher.wait_for(lambda live: len(live) == 2, 30)
     (new,) = watcher.live() - {kept}
+    bound = failover_bound(fleet.robots)
     appeared = time.monotonic()
     wait_until(
         lambda: all(r.answered_by(rank(r.robot_id, [kept, new])[0], appeared) for r in fleet.robots),
-        FAILOVER_BOUND_S,
+        bound,
         "every robot answered by its replica after the join",
     )
     moved = sum(rank(r.robot_id, [kept, new])[0] == new for r in fleet.robots)

@@ -162,7 +162,8 @@ def sample(robot, seq, intended, latency_ms, outcome=OK, warmup=False, batch=1):
     done = intended + latency_ms / 1e3
     timings = ServerTimings(encoder=10.0 * (seq + 1), batch_size=batch) if outcome == OK else None
     server_ms = latency_ms / 2 if outcome == OK else None
-    return Sample(robot, seq, intended, intended, done, outcome, timings, server_ms, warmup)
+    retry = 250 if outcome == ErrorCode.OVERLOADED.value else None
+    return Sample(robot, seq, intended, intended, done, outcome, timings, server_ms, warmup, retry)
 
 
 def test_report_counts_are_consistent():
@@ -182,7 +183,11 @@ def test_report_counts_are_consistent():
     assert r.sent == r.ok + sum(r.errors.values())
     assert (r.late_replies, r.deadline_exceeded, r.timeouts, r.deadline_misses) == (1, 1, 1, 3)
     assert r.error_rate == pytest.approx(0.5)
-    assert (r.offered_rate_hz, r.sent_rate_hz, r.achieved_rate_hz) == (4.0, 3.0, 1.5)
+    assert (r.offered_rate_hz, r.sent_rate_hz, r.goodput_hz) == (4.0, 3.0, 1.5)
+    assert (r.refused, r.refused_rate_hz, r.refusal_ms.max) == (1, 0.5, pytest.approx(50))
+    assert r.retry_after_ms.p50 == 250, "the hint the refusal carried"
+    # capacity from the ok replies' batch compute times: 1 in 20 ms, 1 in 30 ms, 3 in 40 ms -> median 50 /s
+    assert r.capacity_hz == pytest.approx(50.0)
     assert (r.latency_ms.p50, r.latency_ms.max, r.latency_ms.count) == pytest.approx((300, 700, 3))
     assert [p.sent for p in r.per_robot] == [3, 3] and [p.ok for p in r.per_robot] == [3, 0]
     assert r.stages_ms["encoder"].mean == pytest.approx((20 + 30 + 40) / 3)
@@ -255,7 +260,9 @@ def test_unreachable_server_exits_2_and_says_what_to_check(frames_dir, capsys):
 @pytest.fixture(scope="module")
 def server(golden_ckpt, golden_bundle, tmp_path_factory):
     # golden_bundle sits in the session's export cache, so the server starts without exporting
-    with ServerProcess(golden_ckpt, tmp_path_factory.mktemp("load-server"), "--token", TOKEN) as process:
+    # admission out of reach (--max-wait-ms): these tests check the report, not this machine's speed
+    flags = ("--token", TOKEN, "--max-wait-ms", "600000")
+    with ServerProcess(golden_ckpt, tmp_path_factory.mktemp("load-server"), *flags) as process:
         yield process
 
 
@@ -320,7 +327,9 @@ def test_report_numbers_add_up(run):
         expected_per_robot = config["hz"] * config["duration_s"]
         assert all(abs(p["sent"] - expected_per_robot) <= 1 for p in r["per_robot"]), "the schedule alone sets sent"
         assert r["sent_rate_hz"] == pytest.approx(r["sent"] / r["duration_s"])
-        assert r["achieved_rate_hz"] == pytest.approx(r["ok"] / r["duration_s"])
+        assert r["goodput_hz"] == pytest.approx(r["ok"] / r["duration_s"])
+        assert r["refused"] == r["errors"].get("overloaded", 0)
+        assert r["capacity_hz"] > 0
         assert abs(r["sent_rate_hz"] - r["offered_rate_hz"]) <= r["robots"] / r["duration_s"]
         assert r["deadline_misses"] == r["late_replies"] + r["deadline_exceeded"] + r["errors"].get("timeout", 0)
         assert r["late_replies"] <= r["ok"]
@@ -358,6 +367,7 @@ def test_met_slo_exits_0_and_prints_the_summary(http_run):
     assert cli.returncode == 0, cli.stderr
     assert http_run["report"]["slo"] == {"p99_ms": 600000.0, "error_rate": 1.0, "violations": [], "passed": True}
     assert "p99 ms" in cli.stdout and "queue_wait" in cli.stdout
+    assert "goodput/s" in cli.stdout and "refused" in cli.stdout and "capacity/s" in cli.stdout
     assert "measuring" in cli.stderr or "done:" in cli.stderr, "progress is shown while it runs"
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 import subprocess
 import sys
 import threading
@@ -13,7 +14,7 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
-from helpers import ServerProcess, metric
+from helpers import GOLDEN_PREFIX, GOLDEN_TOKEN, ServerProcess, metric
 
 from rise_serve.client.policy_client import PolicyClient
 from rise_serve.client.transport import HttpTransport, ZenohTransport
@@ -30,31 +31,13 @@ from rise_serve.protocol.wire import (
 )
 from rise_serve.protocol.zenoh_config import zenoh_config
 
-TOKEN = "s3cret-token"
-PREFIX = "rise/golden"
+TOKEN = GOLDEN_TOKEN
+PREFIX = GOLDEN_PREFIX
 
 
 @pytest.fixture(scope="module")
-def server(golden_ckpt, golden_bundle, tmp_path_factory):
-    # golden_bundle is in the session's export cache, so the server starts without exporting
-    process = ServerProcess(
-        golden_ckpt,
-        tmp_path_factory.mktemp("server"),
-        "--token",
-        TOKEN,
-        "--max-payload-mb",
-        "6",
-        "--queue",
-        "8",
-        "--max-batch",
-        "4",
-        "--max-delay-ms",
-        "150",
-        "--preprocess-threads",
-        "2",
-    )
-    with process:
-        yield process
+def server(golden_server):
+    return golden_server
 
 
 @pytest.fixture(scope="module")
@@ -143,19 +126,28 @@ def test_metadata(both, golden_bundle, transport):
     assert meta.protocol_version == 1
 
 
-def test_health_readiness_and_liveliness(server):
+def test_health_readiness_and_liveliness(server, golden_bundle):
     assert httpx.get(f"{server.url}/healthz").json() == {"status": "alive"}
     ready = httpx.get(f"{server.url}/readyz")
-    assert ready.status_code == 200 and ready.json()["ready"] is True
+    assert ready.status_code == 200 and ready.json() == {"ready": True, "state": "ready"}
     session = zenoh.open(zenoh_config("client", connect=[server.zenoh_endpoint]))
     try:
         alive = [str(r.ok.key_expr) for r in session.liveliness().get(f"{PREFIX}/alive/**", timeout=5) if r.ok]
     finally:
         session.close()
     assert len(alive) == 1 and alive[0].startswith(f"{PREFIX}/alive/")
-    docs = httpx.get(f"{server.url}/openapi.json").json()
-    assert {"/v1/infer", "/v1/metadata", "/healthz", "/readyz", "/metrics"} <= set(docs["paths"])
-    assert CONTENT_TYPE in docs["paths"]["/v1/infer"]["post"]["requestBody"]["content"]
+
+
+def test_under_a_token_only_health_and_counters_are_public(server, golden_bundle):
+    """docs/protocol.md, 'What is public': the model's identity and the API pages need the token."""
+    authorized = {"authorization": f"Bearer {TOKEN}"}
+    assert "model_id" not in httpx.get(f"{server.url}/readyz").json()
+    assert httpx.get(f"{server.url}/readyz", headers=authorized).json()["model_id"] == golden_bundle.model_id
+    for page in ("/docs", "/redoc", "/openapi.json"):
+        assert httpx.get(f"{server.url}{page}").status_code == 404, page
+    text = httpx.get(f"{server.url}/metrics").text
+    assert "rise_requests_total" in text and "rise_queue_depth" in text
+    assert golden_bundle.model_id not in text and "rise_model_info{" not in text
 
 
 def test_metrics_move(server, both, frames):
@@ -165,7 +157,6 @@ def test_metrics_move(server, both, frames):
     assert metric(server, "rise_requests_total", transport="http", outcome="ok") == before + 1
     assert metric(server, "rise_stage_seconds_count", stage="diffusion") == stage_before + 1
     assert metric(server, "rise_ready") == 1
-    assert metric(server, "rise_model_info", model_name="golden") == 1
 
 
 def request_bytes(frame: RGBD, **fields) -> bytes:
@@ -188,12 +179,11 @@ def test_every_error_code_from_a_real_bad_request(server, frames, transport):
         ErrorCode.UNAUTHORIZED: (request_bytes(small), "wrong-token"),
         ErrorCode.PAYLOAD_TOO_LARGE: (b"\0" * (7 << 20), TOKEN),
         ErrorCode.EMPTY_WORKSPACE: (encode_request(InferRequest("e-1", "robot-bad", far_frame(small), seed=0)), TOKEN),
-        ErrorCode.DEADLINE_EXCEEDED: (
-            encode_request(InferRequest("d-1", "robot-bad", small, seed=0, deadline_ms=0.001)),
-            TOKEN,
-        ),
-        ErrorCode.INTERNAL: (
-            encode_request(InferRequest("n-1", "robot-bad", small, noise=np.full((20, 10), 3e38, np.float32))),
+        # no server answers within 1 ms: refused at arrival, with a hint (deadline_exceeded, for a
+        # request admitted that then waits too long, and internal, which no request can cause, are
+        # in test_engine.py)
+        ErrorCode.OVERLOADED: (
+            encode_request(InferRequest("d-1", "robot-bad", small, seed=0, deadline_ms=1)),
             TOKEN,
         ),
     }
@@ -202,6 +192,7 @@ def test_every_error_code_from_a_real_bad_request(server, frames, transport):
         assert isinstance(reply, ErrorReply), f"{code}: {reply}"
         assert reply.code is code, f"expected {code}, got {reply.code}: {reply.message}"
         assert reply.message, "errors say what to fix"
+        assert (reply.retry_after_ms is not None) == (code is ErrorCode.OVERLOADED), "retryable refusals say when"
     missing = raw_call(server, transport, request_bytes(small), None)
     assert missing.code is ErrorCode.UNAUTHORIZED and "token" in missing.message
     # shapes and fields are validated one by one
@@ -211,6 +202,7 @@ def test_every_error_code_from_a_real_bad_request(server, frames, transport):
         {"robot_id": ""},
         {"color": {"encoding": "raw", "dtype": "|u1", "shape": [10, 10, 3], "data": b"12"}},
         {"noise": {"dtype": "<f4", "shape": [3, 10], "data": b"\0" * 120}},
+        {"noise": {"dtype": "<f4", "shape": [20, 10], "data": np.full((20, 10), 3e38, np.float32).tobytes()}},
     ):
         reply = raw_call(server, transport, request_bytes(small, **bad))
         assert reply.code is ErrorCode.BAD_REQUEST, (bad, reply)
@@ -226,6 +218,11 @@ def test_http_status_codes(server, frames):
     assert httpx.get(f"{server.url}/v1/metadata").status_code == 401
     big = httpx.post(f"{server.url}/v1/infer", content=b"\0" * (7 << 20), headers=headers)
     assert big.status_code == 413 and decode_reply(big.content).code is ErrorCode.PAYLOAD_TOO_LARGE
+    frame = frames.frame(0)
+    hurried = encode_request(InferRequest("h-1", "robot-h", frame, seed=0, deadline_ms=1))
+    refused = httpx.post(f"{server.url}/v1/infer", content=hurried, headers=headers)
+    assert refused.status_code == 503 and int(refused.headers["retry-after"]) >= 1
+    assert decode_reply(refused.content).retry_after_ms >= 1
 
 
 def test_zenoh_queries_never_hang(server):
@@ -262,50 +259,94 @@ def test_eight_concurrent_robots_are_batched(server, frames):
 
 
 def test_overload_is_refused_at_once(server, frames):
+    """A burst beyond the queue (8) is partly refused, and refusals do not wait for inference.
+
+    Measured against the server itself, not a clock bound: the first refusal arrives before the
+    first served reply (which needs a whole inference), and every refusal was made at admission,
+    before decoding (the server counts it as queue_full).
+    """
     frame = frames.frame(2)
-    payload = encode_request(InferRequest("o-1", "robot-flood", frame, seed=0))
+    small = RGBD(color=frame.color[::4, ::4].copy(), depth=frame.depth[::4, ::4].copy(), intrinsics=frame.intrinsics)
+    payload = encode_request(InferRequest("o-1", "robot-flood", small, seed=0))
+    refusals_before = metric(server, "rise_refusals_total", reason="queue_full")
     barrier = threading.Barrier(16)
+    start = time.monotonic()
 
     def one(_):
         barrier.wait()
-        start = time.monotonic()
         reply = raw_call(server, "http", payload)
         return reply, time.monotonic() - start
 
     with ThreadPoolExecutor(16) as pool:
         results = list(pool.map(one, range(16)))
-    refused = [
-        elapsed for reply, elapsed in results if isinstance(reply, ErrorReply) and reply.code is ErrorCode.OVERLOADED
-    ]
-    served = [r for r, _ in results if isinstance(r, InferReply)]
+    refused = [t for r, t in results if isinstance(r, ErrorReply) and r.code is ErrorCode.OVERLOADED]
+    served = [t for r, t in results if isinstance(r, InferReply)]
     assert refused and served, "a queue of 8 must refuse some of 16 simultaneous requests and serve others"
-    assert min(refused) < 2.0, "refusals do not wait for inference"
+    assert len(refused) + len(served) == 16, [r for r, _ in results]
+    assert min(refused) < min(served), "a refusal does not wait for inference"
+    assert all(r.retry_after_ms for r, _ in results if isinstance(r, ErrorReply)), "refusals say when to retry"
+    assert metric(server, "rise_refusals_total", reason="queue_full") - refusals_before == len(refused)
 
 
-def test_graceful_shutdown_finishes_in_flight_work(golden_ckpt, golden_bundle, frames, tmp_path):
-    process = ServerProcess(golden_ckpt, tmp_path, "--max-delay-ms", "0").start()
+def test_graceful_shutdown_finishes_in_flight_work_and_http_keeps_answering(
+    golden_ckpt, golden_bundle, frames, tmp_path
+):
+    """SIGTERM drains: the request in flight is answered; meanwhile HTTP stays up, /readyz says
+    503 draining and new requests get 'overloaded' with Retry-After, over HTTP and Zenoh."""
+    grace = 3.0  # how long the drain lasts at least, so the probes below meet it on any machine
+    process = ServerProcess(
+        golden_ckpt, tmp_path, "--max-delay-ms", "0", "--max-wait-ms", "600000", "--drain-grace-s", str(grace)
+    ).start()
     client = PolicyClient(HttpTransport(process.url), "robot-last", timeout=60)
     result = {}
     worker = threading.Thread(target=lambda: result.setdefault("r", client.infer(frames.frame(4), seed=4)))
     worker.start()
-    time.sleep(0.15)  # the request is admitted and computing
+    deadline = time.monotonic() + 60
+    while metric(process, "rise_queue_depth") < 1:  # admitted (and computing), on any machine
+        assert time.monotonic() < deadline and worker.is_alive(), "the request was never admitted"
+        time.sleep(0.01)
+    signalled = time.monotonic()
+    process.process.send_signal(signal.SIGTERM)
+    time.sleep(0.3)  # the signal is handled
+    ready = httpx.get(f"{process.url}/readyz", timeout=5)
+    late = raw_infer(process, "http", frames.frame(5))
+    late_zenoh = raw_infer(process, "zenoh", frames.frame(5))
+    probed = time.monotonic() - signalled
     code = process.stop()
     worker.join(60)
     client.close()
+    assert probed < grace, "the probes ran inside the grace period"
+    assert ready.status_code == 503 and ready.json()["state"] == "draining"
+    for reply in (late, late_zenoh):
+        assert isinstance(reply, ErrorReply) and reply.code is ErrorCode.OVERLOADED, reply
+        assert "shutting down" in reply.message and reply.retry_after_ms
     assert code == 0
     assert isinstance(result["r"].reply, InferReply)
     assert "draining" in process.log() and "stopped" in process.log()
 
 
+def raw_infer(process: ServerProcess, transport: str, frame: RGBD) -> ErrorReply | InferReply:
+    t = HttpTransport(process.url) if transport == "http" else ZenohTransport(PREFIX, (process.zenoh_endpoint,))
+    try:
+        return decode_reply(t.infer(encode_request(InferRequest("late-1", "robot-late", frame, seed=0)), 30))
+    finally:
+        t.close()
+
+
 def test_without_a_checkpoint_the_demo_model_is_served_and_labelled(tmp_path, frames):
-    process = ServerProcess(None, tmp_path, zenoh=False).start(timeout=900)
+    process = ServerProcess(None, tmp_path, "--max-wait-ms", "600000", zenoh=False).start(timeout=900)
     try:
         client = PolicyClient(HttpTransport(process.url), "robot-demo", timeout=60)
         meta = client.metadata()
         result = client.infer(frames.frame(0), seed=0)
         client.close()
+        docs = httpx.get(f"{process.url}/openapi.json").json()  # served without a token
+        ready = httpx.get(f"{process.url}/readyz").json()
     finally:
         process.stop()
+    assert {"/v1/infer", "/v1/metadata", "/healthz", "/readyz", "/metrics"} <= set(docs["paths"])
+    assert CONTENT_TYPE in docs["paths"]["/v1/infer"]["post"]["requestBody"]["content"]
+    assert ready["model_id"] == meta.model_id
     assert meta.untrained is True and meta.model_name == "rise-demo-untrained"
     assert isinstance(result.reply, InferReply) and result.reply.chunk.model_id == meta.model_id
     assert "DEMO model" in process.log() and "untrained" in process.log()

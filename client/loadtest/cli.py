@@ -20,8 +20,9 @@ from .table import results_table, stages_table
 
 DESCRIPTION = """\
 Load-test a rise-serve server: N simulated robots each send recorded RGB-D frames at a fixed
-rate, and the round-trip latency, achieved rate, errors and the server's stage times are
-reported.
+rate, and what an overloaded server is judged by is reported separately: goodput (ok replies
+per second), refusals ('overloaded': how many, how fast, the retry hints) and the latency of
+answered requests; plus other errors, the server's stage times and its compute capacity.
 
 The load is open loop: every robot sends on its own fixed schedule (a random phase, then one
 request per period) whether or not earlier replies have arrived, and latency is measured from

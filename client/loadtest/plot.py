@@ -1,4 +1,6 @@
-"""The latency plot: latency over time per robot count (one colour per robot) and the latency CDFs.
+"""The load plot, per robot count: latency over time (one colour per robot), goodput and
+refusals per second against the offered rate and the server's capacity (lines), and the
+latency CDFs of answered requests.
 
 matplotlib is the optional `load` extra and is imported only here, only when a plot is asked
 for. Figures are drawn with matplotlib's object API (Figure + the Agg renderer), not pyplot:
@@ -8,9 +10,11 @@ no global figure state, no display backend.
 from __future__ import annotations
 
 import itertools
+import math
 from collections.abc import Sequence
 from pathlib import Path
 
+from ...protocol.wire import ErrorCode
 from .report import RunResult, robots_label
 from .samples import OK, Sample
 
@@ -36,8 +40,8 @@ def plot_runs(runs: Sequence[tuple[RunResult, Sequence[Sample]]], path: Path, ti
     from matplotlib.figure import Figure
 
     columns = len(runs)
-    fig = Figure(figsize=(max(8.0, 4.0 * columns), 8.0), layout="constrained")
-    grid = fig.add_gridspec(2, columns)
+    fig = Figure(figsize=(max(8.0, 4.0 * columns), 11.0), layout="constrained")
+    grid = fig.add_gridspec(3, columns)
     fig.suptitle(title)
     colours = matplotlib.colormaps["tab10"]
     top = [fig.add_subplot(grid[0, i]) for i in range(columns)]
@@ -45,8 +49,40 @@ def plot_runs(runs: Sequence[tuple[RunResult, Sequence[Sample]]], path: Path, ti
         _timeline(axis, result, samples, colours)
     for axis in top[1:]:
         axis.sharey(top[0])
-    _cdfs(fig.add_subplot(grid[1, :]), runs)
+    middle = [fig.add_subplot(grid[1, i]) for i in range(columns)]
+    for axis, (result, samples) in zip(middle, runs, strict=True):
+        _rates(axis, result, samples)
+    for axis in middle[1:]:
+        axis.sharey(middle[0])
+    _cdfs(fig.add_subplot(grid[2, :]), runs)
     fig.savefig(path, format="png", dpi=110)
+
+
+def _rates(axis, result: RunResult, samples: Sequence[Sample]) -> None:
+    """Answered and refused requests per second (by intended send, 1 s bins) against the
+    offered rate and the server's capacity."""
+    end = result.warmup_s + result.duration_s
+    bins = max(1, math.ceil(end))
+    answered, refused = [0] * bins, [0] * bins
+    for s in samples:
+        slot = min(bins - 1, int(s.intended))
+        if s.outcome == OK:
+            answered[slot] += 1
+        elif s.outcome == ErrorCode.OVERLOADED.value:
+            refused[slot] += 1
+    starts = list(range(bins))
+    axis.step(starts, answered, where="post", color="tab:green", label=f"goodput (mean {result.goodput_hz:.2f}/s)")
+    axis.step(starts, refused, where="post", color="tab:red", label=f"refused ({result.refused})")
+    axis.axhline(result.offered_rate_hz, color="0.4", linestyle=":", label=f"offered {result.offered_rate_hz:g}/s")
+    if result.capacity_hz is not None:
+        axis.axhline(result.capacity_hz, color="tab:blue", linestyle="--",
+                     label=f"capacity {result.capacity_hz:.2f}/s (server stage times)")  # fmt: skip
+    if result.warmup_s > 0:
+        axis.axvspan(0, result.warmup_s, color="0.9")
+    axis.set_xlabel("intended send time (s)")
+    axis.set_ylabel("requests per second")
+    axis.set_ylim(bottom=0)
+    axis.legend(fontsize="x-small", loc="best")
 
 
 def _timeline(axis, result: RunResult, samples: Sequence[Sample], colours) -> None:

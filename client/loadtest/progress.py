@@ -77,5 +77,6 @@ def run_line(r: RunResult) -> str:
     latency = f"p50 {lat.p50:.0f} p99 {lat.p99:.0f} ms" if lat else "no ok reply"
     return (
         f"[{robots_label(r.robots)} @ {r.hz:g} Hz] done: sent {r.sent} ok {r.ok} "
-        f"errors {r.sent - r.ok} misses {r.deadline_misses} | {latency} | {r.achieved_rate_hz:.1f} ok/s"
+        f"errors {r.sent - r.ok} (refused {r.refused}) misses {r.deadline_misses} | {latency} | "
+        f"goodput {r.goodput_hz:.1f}/s"
     )

@@ -1,9 +1,17 @@
 """The load-test report: per robot count, counts, errors, rates, latency and server stages.
 
 Only requests due inside the measured window (after the warm-up) count, so `sent` is set by
-the schedule alone and `sent == ok + sum(errors)`. Latency is taken over ok replies, from the
-intended send (what a robot waits for a usable chunk); refusals answered in a millisecond
-would otherwise make an overloaded server look fast. Errors are counted, not timed.
+the schedule alone and `sent == ok + sum(errors)`. Three things are kept apart, because an
+overloaded server is judged by each of them separately:
+
+- goodput: ok replies per second (what the robots got);
+- refusals ('overloaded'): how many, how fast they came back, and the retry hints given;
+- latency of answered requests: over ok replies only, from the intended send (what a robot
+  waits for a usable chunk); refusals answered in a millisecond would otherwise make an
+  overloaded server look fast.
+
+`capacity_hz` is the server's own compute rate, read from the stage times it reports: the
+median over ok replies of batch size / batch compute time (encoder + transformer + diffusion).
 
 A deadline miss is a request that left the robot without a chunk in time although the server
 accepted it: an ok reply later than deadline_ms, a 'deadline_exceeded' refusal, or a timeout.
@@ -27,7 +35,7 @@ from .runner import RunPlan
 from .samples import OK, TIMEOUT, Sample
 from .stats import Distribution
 
-REPORT_VERSION = 1
+REPORT_VERSION = 2  # 2: goodput_hz (was achieved_rate_hz), refusals, capacity_hz
 STAGES = tuple(f.name for f in fields(ServerTimings) if f.name != "batch_size")
 
 
@@ -58,7 +66,12 @@ class RunResult:
     deadline_misses: int  # late_replies + deadline_exceeded + timeouts
     offered_rate_hz: float  # robots * hz: what the schedule asks for
     sent_rate_hz: float  # measured requests per second (sent / duration)
-    achieved_rate_hz: float  # ok replies per second (ok / duration)
+    goodput_hz: float  # ok replies per second (ok / duration)
+    refused: int  # 'overloaded' replies
+    refused_rate_hz: float
+    refusal_ms: Distribution | None  # 'overloaded' replies, intended send -> reply
+    retry_after_ms: Distribution | None  # the hints refusals carried
+    capacity_hz: float | None  # the server's compute rate from its stage times (None: no ok reply)
     latency_ms: Distribution | None  # ok replies, intended send -> reply
     service_ms: Distribution | None  # ok replies, actual send -> reply
     send_lag_ms: Distribution | None  # how late sends left (the load generator's own health)
@@ -75,6 +88,7 @@ def summarise(plan: RunPlan, deadline_ms: float, samples: Sequence[Sample], sett
     ok = [s for s in measured if s.outcome == OK]
     late = sum(1 for s in ok if s.latency_ms > deadline_ms)
     exceeded = outcomes.get(ErrorCode.DEADLINE_EXCEEDED.value, 0)
+    refused = [s for s in measured if s.outcome == ErrorCode.OVERLOADED.value]
     timeouts = outcomes.get(TIMEOUT, 0)
     sent = len(measured)
     return RunResult(
@@ -93,7 +107,12 @@ def summarise(plan: RunPlan, deadline_ms: float, samples: Sequence[Sample], sett
         deadline_misses=late + exceeded + timeouts,
         offered_rate_hz=plan.robots * plan.hz,
         sent_rate_hz=sent / plan.duration_s,
-        achieved_rate_hz=len(ok) / plan.duration_s,
+        goodput_hz=len(ok) / plan.duration_s,
+        refused=len(refused),
+        refused_rate_hz=len(refused) / plan.duration_s,
+        refusal_ms=Distribution.of([s.latency_ms for s in refused]),
+        retry_after_ms=Distribution.of([float(s.retry_after_ms) for s in refused if s.retry_after_ms is not None]),
+        capacity_hz=capacity_hz(ok),
         latency_ms=Distribution.of([s.latency_ms for s in ok]),
         service_ms=Distribution.of([s.service_ms for s in ok]),
         send_lag_ms=Distribution.of([s.send_lag_ms for s in measured]),
@@ -122,6 +141,16 @@ def _stages(ok: Sequence[Sample]) -> dict[str, Distribution]:
     # What the server did not see: the network, the transports' stacks, the client's reply decoding.
     stages["transport"] = Distribution.of([service - server for service, server in spans])
     return {name: d for name, d in stages.items() if d is not None}  # a stage nobody reported is left out
+
+
+def capacity_hz(ok: Sequence[Sample]) -> float | None:
+    """Frames per second the server computes, from its reported stage times (batch-wide)."""
+    rates = sorted(
+        t.batch_size * 1e3 / compute
+        for t in (s.timings for s in ok if s.timings is not None)
+        if (compute := t.encoder + t.transformer + t.diffusion) > 0
+    )
+    return rates[len(rates) // 2] if rates else None
 
 
 def robots_label(robots: int) -> str:

@@ -163,14 +163,14 @@ class LoadRun:
         template = self.templates[(self._offsets[robot] + due.seq) % len(self.templates)]
         payload = template.payload(f"{self.run_id}-r{robot}-{due.seq}", f"load-robot-{robot:03d}")
         sent = self.clock() - self._start
-        timings, server_ms = None, None
+        timings, server_ms, retry_after_ms = None, None, None
         try:
             reply = decode_reply(self.transports[robot].infer(payload, self.plan.timeout_s))
             if isinstance(reply, InferReply):
                 outcome, timings = OK, reply.timings
                 server_ms = (reply.server_send_time - reply.server_receive_time) * 1e3
             else:
-                outcome = reply.code.value
+                outcome, retry_after_ms = reply.code.value, reply.retry_after_ms
         except TransportError:
             # Judged by the clock, not the exception type: each transport words its timeouts differently.
             outcome = TIMEOUT if self.clock() - self._start - sent >= self.plan.timeout_s else TRANSPORT
@@ -187,6 +187,7 @@ class LoadRun:
             timings=timings,
             server_ms=server_ms,
             warmup=due.time < self.plan.warmup_s,
+            retry_after_ms=retry_after_ms,
         )
         with self._lock:
             self._samples.append(sample)

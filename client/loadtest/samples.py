@@ -26,6 +26,7 @@ class Sample:
     timings: ServerTimings | None = None  # the server's stage times, for OK replies
     server_ms: float | None = None  # receipt to reply on the server's clock, for OK replies
     warmup: bool = False  # due during the warm-up: excluded from the results
+    retry_after_ms: int | None = None  # the server's retry hint, for refusals
 
     @property
     def latency_ms(self) -> float:

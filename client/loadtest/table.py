@@ -21,14 +21,17 @@ def _rows(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
 
 
 def results_table(results: Sequence[RunResult]) -> str:
+    """Goodput, refusals and the latency of answered requests, each in its own columns."""
     header = (
         "robots",
         "offered/s",
-        "sent/s",
-        "ok/s",
+        "goodput/s",
+        "capacity/s",
         "sent",
         "ok",
-        "errors",
+        "refused",
+        "refusal p99 ms",
+        "other errors",
         "misses",
         "p50 ms",
         "p90 ms",
@@ -38,16 +41,18 @@ def results_table(results: Sequence[RunResult]) -> str:
     rows = []
     for r in results:
         lat = r.latency_ms
-        errors = ", ".join(f"{code} {n}" for code, n in r.errors.items()) or "0"
+        others = ", ".join(f"{code} {n}" for code, n in r.errors.items() if code != "overloaded") or "0"
         rows.append(
             (
                 str(r.robots),
                 f"{r.offered_rate_hz:.1f}",
-                f"{r.sent_rate_hz:.1f}",
-                f"{r.achieved_rate_hz:.1f}",
+                f"{r.goodput_hz:.2f}",
+                "-" if r.capacity_hz is None else f"{r.capacity_hz:.2f}",
                 str(r.sent),
                 str(r.ok),
-                errors,
+                str(r.refused),
+                _ms(r.refusal_ms.p99 if r.refusal_ms else None),
+                others,
                 str(r.deadline_misses),
                 *(_ms(getattr(lat, q) if lat else None) for q in ("p50", "p90", "p99", "max")),
             )

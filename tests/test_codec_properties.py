@@ -1,0 +1,157 @@
+"""Property tests of the wire codec (hypothesis): what is encoded decodes to the same values,
+and nothing a peer can send makes the decoder fail other than with a ProtocolError."""
+
+from __future__ import annotations
+
+import math
+
+import msgpack
+import numpy as np
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+from rise_serve.protocol.fields import describe
+from rise_serve.protocol.frames import RGBD, Intrinsics
+from rise_serve.protocol.wire import (
+    ActionChunk,
+    ErrorCode,
+    ErrorReply,
+    InferReply,
+    InferRequest,
+    ProtocolError,
+    ServerTimings,
+    decode_reply,
+    encode_error,
+    encode_reply,
+    encode_request,
+    parse_request,
+)
+
+SETTINGS = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
+
+
+@st.composite
+def requests(draw) -> tuple[InferRequest, str, str]:
+    h, w = draw(st.integers(1, 12)), draw(st.integers(1, 12))
+    color = draw(hnp.arrays(np.uint8, (h, w, 3)))
+    depth = draw(hnp.arrays(np.uint16, (h, w)))
+    fx, fy = (draw(st.floats(1e-3, 1e5)) for _ in range(2))
+    cx, cy = (draw(st.floats(-1e4, 1e4)) for _ in range(2))
+    frame = RGBD(
+        color=color,
+        depth=depth,
+        intrinsics=Intrinsics(fx, fy, cx, cy),
+        depth_scale=draw(st.floats(1e-6, 1.0)),
+        capture_time=draw(finite),
+    )
+    noise = draw(
+        st.none() | hnp.arrays(np.float32, (20, 10), elements=st.floats(-100, 100, width=32, allow_subnormal=False))
+    )
+    request = InferRequest(
+        request_id=draw(st.text(min_size=1, max_size=128)),
+        robot_id=draw(st.text(min_size=1, max_size=128)),
+        frame=frame,
+        seed=draw(st.none() | st.integers(0, 2**63 - 1)),
+        noise=noise,
+        deadline_ms=draw(st.none() | st.floats(1e-3, 1e9)),
+    )
+    return request, draw(st.sampled_from(["raw", "png"])), draw(st.sampled_from(["raw", "png"]))
+
+
+@SETTINGS
+@given(requests())
+def test_a_request_decodes_to_what_was_encoded(case):
+    request, color_encoding, depth_encoding = case
+    decoded = parse_request(encode_request(request, color_encoding, depth_encoding)).decode()
+    sent, got = request.frame, decoded.frame
+    assert (decoded.request_id, decoded.robot_id) == (request.request_id, request.robot_id)
+    np.testing.assert_array_equal(got.color, sent.color)  # raw and png are lossless
+    np.testing.assert_array_equal(got.depth, sent.depth)
+    assert got.depth.dtype == np.uint16 and got.color.dtype == np.uint8
+    assert got.intrinsics == sent.intrinsics and got.depth_scale == sent.depth_scale
+    assert got.capture_time == sent.capture_time
+    assert decoded.seed == request.seed and decoded.deadline_ms == request.deadline_ms
+    if request.noise is None:
+        assert decoded.noise is None
+    else:
+        np.testing.assert_array_equal(decoded.noise, request.noise)
+
+
+@SETTINGS
+@given(
+    actions=hnp.arrays(np.float32, (20, 10), elements=st.floats(-10, 10, width=32)),
+    tokens=st.integers(0, 100),
+    queue=st.floats(0, 1e6),
+    batch=st.integers(1, 64),
+)
+def test_a_reply_decodes_to_what_was_encoded(actions, tokens, queue, batch):
+    layout = ("x", "y", "z", "r00", "r01", "r02", "r10", "r11", "r12", "width")
+    chunk = ActionChunk("r-1", "model", actions, layout, num_tokens=tokens)
+    reply = InferReply(chunk=chunk, timings=ServerTimings(queue_wait=queue, batch_size=batch), server_send_time=1.5)
+    decoded = decode_reply(encode_reply(reply))
+    assert isinstance(decoded, InferReply)
+    np.testing.assert_array_equal(decoded.chunk.actions, actions)
+    assert decoded.chunk.layout == layout and decoded.chunk.num_tokens == tokens
+    assert decoded.timings == reply.timings and decoded.server_send_time == 1.5
+
+
+@SETTINGS
+@given(
+    code=st.sampled_from(list(ErrorCode)),
+    message=st.text(max_size=300),
+    retry=st.none() | st.integers(0, 10**9),
+    request_id=st.none() | st.text(min_size=1, max_size=128),
+)
+def test_an_error_decodes_to_what_was_encoded(code, message, retry, request_id):
+    error = ErrorReply(code=code, message=message, request_id=request_id, retry_after_ms=retry)
+    assert decode_reply(encode_error(error)) == error
+
+
+msgpack_values = st.recursive(
+    st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | finite | st.floats() | st.text() | st.binary(),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner, max_size=4),
+    max_leaves=12,
+)
+
+
+@SETTINGS
+@given(msgpack_values)
+def test_a_description_is_short_and_printable(value):
+    text = describe(value)
+    assert len(text) < 80 and text.isprintable() and "\\x" not in text and "b'" not in text
+
+
+def _valid_message() -> dict:
+    frame = RGBD(
+        color=np.zeros((2, 2, 3), np.uint8), depth=np.ones((2, 2), np.uint16), intrinsics=Intrinsics(1, 1, 1, 1)
+    )
+    return msgpack.unpackb(encode_request(InferRequest("q", "r", frame, seed=0)))
+
+
+@SETTINGS
+@given(key=st.sampled_from(sorted(_valid_message())), value=msgpack_values)
+def test_any_field_value_is_accepted_or_refused_with_a_protocol_error(key, value):
+    message = _valid_message()
+    message[key] = value
+    try:
+        parse_request(msgpack.packb(message, use_bin_type=True)).decode()
+    except ProtocolError as err:
+        assert err.code in (ErrorCode.BAD_REQUEST, ErrorCode.UNSUPPORTED_VERSION) and err.message
+
+
+@SETTINGS
+@given(st.binary(max_size=400))
+def test_any_bytes_are_refused_with_a_protocol_error(data):
+    try:
+        parse_request(data)
+    except ProtocolError as err:
+        assert err.code in (ErrorCode.BAD_REQUEST, ErrorCode.UNSUPPORTED_VERSION)
+    else:
+        raise AssertionError("random bytes parsed as a request")
+
+
+def test_describe_names_numbers_without_reprs():
+    assert describe(True) == "true" and describe(1.0) == "the float 1" and describe(math.nan) == "the float nan"
+    assert describe("ab\x1b[31m") == 'the string "ab?[31m"' and describe(b"\0" * 3) == "binary data (3 bytes)"
