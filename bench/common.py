@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import os
 import statistics
+import subprocess
 from pathlib import Path
 
 from rise_serve.model import reference_data
@@ -37,6 +39,34 @@ def golden_checkpoint(path: Path) -> Path:
         path.parent.mkdir(parents=True, exist_ok=True)
         torch.save(state_dict, path)
     return path
+
+
+def baseline_tree(ref: str, into: Path) -> Path:
+    """Commit `ref` exported under `into`; returns the folder to put first on PYTHONPATH.
+
+    The tree is exported with `git archive` and imported through a `rise_serve/` folder of links
+    to its top-level folders, so a baseline runs on the same interpreter and packages.
+    """
+    source = into / "src"
+    source.mkdir()
+    archive = subprocess.run(["git", "-C", str(REPO), "archive", ref], check=True, capture_output=True).stdout
+    subprocess.run(["tar", "-x", "-C", str(source)], input=archive, check=True)
+    namespace = into / "ns" / "rise_serve"
+    namespace.mkdir(parents=True)
+    for folder in ("protocol", "model", "export", "server", "client"):
+        if (source / folder).is_dir():
+            (namespace / folder).symlink_to(source / folder)
+    return namespace.parent
+
+
+def cpu_line() -> str:
+    """Core count and CPU flags, printed with every benchmark table."""
+    try:
+        cpuinfo = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return f"cpu: {os.cpu_count()} cores; flags: unknown"
+    flags = next((line.split(":", 1)[1].strip() for line in cpuinfo if line.startswith("flags")), "unknown")
+    return f"cpu: {os.cpu_count()} cores; load average {os.getloadavg()[0]:.1f}; flags: {flags}"
 
 
 def median(values: list[float]) -> float:

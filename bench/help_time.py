@@ -18,7 +18,8 @@ import tempfile
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+from common import baseline_tree, cpu_line
+
 CLIS = {
     "rise-serve": "rise_serve.server.cli",
     "rise-export": "rise_serve.export.cli",
@@ -26,20 +27,6 @@ CLIS = {
     "rise-load": "rise_serve.client.loadtest.cli",
     "rise-router": "rise_serve.server.router",
 }
-
-
-def baseline_tree(ref: str, into: Path) -> Path:
-    """`ref` exported under `into`; returns the folder to put first on PYTHONPATH."""
-    source = into / "src"
-    source.mkdir()
-    archive = subprocess.run(["git", "-C", str(REPO), "archive", ref], check=True, capture_output=True).stdout
-    subprocess.run(["tar", "-x", "-C", str(source)], input=archive, check=True)
-    namespace = into / "ns" / "rise_serve"
-    namespace.mkdir(parents=True)
-    for folder in ("protocol", "model", "export", "server", "client"):
-        if (source / folder).is_dir():
-            (namespace / folder).symlink_to(source / folder)
-    return namespace.parent
 
 
 def help_seconds(module: str, pythonpath: Path | None) -> float:
@@ -56,9 +43,7 @@ def main() -> int:
     p.add_argument("--baseline", default="main", help="git ref to compare with (default %(default)s)")
     p.add_argument("--runs", type=int, default=5, help="runs per command and tree (default %(default)s)")
     args = p.parse_args()
-    cpuinfo = Path("/proc/cpuinfo").read_text().splitlines()
-    flags = next((line.split(":", 1)[1].strip() for line in cpuinfo if line.startswith("flags")), "unknown")
-    print(f"cpu: {os.cpu_count()} cores; flags: {flags}")
+    print(cpu_line())
     with tempfile.TemporaryDirectory() as tmp:
         base = baseline_tree(args.baseline, Path(tmp))
         print(f"| command | {args.baseline} median s | this tree median s | ratio |")

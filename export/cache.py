@@ -10,7 +10,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from .bundle import BUNDLE_FORMAT_VERSION, Bundle, BundleError, is_bundle, load_bundle, sha256_file
-from .exporter import ExportSettings, export_bundle
+from .settings import ExportSettings
 
 log = logging.getLogger(__name__)
 
@@ -49,4 +49,6 @@ def resolve_bundle(
         except BundleError as exc:
             log.warning("cached bundle unusable (%s); exporting again", exc)
     log.info("exporting %s to %s (first start from this checkpoint)", path.name, target)
+    from .exporter import export_bundle  # torch and the exporter only when there is something to export
+
     return export_bundle(path, target, settings, progress=progress)

@@ -6,6 +6,7 @@ A batch of B frames is one encoder call and one call per ONNX model.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -17,7 +18,9 @@ from ..model.inference import BatchOutput, Chunk, StageTimes, Stopwatch, check_n
 from ..model.postprocess import unnormalize_actions
 from ..model.preprocess import Cloud
 from ..protocol.frames import RGBD
+from . import ort_cache
 from .bundle import DIFFUSION_FILES, ENCODER_FILE, TRANSFORMER_FILE, Bundle, BundleError
+from .cache import cache_root
 from .runtime_options import RuntimeOptions
 
 
@@ -29,7 +32,8 @@ def _session(path, options: RuntimeOptions):
     so.inter_op_num_threads = 1
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    return ort.InferenceSession(str(path), so, providers=options.ort_providers())
+    # a restart loads the graph ONNX Runtime optimised the first time (the same graph, much faster)
+    return ort_cache.session(Path(path), so, options.ort_providers(), cache_root() / "ort-optimised")
 
 
 class OnnxPipeline:

@@ -24,21 +24,18 @@ from typing import TYPE_CHECKING
 import uvicorn
 
 from ..export.cache import cache_root, resolve_bundle
-from ..export.parity import synthetic_scene
-from ..export.runtime import OnnxPipeline
 from ..export.settings import ExportSettings
 from ..protocol.zenoh_config import zenoh_config
 from .config import ServeConfig, parse_host_port
-from .demo import demo_checkpoint
-from .engine import Engine
 from .http_app import create_app
 from .metadata import build_metadata
 from .metrics import ServerMetrics
 from .service import InferenceService
 
-if TYPE_CHECKING:  # start() imports them, only when Zenoh is served
+if TYPE_CHECKING:  # imported where used: Zenoh only when served, torch and the pipeline while loading
     import zenoh
 
+    from .engine import Engine
     from .zenoh_server import ZenohServer
 
 log = logging.getLogger("rise_serve.server")
@@ -102,9 +99,22 @@ class RiseServer:
         c = self.config
         started = time.monotonic()
         untrained = c.ckpt is None
-        source = c.ckpt if c.ckpt is not None else demo_checkpoint(cache_root() / "demo")
+        # torch, onnxruntime and open3d import while the bundle's files are hashed (which frees the GIL)
+        heavy = threading.Thread(target=_import_pipeline, name="rise-import", daemon=True)
+        heavy.start()
+        if c.ckpt is None:
+            from .demo import demo_checkpoint
+
+            source = demo_checkpoint(cache_root() / "demo")
+        else:
+            source = c.ckpt
         settings = ExportSettings(preset="legacy-2024" if c.legacy_ranges else "official")
         bundle = resolve_bundle(Path(source), settings, progress=True)
+        heavy.join()
+        from ..export.parity import synthetic_scene
+        from ..export.runtime import OnnxPipeline
+        from .engine import Engine
+
         if untrained:
             log.warning(
                 "serving the built-in DEMO model: untrained deterministic weights, its actions are "
@@ -128,13 +138,15 @@ class RiseServer:
         if self.zenoh_server is not None:
             self.zenoh_server.set_ready(True)
         log.info(
-            "ready: model %s (%s), max batch %d; bundle %.1f s, sessions %.1f s, warm-up %.1f s",
+            "ready: model %s (%s), max batch %d; bundle and imports %.1f s, pipeline %.1f s, warm-up %.1f s "
+            "(batch 1: %.0f ms)",
             c.model_name,
             bundle.model_id[:12],
             c.engine.max_batch,
             resolved - started,
             loaded - resolved,
             warmed - loaded,
+            engine.times.batch(1) * 1e3,
         )
 
     def begin_drain(self) -> None:
@@ -219,6 +231,11 @@ class RiseServer:
             signal.signal(sig, lambda *_: self.begin_drain())
         if self.load_error is None:
             server.run()
+
+
+def _import_pipeline() -> None:
+    from ..export import parity, runtime  # noqa: F401  (imported for their side: loaded modules)
+    from . import engine  # noqa: F401
 
 
 def _best(module: str, fallback: str) -> str:

@@ -14,7 +14,6 @@ spent only when another admitted request is expected to be ready within it.
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
 from collections.abc import Callable
@@ -31,13 +30,11 @@ from ..protocol.wire import ErrorCode, InferRequest, ProtocolError, RequestEnvel
 from .config import EngineConfig
 from .frame_checks import check_projection
 from .metrics import ServerMetrics
-from .planner import Planned, finish_time, ready_times, take_batch
+from .planner import STARTING_RETRY_MS, Planned, finish_time, ready_times, retry_after_ms, take_batch
 from .service_times import ServiceTimes
 
 log = logging.getLogger(__name__)
 
-STARTING_RETRY_MS = 1000  # what a client is told while the model loads or the server drains
-_MAX_RETRY_MS = 60_000
 _MIN_WAIT_S = 0.0005  # a request due to be ready "now" is late: poll for it gently
 
 
@@ -112,16 +109,15 @@ class Engine:
 
     def warm_up(self, frames: list[np.ndarray]) -> None:
         """Run the pipeline before serving, so the first robot does not pay for lazy setup, and
-        measure batch 1 and 2, so admission has service times from the first request on."""
+        measure batch 1 and 2, so admission has service times from the first request on (the
+        first run's setup makes its estimate a little pessimistic; the next batches correct it)."""
         config = self.pipeline.config
         clouds = [self.pipeline.prepare(points) for points in frames]
-        sizes = [1] + ([2] if self.config.max_batch >= 2 and len(clouds) >= 2 else [])
-        for i, batch in enumerate([1, *sizes]):  # the first run pays for lazy setup: not measured
+        for batch in [1] + ([2] if self.config.max_batch >= 2 and len(clouds) >= 2 else []):
             noise = np.stack([noise_from_seed(k, config.num_action, config.action_dim) for k in range(batch)])
             start = self.clock()
             self.pipeline.run(clouds[:batch], noise)
-            if i > 0:
-                self.times.observe_batch(batch, self.clock() - start)
+            self.times.observe_batch(batch, self.clock() - start)
         with self._cond:
             if self._state is State.STARTING:
                 self._state = State.READY
@@ -210,7 +206,7 @@ class Engine:
                 job,
                 "queue_full",
                 f"{self._pending} requests are admitted (limit {self.config.queue_size}); retry later or add replicas",
-                _retry_ms(retry),
+                retry_after_ms(retry),
             )
         finish = self._predict(job)
         if finish > job.due:
@@ -221,7 +217,7 @@ class Engine:
                 "predicted_wait",
                 f"the server would answer in about {(finish - job.received) * 1e3:.0f} ms, later than {whose} "
                 f"({budget:.0f} ms); retry after the hinted delay or send to another replica",
-                _retry_ms(finish - job.due),
+                retry_after_ms(finish - job.due),
             )
 
     def _refuse(self, job: _Job, reason: str, message: str, retry_after_ms: int) -> None:
@@ -379,10 +375,6 @@ def _cloud(job: _Job) -> Cloud:
     if job.cloud is None:
         raise RuntimeError(f"request {job.request_id} was batched before it was preprocessed")
     return job.cloud
-
-
-def _retry_ms(seconds: float) -> int:
-    return int(min(_MAX_RETRY_MS, max(1, math.ceil(seconds * 1e3))))
 
 
 def _expired_message(job: _Job) -> str:

@@ -15,6 +15,9 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+STARTING_RETRY_MS = 1000  # the hint while nothing can be planned: the model loads, or the server drains
+_MAX_RETRY_MS = 60_000
+
 
 @dataclass(frozen=True)
 class Planned:
@@ -82,3 +85,8 @@ def ready_times(now: float, started: Sequence[float | None], threads: int, prepa
             out.append(begin + prepare_s)
             heapq.heappush(free, begin + prepare_s)
     return out
+
+
+def retry_after_ms(seconds: float) -> int:
+    """A retry hint: `seconds` until a retry could be admitted, as whole milliseconds in [1, 60000]."""
+    return int(min(_MAX_RETRY_MS, max(1, math.ceil(seconds * 1e3))))

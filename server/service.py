@@ -15,6 +15,7 @@ import logging
 import time
 from concurrent.futures import Future
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 from ..model.postprocess import ACTION_LAYOUT
 from ..protocol.wire import (
@@ -31,8 +32,11 @@ from ..protocol.wire import (
     encode_reply,
     parse_request,
 )
-from .engine import STARTING_RETRY_MS, Engine, EngineResult
 from .metrics import STAGES, ServerMetrics
+from .planner import STARTING_RETRY_MS
+
+if TYPE_CHECKING:  # the engine (and torch) load with the model, after the transports are up
+    from .engine import Engine, EngineResult
 
 log = logging.getLogger("rise_serve.server")
 

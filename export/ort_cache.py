@@ -1,0 +1,63 @@
+"""ONNX Runtime sessions from a cache of optimised graphs, so a restart skips graph optimisation.
+
+ONNX Runtime optimises a graph each time a session is created; for the unrolled sampler (about
+13 k nodes) that is most of the session's creation time. The optimised graph is written once
+into the export cache and later loaded with optimisation off, which gives the same graph and
+the same numbers. ORT's optimised graphs can be specific to the CPU (its NCHWc layouts), so the
+cache key holds the CPU's model and flags with the graph file's identity and ORT's version.
+Only CPU-provider sessions are cached. Set RISE_SERVE_ORT_CACHE=off to bypass the cache.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import platform
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger(__name__)
+ENV = "RISE_SERVE_ORT_CACHE"
+
+
+def cpu_signature() -> str:
+    """The CPU's model name and feature flags (Linux), else what the platform says."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return platform.processor() or platform.machine()
+    wanted = ("model name", "flags", "Features", "CPU part")  # x86 and arm spell them differently
+    return "|".join(sorted({line for line in lines if line.split(":")[0].strip() in wanted}))
+
+
+def cache_key(path: Path, providers: list[str]) -> str:
+    import onnxruntime as ort
+
+    stat = path.stat()
+    described = f"{path.resolve()}|{stat.st_size}|{stat.st_mtime_ns}|{ort.__version__}|{providers}|{cpu_signature()}"
+    return hashlib.sha256(described.encode()).hexdigest()[:24]
+
+
+def session(path: Path, options: Any, providers: list[str], cache: Path) -> Any:
+    """An InferenceSession for `path`, its optimised graph taken from (or written to) `cache`."""
+    import onnxruntime as ort
+
+    if os.environ.get(ENV, "").lower() in ("off", "0", "no") or providers != ["CPUExecutionProvider"]:
+        return ort.InferenceSession(str(path), options, providers=providers)
+    optimised = cache / f"{path.stem}-{cache_key(path, providers)}.onnx"
+    if optimised.exists():
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+        try:
+            return ort.InferenceSession(str(optimised), options, providers=providers)
+        except Exception as exc:  # a damaged cache entry: drop it and optimise again
+            log.warning("optimised graph %s unusable (%s); optimising %s again", optimised, exc, path.name)
+            optimised.unlink(missing_ok=True)
+            options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    cache.mkdir(parents=True, exist_ok=True)
+    partial = optimised.with_suffix(f".{os.getpid()}.partial")  # replicas starting together write apart
+    options.optimized_model_filepath = str(partial)
+    made = ort.InferenceSession(str(path), options, providers=providers)
+    if partial.exists():
+        partial.replace(optimised)
+    return made
