@@ -48,7 +48,7 @@ def baseline_tree(ref: str, into: Path) -> Path:
     to its top-level folders, so a baseline runs on the same interpreter and packages.
     """
     source = into / "src"
-    source.mkdir()
+    source.mkdir(parents=True)
     archive = subprocess.run(["git", "-C", str(REPO), "archive", ref], check=True, capture_output=True).stdout
     subprocess.run(["tar", "-x", "-C", str(source)], input=archive, check=True)
     namespace = into / "ns" / "rise_serve"

@@ -13,6 +13,7 @@ type and shape without decoding a pixel (cheap: a server decides on admission wi
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import asdict, dataclass, field
 from enum import Enum
 from typing import Any
@@ -20,6 +21,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from . import msgpack_views
 from .fields import MAX_ID_LENGTH as MAX_ID_LENGTH  # the wire's limits, re-exported
 from .fields import (
     MAX_IMAGE_SIDE,
@@ -197,6 +199,8 @@ _ARRAY_DTYPES = tuple(
 
 
 def encode_request(request: InferRequest, color_encoding: str = "raw", depth_encoding: str = "raw") -> bytes:
+    """The request's msgpack bytes. Raw pixels are copied once, straight from the arrays into the
+    message (msgpack itself would copy them three times: tobytes, its buffer, the result)."""
     frame = request.frame
     if color_encoding not in COLOR_ENCODINGS or depth_encoding not in DEPTH_ENCODINGS:
         raise ValueError(f"colour encodings: {COLOR_ENCODINGS}; depth encodings: {DEPTH_ENCODINGS}")
@@ -214,21 +218,43 @@ def encode_request(request: InferRequest, color_encoding: str = "raw", depth_enc
         "noise": None if request.noise is None else pack_array(np.asarray(request.noise, dtype=np.float32)),
         "deadline_ms": request.deadline_ms,
     }
-    return msgpack.packb(message, use_bin_type=True)
+    parts: list[bytes | memoryview] = []
+    _pack_parts(message, msgpack.Packer(use_bin_type=True, autoreset=True), parts)
+    return b"".join(parts)
 
 
 def _image_field(array: np.ndarray, encoding: str) -> dict[str, Any]:
-    return {
-        "encoding": encoding,
-        "dtype": array.dtype.str,
-        "shape": list(array.shape),
-        "data": encode_image(array, encoding),
-    }
+    data: bytes | memoryview = (
+        memoryview(np.ascontiguousarray(array)).cast("B") if encoding == "raw" else encode_image(array, encoding)
+    )
+    return {"encoding": encoding, "dtype": array.dtype.str, "shape": list(array.shape), "data": data}
 
 
-def _unpack_map(payload: bytes | memoryview) -> dict[str, Any]:
+def _pack_parts(value: Any, packer: Any, parts: list[bytes | memoryview]) -> None:
+    """msgpack's encoding of `value`, as pieces: memoryviews (in maps) stay views, not copies."""
+    if isinstance(value, dict):
+        parts.append(packer.pack_map_header(len(value)))
+        for key, item in value.items():
+            parts.append(packer.pack(key))
+            _pack_parts(item, packer, parts)
+    elif isinstance(value, memoryview):
+        size = value.nbytes  # msgpack's shortest bin header for this size
+        header = (
+            b"\xc4" + struct.pack(">B", size)
+            if size < 1 << 8
+            else b"\xc5" + struct.pack(">H", size)
+            if size < 1 << 16
+            else b"\xc6" + struct.pack(">I", size)
+        )
+        parts += (header, value)
+    else:
+        parts.append(packer.pack(value))
+
+
+def _unpack_map(payload: bytes | memoryview, views: bool = False) -> dict[str, Any]:
+    """The message as a map; views: big binary values (pixels) as memoryviews of `payload`, not copies."""
     try:
-        message = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+        message = msgpack_views.unpack(payload) if views else msgpack.unpackb(payload, raw=False, strict_map_key=True)
     except (msgpack.UnpackException, ValueError, TypeError):
         # msgpack's own wording (offsets, internal names) does not help the sender
         raise ProtocolError(ErrorCode.BAD_REQUEST, "the body is not one complete msgpack message") from None
@@ -342,8 +368,11 @@ class RequestEnvelope:
 
 
 def parse_request(payload: bytes | memoryview) -> RequestEnvelope:
-    """Check an infer request without decoding its images (see `RequestEnvelope`)."""
-    message = _unpack_map(payload)
+    """Check an infer request without decoding its images (see `RequestEnvelope`).
+
+    Raw image data stays in `payload` (memoryviews), so parsing copies no pixel.
+    """
+    message = _unpack_map(payload, views=True)
     request_id = short_str(message.get("request_id"))
     try:
         return _envelope(message)

@@ -80,6 +80,18 @@ def test_a_request_decodes_to_what_was_encoded(case):
 
 
 @SETTINGS
+@given(requests())
+def test_a_request_is_packed_exactly_as_msgpack_packs_it(case):
+    """The one-copy encoder writes the bytes msgpack writes for the same message."""
+    request, color_encoding, depth_encoding = case
+    fast = encode_request(request, color_encoding, depth_encoding)
+    message = msgpack.unpackb(fast, raw=False)
+    assert msgpack.packb(message, use_bin_type=True) == fast
+    if color_encoding == "raw":
+        assert message["color"]["data"] == request.frame.color.tobytes()
+
+
+@SETTINGS
 @given(
     actions=hnp.arrays(np.float32, (20, 10), elements=st.floats(-10, 10, width=32)),
     tokens=st.integers(0, 100),
