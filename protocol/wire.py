@@ -225,7 +225,7 @@ def encode_request(request: InferRequest, color_encoding: str = "raw", depth_enc
 
 def _image_field(array: np.ndarray, encoding: str) -> dict[str, Any]:
     data: bytes | memoryview = (
-        memoryview(np.ascontiguousarray(array)).cast("B") if encoding == "raw" else encode_image(array, encoding)
+        np.ascontiguousarray(array).data.cast("B") if encoding == "raw" else encode_image(array, encoding)
     )
     return {"encoding": encoding, "dtype": array.dtype.str, "shape": list(array.shape), "data": data}
 
