@@ -64,24 +64,47 @@ class BodyStalled(Exception):
 
 async def read_body(request: Request, limit: int, pause_s: float) -> bytes:
     """The body; BodyTooLarge past `limit` (checked before and while reading), BodyStalled when no
-    part of it arrives for `pause_s` (a client that declared more than it sends)."""
+    part of it arrives for `pause_s` (a client that declared more than it sends).
+
+    One watchdog timer per request, not a timeout per part: a 4.4 MB body arrives in dozens.
+    """
     declared = request.headers.get("content-length")
     if declared is not None and declared.isdigit() and int(declared) > limit:
         raise BodyTooLarge
+    loop = asyncio.get_running_loop()
+    reader = asyncio.current_task()
+    assert reader is not None
+    progress, stalled = loop.time(), False
+    timer: asyncio.TimerHandle
+
+    def watch() -> None:
+        nonlocal timer, stalled
+        idle = loop.time() - progress
+        if idle >= pause_s:
+            stalled = True
+            reader.cancel()
+        else:
+            timer = loop.call_later(pause_s - idle, watch)
+
+    timer = loop.call_later(pause_s, watch)
     parts: list[bytes] = []
     size = 0
-    stream = request.stream().__aiter__()
-    while True:
-        try:
-            part = await asyncio.wait_for(stream.__anext__(), pause_s)
-        except StopAsyncIteration:
-            return b"".join(parts)
-        except asyncio.TimeoutError:
-            raise BodyStalled(size) from None
-        size += len(part)
-        if size > limit:
-            raise BodyTooLarge
-        parts.append(part)
+    try:
+        async for part in request.stream():
+            progress = loop.time()
+            size += len(part)
+            if size > limit:
+                raise BodyTooLarge
+            parts.append(part)
+    except asyncio.CancelledError:
+        if not stalled:
+            raise
+        if hasattr(reader, "uncancel"):  # Python 3.11+: this cancellation is handled here
+            reader.uncancel()
+        raise BodyStalled(size) from None
+    finally:
+        timer.cancel()
+    return b"".join(parts)
 
 
 def create_app(

@@ -65,6 +65,13 @@ class LoadConfig:
         "use only the first N recorded frames (less memory); none: all", None, metavar="N", group=LOAD
     )
     seed: int = option("seed of the robots' random schedule phases", 0, metavar="N", group=LOAD)
+    capacity: float | None = option(
+        "the server's measured capacity, frames/s, drawn as a line in the plot (none: estimated from the "
+        "stage times the server reports)",
+        None,
+        metavar="HZ",
+        group=LOAD,
+    )
 
     def __post_init__(self) -> None:
         if self.transport not in TRANSPORTS:
@@ -97,6 +104,8 @@ class LoadConfig:
             raise ValueError(f"--key-prefix {self.key_prefix!r} must be a plain Zenoh key (no wildcards)")
         if self.token is not None and not self.token:
             raise ValueError("--token is empty; omit it for a server without a token")
+        if self.capacity is not None and not self.capacity > 0:
+            raise ValueError("--capacity must be positive")
 
     @property
     def period_s(self) -> float:
@@ -125,6 +134,7 @@ class LoadConfig:
             "send_deadline": self.send_deadline,
             "max_frames": self.max_frames,
             "seed": self.seed,
+            "capacity_hz": self.capacity,
             "token": "set" if self.token else None,
         }
 

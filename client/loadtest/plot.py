@@ -76,7 +76,7 @@ def _rates(axis, result: RunResult, samples: Sequence[Sample]) -> None:
     axis.axhline(result.offered_rate_hz, color="0.4", linestyle=":", label=f"offered {result.offered_rate_hz:g}/s")
     if result.capacity_hz is not None:
         axis.axhline(result.capacity_hz, color="tab:blue", linestyle="--",
-                     label=f"capacity {result.capacity_hz:.2f}/s (server stage times)")  # fmt: skip
+                     label=f"capacity {result.capacity_hz:.2f}/s")  # fmt: skip
     if result.warmup_s > 0:
         axis.axvspan(0, result.warmup_s, color="0.9")
     axis.set_xlabel("intended send time (s)")

@@ -71,7 +71,7 @@ class RunResult:
     refused_rate_hz: float
     refusal_ms: Distribution | None  # 'overloaded' replies, intended send -> reply
     retry_after_ms: Distribution | None  # the hints refusals carried
-    capacity_hz: float | None  # the server's compute rate from its stage times (None: no ok reply)
+    capacity_hz: float | None  # --capacity, else the server's compute rate from its stage times
     latency_ms: Distribution | None  # ok replies, intended send -> reply
     service_ms: Distribution | None  # ok replies, actual send -> reply
     send_lag_ms: Distribution | None  # how late sends left (the load generator's own health)
@@ -82,7 +82,14 @@ class RunResult:
     settle_requests: int  # probes sent and answered first, so the run starts on an idle server
 
 
-def summarise(plan: RunPlan, deadline_ms: float, samples: Sequence[Sample], settle_requests: int = 0) -> RunResult:
+def summarise(
+    plan: RunPlan,
+    deadline_ms: float,
+    samples: Sequence[Sample],
+    settle_requests: int = 0,
+    capacity: float | None = None,
+) -> RunResult:
+    """capacity: a measured capacity to report instead of the estimate from stage times."""
     measured = [s for s in samples if not s.warmup]
     outcomes = Counter(s.outcome for s in measured)
     ok = [s for s in measured if s.outcome == OK]
@@ -112,7 +119,7 @@ def summarise(plan: RunPlan, deadline_ms: float, samples: Sequence[Sample], sett
         refused_rate_hz=len(refused) / plan.duration_s,
         refusal_ms=Distribution.of([s.latency_ms for s in refused]),
         retry_after_ms=Distribution.of([float(s.retry_after_ms) for s in refused if s.retry_after_ms is not None]),
-        capacity_hz=capacity_hz(ok),
+        capacity_hz=capacity if capacity is not None else capacity_hz(ok),
         latency_ms=Distribution.of([s.latency_ms for s in ok]),
         service_ms=Distribution.of([s.service_ms for s in ok]),
         send_lag_ms=Distribution.of([s.send_lag_ms for s in measured]),

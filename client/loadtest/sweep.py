@@ -44,4 +44,4 @@ def run_one(
         for transport in transports:
             transport.close()
     samples = run.wait()
-    return summarise(plan, config.late_after_ms, samples, settled), samples
+    return summarise(plan, config.late_after_ms, samples, settled, config.capacity), samples

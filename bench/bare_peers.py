@@ -1,0 +1,74 @@
+"""The floors for transport overhead: a bare Zenoh queryable and a bare FastAPI/uvicorn endpoint.
+
+    python bench/bare_peers.py zenoh tcp/127.0.0.1:7450     # replies REPLY_BYTES to any query on bare/echo
+    python bench/bare_peers.py http 127.0.0.1:8050          # POST /echo: reads the body, replies REPLY_BYTES
+
+Each receives the whole request (the queryable takes the payload's bytes, the endpoint awaits
+the body, as any server must) and answers with a reply the size of an action chunk reply.
+Run as separate processes, like rise-serve, with the same uvicorn loop and HTTP parser.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import signal
+import sys
+import threading
+
+REPLY_BYTES = 1200  # about a chunk reply: 20x10 float32 actions, timings, ids
+KEY = "bare/echo"
+
+
+def zenoh_peer(endpoint: str) -> None:
+    import zenoh
+
+    from rise_serve.protocol.zenoh_config import zenoh_config
+
+    reply = b"\0" * REPLY_BYTES
+    session = zenoh.open(zenoh_config("peer", listen=[endpoint]))
+
+    def answer(query: zenoh.Query) -> None:
+        try:
+            received = query.payload.to_bytes() if query.payload is not None else b""
+            query.reply(KEY, reply[: max(1, min(REPLY_BYTES, len(received)))])
+        finally:
+            query.drop()
+
+    queryable = session.declare_queryable(KEY, answer, complete=True)
+    print("ready", flush=True)
+    done = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    done.wait()
+    queryable.undeclare()
+    session.close()
+
+
+def http_peer(address: str) -> None:
+    import uvicorn
+    from fastapi import FastAPI, Request
+    from fastapi.responses import Response
+
+    app = FastAPI()
+    reply = b"\0" * REPLY_BYTES
+
+    @app.post("/echo")
+    async def echo(request: Request) -> Response:
+        await request.body()
+        return Response(reply, media_type="application/msgpack")
+
+    @app.get("/healthz")
+    async def healthz() -> dict[str, str]:
+        return {"status": "alive"}
+
+    host, _, port = address.rpartition(":")
+
+    def best(module: str) -> str:
+        return module if importlib.util.find_spec(module) else "auto"
+
+    print("ready", flush=True)
+    uvicorn.run(app, host=host, port=int(port), log_level="warning", loop=best("uvloop"), http=best("httptools"))
+
+
+if __name__ == "__main__":
+    kind, where = sys.argv[1], sys.argv[2]
+    (zenoh_peer if kind == "zenoh" else http_peer)(where)
