@@ -152,6 +152,7 @@ class InferenceService:
             )
 
     def _starting(self, request_id: str | None, transport: str) -> Outcome:
+        self.metrics.refusals.labels("starting").inc()
         return self.error(
             ErrorCode.OVERLOADED,
             "the server is starting: the model is loading; retry shortly",

@@ -15,7 +15,7 @@ from .plot import PlotUnavailable, plot_runs, require_matplotlib
 from .progress import StatusLine, header_line, run_line
 from .report import RunResult, build_report, check_slo
 from .samples import Sample
-from .sweep import run_one
+from .sweep import SETTLE_TIMEOUT_S, run_one
 from .table import results_table, stages_table
 
 DESCRIPTION = """\
@@ -37,7 +37,9 @@ period, i.e. after the next frame was due), a 'deadline_exceeded' error, or a ti
 
 Before each robot count one probe request is sent and waited for: the server answers it only
 after any backlog (requests an earlier run gave up on), so every count starts on an idle
-server. Probes are not counted in the results (the report lists them as settle_requests).
+server. The probe's deadline_ms is the whole wait allowed, so a server's admission control
+takes it even when its default budget (--max-wait-ms) is shorter than one inference. Probes
+are not counted in the results (the report lists them as settle_requests).
 """
 
 EPILOG = """\
@@ -98,8 +100,9 @@ def main(argv: list[str] | None = None) -> int:
         templates = load_templates(
             config.frames, config.color_encoding, config.depth_encoding, config.max_frames, deadline
         )
-        # The idle probe carries no deadline: the server must not drop it before the backlog is done.
-        probe = templates[0] if deadline is None else load_templates(config.frames, max_frames=1)[0]
+        # The idle probe's deadline is the whole wait allowed: a server that admits by predicted
+        # latency takes it (behind any backlog) where its default budget would refuse it.
+        probe = load_templates(config.frames, max_frames=1, deadline_ms=SETTLE_TIMEOUT_S * 1e3)[0]
     except (OSError, ValueError) as exc:
         return _fail(f"cannot use {config.frames} as recorded frames: {exc}")
     status.show(f"connecting to {config.server} ({config.transport}) ...", force=True)

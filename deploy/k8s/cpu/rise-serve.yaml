@@ -48,6 +48,10 @@ spec:
             - "rise/policy"
             - "--threads"
             - "2"
+            # keep answering 'overloaded' (and /readyz 503) 5 s after SIGTERM, while the
+            # Service's endpoints catch up, before the listener closes
+            - "--drain-grace-s"
+            - "5"
           env:
             - name: RISE_SERVE_TOKEN
               valueFrom:
@@ -62,8 +66,9 @@ spec:
           ports:
             - name: http
               containerPort: 8000
-          # A raw checkpoint is exported to ONNX before HTTP starts (about a minute on a small
-          # CPU node); the startup probe gives it 5 minutes before liveness applies.
+          # HTTP answers within seconds (/healthz 200, /readyz 503 "starting"); a raw checkpoint
+          # is exported to ONNX first (about a minute on a small CPU node), so the startup probe
+          # gives the process 5 minutes before liveness applies.
           startupProbe:
             httpGet:
               path: /healthz

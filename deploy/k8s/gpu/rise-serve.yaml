@@ -54,6 +54,10 @@ spec:
             - "rise/policy"
             - "--max-batch"
             - "16"
+            # keep answering 'overloaded' (and /readyz 503) 5 s after SIGTERM, while the
+            # Service's endpoints catch up, before the listener closes
+            - "--drain-grace-s"
+            - "5"
             - "--queue"
             - "64"
           env:
