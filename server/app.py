@@ -1,7 +1,9 @@
-"""Assembles a running server: transports first, then bundle -> pipeline -> engine, warmed up.
+"""Assembles a running server: listeners first, then bundle -> pipeline -> engine, warmed up.
 
-The transports come up before the model loads, so from the first second a client gets an
-answer: /healthz alive, /readyz 503 "starting", and every request (HTTP or Zenoh) a structured
+rise-serve's main binds the HTTP socket and opens the Zenoh session before anything loads
+(server/listeners.py: a busy or foreign address is one line and exit 2 within a second). This
+serves on them at once, while the model loads in the background, so from the first second a
+client gets an answer: /healthz alive, /readyz 503 "starting", and every request (HTTP or Zenoh) a structured
 `overloaded` error with a retry hint, never a refused connection or an empty Zenoh reply. The
 liveliness token and /readyz 200 follow once the model is warmed up.
 
@@ -14,6 +16,7 @@ from __future__ import annotations
 import importlib.util
 import logging
 import signal
+import socket
 import threading
 import time
 from collections.abc import Callable
@@ -25,16 +28,14 @@ import uvicorn
 
 from ..export.cache import cache_root, resolve_bundle
 from ..export.settings import ExportSettings
-from ..protocol.zenoh_config import zenoh_config
-from .config import ServeConfig, parse_host_port
+from .config import ServeConfig
 from .http_app import create_app
+from .listeners import Listeners
 from .metadata import build_metadata
 from .metrics import ServerMetrics
 from .service import InferenceService
 
 if TYPE_CHECKING:  # imported where used: Zenoh only when served, torch and the pipeline while loading
-    import zenoh
-
     from .engine import Engine
     from .zenoh_server import ZenohServer
 
@@ -43,8 +44,10 @@ DRAIN_TIMEOUT_S = 30
 
 
 class RiseServer:
-    def __init__(self, config: ServeConfig):
-        self.config = config
+    """The model behind `listeners`, which the caller opened first (server/listeners.py) and this closes."""
+
+    def __init__(self, config: ServeConfig, listeners: Listeners):
+        self.config, self.listeners = config, listeners
         self.metrics = ServerMetrics.create(config.engine.max_batch)
         self.service = InferenceService(self.metrics, config.token, config.max_payload_bytes, config.max_frame_pixels)
         self.engine: Engine | None = None
@@ -53,7 +56,6 @@ class RiseServer:
         self.load_error: BaseException | None = None  # why loading failed; serve_forever re-raises it
         self._drain_began = 0.0
         self._on_load_failure: Callable[[], None] = lambda: None
-        self.zenoh_session: zenoh.Session | None = None
         self.zenoh_server: ZenohServer | None = None
 
     # ------------------------------------------------------------ lifecycle
@@ -64,21 +66,11 @@ class RiseServer:
 
     def start(self) -> None:
         """Transports up (answering 'starting'), then the model loads in the background."""
-        if self.config.zenoh:
-            import zenoh
-
+        if self.listeners.zenoh is not None:
             from .zenoh_server import ZenohServer
 
             c = self.config
-            self.zenoh_session = zenoh.open(
-                zenoh_config(
-                    c.zenoh_mode,
-                    c.zenoh_listen,
-                    c.zenoh_connect,
-                    config_file=str(c.zenoh_config) if c.zenoh_config else None,
-                )
-            )
-            self.zenoh_server = ZenohServer(self.service, self.zenoh_session, c.prefix)
+            self.zenoh_server = ZenohServer(self.service, self.listeners.zenoh, c.prefix)
             log.info(
                 "zenoh %s mode on %s, keys %s/{infer,metadata}, replica %s",
                 c.zenoh_mode,
@@ -99,6 +91,9 @@ class RiseServer:
         c = self.config
         started = time.monotonic()
         untrained = c.ckpt is None
+        from ..export.devices import require_device
+
+        require_device(c.runtime.device)  # before a first-start export (or the demo model's file), which take a while
         # torch, onnxruntime and open3d import while the bundle's files are hashed (which frees the GIL)
         heavy = threading.Thread(target=_import_pipeline, name="rise-import", daemon=True)
         heavy.start()
@@ -111,8 +106,8 @@ class RiseServer:
         settings = ExportSettings(preset="legacy-2024" if c.legacy_ranges else "official")
         bundle = resolve_bundle(Path(source), settings, progress=True)
         heavy.join()
+        from ..export.backends import create_pipeline
         from ..export.parity import synthetic_scene
-        from ..export.runtime import OnnxPipeline
         from .engine import Engine
 
         if untrained:
@@ -121,7 +116,7 @@ class RiseServer:
                 "meaningless; pass --ckpt for a real policy"
             )
         resolved = time.monotonic()
-        pipeline = OnnxPipeline(bundle, c.runtime)
+        pipeline = create_pipeline(bundle, c.runtime)
         loaded = time.monotonic()
         engine = Engine(pipeline, c.engine, self.metrics)
         engine.start()
@@ -177,8 +172,7 @@ class RiseServer:
             self.engine.shutdown(DRAIN_TIMEOUT_S)
         if self.zenoh_server is not None:
             self.zenoh_server.close()
-        if self.zenoh_session is not None:
-            self.zenoh_session.close()
+        self.listeners.close()
         log.info("stopped")
 
     # ------------------------------------------------------------ main loop
@@ -186,8 +180,8 @@ class RiseServer:
         """Serve until a stop signal (then drain) or a failed model load (re-raised after stopping)."""
         self.start()
         try:
-            if self.config.http is not None:
-                self._run_http(self.config.http)
+            if self.listeners.http is not None:
+                self._run_http(self.listeners.http)
             else:
                 self._wait_for_signal()
         finally:
@@ -206,15 +200,12 @@ class RiseServer:
         if self.load_error is None:
             done.wait()
 
-    def _run_http(self, address: str) -> None:
-        host, port = parse_host_port(address)
+    def _run_http(self, sock: socket.socket) -> None:
         title = f"rise-serve: {self.config.model_name}"
         app = create_app(self.service, self.state, title=title, body_pause_s=self.config.body_timeout_s)
         server = _DrainingUvicorn(
             uvicorn.Config(
                 app,
-                host=host,
-                port=port,
                 log_level="warning",
                 loop=_best("uvloop", "auto"),
                 http=_best("httptools", "auto"),
@@ -224,17 +215,19 @@ class RiseServer:
             drained=self.wait_drained,
         )
         self._on_load_failure = server.exit_now
-        log.info("http on http://%s:%d%s", host, port, "" if self.service.protected else " (docs at /docs)")
+        host, port = sock.getsockname()[:2]
+        address = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+        log.info("http on http://%s%s", address, "" if self.service.protected else " (docs at /docs)")
         # uvicorn re-raises the stop signal after its own shutdown, through the handler that was
         # installed before it started: make that one drain, so stop() still runs and exits 0.
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: self.begin_drain())
         if self.load_error is None:
-            server.run()
+            server.run(sockets=[sock])
 
 
 def _import_pipeline() -> None:
-    from ..export import parity, runtime  # noqa: F401  (imported for their side: loaded modules)
+    from ..export import backends, parity  # noqa: F401  (imported for their side: loaded modules)
     from . import engine  # noqa: F401
 
 

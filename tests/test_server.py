@@ -16,8 +16,9 @@ import pytest
 import zenoh
 from helpers import GOLDEN_PREFIX, GOLDEN_TOKEN, ServerProcess, metric
 
+from rise_serve.client import ClientConfig, RiseClient
 from rise_serve.client.policy_client import PolicyClient
-from rise_serve.client.transport import HttpTransport, ZenohTransport
+from rise_serve.client.transport import HttpTransport, TransportError, ZenohTransport
 from rise_serve.protocol.frames import RGBD
 from rise_serve.protocol.recordings.reader import RecordedFrames
 from rise_serve.protocol.wire import (
@@ -194,7 +195,8 @@ def test_every_error_code_from_a_real_bad_request(server, frames, transport):
         assert reply.message, "errors say what to fix"
         assert (reply.retry_after_ms is not None) == (code is ErrorCode.OVERLOADED), "retryable refusals say when"
     missing = raw_call(server, transport, request_bytes(small), None)
-    assert missing.code is ErrorCode.UNAUTHORIZED and "token" in missing.message
+    assert missing.code is ErrorCode.UNAUTHORIZED and missing.message.startswith("missing access token")
+    assert "ClientConfig(token=...)" in missing.message, "the Python fix, not only the wire-level one"
     # shapes and fields are validated one by one
     for bad in (
         {"depth_scale": -1.0},
@@ -223,6 +225,26 @@ def test_http_status_codes(server, frames):
     refused = httpx.post(f"{server.url}/v1/infer", content=hurried, headers=headers)
     assert refused.status_code == 503 and int(refused.headers["retry-after"]) >= 1
     assert decode_reply(refused.content).retry_after_ms >= 1
+
+
+def test_a_wrong_prefix_is_told_which_prefixes_answer(server, frames):
+    transport = ZenohTransport("rise/policy_last", (server.zenoh_endpoint,), TOKEN)
+    try:
+        with pytest.raises(TransportError) as err:
+            transport.metadata(10)
+    finally:
+        transport.close()
+    assert "rise-serve answers here under rise/golden, not rise/policy_last" in str(err.value)
+    # and RiseClient's status carries it while it holds the arm
+    config = ClientConfig(endpoint=server.zenoh_endpoint, key_prefix="rise/policy_last", token=TOKEN)
+    frame = frames.frame(0)
+    with RiseClient(config) as client:
+        deadline = time.monotonic() + 30
+        while client.status.error is None and time.monotonic() < deadline:
+            assert not client.step(frame).is_move
+            time.sleep(0.05)
+        error = client.status.error
+    assert error is not None and "under rise/golden" in error and "key_prefix" in error, error
 
 
 def test_zenoh_queries_never_hang(server):
@@ -349,4 +371,8 @@ def test_without_a_checkpoint_the_demo_model_is_served_and_labelled(tmp_path, fr
     assert ready["model_id"] == meta.model_id
     assert meta.untrained is True and meta.model_name == "rise-demo-untrained"
     assert isinstance(result.reply, InferReply) and result.reply.chunk.model_id == meta.model_id
-    assert "DEMO model" in process.log() and "untrained" in process.log()
+    log = process.log()
+    assert "DEMO model" in log and "untrained" in log
+    # the first start exported the demo model: a log gets one line per stage, not a redrawn bar
+    assert "\r" not in log
+    assert "about a minute on a CPU" in log and "export 5/5: verifying parity" in log and "export finished" in log
