@@ -29,8 +29,8 @@ import httpx
 
 from common import REPO, Server, cpu_line, default_frames, golden_checkpoint, percentile
 from rise_serve.client.policy_client import PolicyClient
-from rise_serve.client.transport import HttpTransport, ZenohTransport
 from rise_serve.protocol.recordings.reader import RecordedFrames
+from rise_serve.protocol.transport import HttpTransport, ZenohTransport
 from rise_serve.protocol.wire import ErrorCode, InferReply
 
 PREFIX = "rise/golden"
@@ -145,6 +145,9 @@ def main() -> int:
             deadline = BUDGET * s1
             c = capacity(server, transport, frames, deadline, args.seconds)
             print(f"{transport}: S1 {s1:.0f} ms, deadline_ms {deadline:.0f}, capacity C {c:.2f} frames/s", flush=True)
+            if c <= 0:  # nothing answered within the budget: the machine is slower than its own S1 now
+                print(f"  {transport}: no request answered within {deadline:.0f} ms in {args.seconds:g} s; skipped")
+                continue
             for factor, budget in ((2, deadline), (4, deadline), (4, None)):
                 probe = HealthProbe(server.url)
                 probe.start()

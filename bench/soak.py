@@ -28,8 +28,8 @@ from common import Server, cpu_line, default_frames, golden_checkpoint, percenti
 from rise_serve.client.arm import SimulatedArm
 from rise_serve.client.config import ClientConfig
 from rise_serve.client.rise_client import RiseClient, make_transport
-from rise_serve.client.transport import Transport, TransportError
 from rise_serve.protocol.recordings.reader import RecordedFrames
+from rise_serve.protocol.transport import Transport, TransportError
 from rise_serve.protocol.wire import ErrorReply, decode_reply
 
 PREFIX = "rise/golden"

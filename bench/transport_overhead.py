@@ -28,9 +28,9 @@ from bare_peers import KEY
 
 from common import Server, cpu_line, default_frames, golden_checkpoint, percentile
 from rise_serve.client.policy_client import PolicyClient
-from rise_serve.client.transport import HttpTransport, ZenohTransport
 from rise_serve.protocol.images import decode_image, encode_image
 from rise_serve.protocol.recordings.reader import RecordedFrames
+from rise_serve.protocol.transport import HttpTransport, ZenohTransport
 from rise_serve.protocol.wire import InferReply
 
 PREFIX = "rise/golden"

@@ -111,6 +111,11 @@ class InferenceService:
             transport,
         )
 
+    def refuse(self, error: ProtocolError, transport: str, robot_id: str | None = None) -> Outcome:
+        """The structured error for a request a front-end could not translate, logged and counted."""
+        retry = 1000 if error.code is ErrorCode.OVERLOADED else None  # every 'overloaded' says when to retry
+        return self.error(error.code, error.message, error.request_id, transport, robot_id, retry)
+
     # ------------------------------------------------------------ infer
     def infer(self, payload: bytes | memoryview, token: str | bytes | None, transport: str) -> Future:
         """Future[Outcome]; always completes, with a chunk or a structured error."""

@@ -138,3 +138,16 @@ def metric(server: ServerProcess, name: str, **labels: str) -> float:
         if metric_name == name and all(f'{k}="{v}"' in label_text for k, v in labels.items()):
             total += float(value)
     return total
+
+
+def downscaled(frame, step: int):
+    """`frame` at 1/step of its resolution (every step-th pixel, intrinsics scaled), to keep requests cheap."""
+    from rise_serve.protocol.frames import RGBD, Intrinsics
+
+    k = frame.intrinsics
+    return RGBD(
+        color=frame.color[::step, ::step].copy(),
+        depth=frame.depth[::step, ::step].copy(),
+        intrinsics=Intrinsics(k.fx / step, k.fy / step, k.cx / step, k.cy / step),
+        depth_scale=frame.depth_scale,
+    )

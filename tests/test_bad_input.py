@@ -15,12 +15,12 @@ import httpx
 import numpy as np
 import pytest
 import zenoh
-from helpers import GOLDEN_PREFIX, GOLDEN_TOKEN, ServerProcess, metric
+from helpers import GOLDEN_PREFIX, GOLDEN_TOKEN, ServerProcess, downscaled, metric
 from malformed import cases, leaks_internals
 
-from rise_serve.client.transport import HttpTransport, ZenohTransport
 from rise_serve.protocol.frames import RGBD, Intrinsics
 from rise_serve.protocol.recordings.reader import RecordedFrames
+from rise_serve.protocol.transport import HttpTransport, ZenohTransport
 from rise_serve.protocol.wire import (
     CONTENT_TYPE,
     ErrorCode,
@@ -38,14 +38,7 @@ TOKEN, PREFIX = GOLDEN_TOKEN, GOLDEN_PREFIX
 @pytest.fixture(scope="module")
 def small(frames_dir) -> RGBD:
     """A quarter-resolution real frame (320x180), so the valid requests here stay cheap."""
-    frame = RecordedFrames(frames_dir).frame(0)
-    k = frame.intrinsics
-    return RGBD(
-        color=frame.color[::4, ::4].copy(),
-        depth=frame.depth[::4, ::4].copy(),
-        intrinsics=Intrinsics(k.fx / 4, k.fy / 4, k.cx / 4, k.cy / 4),
-        depth_scale=frame.depth_scale,
-    )
+    return downscaled(RecordedFrames(frames_dir).frame(0), 4)
 
 
 def http_call(server: ServerProcess, payload: bytes) -> tuple[int, str, bytes]:

@@ -79,6 +79,15 @@ def test_a_busy_http_port_is_one_line_before_the_model_loads(tmp_path, busy_port
     assert not any(tmp_path.iterdir())
 
 
+def test_a_busy_websocket_port_is_one_line_before_the_model_loads(tmp_path, busy_port):
+    """The HTTP front-end already listens when the WebSocket's port turns out taken: it is closed too."""
+    command = [*SERVE, "--no-zenoh", "--http", f"127.0.0.1:{free_port()}", "--websocket", f"127.0.0.1:{busy_port}"]
+    line = one_clear_line(run(command, tmp_path), "rise-serve")
+    assert f"cannot listen for the WebSocket on 127.0.0.1:{busy_port}: Address already in use" in line, line
+    assert "choose another port" in line
+    assert not any(tmp_path.iterdir())
+
+
 def test_a_busy_zenoh_port_is_one_line_before_the_model_loads(tmp_path, busy_port):
     command = [*SERVE, "--http", f"127.0.0.1:{free_port()}", "--zenoh-listen", f"tcp/127.0.0.1:{busy_port}"]
     line = one_clear_line(run(command, tmp_path), "rise-serve")

@@ -16,10 +16,10 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
-from helpers import GOLDEN_PREFIX, GOLDEN_TOKEN
+from helpers import GOLDEN_PREFIX, GOLDEN_TOKEN, downscaled
 from malformed import cases, leaks_internals
 
-from rise_serve.protocol.frames import RGBD, Intrinsics
+from rise_serve.protocol.frames import RGBD
 from rise_serve.protocol.recordings.reader import RecordedFrames
 from rise_serve.protocol.wire import CONTENT_TYPE, ErrorCode, ErrorReply, InferReply, InferRequest, decode_reply
 from rise_serve.protocol.wire import encode_request as encode
@@ -32,13 +32,7 @@ ODD_VALUES = (None, True, -1, 0, 2**63, -(2**63), 1e308, -0.0, float("nan"), "",
 
 @pytest.fixture(scope="module")
 def tiny(frames_dir) -> RGBD:
-    frame = RecordedFrames(frames_dir).frame(1)
-    k = frame.intrinsics
-    return RGBD(
-        color=frame.color[::8, ::8].copy(),
-        depth=frame.depth[::8, ::8].copy(),
-        intrinsics=Intrinsics(k.fx / 8, k.fy / 8, k.cx / 8, k.cy / 8),
-    )
+    return downscaled(RecordedFrames(frames_dir).frame(1), 8)
 
 
 def mutations(frame: RGBD, rng: random.Random, count: int) -> list[bytes]:

@@ -18,9 +18,9 @@ from helpers import GOLDEN_PREFIX, GOLDEN_TOKEN, ServerProcess, metric
 
 from rise_serve.client import ClientConfig, RiseClient
 from rise_serve.client.policy_client import PolicyClient
-from rise_serve.client.transport import HttpTransport, TransportError, ZenohTransport
 from rise_serve.protocol.frames import RGBD
 from rise_serve.protocol.recordings.reader import RecordedFrames
+from rise_serve.protocol.transport import HttpTransport, TransportError, ZenohTransport
 from rise_serve.protocol.wire import (
     CONTENT_TYPE,
     ErrorCode,
@@ -329,8 +329,10 @@ def test_graceful_shutdown_finishes_in_flight_work_and_http_keeps_answering(
         time.sleep(0.01)
     signalled = time.monotonic()
     process.process.send_signal(signal.SIGTERM)
-    time.sleep(0.3)  # the signal is handled
     ready = httpx.get(f"{process.url}/readyz", timeout=5)
+    while ready.status_code == 200 and time.monotonic() - signalled < grace / 2:  # until the signal is handled
+        time.sleep(0.05)
+        ready = httpx.get(f"{process.url}/readyz", timeout=5)
     late = raw_infer(process, "http", frames.frame(5))
     late_zenoh = raw_infer(process, "zenoh", frames.frame(5))
     probed = time.monotonic() - signalled

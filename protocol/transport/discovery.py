@@ -10,8 +10,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from ..protocol.keys import DISCOVERY_KEY, prefix_of_metadata_key
-from ..protocol.wire import ErrorCode, ProtocolError, decode_metadata
+from ..keys import DISCOVERY_KEY, prefix_of_metadata_key
+from ..wire import ErrorCode, ProtocolError, decode_metadata
 
 
 @dataclass(frozen=True)
