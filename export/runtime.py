@@ -5,6 +5,7 @@ A batch of B frames is one encoder call and one call per ONNX model.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -18,9 +19,11 @@ from ..model.inference import BatchOutput, Stopwatch, batch_output, check_noise,
 from ..model.preprocess import Cloud, make_preprocessor
 from ..protocol.frames import RGBD
 from . import ort_cache
-from .bundle import DIFFUSION_FILES, ENCODER_FILE, TRANSFORMER_FILE, Bundle, BundleError
+from .bundle import DIFFUSION_FILES, ENCODER_FILE, GRAPH_REVISION, TRANSFORMER_FILE, Bundle, BundleError
 from .cache import cache_root
 from .runtime_options import RuntimeOptions
+
+log = logging.getLogger(__name__)
 
 
 def _session(path, options: RuntimeOptions):
@@ -31,6 +34,8 @@ def _session(path, options: RuntimeOptions):
     so.inter_op_num_threads = 1
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    # Two sessions and torch's pool share the cores; a spinning pool steals them from the next stage.
+    so.add_session_config_entry("session.intra_op.allow_spinning", "1" if options.spin else "0")
     # a restart loads the graph ONNX Runtime optimised the first time (the same graph, much faster)
     return ort_cache.session(Path(path), so, options.ort_providers(), cache_root() / "ort-optimised")
 
@@ -41,6 +46,14 @@ class OnnxPipeline:
     def __init__(self, bundle: Bundle, options: RuntimeOptions | None = None):
         self.options = options or RuntimeOptions()
         self.bundle = bundle
+        if bundle.graph_revision < GRAPH_REVISION:
+            log.warning(
+                "%s holds graphs of exporter revision %d (current: %d); they give the same actions but run "
+                "slower: export the checkpoint again with rise-export",
+                bundle.root,
+                bundle.graph_revision,
+                GRAPH_REVISION,
+            )
         self.config = bundle.config
         self.processing = bundle.processing
         self.device = torch.device(self.options.device)
