@@ -14,7 +14,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from .bundle import BUNDLE_FORMAT_VERSION, GRAPH_REVISION, Bundle, BundleError, is_bundle, load_bundle, sha256_file
-from .exporter import ExportSettings, export_bundle
+from .settings import ExportSettings
 
 log = logging.getLogger(__name__)
 
@@ -60,4 +60,6 @@ def resolve_bundle(
         path.name,
         target,
     )
+    from .exporter import export_bundle  # torch and the exporter only when there is something to export
+
     return export_bundle(path, target, settings, progress=progress)

@@ -19,8 +19,10 @@ Serve a RISE policy: each RGB-D frame in, a 20-step action chunk (camera frame) 
 made by rise-export. Without --ckpt a built-in DEMO model with untrained weights is served,
 so the quickstart works in one command; its actions are meaningless.
 
-Concurrent requests from many robots are batched dynamically (--max-batch, --max-delay-ms).
-The queue is bounded (--queue): beyond it requests are refused with 'overloaded' at once.
+Concurrent requests from many robots are batched dynamically (--max-batch). Admission keeps
+latency bounded: a request the server predicts it cannot answer within its deadline_ms (or
+--max-wait-ms, default 1 s) is refused 'overloaded' at once, before its images are decoded,
+with a retry hint; an overloaded server answers fewer requests, on time, instead of all late.
 """
 
 EPILOG = f"""\
@@ -62,25 +64,30 @@ def main(argv: list[str] | None = None) -> int:
         config.check_files()
     except ValueError as exc:
         return _fail(exc)
-    from .frontends import close_frontends, open_frontends
+    from .frontends import open_frontends
 
     try:
         frontends = open_frontends(config)  # before the model loads: a busy port fails in a second
     except ListenError as exc:
         return _fail(exc)
-    # heavy imports (torch, onnxruntime) only once the arguments are valid and the addresses ours
+    from .app import RiseServer  # light: torch and onnxruntime import while the front-ends already answer
+
+    try:  # the model loads while the front-ends answer 'starting'; a load failure ends here (they are closed)
+        RiseServer(config, frontends).serve_forever()
+    except Exception as exc:
+        if not isinstance(exc, _load_errors()):
+            raise
+        return _fail(exc)
+    return 0
+
+
+def _load_errors() -> tuple[type[Exception], ...]:
+    """The mistakes a model load reports in one line (imported once they can have happened: they need torch)."""
     from ..export.devices import DeviceError
     from ..export.exporter import ExportError
     from ..model.checkpoint import CheckpointError
-    from .app import RiseServer
 
-    try:
-        server = RiseServer(config, frontends)  # checks --device first, then loads (or exports) the model
-    except (CheckpointError, BundleError, DeviceError, ExportError, FileNotFoundError, ValueError, RuntimeError) as exc:
-        close_frontends(frontends)
-        return _fail(exc)
-    server.serve_forever()
-    return 0
+    return (CheckpointError, BundleError, DeviceError, ExportError, FileNotFoundError, ValueError, RuntimeError)
 
 
 def _fail(exc: Exception) -> int:
