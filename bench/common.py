@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import statistics
+import subprocess
 from pathlib import Path
 
 from rise_serve.model import reference_data
@@ -38,6 +39,29 @@ def golden_checkpoint(path: Path) -> Path:
         path.parent.mkdir(parents=True, exist_ok=True)
         torch.save(state_dict, path)
     return path
+
+
+def baseline_tree(ref: str, into: Path) -> Path:
+    """Commit `ref` exported under `into`; returns the folder to put first on PYTHONPATH.
+
+    The tree is exported with `git archive` and imported through a `rise_serve/` folder of links
+    to its top-level folders, so a baseline runs on the same interpreter and packages.
+    """
+    source = into / "src"
+    source.mkdir(parents=True)
+    archive = subprocess.run(["git", "-C", str(REPO), "archive", ref], check=True, capture_output=True).stdout
+    subprocess.run(["tar", "-x", "-C", str(source)], input=archive, check=True)
+    namespace = into / "ns" / "rise_serve"
+    namespace.mkdir(parents=True)
+    for folder in ("protocol", "model", "export", "server", "client"):
+        if (source / folder).is_dir():
+            (namespace / folder).symlink_to(source / folder)
+    return namespace.parent
+
+
+def cpu_line() -> str:
+    """The CPU, its SIMD flags and the load average, printed with every benchmark table."""
+    return f"cpu: {cpu_flags()}; load average {os.getloadavg()[0]:.1f}"
 
 
 def cpu_flags() -> str:

@@ -24,6 +24,7 @@ from .service import InferenceService
 
 if TYPE_CHECKING:
     from ..model.inference import Pipeline
+    from ..protocol.wire import ModelMetadata
 
 COOKIE = "rise_debug_token"
 WINDOW_S = 300.0  # robots seen in the last 5 minutes
@@ -69,6 +70,8 @@ def debug_router(service: InferenceService, robots: RobotLog) -> APIRouter:
         if last is None or last.frame is None or last.actions is None:
             why = "start rise-serve with --debug-views" if not robots.keep_views else "no frame kept for this robot"
             return Response(f"no view for robot {robot_id!r}: {why}\n", status_code=404, media_type="text/plain")
+        if service.engine is None:
+            return Response("the model is still loading\n", status_code=503, media_type="text/plain")
         png = await run_in_threadpool(draw, last, service.engine.pipeline)  # seconds of CPU: off the event loop
         return Response(png, media_type="image/png", headers={"Cache-Control": "no-store"})
 
@@ -99,7 +102,7 @@ def draw(last: LastRequest, pipeline: Pipeline) -> bytes:
 
 
 def render_page(service: InferenceService, recent: list[LastRequest], keep_views: bool) -> str:
-    meta = service.metadata
+    meta, engine = service.metadata, service.engine
     rows = "\n".join(_row(last, keep_views) for last in recent) or (
         f'<tr><td colspan="{8 + len(STAGES)}">no robot in the last {WINDOW_S / 60:.0f} minutes</td></tr>'
     )
@@ -112,7 +115,7 @@ def render_page(service: InferenceService, recent: list[LastRequest], keep_views
     e = html.escape
     return f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><meta http-equiv="refresh" content="5">
-<title>rise-serve debug: {e(meta.model_name)}</title>
+<title>rise-serve debug: {e(meta.model_name if meta else "starting")}</title>
 <style>
 body {{ font-family: sans-serif; margin: 1.5em; color: #222; }}
 table {{ border-collapse: collapse; font-size: 14px; }}
@@ -120,9 +123,9 @@ th, td {{ border: 1px solid #ccc; padding: 4px 8px; text-align: right; }}
 th {{ background: #f0f0f0; }} td.name, td.warn {{ text-align: left; }} td.name, td.seen {{ white-space: nowrap; }}
 td.warn {{ color: #b00000; max-width: 32em; }} .ok {{ color: #2a7a2a; }}
 </style></head><body>
-<h1>rise-serve: {e(meta.model_name)}</h1>
-<p>model <code>{e(meta.model_id[:16])}</code>{" (untrained demo model)" if meta.untrained else ""};
-queue {service.engine.pending}; robots seen in the last {WINDOW_S / 60:.0f} minutes, most recent first;
+<h1>rise-serve: {e(meta.model_name if meta else "loading the model")}</h1>
+<p>{_model_line(meta)}; queue {engine.pending if engine else 0};
+robots seen in the last {WINDOW_S / 60:.0f} minutes, most recent first;
 times in ms on the server (receipt to reply; batch stages are the whole batch's). {views_note}.
 This page refreshes every 5 s.</p>
 <table id="robots"><thead><tr><th>robot</th><th>transport</th><th>seen</th><th>requests</th>
@@ -133,6 +136,13 @@ This page refreshes every 5 s.</p>
 </tbody></table>
 </body></html>
 """
+
+
+def _model_line(meta: ModelMetadata | None) -> str:
+    if meta is None:
+        return "the model is loading"
+    untrained = " (untrained demo model)" if meta.untrained else ""
+    return f"model <code>{html.escape(meta.model_id[:16])}</code>{untrained}"
 
 
 def _row(last: LastRequest, keep_views: bool) -> str:

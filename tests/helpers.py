@@ -12,6 +12,23 @@ from pathlib import Path
 
 import httpx
 
+GOLDEN_TOKEN = "s3cret-token"
+GOLDEN_PREFIX = "rise/golden"
+# The suite's shared server (conftest.golden_server). Admission by predicted wait is set out of
+# reach (--max-wait-ms 600000): tests check behaviour, not this machine's speed; the tests that
+# check admission bring their own budget (deadline_ms) or their own server.
+GOLDEN_SERVER_FLAGS = (
+    "--token", GOLDEN_TOKEN,
+    "--max-payload-mb", "6",
+    "--queue", "8",
+    "--max-batch", "4",
+    "--max-delay-ms", "150",
+    "--preprocess-threads", "2",
+    "--max-wait-ms", "600000",
+    "--body-timeout-s", "1",
+    "--debug-views",  # for the /debug page's test in test_server.py
+)  # fmt: skip
+
 
 def free_port() -> int:
     with socket.socket() as s:
@@ -122,3 +139,16 @@ def metric(server: ServerProcess, name: str, **labels: str) -> float:
         if metric_name == name and all(f'{k}="{v}"' in label_text for k, v in labels.items()):
             total += float(value)
     return total
+
+
+def downscaled(frame, step: int):
+    """`frame` at 1/step of its resolution (every step-th pixel, intrinsics scaled), to keep requests cheap."""
+    from rise_serve.protocol.frames import RGBD, Intrinsics
+
+    k = frame.intrinsics
+    return RGBD(
+        color=frame.color[::step, ::step].copy(),
+        depth=frame.depth[::step, ::step].copy(),
+        intrinsics=Intrinsics(k.fx / step, k.fy / step, k.cx / step, k.cy / step),
+        depth_scale=frame.depth_scale,
+    )

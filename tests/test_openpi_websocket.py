@@ -47,6 +47,8 @@ def server(golden_ckpt, golden_bundle, tmp_path_factory):
         TOKEN,
         "--max-delay-ms",
         "0",
+        "--max-wait-ms",  # admission out of reach, as for the suite's golden server: behaviour, not speed
+        "600000",
         zenoh=False,
     )
     process.ws_port = port  # type: ignore[attr-defined]

@@ -6,7 +6,8 @@ rise-serve drives each one the same way:
 
     listen()           before the model loads: claim the address (server/listeners.py), so a
                        port that is taken fails in a second with one ListenError line
-    start(service)     the model is loaded: serve its requests
+    start(service)     serve its requests, at once: until the model is loaded the service
+                       answers them 'overloaded' ("starting"), never silence
     set_ready(True)    the model is warm: announce it (readiness, liveliness, accepting)
     set_ready(False)   draining: withdraw the announcement; admitted work still finishes
     stop()             after the engine has answered its admitted work (or after listen() alone,

@@ -1,4 +1,8 @@
-"""The HTTP front-end: the FastAPI app (server/http_app.py) under uvicorn, on its own thread."""
+"""The HTTP front-end: the FastAPI app (server/http_app.py) under uvicorn, on its own thread.
+
+It serves from start(), before the model is loaded ("starting"), and keeps accepting while the
+server drains ("draining": /readyz 503, requests 'overloaded') until stop().
+"""
 
 from __future__ import annotations
 
@@ -25,9 +29,9 @@ GRACEFUL_SHUTDOWN_S = 30
 class HttpFrontEnd:
     name = "http"
 
-    def __init__(self, address: str):
-        self.address = address
-        self._ready = threading.Event()
+    def __init__(self, address: str, title: str, body_pause_s: float):
+        self.address, self.title, self.body_pause_s = address, title, body_pause_s
+        self._state = "starting"  # then ready; draining once readiness is withdrawn
         self._sock: socket.socket | None = None
         self._server: uvicorn.Server | None = None
         self._thread: threading.Thread | None = None
@@ -45,7 +49,7 @@ class HttpFrontEnd:
         assert self._sock is not None, "listen() first"
         routers = [debug_router(service, service.robots)] if service.robots is not None else []
         app = create_app(
-            service, self._ready.is_set, title=f"rise-serve: {service.metadata.model_name}", routers=routers
+            service, lambda: self._state, title=self.title, body_pause_s=self.body_pause_s, routers=routers
         )
         self._server = uvicorn.Server(
             uvicorn.Config(
@@ -61,13 +65,11 @@ class HttpFrontEnd:
         self._thread = threading.Thread(target=self._server.run, kwargs={"sockets": [self._sock]}, name="rise-http")
         self._thread.start()
         host, port = self._sock.getsockname()[:2]
-        log.info("http on http://%s (docs at /docs)", f"[{host}]:{port}" if ":" in host else f"{host}:{port}")
+        address = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+        log.info("http on http://%s%s", address, "" if service.protected else " (docs at /docs)")
 
     def set_ready(self, ready: bool) -> None:
-        if ready:
-            self._ready.set()
-        else:
-            self._ready.clear()
+        self._state = "ready" if ready else "draining"  # readiness is only withdrawn to drain
 
     def stop(self) -> None:
         if self._server is not None:
@@ -79,7 +81,9 @@ class HttpFrontEnd:
 
 
 def http_frontend(config: ServeConfig) -> HttpFrontEnd | None:
-    return HttpFrontEnd(config.http) if config.http is not None else None
+    if config.http is None:
+        return None
+    return HttpFrontEnd(config.http, f"rise-serve: {config.model_name}", config.body_timeout_s)
 
 
 def _best(module: str, fallback: str) -> str:
