@@ -22,6 +22,7 @@ import msgpack
 import numpy as np
 
 from . import msgpack_views
+from .diagnostics import Diagnostics
 from .fields import MAX_ID_LENGTH as MAX_ID_LENGTH  # the wire's limits, re-exported
 from .fields import (
     MAX_IMAGE_SIDE,
@@ -81,12 +82,21 @@ class ProtocolError(Exception):
     """A request or reply that cannot be used, with the code the peer should see.
 
     retry_after_ms: for retryable refusals, when trying again is worth it (a hint, not a promise).
+    diagnostics: what the server measured in the frame, for errors about it (empty_workspace).
     """
 
-    def __init__(self, code: ErrorCode, message: str, request_id: str | None = None, retry_after_ms: int | None = None):
+    def __init__(
+        self,
+        code: ErrorCode,
+        message: str,
+        request_id: str | None = None,
+        retry_after_ms: int | None = None,
+        diagnostics: Diagnostics | None = None,
+    ):
         super().__init__(message)
         self.code, self.message, self.request_id = code, message, request_id
         self.retry_after_ms = retry_after_ms
+        self.diagnostics = diagnostics
 
 
 @dataclass(frozen=True)
@@ -139,6 +149,7 @@ class InferReply:
     timings: ServerTimings = field(default_factory=ServerTimings)
     server_receive_time: float = 0.0  # server wall clock (unix seconds), for logs only
     server_send_time: float = 0.0
+    diagnostics: Diagnostics | None = None  # telemetry about the input frame, beside timings
 
 
 @dataclass(frozen=True)
@@ -147,6 +158,7 @@ class ErrorReply:
     message: str
     request_id: str | None = None
     retry_after_ms: int | None = None  # overloaded / deadline_exceeded: when a retry may be admitted
+    diagnostics: Diagnostics | None = None
 
 
 @dataclass(frozen=True)
@@ -473,6 +485,8 @@ def encode_reply(reply: InferReply, fields: dict[str, Any] | None = None) -> byt
     message["timings"] = asdict(reply.timings)
     message["server_receive_time"] = reply.server_receive_time
     message["server_send_time"] = reply.server_send_time
+    if reply.diagnostics is not None:
+        message["diagnostics"] = reply.diagnostics.to_message()
     return msgpack.packb(message, use_bin_type=True)
 
 
@@ -486,7 +500,19 @@ def encode_error(error: ErrorReply) -> bytes:
     }
     if error.retry_after_ms is not None:  # additive to version 1: older clients ignore it
         message["retry_after_ms"] = int(error.retry_after_ms)
+    if error.diagnostics is not None:
+        message["diagnostics"] = error.diagnostics.to_message()
     return msgpack.packb(message, use_bin_type=True)
+
+
+def _diagnostics(message: dict[str, Any]) -> Diagnostics | None:
+    value = message.get("diagnostics")
+    if value is None:
+        return None
+    try:
+        return Diagnostics.from_message(value)
+    except ValueError as exc:
+        raise ProtocolError(ErrorCode.BAD_REQUEST, f"malformed reply diagnostics ({exc})") from None
 
 
 def decode_reply(payload: bytes | memoryview) -> InferReply | ErrorReply:
@@ -504,6 +530,7 @@ def decode_reply(payload: bytes | memoryview) -> InferReply | ErrorReply:
             message=str(message.get("message", "")),
             request_id=short_str(message.get("request_id")),
             retry_after_ms=retry if isinstance(retry, int) and is_int(retry) and retry >= 0 else None,
+            diagnostics=_diagnostics(message),
         )
     if kind != "chunk":
         raise ProtocolError(ErrorCode.BAD_REQUEST, f"expected a 'chunk' or 'error' reply, got type {describe(kind)}")
@@ -527,6 +554,7 @@ def decode_reply(payload: bytes | memoryview) -> InferReply | ErrorReply:
         timings=timings,
         server_receive_time=float(message.get("server_receive_time", 0)),
         server_send_time=float(message.get("server_send_time", 0)),
+        diagnostics=_diagnostics(message),
     )
 
 

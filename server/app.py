@@ -28,6 +28,7 @@ from .config import ServeConfig
 from .frontends import FrontEnd, close_frontends
 from .metadata import build_metadata
 from .metrics import ServerMetrics
+from .robot_log import RobotLog
 from .service import InferenceService
 
 if TYPE_CHECKING:  # imported while loading: torch and the pipeline import behind the front-ends
@@ -43,7 +44,10 @@ class RiseServer:
     def __init__(self, config: ServeConfig, frontends: list[FrontEnd]):
         self.config, self.frontends = config, frontends
         self.metrics = ServerMetrics.create(config.engine.max_batch)
-        self.service = InferenceService(self.metrics, config.token, config.max_payload_bytes, config.max_frame_pixels)
+        self.robots = RobotLog(keep_views=config.debug_views)
+        self.service = InferenceService(
+            self.metrics, config.token, config.max_payload_bytes, config.max_frame_pixels, robots=self.robots
+        )
         self.engine: Engine | None = None
         self.ready = threading.Event()
         self.stopping = threading.Event()

@@ -118,6 +118,11 @@ class ServeConfig:
         metavar="S",
     )
     legacy_ranges: bool = option(LEGACY_RANGES_HELP, False)
+    debug_views: bool = option(
+        "keep each robot's last frame (at most 16 in memory) so GET /debug/robots/<id>/view.png can draw it",
+        False,
+        group="security",
+    )
 
     def __post_init__(self) -> None:
         addresses = {

@@ -23,9 +23,12 @@ from enum import Enum
 
 import numpy as np
 
+from ..model.diagnostics import add_model_counts, measure_input
 from ..model.inference import Chunk, Pipeline, noise_from_seed
 from ..model.policy import EmptyCloudError
 from ..model.preprocess import Cloud
+from ..protocol.diagnostics import Diagnostics
+from ..protocol.frames import RGBD
 from ..protocol.wire import ErrorCode, InferRequest, ProtocolError, RequestEnvelope, ServerTimings
 from .config import EngineConfig
 from .frame_checks import check_projection
@@ -48,6 +51,8 @@ class State(str, Enum):
 class EngineResult:
     chunk: Chunk
     timings: ServerTimings
+    diagnostics: Diagnostics | None = None
+    frame: RGBD | None = None  # the decoded frame, for the /debug page's views
 
 
 @dataclass
@@ -63,6 +68,7 @@ class _Job:
     ready_at: float | None = None  # preparation ended
     decode_ms: float = 0.0
     preprocess_ms: float = 0.0
+    diagnostics: Diagnostics | None = None  # the input's numbers, measured with preprocessing
 
     @property
     def request_id(self) -> str:
@@ -77,9 +83,15 @@ class _Job:
     def expired(self, now: float) -> bool:
         return self.deadline is not None and now > self.deadline
 
-    def fail(self, code: ErrorCode, message: str, retry_after_ms: int | None = None) -> None:
+    def fail(
+        self,
+        code: ErrorCode,
+        message: str,
+        retry_after_ms: int | None = None,
+        diagnostics: Diagnostics | None = None,
+    ) -> None:
         if not self.future.done():
-            self.future.set_exception(ProtocolError(code, message, self.request_id, retry_after_ms))
+            self.future.set_exception(ProtocolError(code, message, self.request_id, retry_after_ms, diagnostics))
 
 
 class Engine:
@@ -255,13 +267,15 @@ class Engine:
             job.request = job.envelope.decode()
             decoded = self.clock()
             job.decode_ms = (job.admitted - job.received + decoded - start) * 1e3  # parsing counts too
+            job.diagnostics = measure_input(job.request.frame, self.pipeline.processing)
             job.cloud = self.pipeline.prepare(job.request.frame)
             job.preprocess_ms = (self.clock() - decoded) * 1e3
         except ProtocolError as err:
             self._drop(job, err.code, err.message)
             return
         except EmptyCloudError as exc:
-            self._drop(job, ErrorCode.EMPTY_WORKSPACE, str(exc))
+            measured = job.diagnostics and add_model_counts(job.diagnostics, voxels=0, tokens=None)
+            self._drop(job, ErrorCode.EMPTY_WORKSPACE, str(exc), measured)
             return
         except Exception:
             log.exception("request_id=%s preprocessing failed", job.request_id)
@@ -272,11 +286,11 @@ class Engine:
             job.ready_at = self.clock()
             self._cond.notify_all()
 
-    def _drop(self, job: _Job, code: ErrorCode, message: str) -> None:
+    def _drop(self, job: _Job, code: ErrorCode, message: str, diagnostics: Diagnostics | None = None) -> None:
         with self._cond:
             if job in self._waiting:
                 self._waiting.remove(job)
-        job.fail(code, message)
+        job.fail(code, message, diagnostics=diagnostics)
 
     # ------------------------------------------------------------ batching
     def _run_batches(self) -> None:
@@ -359,7 +373,10 @@ class Engine:
                 diffusion=t.diffusion,
                 batch_size=len(batch),
             )
-            job.future.set_result(EngineResult(chunk=chunk, timings=timings))
+            voxels = len(_cloud(job))
+            measured = job.diagnostics and add_model_counts(job.diagnostics, voxels, chunk.num_tokens)
+            frame = job.request.frame if job.request is not None else None
+            job.future.set_result(EngineResult(chunk=chunk, timings=timings, diagnostics=measured, frame=frame))
 
     @staticmethod
     def _noise(job: _Job, horizon: int, action_dim: int) -> np.ndarray:

@@ -11,10 +11,10 @@ from __future__ import annotations
 
 import asyncio
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 
-from fastapi import FastAPI, Request
+from fastapi import APIRouter, FastAPI, Request
 from fastapi.responses import JSONResponse, Response
 from starlette.requests import ClientDisconnect
 
@@ -112,6 +112,7 @@ def create_app(
     state: Callable[[], str],
     title: str = "rise-serve",
     body_pause_s: float = 5.0,
+    routers: Sequence[APIRouter] = (),
 ) -> FastAPI:
     """`state()` is the server's lifecycle state: starting, ready or draining."""
     protected = service.protected
@@ -125,6 +126,8 @@ def create_app(
     )
     intake = ThreadPoolExecutor(INTAKE_THREADS, thread_name_prefix="rise-http-intake")
     app.router.add_event_handler("shutdown", lambda: intake.shutdown(wait=False, cancel_futures=True))
+    for router in routers:  # e.g. /debug (server/debug.py)
+        app.include_router(router)
 
     @app.post(
         "/v1/infer",

@@ -18,6 +18,7 @@ from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 from ..model.postprocess import ACTION_LAYOUT
+from ..protocol.diagnostics import Diagnostics
 from ..protocol.wire import (
     ActionChunk,
     ErrorCode,
@@ -34,6 +35,7 @@ from ..protocol.wire import (
 )
 from .metrics import STAGES, ServerMetrics
 from .planner import STARTING_RETRY_MS
+from .robot_log import RobotLog
 
 if TYPE_CHECKING:  # the engine (and torch) load with the model, after the transports are up
     from .engine import Engine, EngineResult
@@ -55,10 +57,12 @@ class InferenceService:
         token: str | None = None,
         max_payload_bytes: int = 16 << 20,
         max_frame_pixels: int = 4096 * 4096,
+        robots: RobotLog | None = None,
     ):
         self.metrics = metrics
         self.engine: Engine | None = None
         self.metadata: ModelMetadata | None = None
+        self.robots = robots  # what /debug shows
         self._token = token.encode() if token else None
         self.max_payload_bytes = max_payload_bytes
         self.max_frame_pixels = max_frame_pixels
@@ -172,7 +176,15 @@ class InferenceService:
         error = result.exception()
         if error is not None:
             if isinstance(error, ProtocolError):
-                return self.error(error.code, error.message, request_id, transport, robot_id, error.retry_after_ms)
+                return self.error(
+                    error.code,
+                    error.message,
+                    request_id,
+                    transport,
+                    robot_id,
+                    error.retry_after_ms,
+                    error.diagnostics,
+                )
             log.error("request_id=%s robot=%s unexpected failure: %r", request_id, robot_id, error)
             return self.error(
                 ErrorCode.INTERNAL,
@@ -195,14 +207,25 @@ class InferenceService:
         fields = chunk_fields(chunk)  # the reply's payload; packing the small envelope below is not timed
         timings = replace(outcome.timings, encode=(time.monotonic() - encode_start) * 1e3)
         body = encode_reply(
-            InferReply(chunk=chunk, timings=timings, server_receive_time=received_wall, server_send_time=time.time()),
+            InferReply(
+                chunk=chunk,
+                timings=timings,
+                server_receive_time=received_wall,
+                server_send_time=time.time(),
+                diagnostics=outcome.diagnostics,
+            ),
             fields,
         )
         total = time.monotonic() - received
         self._observe(timings, total)
         self.metrics.requests.labels(transport, "ok").inc()
+        warnings = self.metrics.count_warnings(robot_id, outcome.diagnostics)
+        if self.robots is not None:
+            self.robots.record(
+                robot_id, request_id, transport, total * 1e3, timings, outcome.diagnostics, outcome.frame, chunk.actions
+            )
         log.info(
-            "request_id=%s robot=%s ok batch=%d tokens=%d queue=%.0fms compute=%.0fms total=%.0fms",
+            "request_id=%s robot=%s ok batch=%d tokens=%d queue=%.0fms compute=%.0fms total=%.0fms%s",
             request_id,
             robot_id,
             timings.batch_size,
@@ -210,6 +233,7 @@ class InferenceService:
             timings.queue_wait,
             timings.encoder + timings.transformer + timings.diffusion,
             total * 1e3,
+            f" warnings={','.join(warnings)}" if warnings else "",
         )
         return Outcome(body)
 
@@ -226,10 +250,22 @@ class InferenceService:
         transport: str,
         robot_id: str | None = None,
         retry_after_ms: int | None = None,
+        diagnostics: Diagnostics | None = None,
     ) -> Outcome:
         self.metrics.requests.labels(transport, code.value).inc()
+        warnings = self.metrics.count_warnings(robot_id, diagnostics) if robot_id is not None else ()
         # refusals under load are expected and counted; client mistakes and failures stand out
         level = {ErrorCode.INTERNAL: logging.ERROR, ErrorCode.OVERLOADED: logging.INFO}.get(code, logging.WARNING)
-        log.log(level, "request_id=%s robot=%s %s: %s", request_id, robot_id, code.value, message)
-        reply = ErrorReply(code=code, message=message, request_id=request_id, retry_after_ms=retry_after_ms)
+        log.log(
+            level,
+            "request_id=%s robot=%s %s: %s%s",
+            request_id,
+            robot_id,
+            code.value,
+            message,
+            f" warnings={','.join(warnings)}" if warnings else "",
+        )
+        reply = ErrorReply(
+            code=code, message=message, request_id=request_id, retry_after_ms=retry_after_ms, diagnostics=diagnostics
+        )
         return Outcome(encode_error(reply), code, retry_after_ms)

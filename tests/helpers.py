@@ -26,6 +26,7 @@ GOLDEN_SERVER_FLAGS = (
     "--preprocess-threads", "2",
     "--max-wait-ms", "600000",
     "--body-timeout-s", "1",
+    "--debug-views",  # for the /debug page's test in test_server.py
 )  # fmt: skip
 
 

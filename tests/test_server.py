@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 import signal
 import subprocess
 import sys
@@ -378,3 +379,95 @@ def test_without_a_checkpoint_the_demo_model_is_served_and_labelled(tmp_path, fr
     # the first start exported the demo model: a log gets one line per stage, not a redrawn bar
     assert "\r" not in log
     assert "about a minute on a CPU" in log and "export 5/5: verifying parity" in log and "export finished" in log
+
+
+def test_replies_carry_input_diagnostics_and_metrics_count_warnings(server, both, frames):
+    frame = frames.frame(0)
+    reply = both["http"].infer(frame, seed=1).reply
+    assert isinstance(reply, InferReply) and reply.diagnostics is not None
+    d = reply.diagnostics
+    assert d.pixels_with_depth == np.count_nonzero(frame.depth) and d.pixels == frame.depth.size
+    assert d.tokens == reply.chunk.num_tokens and d.voxels is not None and d.voxels > d.tokens
+    assert d.warnings == ()
+    before = metric(server, "rise_input_warnings_total", code="depth_scale", robot="robot-a")
+    millimetres_as_metres = RGBD(frame.color, frame.depth, frame.intrinsics, depth_scale=1.0)
+    error = both["zenoh"].infer(millimetres_as_metres, seed=1).reply
+    assert isinstance(error, ErrorReply) and error.code is ErrorCode.EMPTY_WORKSPACE
+    assert error.diagnostics is not None and error.diagnostics.codes == ("depth_scale",)
+    assert error.diagnostics.tokens is None and error.diagnostics.depth_median_m > 100
+    assert metric(server, "rise_input_warnings_total", code="depth_scale", robot="robot-a") == before + 1
+
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+CHROMIUM_FLAGS = (
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+)
+
+
+def chromium(tmp_path, *args: str) -> subprocess.CompletedProcess:
+    profile = tmp_path / f"profile-{len(list(tmp_path.iterdir()))}"
+    command = [CHROMIUM, *CHROMIUM_FLAGS, f"--user-data-dir={profile}", "--window-size=1400,900", *args]
+    return subprocess.run(command, capture_output=True, text=True, timeout=180)
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="Chromium is not installed (apt-get install -y chromium; .ci/run does)")
+def test_the_debug_page_in_a_real_browser_while_two_robots_send_frames(server, frames, tmp_path):
+    from PIL import Image
+
+    stop = threading.Event()
+    answered: dict[str, int] = {"arm-left": 0, "arm-right": 0}
+    robots = [
+        PolicyClient(HttpTransport(server.url, TOKEN), "arm-left", timeout=60),
+        PolicyClient(ZenohTransport(PREFIX, (server.zenoh_endpoint,), TOKEN), "arm-right", timeout=60),
+    ]
+
+    def send(client: PolicyClient) -> None:
+        while not stop.is_set():
+            if isinstance(client.infer(frames.frame(answered[client.robot_id] % 3), seed=0).reply, InferReply):
+                answered[client.robot_id] += 1
+
+    threads = [threading.Thread(target=send, args=(robot,), daemon=True) for robot in robots]
+    for thread in threads:
+        thread.start()
+    try:
+        deadline = time.monotonic() + 120
+        while min(answered.values()) == 0 and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert min(answered.values()) > 0, answered
+        # the token in the address once: the page moves it into a cookie and redirects
+        dom = chromium(tmp_path, "--dump-dom", f"{server.url}/debug?token={TOKEN}")
+        assert dom.returncode == 0, dom.stderr[-2000:]
+        for robot in answered:
+            assert f'data-robot="{robot}"' in dom.stdout, dom.stdout[-3000:]
+            assert f'href="/debug/robots/{robot}/view.png"' in dom.stdout
+        assert TOKEN not in dom.stdout
+        shot = tmp_path / "page.png"
+        result = chromium(tmp_path, f"--screenshot={shot}", f"{server.url}/debug?token={TOKEN}")
+        assert result.returncode == 0 and shot.stat().st_size > 10_000, result.stderr[-2000:]
+        # the view as the browser shows it: a drawing with the orange token cells
+        view_shot = tmp_path / "view.png"
+        result = chromium(
+            tmp_path, f"--screenshot={view_shot}", f"{server.url}/debug/robots/arm-right/view.png?token={TOKEN}"
+        )
+        assert result.returncode == 0, result.stderr[-2000:]
+        pixels = np.asarray(Image.open(view_shot).convert("RGB")).astype(int)
+        r, g, b = pixels[..., 0], pixels[..., 1], pixels[..., 2]
+        assert np.count_nonzero((r > 200) & (g > 80) & (g < 200) & (b < 110) & (r - b > 120)) > 200
+    finally:
+        stop.set()
+        for thread in threads:
+            thread.join(60)
+        for robot in robots:
+            robot.close()
+    assert httpx.get(f"{server.url}/debug", timeout=10).status_code == 401
+    assert httpx.get(f"{server.url}/debug?token=wrong", timeout=10).status_code == 401
+    page = httpx.get(f"{server.url}/debug", headers={"Authorization": f"Bearer {TOKEN}"}, timeout=10)
+    assert page.status_code == 200 and "arm-left" in page.text and "<script" not in page.text
+    assert "http://" not in page.text.replace(server.url, "") and "https://" not in page.text  # nothing external

@@ -43,10 +43,14 @@ class HttpFrontEnd:
     def start(self, service: InferenceService) -> None:
         import uvicorn
 
+        from ..debug import debug_router
         from ..http_app import create_app
 
         assert self._sock is not None, "listen() first"
-        app = create_app(service, lambda: self._state, title=self.title, body_pause_s=self.body_pause_s)
+        routers = [debug_router(service, service.robots)] if service.robots is not None else []
+        app = create_app(
+            service, lambda: self._state, title=self.title, body_pause_s=self.body_pause_s, routers=routers
+        )
         self._server = uvicorn.Server(
             uvicorn.Config(
                 app,
