@@ -142,7 +142,7 @@ class _ArraysOnly(pickle.Unpickler):
         raise CalibrationError(f"refusing to load {module}.{name} from a calibration file")
 
 
-def _load_object_npy(path: Path) -> object:
+def load_object_npy(path: Path) -> object:
     """np.load(allow_pickle=True) for the official extrinsics.npy, but restricted to arrays."""
     with open(path, "rb") as f:
         version = np.lib.format.read_magic(f)
@@ -182,7 +182,7 @@ def load_official_calibration(
     for path in (extrinsics_path, tcp_path):
         if not path.is_file():
             raise CalibrationError(f"{path} not found: an official calibration folder holds extrinsics.npy and tcp.npy")
-    extrinsics = _load_object_npy(extrinsics_path)
+    extrinsics = load_object_npy(extrinsics_path)
     if not isinstance(extrinsics, dict):
         raise CalibrationError(f"{extrinsics_path} must hold a dict from camera serial to a 4x4 matrix")
     missing = [s for s in (camera_serial, inhand_serial) if s not in extrinsics]

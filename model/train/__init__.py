@@ -1,0 +1,1 @@
+"""Training RISE in plain PyTorch (no MinkowskiEngine): the official dataset layout in, official checkpoints out."""

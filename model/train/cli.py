@@ -1,0 +1,78 @@
+"""rise-train: train a RISE policy on demonstrations in the official dataset layout."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from ...client.options import add_options, from_options
+from ..checkpoint import CheckpointError
+from .config import MODEL_SIZES, TrainConfig
+from .dataset import DatasetError
+
+DESCRIPTION = """\
+Train a RISE policy without MinkowskiEngine, from the data you already have: the official
+dataset layout (<data>/train/<scene>/cam_<serial>/{color,depth,tcp,gripper_command}, with
+metadata.json and timestamp.txt, and <data>/calib/<timestamp>/; rise-sim record writes it).
+
+Official semantics: one frame in, the next 20 TCP poses out, in the camera frame (rot6d =
+first two rows of the rotation, width from the gripper command), normalised with the
+official ranges; DDPM training with 100 squaredcos_cap_v2 steps and epsilon prediction;
+AdamW (betas 0.95/0.999, weight decay 1e-6) with linear warm-up and cosine decay; the
+official point-cloud and colour augmentations.
+
+Output (--ckpt-dir): policy_epoch_<E>_seed_<S>.ckpt and policy_last.ckpt in the official
+format (a bare state_dict; with --size official exactly the published 250 entries), a
+rise-config.json that lets `rise-serve --ckpt` load any size without flags, and
+train_state.pt, from which --resume continues exactly where the run stopped (Ctrl-C saves).
+"""
+
+EPILOG = f"""\
+sizes: {", ".join(f"{name} ({config.obs_feature_dim}-wide)" for name, config in MODEL_SIZES.items())}
+
+examples:
+  rise-train --data data/collect_pens --ckpt-dir logs/collect_pens                 # the official recipe
+  rise-train --data sim-data --ckpt-dir logs/demo --size demo --batch-size 32 --epochs 30 \\
+      --warmup-steps 200 --no-augment-spatial                                         # a CPU-sized demo
+  rise-train --data sim-data --ckpt-dir logs/demo ... --resume                       # continue after Ctrl-C
+"""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="rise-train",
+        description=DESCRIPTION,
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    add_options(parser, TrainConfig)
+    parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)-7s %(name)s: %(message)s")
+    try:
+        config = from_options(TrainConfig, args)
+        from .trainer import Trainer
+
+        trainer = Trainer(config)
+        print(
+            f"{trainer.dataset.describe()['samples']} samples, {trainer.steps_per_epoch} steps per epoch, "
+            f"{trainer.total_steps} steps, {trainer.parameters / 1e6:.2f} M parameters, device {trainer.device}",
+            file=sys.stderr,
+        )
+        result = trainer.train()
+    except (DatasetError, CheckpointError, FileNotFoundError, ValueError, RuntimeError) as exc:
+        print(f"rise-train: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+    print(f"final loss {result.final_loss:.5f} after {result.steps} steps -> {result.checkpoint}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,79 @@
+"""What rise-train leaves in its checkpoint folder, and how a run resumes from it.
+
+policy_epoch_<E>_seed_<S>.ckpt  official format (bare state_dict), every save_epochs
+policy_last.ckpt                official format, at the end
+policy_interrupted.ckpt         official format, written on Ctrl-C
+rise-config.json                architecture, normalisation, what it was trained on
+train_state.pt                  optimiser, schedule, position and history (weights_only loadable)
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ..checkpoint import CheckpointError
+
+STATE_FILE = "train_state.pt"
+# Settings a resumed run may change without changing what is computed.
+_FREE_TO_CHANGE = {"resume", "progress", "threads", "device", "ckpt_dir", "data", "cache_frames", "max_steps"}
+
+
+def epoch_checkpoint_name(epoch: int, seed: int) -> str:
+    return f"policy_epoch_{epoch}_seed_{seed}.ckpt"
+
+
+def comparable(config) -> dict[str, Any]:
+    """The settings that define a run, as plain values."""
+    values = asdict(config)
+    return {k: (str(v) if isinstance(v, Path) else v) for k, v in values.items() if k not in _FREE_TO_CHANGE}
+
+
+@dataclass(frozen=True)
+class Position:
+    """Where training stands: optimiser steps taken, and the epoch and batch to do next."""
+
+    step: int = 0
+    epoch: int = 0
+    batch: int = 0
+
+
+def save_state(
+    folder: Path,
+    checkpoint: str,
+    position: Position,
+    optimizer: torch.optim.Optimizer,
+    scheduler: torch.optim.lr_scheduler.LRScheduler,
+    history: list[dict[str, float]],
+    config,
+) -> None:
+    state = {
+        "checkpoint": checkpoint,
+        "step": position.step,
+        "epoch": position.epoch,
+        "batch": position.batch,
+        "optimizer": optimizer.state_dict(),
+        "scheduler": scheduler.state_dict(),
+        "history": history,
+        "config": comparable(config),
+    }
+    tmp = folder / (STATE_FILE + ".tmp")
+    torch.save(state, tmp)
+    tmp.replace(folder / STATE_FILE)
+
+
+def load_state(folder: Path, config) -> dict[str, Any]:
+    """The saved state, refused if it belongs to a run with other settings."""
+    path = folder / STATE_FILE
+    if not path.is_file():
+        raise CheckpointError(f"nothing to resume: {path} not found (start without --resume)")
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    saved, now = state["config"], comparable(config)
+    changed = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
+    if changed:
+        details = ", ".join(f"{k}: {saved.get(k)!r} -> {now.get(k)!r}" for k in changed)
+        raise CheckpointError(f"{path} was written with other settings ({details}); resume with the same ones")
+    return state

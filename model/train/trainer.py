@@ -1,0 +1,213 @@
+"""The training loop: official semantics (rise-reference §5), deterministic given the seed.
+
+Every source of randomness is derived from (seed, step) or (seed, epoch, sample), not from
+a running generator, so a resumed run continues exactly as an uninterrupted one would.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ..batching import collate
+from ..checkpoint import load_strict, read_state_dict, save_checkpoint, write_sidecar
+from ..policy import RISE
+from .config import TrainConfig
+from .dataset import DemoDataset
+from .lr import warmup_cosine_scheduler
+from .noise import NoiseSchedule, diffusion_loss
+from .samples import make_sample
+from .state import Position, epoch_checkpoint_name, load_state, save_state
+
+log = logging.getLogger(__name__)
+
+
+def frames_cache_dir() -> Path:
+    from ...export.cache import cache_root
+
+    return cache_root() / "train-frames"
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    checkpoint: Path
+    steps: int
+    final_loss: float
+    history: list[dict[str, float]]
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError("--device cuda, but torch sees no CUDA device; use --device cpu")
+    return torch.device(name)
+
+
+def _step_seed(seed: int, step: int) -> int:
+    return int(np.random.SeedSequence([seed, step]).generate_state(1, dtype=np.uint64)[0] >> 1)
+
+
+class Trainer:
+    def __init__(self, config: TrainConfig, dataset: DemoDataset | None = None):
+        self.config = config
+        self.processing = config.processing
+        self.device = resolve_device(config.device)
+        if config.threads:
+            torch.set_num_threads(config.threads)
+        self.dataset = dataset or DemoDataset(
+            config.data,
+            self.processing,
+            config.split,
+            config.cameras,
+            config.num_action,
+            progress=config.progress,
+            cache_dir=frames_cache_dir() if config.cache_frames else None,
+        )
+        self.steps_per_epoch = len(self.dataset) // config.batch_size
+        if self.steps_per_epoch == 0:
+            raise ValueError(
+                f"{len(self.dataset)} samples make no full batch of {config.batch_size}: lower --batch-size"
+            )
+        self.total_steps = self.steps_per_epoch * config.epochs
+        torch.manual_seed(config.seed)
+        self.policy = RISE(config.model).to(self.device)
+        self.schedule = NoiseSchedule(config.model.num_train_timesteps)
+        self.optimizer = torch.optim.AdamW(
+            self.policy.parameters(), lr=config.lr, betas=config.betas, weight_decay=config.weight_decay
+        )
+        self.scheduler = warmup_cosine_scheduler(self.optimizer, config.warmup_steps, self.total_steps)
+        self.position = Position()
+        self.history: list[dict[str, float]] = []
+        config.ckpt_dir.mkdir(parents=True, exist_ok=True)
+        if config.resume:
+            self._resume()
+
+    @property
+    def parameters(self) -> int:
+        return sum(p.numel() for p in self.policy.parameters() if p.requires_grad)
+
+    def _resume(self) -> None:
+        state = load_state(self.config.ckpt_dir, self.config)
+        load_strict(self.policy, read_state_dict(self.config.ckpt_dir / state["checkpoint"]))
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.position = Position(state["step"], state["epoch"], state["batch"])
+        self.history = list(state["history"])
+        log.info(
+            "resuming at epoch %d, step %d (from %s)", self.position.epoch, self.position.step, state["checkpoint"]
+        )
+
+    def batch(self, epoch: int, batch: int) -> tuple[list, torch.Tensor]:
+        """The clouds and normalised actions of one batch (same for the same seed, epoch and index)."""
+        c = self.config
+        order = np.random.default_rng([c.seed, epoch]).permutation(len(self.dataset))
+        clouds, actions = [], []
+        for k in range(batch * c.batch_size, (batch + 1) * c.batch_size):
+            cloud, action = make_sample(
+                self.dataset, int(order[k]), c.augment, np.random.default_rng([c.seed, epoch, k])
+            )
+            clouds.append(cloud)
+            actions.append(action)
+        return clouds, torch.from_numpy(np.stack(actions)).to(self.device)
+
+    def loss(self, clouds: list, actions: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """The official training loss for one batch (the policy must be in train mode for BN and dropout)."""
+        sparse = collate(clouds, self.device)
+        tokens = self.policy.encode(sparse, len(clouds), [c.coords for c in clouds])
+        readout = self.policy.readout(tokens)
+        return diffusion_loss(self.policy.action_decoder.model, self.schedule, readout, actions, generator)
+
+    def train(self, on_step: Callable[[int, float], None] | None = None) -> TrainResult:
+        from tqdm import tqdm
+
+        c = self.config
+        self._write_sidecar(status="training")
+        self.policy.train()
+        bar = tqdm(
+            total=self.total_steps, initial=self.position.step, desc="training", unit="step", disable=not c.progress
+        )
+        start = time.monotonic()
+        loss_ema: float | None = None
+        epoch_losses: list[float] = []
+        try:
+            while self.position.epoch < c.epochs and not self._stop():
+                epoch = self.position.epoch
+                for b in range(self.position.batch, self.steps_per_epoch):
+                    if self._stop():
+                        break
+                    step = self.position.step
+                    clouds, actions = self.batch(epoch, b)
+                    torch.manual_seed(_step_seed(c.seed, step))  # dropout
+                    generator = torch.Generator(self.device).manual_seed(_step_seed(c.seed + 1, step))
+                    loss = self.loss(clouds, actions, generator)
+                    loss.backward()
+                    self.optimizer.step()
+                    self.optimizer.zero_grad(set_to_none=True)
+                    self.scheduler.step()
+                    value = float(loss.detach())
+                    epoch_losses.append(value)
+                    loss_ema = value if loss_ema is None else 0.95 * loss_ema + 0.05 * value
+                    self.position = Position(step + 1, epoch, b + 1)
+                    bar.update(1)
+                    bar.set_postfix(
+                        epoch=epoch + 1, loss=f"{loss_ema:.4f}", lr=f"{self.scheduler.get_last_lr()[0]:.1e}"
+                    )
+                    if on_step is not None:
+                        on_step(step, value)
+                if self.position.batch < self.steps_per_epoch:
+                    break  # stopped by max_steps inside the epoch
+                self.history.append(
+                    {"epoch": epoch + 1, "loss": float(np.mean(epoch_losses)), "step": self.position.step}
+                )
+                epoch_losses = []
+                self.position = Position(self.position.step, epoch + 1, 0)
+                if (epoch + 1) % c.save_epochs == 0:
+                    self._save(epoch_checkpoint_name(epoch + 1, c.seed))
+        except KeyboardInterrupt:
+            bar.close()
+            self._save("policy_interrupted.ckpt")
+            log.warning("interrupted at step %d: saved; continue with --resume", self.position.step)
+            raise
+        bar.close()
+        if epoch_losses:  # a partial epoch (max_steps)
+            self.history.append(
+                {"epoch": self.position.epoch + 1, "loss": float(np.mean(epoch_losses)), "step": self.position.step}
+            )
+        path = self._save("policy_last.ckpt")
+        final = self.history[-1]["loss"] if self.history else float("nan")
+        self._write_sidecar(status="finished", wall_s=time.monotonic() - start)
+        return TrainResult(path, self.position.step, final, list(self.history))
+
+    def _stop(self) -> bool:
+        return self.config.max_steps is not None and self.position.step >= self.config.max_steps
+
+    def _save(self, name: str) -> Path:
+        path = self.config.ckpt_dir / name
+        save_checkpoint(self.policy, path)
+        save_state(self.config.ckpt_dir, name, self.position, self.optimizer, self.scheduler, self.history, self.config)
+        return path
+
+    def _write_sidecar(self, **extra: Any) -> None:
+        c = self.config
+        info = {
+            "trained_by": "rise-train",
+            "dataset": self.dataset.describe(),
+            "size": c.size,
+            "parameters": self.parameters,
+            "epochs": c.epochs,
+            "steps": self.position.step,
+            "batch_size": c.batch_size,
+            "seed": c.seed,
+            "augment": {"spatial": c.augment.spatial, "jitter": c.augment.jitter},
+            "loss_history": self.history[-20:],
+            **extra,
+        }
+        write_sidecar(c.ckpt_dir, c.model, self.processing, info)
