@@ -1,0 +1,57 @@
+"""rise-demo: train or load the demo model, serve it, and measure the closed loop."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from ..options import add_options, from_options
+from .demo import DemoConfig, run_demo
+
+DESCRIPTION = """\
+The whole rise-serve loop on the simulated tabletop, measured.
+
+rise-serve starts as a child process with the built-in demo model (or --ckpt, or a model
+trained here with --train: rise-sim record, then rise-train with the documented recipe).
+Episodes then run closed loop through the real product path: the virtual camera's frame ->
+RiseClient.step -> Zenoh or HTTP -> rise-serve -> action chunk -> calibration (read from
+the official calib folder) -> temporal ensembling -> safety filter -> simulated arm -> next
+frame, at 10 Hz in real time.
+
+It prints the headline success rate (default ensembling mode, no added latency, Zenoh,
+--headline-episodes unseen layouts), then a table of success rate and mean time to success
+per ensembling mode x injected one-way latency x transport (--episodes each, the same
+layouts in every cell), writes <workdir>/report.json and one picture per mode (top view of
+the gripper paths and the red block).
+"""
+
+EPILOG = """\
+examples:
+  rise-demo                                                   # the built-in model, full table (~1 h)
+  rise-demo --episodes 3 --headline-episodes 0 --modes rise-act --latency-ms 0 200
+  rise-demo --train --workdir runs/demo                        # record + train first (~20 min on 2 cores)
+  rise-demo --ckpt runs/demo/train/policy_last.ckpt --images docs/img
+"""
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="rise-demo", description=DESCRIPTION, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    add_options(parser, DemoConfig, skip=("sim",))
+    parser.add_argument("--log-level", default="WARNING", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)-7s %(name)s: %(message)s")
+    try:
+        run_demo(from_options(DemoConfig, args))
+    except (ValueError, RuntimeError, TimeoutError, FileNotFoundError) as exc:
+        print(f"rise-demo: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

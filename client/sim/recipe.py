@@ -1,0 +1,22 @@
+"""The documented demo-model training recipe (README: sim record -> train -> serve -> demo).
+
+The architecture is the `demo` size; the crop box is the part of the camera's view that the
+task happens in (the official README: set WORKSPACE to your scene); everything else is the
+official recipe except the schedule, shortened to fit a 2-core CPU.
+"""
+
+from __future__ import annotations
+
+DEMO_TRAIN_ARGS: tuple[str, ...] = (
+    "--size", "demo",
+    "--voxel-size", "0.01",
+    "--workspace-min", "-0.28", "-0.37", "0.39",
+    "--workspace-max", "0.28", "0.16", "0.92",
+    "--batch-size", "32",
+    "--epochs", "40",
+    "--lr", "1e-3",
+    "--warmup-steps", "200",
+    "--save-epochs", "10",
+    "--no-augment-spatial",
+    "--seed", "0",
+)  # fmt: skip

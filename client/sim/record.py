@@ -1,0 +1,114 @@
+"""Record scripted demonstrations of the pick task in the official RISE dataset layout."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ..options import option, required
+from ..rotation import pose_to_matrix
+from .expert import ExpertConfig, ScriptedExpert
+from .official_layout import SceneWriter, default_calibration_pose, write_calibration
+from .world import SimConfig, Tabletop
+
+log = logging.getLogger(__name__)
+
+CALIB_TIMESTAMP = "1700000000000"
+EVAL_SEED_BASE = 1_000_000  # closed-loop episodes draw layouts from here: never a recorded one
+
+
+@dataclass(frozen=True)
+class RecordConfig:
+    out: Path = required("dataset folder to create (official layout: <out>/<split>/<scene>/cam_<serial>/...)")
+    demos: int = option("number of demonstrations", 50)
+    seed: int = option("first layout seed; demonstration i uses seed + i", 0)
+    split: str = option("split folder the official loader reads ('train', 'val')", "train")
+    control_hz: float = option("frame and command rate, Hz (one action per frame)", 10.0)
+    sim: SimConfig = field(default_factory=SimConfig)
+    expert: ExpertConfig = field(default_factory=ExpertConfig)
+
+    def __post_init__(self) -> None:
+        if self.demos < 1 or self.control_hz <= 0:
+            raise ValueError("demos and control_hz must be positive")
+        if self.seed + self.demos > EVAL_SEED_BASE:
+            raise ValueError(f"demonstration seeds must stay below {EVAL_SEED_BASE} (the evaluation layouts)")
+
+
+@dataclass(frozen=True)
+class RecordedDemo:
+    folder: Path
+    seed: int
+    frames: int
+    success: bool
+
+
+def record_demo(config: RecordConfig, index: int) -> RecordedDemo:
+    """Run the expert on layout seed + index at simulated time (no real-time pacing) and write it."""
+    seed = config.seed + index
+    world = Tabletop(config.sim, seed)
+    expert = ScriptedExpert(world, config.expert)
+    serial = world.camera.model.serial
+    writer = SceneWriter(
+        config.out,
+        config.split,
+        f"scene_{index:04d}",
+        serial,
+        CALIB_TIMESTAMP,
+        start_ms=1_700_000_000_000 + index * 10**6,
+    )
+    dt = 1.0 / config.control_hz
+    step, success = 0, False
+    while True:
+        t = step * dt
+        world.advance(t)
+        success = success or world.success
+        position, rotation = world.tcp()
+        writer.add(world.render(capture_time=t), position, rotation, world.arm.width)
+        if expert.done or t >= config.sim.task.episode_s:
+            break
+        world.arm.send(expert.command(t))
+        step += 1
+    red = world.target
+    writer.finish(
+        {
+            "task": "pick up the red block",
+            "seed": seed,
+            "success": success,
+            "camera": config.sim.camera,
+            "block_pose": pose_to_matrix(red.position, red.rotation).tolist(),
+            "recorded_by": "rise-sim record (scripted expert)",
+        }
+    )
+    return RecordedDemo(writer.folder, seed, step + 1, success)
+
+
+def record(config: RecordConfig, on_demo: Callable[[RecordedDemo], None] | None = None) -> list[RecordedDemo]:
+    """Write the calibration and `demos` demonstrations; a failed expert run is kept out of the dataset."""
+    world = Tabletop(config.sim, config.seed)
+    marker, tcp = default_calibration_pose()
+    calib = config.out / "calib" / CALIB_TIMESTAMP
+    if not calib.exists():
+        write_calibration(
+            calib, world.camera.model.serial, config.sim.base_from_camera, world.camera.model.intrinsics, marker, tcp
+        )
+    demos = []
+    start = time.monotonic()
+    for index in range(config.demos):
+        demo = record_demo(config, index)
+        if not demo.success:
+            log.warning("expert failed on seed %d; its demonstration is removed", demo.seed)
+            _remove_tree(demo.folder)
+        demos.append(demo)
+        if on_demo is not None:
+            on_demo(demo)
+    log.info("recorded %d demonstrations in %.0f s", sum(d.success for d in demos), time.monotonic() - start)
+    return demos
+
+
+def _remove_tree(folder: Path) -> None:
+    for path in sorted(folder.rglob("*"), key=lambda p: len(p.parts), reverse=True):
+        path.rmdir() if path.is_dir() else path.unlink()
+    folder.rmdir()
