@@ -52,7 +52,8 @@ def percentile(values: list[float], q: float) -> float:
 
 
 class Server:
-    """A rise-serve process on free loopback ports (for benchmarks); ckpt None serves the demo model."""
+    """A rise-serve process on free loopback ports (for benchmarks); ckpt None serves the untrained
+    official-size demo model (--untrained-demo), the size the benchmarks measure."""
 
     def __init__(
         self,
@@ -84,7 +85,7 @@ class Server:
             "--log-level",
             "WARNING",
         ]
-        args += ["--ckpt", str(ckpt)] if ckpt is not None else []
+        args += ["--ckpt", str(ckpt)] if ckpt is not None else ["--untrained-demo"]
         with log.open("w") as out:  # the child keeps its own copy of the descriptor
             self.process = subprocess.Popen([*args, *extra], stdout=out, stderr=subprocess.STDOUT)
         self.url = f"http://127.0.0.1:{self.http_port}"

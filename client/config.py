@@ -18,7 +18,7 @@ TRANSPORTS = ("zenoh", "http")
 class ClientConfig:
     transport: str = option("'zenoh' or 'http'", "zenoh")
     endpoint: str = option("zenoh: the server or router endpoint; http: the server URL", "tcp/127.0.0.1:7447")
-    key_prefix: str = option("zenoh key prefix of the served model", "rise/rise-demo-untrained")
+    key_prefix: str = option("zenoh key prefix of the served model", "rise/rise-demo")
     token: str | None = option("access token, if the server requires one", None)
     robot_id: str = option("identifies this robot in server logs and metrics", "robot")
     calibration: Calibration = field(default_factory=Calibration, metadata={"help": "camera -> base transform"})

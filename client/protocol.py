@@ -139,6 +139,7 @@ class ModelMetadata:
     diffusion: dict[str, Any]
     inputs: dict[str, Any]
     protocol_version: int = PROTOCOL_VERSION
+    training: dict[str, Any] = field(default_factory=dict)  # what the model was trained on (rise-config.json)
 
 
 # ---------------------------------------------------------------- arrays

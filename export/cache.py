@@ -9,6 +9,7 @@ import os
 from dataclasses import asdict
 from pathlib import Path
 
+from ..model.checkpoint import sidecar_path
 from .bundle import BUNDLE_FORMAT_VERSION, Bundle, BundleError, is_bundle, load_bundle, sha256_file
 from .exporter import ExportSettings, export_bundle
 
@@ -23,9 +24,16 @@ def cache_root() -> Path:
     return base / "rise-serve"
 
 
-def cache_key(checkpoint_sha256: str, settings: ExportSettings) -> str:
-    """The checkpoint's content hash plus everything that changes the export."""
-    described = json.dumps({"format": BUNDLE_FORMAT_VERSION, **asdict(settings)}, sort_keys=True)
+def cache_key(checkpoint_sha256: str, settings: ExportSettings, sidecar_sha256: str | None = None) -> str:
+    """The checkpoint's content hash plus everything that changes the export (its rise-config.json too)."""
+    described = json.dumps(
+        {
+            "format": BUNDLE_FORMAT_VERSION,
+            **asdict(settings),
+            **({"sidecar": sidecar_sha256} if sidecar_sha256 else {}),
+        },
+        sort_keys=True,
+    )
     return f"{checkpoint_sha256[:16]}-{hashlib.sha256(described.encode()).hexdigest()[:12]}"
 
 
@@ -40,7 +48,9 @@ def resolve_bundle(
         raise FileNotFoundError(f"{path} is neither a checkpoint file nor a bundle directory")
     settings = settings or ExportSettings()
     checkpoint_sha256 = sha256_file(path)
-    target = (cache or cache_root()) / cache_key(checkpoint_sha256, settings)
+    sidecar = sidecar_path(path)
+    sidecar_sha256 = sha256_file(sidecar) if sidecar.is_file() else None
+    target = (cache or cache_root()) / cache_key(checkpoint_sha256, settings, sidecar_sha256)
     if is_bundle(target):
         try:
             bundle = load_bundle(target, expect_checkpoint_sha256=checkpoint_sha256)

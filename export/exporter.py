@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from ..client.options import option
-from ..model.checkpoint import CheckpointError, build_policy, read_state_dict
+from ..model.checkpoint import CheckpointError, build_policy, checkpoint_processing, read_sidecar, read_state_dict
 from ..model.config import ProcessingConfig, processing_preset
 from ..model.postprocess import ACTION_LAYOUT
 from .bundle import (
@@ -132,7 +132,10 @@ def export_bundle(
     bar = Progress(stages=5, enabled=progress)
     with bar.stage("loading checkpoint"):
         checkpoint_sha256 = sha256_file(checkpoint)
-        policy = build_policy(read_state_dict(checkpoint), **settings.model_overrides())
+        sidecar = read_sidecar(checkpoint)
+        trained = sidecar.model if sidecar is not None else {}
+        processing = checkpoint_processing(checkpoint, settings.processing)
+        policy = build_policy(read_state_dict(checkpoint), **{**trained, **settings.model_overrides()})
     out.parent.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
@@ -188,9 +191,10 @@ def export_bundle(
                 name: {"sha256": sha256_file(work / name), "bytes": (work / name).stat().st_size}
                 for name in (ENCODER_FILE, TRANSFORMER_FILE, diffusion_file)
             }
-            manifest = _manifest(policy, settings, checkpoint, checkpoint_sha256, files)
+            training = sidecar.info if sidecar is not None else {}
+            manifest = _manifest(policy, settings, processing, training, checkpoint, checkpoint_sha256, files)
             write_manifest(work, manifest)
-            report = parity_report(policy, load_bundle(work), settings.processing)
+            report = parity_report(policy, load_bundle(work), processing)
             manifest["parity"] = report
             write_manifest(work, manifest)
             if report["max_abs_diff_normalized"] > PARITY_TOLERANCE:
@@ -227,7 +231,13 @@ def _versions() -> dict[str, str]:
 
 
 def _manifest(
-    policy, settings: ExportSettings, checkpoint: Path, checkpoint_sha256: str, files: dict[str, dict[str, Any]]
+    policy,
+    settings: ExportSettings,
+    processing: ProcessingConfig,
+    training: dict[str, Any],
+    checkpoint: Path,
+    checkpoint_sha256: str,
+    files: dict[str, dict[str, Any]],
 ) -> dict[str, Any]:
     config = policy.config
     schedule = policy.action_decoder.schedule
@@ -237,8 +247,9 @@ def _manifest(
         "model_id": model_id_for({name: entry["sha256"] for name, entry in files.items()}),
         "model": {
             "config": config.to_dict(),
-            "processing": settings.processing.to_dict(),
-            "preset": settings.preset,
+            "processing": processing.to_dict(),
+            "preset": settings.preset if processing == settings.processing else "rise-config.json",
+            "training": training,
             "horizon": config.num_action,
             "action_dim": config.action_dim,
             "action_layout": list(ACTION_LAYOUT),

@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from ..client.recorded import RecordedFrames
-from ..model.checkpoint import CheckpointError, load_policy
+from ..model.checkpoint import CheckpointError, checkpoint_processing, load_policy
 from ..model.config import processing_preset
 from ..model.inference import EagerPipeline, Pipeline, noise_from_seed
 from ..model.policy import EmptyCloudError
@@ -87,7 +87,8 @@ def build_pipeline(args: argparse.Namespace) -> Pipeline:
         if args.threads:
             torch.set_num_threads(args.threads)
         overrides = {k: v for k, v in (("nheads", args.nheads), ("num_action", args.num_action)) if v is not None}
-        return EagerPipeline(load_policy(args.ckpt, **overrides), processing_preset(preset))
+        processing = checkpoint_processing(args.ckpt, processing_preset(preset))
+        return EagerPipeline(load_policy(args.ckpt, **overrides), processing)
     settings = ExportSettings(preset=preset, nheads=args.nheads, num_action=args.num_action)
     bundle = resolve_bundle(args.ckpt, settings, progress=sys.stderr.isatty())
     return OnnxPipeline(bundle, RuntimeOptions(threads=args.threads))

@@ -3,25 +3,34 @@
 Loading is strict. The official loader uses `strict=False`, which turns any naming mismatch
 into silently random weights; here every missing, unexpected or mis-shaped entry is an error
 that names the entries.
+
+A checkpoint may have a `rise-config.json` beside it (rise-train writes one): the sizes
+tensor shapes cannot show (heads, horizon), the normalisation constants it was trained
+with, and what it was trained on. Without one the official defaults apply.
 """
 
 from __future__ import annotations
 
+import json
 import pickle  # only for the exception type torch.load raises on refused content
 import re
 from collections.abc import Mapping
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from .config import RiseConfig
+from .config import ProcessingConfig, RiseConfig
 from .policy import RISE
 
 StateDict = dict[str, torch.Tensor]
 _ENCODER = "sparse_encoder.cloud_encoder."
 _UNET = "action_decoder.model."
+SIDECAR_NAME = "rise-config.json"
+SIDECAR_FORMAT = "rise-config"
+# The number of DDIM steps is a serving choice (rise-export --steps), not part of the trained model.
+_RUNTIME_FIELDS = ("num_inference_steps",)
 
 
 class CheckpointError(ValueError):
@@ -124,8 +133,71 @@ def build_policy(state_dict: StateDict, **overrides: Any) -> RISE:
     return model.eval()
 
 
+@dataclass(frozen=True)
+class Sidecar:
+    """The `rise-config.json` next to a checkpoint."""
+
+    path: Path
+    model: dict[str, Any]  # the trained RiseConfig; shape-derived sizes are checked against the tensors
+    processing: ProcessingConfig
+    info: dict[str, Any] = field(default_factory=dict)  # what it was trained on, how long, final loss
+
+
+def sidecar_path(checkpoint: str | Path) -> Path:
+    return Path(checkpoint).parent / SIDECAR_NAME
+
+
+def read_sidecar(checkpoint: str | Path) -> Sidecar | None:
+    """The checkpoint's rise-config.json, or None if there is none (official defaults apply)."""
+    path = sidecar_path(checkpoint)
+    if not path.is_file():
+        return None
+    try:
+        data = json.loads(path.read_text())
+        if data.get("format") != SIDECAR_FORMAT:
+            raise CheckpointError(f"{path} is not a {SIDECAR_FORMAT} file (format {data.get('format')!r})")
+        config = RiseConfig.from_dict(data["model"])
+        processing = ProcessingConfig.from_dict(data["processing"])
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError, AttributeError) as exc:
+        if isinstance(exc, CheckpointError):
+            raise
+        raise CheckpointError(f"{path} is not a valid {SIDECAR_NAME} ({exc}); fix or delete it") from exc
+    model = {k: v for k, v in config.to_dict().items() if k not in _RUNTIME_FIELDS}
+    return Sidecar(path=path, model=model, processing=processing, info=dict(data.get("info", {})))
+
+
+def write_sidecar(
+    checkpoint_dir: str | Path, config: RiseConfig, processing: ProcessingConfig, info: dict[str, Any]
+) -> Path:
+    path = Path(checkpoint_dir) / SIDECAR_NAME
+    body = {"format": SIDECAR_FORMAT, "model": config.to_dict(), "processing": processing.to_dict(), "info": info}
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(body, indent=2) + "\n")
+    tmp.replace(path)
+    return path
+
+
+def checkpoint_processing(checkpoint: str | Path, preset: ProcessingConfig) -> ProcessingConfig:
+    """The normalisation a checkpoint was trained with: its rise-config.json's, else `preset`.
+
+    A non-default preset asked for a checkpoint whose rise-config.json says otherwise is a
+    contradiction, not a choice: it is refused.
+    """
+    sidecar = read_sidecar(checkpoint)
+    if sidecar is None:
+        return preset
+    if preset != ProcessingConfig() and preset != sidecar.processing:
+        raise CheckpointError(
+            f"{sidecar.path} records the normalisation this checkpoint was trained with; "
+            "drop --legacy-ranges (or edit that file)"
+        )
+    return sidecar.processing
+
+
 def load_policy(path: str | Path, **overrides: Any) -> RISE:
-    return build_policy(read_state_dict(path), **overrides)
+    """A strict load; settings from a rise-config.json beside it apply unless overridden."""
+    sidecar = read_sidecar(path)
+    return build_policy(read_state_dict(path), **{**(sidecar.model if sidecar else {}), **overrides})
 
 
 def save_checkpoint(model: RISE, path: str | Path) -> None:

@@ -18,7 +18,7 @@ from ..export.exporter import ExportSettings
 from ..export.parity import synthetic_scene
 from ..export.runtime import OnnxPipeline
 from .config import ServeConfig, parse_host_port
-from .demo import demo_checkpoint
+from .demo import demo_checkpoint, trained_demo_checkpoint
 from .engine import Engine
 from .http_app import create_app
 from .metadata import build_metadata
@@ -31,14 +31,24 @@ log = logging.getLogger("rise_serve.server")
 class RiseServer:
     def __init__(self, config: ServeConfig):
         self.config = config
-        untrained = config.ckpt is None
-        source = demo_checkpoint(cache_root() / "demo") if untrained else config.ckpt
+        untrained = config.ckpt is None and config.untrained_demo
+        if config.ckpt is not None:
+            source = config.ckpt
+        elif untrained:
+            source = demo_checkpoint(cache_root() / "demo")
+        else:
+            source = trained_demo_checkpoint()
         settings = ExportSettings(preset="legacy-2024" if config.legacy_ranges else "official")
         self.bundle = resolve_bundle(Path(source), settings, progress=True)
         if untrained:
             log.warning(
                 "serving the built-in DEMO model: untrained deterministic weights, its actions are "
                 "meaningless; pass --ckpt for a real policy"
+            )
+        elif config.ckpt is None:
+            log.info(
+                "serving the built-in demo model, trained on simulated demonstrations (rise-sim pick task); "
+                "pass --ckpt for your own policy"
             )
         self.metrics = ServerMetrics.create(config.engine.max_batch)
         self.pipeline = OnnxPipeline(self.bundle, config.runtime)

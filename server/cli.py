@@ -19,8 +19,11 @@ DESCRIPTION = """\
 Serve a RISE policy: each RGB-D frame in, a 20-step action chunk (camera frame) out.
 
 --ckpt takes an official checkpoint (exported to ONNX on first start and cached) or a bundle
-made by rise-export. Without --ckpt a built-in DEMO model with untrained weights is served,
-so the quickstart works in one command; its actions are meaningless.
+made by rise-export; a rise-config.json beside the checkpoint (rise-train writes one) gives
+its architecture and normalisation. Without --ckpt the built-in demo model is served: a
+small RISE trained on simulated demonstrations (rise-sim's pick-the-red-block task), so the
+quickstart and rise-demo work in one command. --untrained-demo serves the official-size
+architecture with untrained weights instead (for load tests; its actions are meaningless).
 
 Concurrent requests from many robots are batched dynamically (--max-batch, --max-delay-ms).
 The queue is bounded (--queue): beyond it requests are refused with 'overloaded' at once.
@@ -33,6 +36,7 @@ endpoints:
 
 examples:
   rise-serve                                        # demo model, HTTP :8000, Zenoh tcp/127.0.0.1:7447
+  rise-serve --untrained-demo                       # official-size untrained model, for load tests
   rise-serve --ckpt policy_last.ckpt --http 0.0.0.0:8000 --zenoh-listen tcp/0.0.0.0:7447
   rise-serve --ckpt model.rise --no-http --zenoh-connect tcp/router:7447   # behind a Zenoh router
   RISE_SERVE_TOKEN=secret rise-serve --ckpt model.rise
@@ -43,7 +47,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="rise-serve", description=DESCRIPTION, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument("--ckpt", type=Path, help="checkpoint or bundle directory (default: the untrained demo model)")
+    p.add_argument("--ckpt", type=Path, help="checkpoint or bundle directory (default: the built-in demo model)")
+    p.add_argument(
+        "--untrained-demo",
+        action="store_true",
+        help="serve the official-size model with untrained weights instead of the demo (load tests)",
+    )
     p.add_argument(
         "--legacy-ranges",
         action="store_true",
@@ -99,6 +108,7 @@ def config_from_args(args: argparse.Namespace) -> ServeConfig:
         listen = ("tcp/127.0.0.1:7447",)
     return ServeConfig(
         ckpt=args.ckpt,
+        untrained_demo=args.untrained_demo,
         http=None if args.no_http else args.http,
         zenoh=not args.no_zenoh,
         zenoh_listen=listen,

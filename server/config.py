@@ -18,16 +18,17 @@ def parse_host_port(value: str) -> tuple[str, int]:
     return host.strip("[]"), int(port)
 
 
-def model_name_for(path: Path | None) -> str:
+def model_name_for(path: Path | None, untrained_demo: bool = False) -> str:
     if path is None:
-        return "rise-demo-untrained"
+        return "rise-demo-untrained" if untrained_demo else "rise-demo"
     stem = path.name.removesuffix(".rise") if path.is_dir() else path.stem
     return re.sub(r"[^A-Za-z0-9_-]+", "-", stem).strip("-") or "rise"
 
 
 @dataclass(frozen=True)
 class ServeConfig:
-    ckpt: Path | None = option("checkpoint or bundle; None serves the untrained demo model", None)
+    ckpt: Path | None = option("checkpoint or bundle; None serves the built-in demo model", None)
+    untrained_demo: bool = option("without ckpt: the untrained official-size model instead (load tests)", False)
     http: str | None = option("HOST:PORT for HTTP, None disables it", "127.0.0.1:8000")
     zenoh: bool = option("serve over Zenoh", True)
     zenoh_listen: tuple[str, ...] = option("Zenoh endpoints to listen on (peer mode)", ("tcp/127.0.0.1:7447",))
@@ -41,6 +42,8 @@ class ServeConfig:
     legacy_ranges: bool = option("normalisation of checkpoints trained before Feb 2025", False)
 
     def __post_init__(self) -> None:
+        if self.ckpt is not None and self.untrained_demo:
+            raise ValueError("--untrained-demo replaces --ckpt: pass one of them")
         if self.http is not None:
             parse_host_port(self.http)
         if not self.zenoh and self.http is None:
@@ -56,7 +59,7 @@ class ServeConfig:
 
     @property
     def model_name(self) -> str:
-        return model_name_for(self.ckpt)
+        return model_name_for(self.ckpt, self.untrained_demo)
 
     @property
     def prefix(self) -> str:

@@ -1,7 +1,11 @@
-"""The built-in demo model: the official architecture with deterministic, untrained weights.
+"""The built-in models `rise-serve` serves without --ckpt.
 
-It lets `rise-serve` start without a checkpoint (README quickstart, smoke tests). Its actions
-are meaningless; metadata and logs say so.
+- The trained demo (the default): a small RISE trained by `rise-train` on `rise-sim`
+  demonstrations of the simulated pick task; it ships next to this file with its
+  rise-config.json (architecture, normalisation, what it was trained on).
+- The untrained official-size model (`--untrained-demo`): the published architecture with
+  deterministic random weights, for load tests at full size. Its actions are meaningless;
+  metadata and logs say so.
 """
 
 from __future__ import annotations
@@ -15,6 +19,17 @@ from ..model.policy import RISE
 
 DEMO_NAME = "rise-demo-untrained"
 DEMO_SEED = 20261213
+TRAINED_DEMO_NAME = "rise-demo"
+TRAINED_DEMO_CHECKPOINT = Path(__file__).with_name("demo_model") / f"{TRAINED_DEMO_NAME}.ckpt"
+
+
+def trained_demo_checkpoint() -> Path:
+    if not TRAINED_DEMO_CHECKPOINT.is_file():
+        raise FileNotFoundError(
+            f"the built-in trained demo model is missing ({TRAINED_DEMO_CHECKPOINT}); reinstall rise-serve, "
+            "pass --ckpt, or --untrained-demo for the untrained model"
+        )
+    return TRAINED_DEMO_CHECKPOINT
 
 
 def demo_checkpoint(folder: Path) -> Path:

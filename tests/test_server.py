@@ -297,8 +297,8 @@ def test_graceful_shutdown_finishes_in_flight_work(golden_ckpt, golden_bundle, f
     assert "draining" in process.log() and "stopped" in process.log()
 
 
-def test_without_a_checkpoint_the_demo_model_is_served_and_labelled(tmp_path, frames):
-    process = ServerProcess(None, tmp_path, zenoh=False).start(timeout=900)
+def test_the_untrained_demo_model_is_served_and_labelled(tmp_path, frames):
+    process = ServerProcess(None, tmp_path, "--untrained-demo", zenoh=False).start(timeout=900)
     try:
         client = PolicyClient(HttpTransport(process.url), "robot-demo", timeout=60)
         meta = client.metadata()

@@ -1,0 +1,53 @@
+"""The closed loop through the real product path: sim frames -> RiseClient -> rise-serve -> sim arm."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rise_serve.client.policy_client import PolicyClient
+from rise_serve.client.sim.demo import DemoConfig, demo_calibration, run_cell
+from rise_serve.client.sim.server_process import ServeProcess
+from rise_serve.client.transport import HttpTransport
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory):
+    """rise-serve with no --ckpt: the built-in demo model trained on rise-sim demonstrations."""
+    folder = tmp_path_factory.mktemp("loop")
+    with ServeProcess(None, folder / "server.log") as server:
+        yield server, folder
+
+
+def test_the_default_model_is_the_trained_demo(served):
+    server, _ = served
+    client = PolicyClient(HttpTransport(server.url), "probe", timeout=30)
+    meta = client.metadata()
+    client.close()
+    assert meta.model_name == "rise-demo" and meta.untrained is False
+    assert meta.training["trained_by"] == "rise-train" and meta.training["dataset"]["scenes"] >= 50
+    assert meta.processing["voxel_size"] == 0.01, "the normalisation comes from the shipped rise-config.json"
+
+
+def test_an_episode_closes_the_loop(served):
+    server, folder = served
+    config = DemoConfig(workdir=folder, episodes=1)
+    calibration = demo_calibration(config, None)
+    (episode,) = run_cell(server, config, calibration, "rise-act", 0.0, "zenoh", 1).episodes
+    assert episode.round_trip_ms is not None, "chunks came back from the server"
+    assert episode.ticks - episode.holds >= 10, "the arm was commanded"
+    start, end = episode.path[0], episode.path[-1]
+    # towards the red block (or it was lifted): the policy acts on what the camera shows
+    assert (
+        episode.success
+        or np.linalg.norm(end[:2] - episode.block_start[:2])
+        < np.linalg.norm(start[:2] - episode.block_start[:2]) - 0.03
+    )
+
+
+def test_injected_latency_shows_in_the_round_trip(served):
+    server, folder = served
+    config = DemoConfig(workdir=folder, episodes=1, sim=DemoConfig().sim)
+    calibration = demo_calibration(config, None)
+    (episode,) = run_cell(server, config, calibration, "new", 300.0, "http", 1).episodes
+    assert episode.round_trip_ms is not None and episode.round_trip_ms >= 600.0

@@ -1,0 +1,173 @@
+"""rise-sim record -> rise-train -> official checkpoints: the short version of the README sequence."""
+
+from __future__ import annotations
+
+import copy
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from rise_serve.client.sim.expert import ExpertConfig
+from rise_serve.client.sim.record import RecordConfig, record
+from rise_serve.export.parity import PARITY_TOLERANCE
+from rise_serve.model.checkpoint import load_policy, read_sidecar
+from rise_serve.model.train.augment import AugmentConfig
+from rise_serve.model.train.config import TrainConfig
+from rise_serve.model.train.dataset import DemoDataset
+from rise_serve.model.train.trainer import Trainer
+
+FAST_EXPERT = ExpertConfig(speed=0.3, descend_speed=0.2, lift_speed=0.25, turn_speed=2.0, hold_s=0.2)
+CROP = {"voxel_size": 0.01, "workspace_min": (-0.28, -0.37, 0.39), "workspace_max": (0.28, 0.16, 0.92)}
+
+
+@pytest.fixture(scope="module")
+def sim_data(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("sim-data")
+    demos = record(RecordConfig(out=root, demos=2, expert=FAST_EXPERT))
+    assert all(d.success for d in demos)
+    return root
+
+
+def _config(data: Path, out: Path, **changes) -> TrainConfig:
+    base = TrainConfig(
+        data=data,
+        ckpt_dir=out,
+        size="tiny",
+        batch_size=4,
+        epochs=8,
+        lr=3e-3,
+        warmup_steps=5,
+        save_epochs=1,
+        seed=3,
+        progress=False,
+        cache_frames=False,
+        augment=AugmentConfig(spatial=True),
+        **CROP,
+    )
+    return replace(base, **changes)
+
+
+@pytest.fixture(scope="module")
+def dataset(sim_data) -> DemoDataset:
+    return DemoDataset(sim_data, _config(sim_data, Path("unused")).processing)
+
+
+def test_recording_is_the_official_layout(sim_data):
+    scenes = sorted((sim_data / "train").iterdir())
+    assert [s.name for s in scenes] == ["scene_0000", "scene_0001"]
+    for scene in scenes:
+        meta = json.loads((scene / "metadata.json").read_text())
+        calib = (scene / "timestamp.txt").read_text().splitlines()[0]
+        assert (sim_data / "calib" / calib / "extrinsics.npy").is_file() and (
+            sim_data / "calib" / calib / "tcp.npy"
+        ).is_file()
+        (camera,) = scene.glob("cam_*")
+        stamps = sorted(int(p.stem) for p in (camera / "color").glob("*.png"))
+        assert meta["finish_time"] == stamps[-1] and np.all(np.diff(stamps) == 100)  # ms timestamps, 10 Hz
+        for sub, suffix in (("depth", ".png"), ("tcp", ".npy"), ("gripper_command", ".npy")):
+            assert sorted(int(p.stem) for p in (camera / sub).glob(f"*{suffix}")) == stamps
+        tcp = np.load(camera / "tcp" / f"{stamps[0]}.npy")
+        assert tcp.shape == (7,) and np.isclose(np.linalg.norm(tcp[3:]), 1.0)
+        assert 0 <= np.load(camera / "gripper_command" / f"{stamps[0]}.npy")[0] <= 1000
+
+
+def test_samples_follow_the_official_indexing(dataset):
+    # every frame but the last is an observation; actions are the next 20 frames, padded with the last
+    frames = [len(d.timestamps) for d in dataset.demos]
+    assert len(dataset) == sum(n - 1 for n in frames)
+    poses, widths = dataset.targets(len(dataset) - 1)
+    np.testing.assert_array_equal(poses, np.repeat(dataset.poses[-1][-1:], 20, axis=0))
+    first_poses, _ = dataset.targets(0)
+    np.testing.assert_array_equal(first_poses[:3], dataset.poses[0][1:4])
+    # the open gripper command decodes to ~0.08 m, the closed one to 0
+    assert (
+        widths.max() <= 0.095 and dataset.widths[0][0] == pytest.approx(0.08, abs=1e-3) and dataset.widths[0][-1] == 0
+    )
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Training here is tiny: one thread avoids OpenMP spinning on a busy machine (restored after)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _fixed_loss(trainer: Trainer, batches) -> float:
+    """The loss on fixed batches, noise and dropout, on a copy (its batch norm statistics move)."""
+    probe = copy.copy(trainer)
+    probe.policy = copy.deepcopy(trainer.policy).train()
+    torch.manual_seed(0)
+    losses = []
+    with torch.no_grad():
+        for seed, (clouds, actions) in enumerate(batches * 4):
+            losses.append(float(probe.loss(clouds, actions, torch.Generator().manual_seed(seed))))
+    return float(np.mean(losses))
+
+
+def test_training_lowers_the_loss_and_resumes_exactly(sim_data, dataset, tmp_path):
+    straight = Trainer(_config(sim_data, tmp_path / "straight"), dataset)
+    batches = [straight.batch(0, b) for b in range(straight.steps_per_epoch)]
+    before = _fixed_loss(straight, batches)
+    result = straight.train()
+    after = _fixed_loss(straight, batches)
+    # below 1.0 is better than predicting no noise at all: the network uses x_t, t and the readout
+    assert after < min(0.9 * before, 1.0), (before, after)
+    assert result.steps == 8 * straight.steps_per_epoch
+    # an interrupted run, continued with --resume, ends with the same weights bit for bit
+    first = Trainer(_config(sim_data, tmp_path / "resumed", max_steps=straight.steps_per_epoch + 2), dataset)
+    first.train()
+    resumed = Trainer(_config(sim_data, tmp_path / "resumed", resume=True), dataset)
+    assert resumed.position.step == straight.steps_per_epoch + 2
+    resumed.train()
+    for (name, a), b in zip(straight.policy.state_dict().items(), resumed.policy.state_dict().values(), strict=True):
+        assert torch.equal(a, b), name
+    # the written checkpoint loads strictly, with its architecture from rise-config.json
+    loaded = load_policy(result.checkpoint)
+    assert loaded.config == straight.policy.config
+    sidecar = read_sidecar(result.checkpoint)
+    assert sidecar.processing == straight.processing and sidecar.info["dataset"]["scenes"] == 2
+    for key, value in straight.policy.state_dict().items():
+        assert torch.equal(loaded.state_dict()[key], value), key
+
+
+def _eager_and_bundle_agree(checkpoint: Path, frame, steps: int = 20) -> float:
+    from rise_serve.export.cache import resolve_bundle
+    from rise_serve.export.exporter import ExportSettings
+    from rise_serve.export.runtime import OnnxPipeline
+    from rise_serve.model.checkpoint import checkpoint_processing
+    from rise_serve.model.config import ProcessingConfig
+    from rise_serve.model.inference import EagerPipeline, noise_from_seed
+
+    processing = checkpoint_processing(checkpoint, ProcessingConfig())
+    eager = EagerPipeline(load_policy(checkpoint, num_inference_steps=steps), processing)
+    bundle = OnnxPipeline(resolve_bundle(checkpoint, ExportSettings(steps=steps)))
+    assert bundle.processing == eager.processing, "the bundle uses the normalisation rise-config.json records"
+    noise = noise_from_seed(5, eager.config.num_action, eager.config.action_dim)[None]
+    a = eager.run([eager.prepare(frame)], noise).chunks[0]
+    b = bundle.run([bundle.prepare(frame)], noise).chunks[0]
+    return float(np.abs(a.actions_normalized - b.actions_normalized).max())
+
+
+def test_default_configuration_writes_the_official_state_dict(sim_data, dataset, shared, tmp_path):
+    """rise-train --size official: exactly the published keys, shapes and dtypes (keys_default.json was
+    read off the real official model), loadable strictly, and the same actions eager and exported."""
+    from rise_serve.client.sim.world import SimConfig, Tabletop
+
+    trainer = Trainer(_config(sim_data, tmp_path / "official", size="official", batch_size=2, max_steps=1), dataset)
+    checkpoint = trainer.train().checkpoint
+    raw = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    entries = json.loads((shared / "data" / "official-golden" / "keys_default.json").read_text())
+    assert len(raw) == 250
+    assert [(k, list(v.shape), str(v.dtype)) for k, v in raw.items()] == [(k, s, d) for k, s, d, *_ in entries]
+    assert int(raw["sparse_encoder.cloud_encoder.bn1.bn.num_batches_tracked"]) == 1, "batch norm ran in train mode"
+    policy = load_policy(checkpoint)
+    assert sum(p.numel() for p in policy.parameters()) == 51_001_738
+    # 2 DDIM steps keep the export of a 51 M-parameter model short; the golden tests cover the 20-step graph
+    frame = Tabletop(SimConfig(), 1_000_000).render()
+    assert _eager_and_bundle_agree(checkpoint, frame, steps=2) <= PARITY_TOLERANCE
