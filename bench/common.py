@@ -6,6 +6,8 @@ import os
 import statistics
 from pathlib import Path
 
+from rise_serve.client.sim.server_process import ServeProcess
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -51,7 +53,7 @@ def percentile(values: list[float], q: float) -> float:
     return ordered[min(len(ordered) - 1, round(q / 100 * (len(ordered) - 1)))]
 
 
-class Server:
+class Server(ServeProcess):
     """A rise-serve process on free loopback ports (for benchmarks); ckpt None serves the untrained
     official-size demo model (--untrained-demo), the size the benchmarks measure."""
 
@@ -62,54 +64,9 @@ class Server:
         log: Path = Path("/tmp/rise-bench/server.log"),
         ready_timeout: float = 1800,
     ):
-        import socket
-        import subprocess
-        import sys
-
-        def port() -> int:
-            with socket.socket() as s:
-                s.bind(("127.0.0.1", 0))
-                return s.getsockname()[1]
-
-        self.http_port, self.zenoh_port = port(), port()
-        self.log = log
-        log.parent.mkdir(parents=True, exist_ok=True)
-        args = [
-            sys.executable,
-            "-m",
-            "rise_serve.server.cli",
-            "--http",
-            f"127.0.0.1:{self.http_port}",
-            "--zenoh-listen",
-            f"tcp/127.0.0.1:{self.zenoh_port}",
-            "--log-level",
-            "WARNING",
-        ]
-        args += ["--ckpt", str(ckpt)] if ckpt is not None else ["--untrained-demo"]
-        with log.open("w") as out:  # the child keeps its own copy of the descriptor
-            self.process = subprocess.Popen([*args, *extra], stdout=out, stderr=subprocess.STDOUT)
-        self.url = f"http://127.0.0.1:{self.http_port}"
-        self.zenoh_endpoint = f"tcp/127.0.0.1:{self.zenoh_port}"
-        self._wait_ready(ready_timeout)
-
-    def _wait_ready(self, timeout: float) -> None:
-        import time
-
-        import httpx
-
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self.process.poll() is not None:
-                raise SystemExit(f"rise-serve exited with {self.process.returncode}; see {self.log}")
-            try:
-                if httpx.get(f"{self.url}/readyz", timeout=1).status_code == 200:
-                    return
-            except httpx.HTTPError:
-                pass  # not listening yet (a first start exports the model)
-            time.sleep(0.5)
-        self.process.terminate()
-        raise SystemExit(f"rise-serve was not ready after {timeout:.0f} s; see {self.log}")
-
-    def stop(self) -> None:
-        self.process.terminate()
-        self.process.wait(60)
+        demo = () if ckpt is not None else ("--untrained-demo",)
+        super().__init__(ckpt, log, key_prefix=None, extra=(*demo, "--log-level", "WARNING", *extra))
+        try:
+            self.start(ready_timeout)
+        except (RuntimeError, TimeoutError) as exc:
+            raise SystemExit(str(exc)) from exc

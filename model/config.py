@@ -49,6 +49,11 @@ class RiseConfig:
                 f"hidden_dim ({self.hidden_dim}) must equal obs_feature_dim ({self.obs_feature_dim}): "
                 "RISE feeds the encoder tokens to the transformer without a projection"
             )
+        if (self.obs_feature_dim // 3) % 2 or (self.obs_feature_dim - 2 * (self.obs_feature_dim // 3)) % 2:
+            raise ValueError(
+                f"obs_feature_dim {self.obs_feature_dim} splits into x/y/z positional channels of odd width; "
+                "each axis needs sin/cos pairs (e.g. 96, 128, 192, 384, 512)"
+            )
         if self.hidden_dim % self.nheads:
             raise ValueError(f"hidden_dim {self.hidden_dim} is not divisible by nheads {self.nheads}")
         if self.num_action % 2:

@@ -120,3 +120,67 @@ def test_sizes_are_inferred_from_shapes():
     assert model.config.nheads == 4
     with pytest.raises(CheckpointError, match="contradict"):
         build_policy(state_dict, hidden_dim=512, obs_feature_dim=512)
+
+
+def _small_checkpoint(folder, config: RiseConfig):
+    from rise_serve.model.checkpoint import save_checkpoint
+
+    torch.manual_seed(0)
+    model = RISE(config)
+    path = folder / "policy_last.ckpt"
+    save_checkpoint(model, path)
+    return model, path
+
+
+def test_rise_config_beside_a_checkpoint_supplies_what_shapes_cannot(tmp_path):
+    """nheads and num_action leave no trace in the tensors: rise-config.json carries them."""
+    from rise_serve.model.checkpoint import checkpoint_processing, read_sidecar, write_sidecar
+    from rise_serve.model.config import ProcessingConfig
+
+    small = RiseConfig(obs_feature_dim=96, hidden_dim=96, nheads=2, dim_feedforward=128, num_action=12)
+    model, path = _small_checkpoint(tmp_path, small)
+    without = load_policy(path)
+    assert (without.config.nheads, without.config.num_action) == (8, 20), "official defaults without the file"
+    processing = ProcessingConfig(voxel_size=0.01)
+    write_sidecar(tmp_path, small, processing, {"trained_by": "test"})
+    loaded = load_policy(path)
+    assert loaded.config == small
+    assert checkpoint_processing(path, ProcessingConfig()) == processing
+    assert read_sidecar(path).info == {"trained_by": "test"}
+    noise = torch.randn(1, 12, 10)
+    readout = torch.randn(1, 96)
+    torch.testing.assert_close(
+        loaded.action_decoder.predict_action(readout, noise), model.action_decoder.predict_action(readout, noise)
+    )
+
+
+def test_a_rise_config_that_contradicts_the_tensors_is_refused(tmp_path):
+    from rise_serve.model.checkpoint import write_sidecar
+    from rise_serve.model.config import ProcessingConfig
+
+    _, path = _small_checkpoint(tmp_path, RiseConfig(obs_feature_dim=96, hidden_dim=96, nheads=2))
+    write_sidecar(tmp_path, RiseConfig(obs_feature_dim=192, hidden_dim=192, nheads=2), ProcessingConfig(), {})
+    with pytest.raises(CheckpointError, match="contradict"):
+        load_policy(path)
+    (tmp_path / "rise-config.json").write_text('{"format": "rise-config", "model": {"heads": 3}}')
+    with pytest.raises(CheckpointError, match=r"rise-config\.json"):
+        load_policy(path)
+
+
+def test_legacy_ranges_cannot_override_a_recorded_normalisation(tmp_path):
+    from rise_serve.model.checkpoint import checkpoint_processing, write_sidecar
+    from rise_serve.model.config import ProcessingConfig, processing_preset
+
+    _, path = _small_checkpoint(tmp_path, RiseConfig(obs_feature_dim=96, hidden_dim=96, nheads=2))
+    assert checkpoint_processing(path, processing_preset("legacy-2024")) == processing_preset("legacy-2024")
+    write_sidecar(tmp_path, RiseConfig(obs_feature_dim=96, hidden_dim=96, nheads=2), ProcessingConfig(), {})
+    with pytest.raises(CheckpointError, match="legacy-ranges"):
+        checkpoint_processing(path, processing_preset("legacy-2024"))
+
+
+def test_the_export_cache_key_follows_rise_config():
+    from rise_serve.export.cache import cache_key
+    from rise_serve.export.exporter import ExportSettings
+
+    assert cache_key("a" * 64, ExportSettings()) != cache_key("a" * 64, ExportSettings(), "b" * 64)
+    assert cache_key("a" * 64, ExportSettings(), "b" * 64) != cache_key("a" * 64, ExportSettings(), "c" * 64)

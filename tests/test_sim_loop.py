@@ -26,7 +26,7 @@ def test_the_default_model_is_the_trained_demo(served):
     client.close()
     assert meta.model_name == "rise-demo" and meta.untrained is False
     assert meta.training["trained_by"] == "rise-train" and meta.training["dataset"]["scenes"] >= 50
-    assert meta.processing["voxel_size"] == 0.01, "the normalisation comes from the shipped rise-config.json"
+    assert meta.processing["workspace_max"][1] == 0.155, "the crop comes from the shipped rise-config.json"
 
 
 def test_an_episode_closes_the_loop(served):

@@ -21,7 +21,7 @@ from rise_serve.model.train.dataset import DemoDataset
 from rise_serve.model.train.trainer import Trainer
 
 FAST_EXPERT = ExpertConfig(speed=0.3, descend_speed=0.2, lift_speed=0.25, turn_speed=2.0, hold_s=0.2)
-CROP = {"voxel_size": 0.01, "workspace_min": (-0.28, -0.37, 0.39), "workspace_max": (0.28, 0.16, 0.92)}
+CROP = {"workspace_min": (-0.35, -0.15, 0.3), "workspace_max": (0.35, 0.155, 1.0)}  # the demo recipe's
 
 
 @pytest.fixture(scope="module")

@@ -22,13 +22,14 @@ from ..config import ClientConfig
 from ..ensemble import available_modes
 from ..options import option
 from ..rise_client import RiseClient, make_transport
+from .camera import CAMERA_MODELS
 from .episode import ArmSlot, EpisodeResult, run_episode
 from .latency import DelayedTransport
 from .official_layout import default_calibration_pose, write_calibration
 from .recipe import DEMO_TRAIN_ARGS
 from .record import CALIB_TIMESTAMP, EVAL_SEED_BASE, RecordConfig, record
 from .server_process import ServeProcess, run_training
-from .world import SimConfig, Tabletop
+from .world import SimConfig
 
 log = logging.getLogger(__name__)
 KEY_PREFIX = "rise/sim-demo"
@@ -48,6 +49,10 @@ class DemoConfig:
     transports: tuple[str, ...] = option("transports to compare", ("zenoh", "http"))
     default_mode: str = option("the client's default ensembling mode (the headline's)", ClientConfig().ensemble)
     control_hz: float = option("control loop rate, Hz", 10.0)
+    # ClientConfig's own defaults (1.0 s and 1.0 s) leave a gap before every new chunk at the
+    # round trips of a CPU server (issue 15); None uses them anyway.
+    request_horizon_s: float | None = option("ask for a chunk when fewer seconds remain (None: the client's)", 1.7)
+    max_action_age_s: float | None = option("use chunks from frames up to this old (None: the client's)", 2.0)
     seed: int = option("first evaluation layout seed (demonstrations use seeds below 1,000,000)", EVAL_SEED_BASE)
     sim: SimConfig = field(default_factory=SimConfig)
 
@@ -99,12 +104,13 @@ class Cell:
 
 def demo_calibration(config: DemoConfig, data: Path | None) -> Calibration:
     """The sim camera's calibration, read through the official calib-folder loader (as a robot would)."""
-    serial = Tabletop(config.sim, 0).camera.model.serial
-    folder = (data / "calib" / CALIB_TIMESTAMP) if data is not None else (config.workdir / "calib" / CALIB_TIMESTAMP)
+    camera = CAMERA_MODELS[config.sim.camera]
+    folder = (data or config.workdir) / "calib" / CALIB_TIMESTAMP
     if not folder.is_dir():
-        model = Tabletop(config.sim, 0).camera.model
-        write_calibration(folder, serial, config.sim.base_from_camera, model.intrinsics, *default_calibration_pose())
-    return load_official_calibration(folder, serial)
+        write_calibration(
+            folder, camera.serial, config.sim.base_from_camera, camera.intrinsics, *default_calibration_pose()
+        )
+    return load_official_calibration(folder, camera.serial)
 
 
 def train_demo_model(config: DemoConfig) -> Path:
@@ -126,7 +132,13 @@ def run_cell(
     transport: str,
     n: int,
 ) -> Cell:
+    timing = {"request_horizon_s": config.request_horizon_s} if config.request_horizon_s is not None else {}
+    safety = ClientConfig().safety
+    if config.max_action_age_s is not None:
+        safety = replace(safety, max_action_age_s=config.max_action_age_s)
     client_config = ClientConfig(
+        **timing,
+        safety=safety,
         transport=transport,
         endpoint=server.zenoh_endpoint if transport == "zenoh" else server.url,
         key_prefix=server.key_prefix,
@@ -214,6 +226,8 @@ def run_demo(config: DemoConfig) -> dict:
             "transports": list(config.transports),
             "seed": config.seed,
             "control_hz": config.control_hz,
+            "request_horizon_s": config.request_horizon_s,
+            "max_action_age_s": config.max_action_age_s,
         },
     }
     (config.workdir / "report.json").write_text(json.dumps(report, indent=1) + "\n")

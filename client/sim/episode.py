@@ -15,6 +15,7 @@ import numpy as np
 
 from ..actions import Command
 from ..rise_client import RiseClient
+from .geometry import yaw_of
 from .world import SimConfig, Tabletop
 
 
@@ -67,8 +68,6 @@ def run_episode(
     sleep: Callable[[float], None] = time.sleep,
 ) -> EpisodeResult:
     """One episode on layout `seed`: ends on success (the red block lifted) or after episode_s."""
-    from .geometry import yaw_of
-
     world = Tabletop(sim, seed)
     block_start, block_yaw = world.target.position.copy(), yaw_of(world.target.rotation)
     slot.arm = world.arm

@@ -9,9 +9,8 @@ from __future__ import annotations
 
 DEMO_TRAIN_ARGS: tuple[str, ...] = (
     "--size", "demo",
-    "--voxel-size", "0.01",
-    "--workspace-min", "-0.28", "-0.37", "0.39",
-    "--workspace-max", "0.28", "0.16", "0.92",
+    "--workspace-min", "-0.35", "-0.15", "0.3",
+    "--workspace-max", "0.35", "0.155", "1.0",
     "--batch-size", "32",
     "--epochs", "40",
     "--lr", "1e-3",

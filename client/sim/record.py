@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -10,6 +11,7 @@ from pathlib import Path
 
 from ..options import option, required
 from ..rotation import pose_to_matrix
+from .camera import CAMERA_MODELS
 from .expert import ExpertConfig, ScriptedExpert
 from .official_layout import SceneWriter, default_calibration_pose, write_calibration
 from .world import SimConfig, Tabletop
@@ -87,28 +89,20 @@ def record_demo(config: RecordConfig, index: int) -> RecordedDemo:
 
 def record(config: RecordConfig, on_demo: Callable[[RecordedDemo], None] | None = None) -> list[RecordedDemo]:
     """Write the calibration and `demos` demonstrations; a failed expert run is kept out of the dataset."""
-    world = Tabletop(config.sim, config.seed)
-    marker, tcp = default_calibration_pose()
+    camera = CAMERA_MODELS[config.sim.camera]
     calib = config.out / "calib" / CALIB_TIMESTAMP
     if not calib.exists():
-        write_calibration(
-            calib, world.camera.model.serial, config.sim.base_from_camera, world.camera.model.intrinsics, marker, tcp
-        )
+        marker, tcp = default_calibration_pose()
+        write_calibration(calib, camera.serial, config.sim.base_from_camera, camera.intrinsics, marker, tcp)
     demos = []
     start = time.monotonic()
     for index in range(config.demos):
         demo = record_demo(config, index)
         if not demo.success:
             log.warning("expert failed on seed %d; its demonstration is removed", demo.seed)
-            _remove_tree(demo.folder)
+            shutil.rmtree(demo.folder)
         demos.append(demo)
         if on_demo is not None:
             on_demo(demo)
     log.info("recorded %d demonstrations in %.0f s", sum(d.success for d in demos), time.monotonic() - start)
     return demos
-
-
-def _remove_tree(folder: Path) -> None:
-    for path in sorted(folder.rglob("*"), key=lambda p: len(p.parts), reverse=True):
-        path.rmdir() if path.is_dir() else path.unlink()
-    folder.rmdir()

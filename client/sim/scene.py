@@ -16,6 +16,7 @@ from .geometry import Box, Colour, rot_z
 
 TABLE_COLOUR: Colour = (0.72, 0.62, 0.48)
 FLOOR_COLOUR: Colour = (0.32, 0.32, 0.35)
+WALL_COLOUR: Colour = (0.62, 0.64, 0.66)
 BLOCK_COLOURS: dict[str, Colour] = {"red": (0.85, 0.12, 0.10), "green": (0.12, 0.62, 0.22), "blue": (0.14, 0.28, 0.82)}
 FINGER_COLOUR: Colour = (0.22, 0.22, 0.24)
 PALM_COLOUR: Colour = (0.55, 0.56, 0.58)
@@ -89,8 +90,19 @@ class Block:
         )
 
 
-def sample_blocks(task: TaskConfig, rng: np.random.Generator) -> list[Block]:
-    """The red block first, then distractors, never closer than `min_separation` (rejection sampling)."""
+def hides(viewpoint: np.ndarray, target: np.ndarray, other: np.ndarray, size: float) -> bool:
+    """Whether a block at `other` stands between `viewpoint` and the block at `target` (top view)."""
+    ray = target[:2] - viewpoint[:2]
+    along = float(np.dot(other[:2] - viewpoint[:2], ray) / np.dot(ray, ray))
+    if not 0.0 < along < 1.0:
+        return False
+    closest = viewpoint[:2] + along * ray
+    return float(np.linalg.norm(other[:2] - closest)) < 1.5 * size
+
+
+def sample_blocks(task: TaskConfig, rng: np.random.Generator, viewpoint: np.ndarray | None = None) -> list[Block]:
+    """The red block first, then distractors, never closer than `min_separation` and never hiding
+    the red block from `viewpoint` (the camera) when one is given (rejection sampling)."""
     resting_z = task.block_size / 2
 
     def draw(xr: tuple[float, float], yr: tuple[float, float]) -> np.ndarray:
@@ -103,7 +115,9 @@ def sample_blocks(task: TaskConfig, rng: np.random.Generator) -> list[Block]:
     for colour in [c for c in BLOCK_COLOURS if c != "red"][: task.distractors]:
         for _ in range(1000):
             position = draw(task.distractor_x, task.distractor_y)
-            if all(np.linalg.norm(position[:2] - b.position[:2]) >= task.min_separation for b in blocks):
+            apart = all(np.linalg.norm(position[:2] - b.position[:2]) >= task.min_separation for b in blocks)
+            hidden = viewpoint is not None and hides(viewpoint, blocks[0].position, position, task.block_size)
+            if apart and not hidden:
                 blocks.append(Block(colour, position, yaw()))
                 break
         else:
@@ -112,8 +126,9 @@ def sample_blocks(task: TaskConfig, rng: np.random.Generator) -> list[Block]:
 
 
 def static_boxes() -> list[Box]:
-    """Table (top at z = 0) and floor."""
+    """Table (top at z = 0), floor, and the wall behind the robot."""
     return [
         Box(np.array([0.5, 0.0, -0.025]), np.eye(3), np.array([0.55, 0.7, 0.025]), TABLE_COLOUR, "table"),
         Box(np.array([0.5, 0.0, -0.8]), np.eye(3), np.array([4.0, 4.0, 0.05]), FLOOR_COLOUR, "floor"),
+        Box(np.array([-0.35, 0.0, 0.5]), np.eye(3), np.array([0.05, 4.0, 1.5]), WALL_COLOUR, "wall"),
     ]

@@ -20,7 +20,9 @@ def free_port() -> int:
 class ServeProcess:
     """rise-serve on free loopback ports (HTTP and Zenoh), its output in `log`; a context manager."""
 
-    def __init__(self, ckpt: Path | None, log: Path, key_prefix: str = "rise/sim-demo", extra: tuple[str, ...] = ()):
+    def __init__(
+        self, ckpt: Path | None, log: Path, key_prefix: str | None = "rise/sim-demo", extra: tuple[str, ...] = ()
+    ):
         self.http_port, self.zenoh_port = free_port(), free_port()
         self.key_prefix, self.log = key_prefix, log
         self.args = [
@@ -31,8 +33,7 @@ class ServeProcess:
             f"127.0.0.1:{self.http_port}",
             "--zenoh-listen",
             self.zenoh_endpoint,
-            "--key-prefix",
-            key_prefix,
+            *(["--key-prefix", key_prefix] if key_prefix is not None else []),
             *(["--ckpt", str(ckpt)] if ckpt is not None else []),
             *extra,
         ]

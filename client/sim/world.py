@@ -24,8 +24,10 @@ from .scene import READY_POSITION, READY_ROTATION, Block, GripperGeometry, TaskC
 @dataclass(frozen=True)
 class SimConfig:
     camera: str = option(f"virtual camera, one of {sorted(CAMERA_MODELS)}", "d435-640x480")
-    camera_eye: tuple[float, float, float] = option("camera position (base frame), metres", (1.05, 0.0, 0.52))
-    camera_target: tuple[float, float, float] = option("point the camera looks at (base frame)", (0.5, 0.0, 0.0))
+    # A level side view: the table top is then one camera-frame plane (y = 0.16 m), which the
+    # demo model's workspace crop leaves out, as cropping to the scene is meant to.
+    camera_eye: tuple[float, float, float] = option("camera position (base frame), metres", (1.25, 0.0, 0.16))
+    camera_target: tuple[float, float, float] = option("point the camera looks at (base frame)", (0.5, 0.0, 0.16))
     open_width: float = option("gripper opening when open, metres", 0.08)
     arm_speed: float = option("arm translation speed limit, metres per second", 0.5)
     noise: DepthNoise = field(default_factory=DepthNoise)
@@ -62,7 +64,7 @@ class Tabletop:
         self.config, self.seed = config, seed
         task = config.task
         layout_rng = np.random.default_rng([seed, 0])
-        self.blocks: list[Block] = sample_blocks(task, layout_rng)
+        self.blocks: list[Block] = sample_blocks(task, layout_rng, viewpoint=np.asarray(config.camera_eye))
         start = np.asarray(READY_POSITION) + layout_rng.uniform(-1, 1, 3) * task.start_jitter_m
         self.arm = SimArm(self, position=start, rotation=READY_ROTATION.copy(), max_speed_m_s=config.arm_speed)
         self.arm.width = config.open_width

@@ -13,17 +13,18 @@ from .augment import AugmentConfig
 # state_dict); the smaller ones keep every module and name and shrink only the widths.
 MODEL_SIZES: dict[str, RiseConfig] = {
     "official": RiseConfig(),
+    # About 1.9 M parameters (7.6 MB as float32): ships inside the package, trains on a CPU.
     "demo": RiseConfig(
         obs_feature_dim=128,
         hidden_dim=128,
         nheads=4,
         num_encoder_layers=2,
         num_decoder_layers=1,
-        dim_feedforward=512,
+        dim_feedforward=256,
         encoder_init_dim=16,
-        encoder_planes=(16, 32, 64, 128),
+        encoder_planes=(16, 32, 64, 96),
         diffusion_step_embed_dim=64,
-        down_dims=(64, 128),
+        down_dims=(48, 96),
     ),
     "tiny": RiseConfig(
         obs_feature_dim=32,
