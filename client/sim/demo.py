@@ -167,17 +167,35 @@ def run_cell(
     return Cell(mode, latency_ms, transport, tuple(episodes))
 
 
-def results_table(cells: list[Cell]) -> str:
-    header = f"{'mode':<9} {'latency':>8} {'transport':<9} {'success':>8} {'time (s)':>9} {'rtt (ms)':>9} {'holds':>6}"
-    lines = [header, "-" * len(header)]
-    for cell in cells:
-        s = cell.summary()
-        t = "-" if s["mean_success_time_s"] is None else f"{s['mean_success_time_s']:.1f}"
-        rtt = "-" if s["median_round_trip_ms"] is None else f"{s['median_round_trip_ms']:.0f}"
-        lines.append(
-            f"{cell.mode:<9} {cell.latency_ms:>5.0f} ms {cell.transport:<9} "
-            f"{100 * cell.success_rate:>6.0f} % {t:>9} {rtt:>9} {100 * s['hold_fraction']:>5.0f}%"
-        )
+TABLE_COLUMNS = ("mode", "latency", "transport", "success", "time to success", "round trip", "holds", "late ticks")
+
+
+def _row(cell: Cell) -> tuple[str, ...]:
+    s = cell.summary()
+    time_s = "-" if s["mean_success_time_s"] is None else f"{s['mean_success_time_s']:.1f} s"
+    rtt = "-" if s["median_round_trip_ms"] is None else f"{s['median_round_trip_ms']:.0f} ms"
+    return (
+        cell.mode,
+        f"{cell.latency_ms:.0f} ms",
+        cell.transport,
+        f"{100 * cell.success_rate:.0f} % ({sum(e.success for e in cell.episodes)}/{len(cell.episodes)})",
+        time_s,
+        rtt,
+        f"{100 * s['hold_fraction']:.0f} %",
+        f"{100 * s['late_tick_fraction']:.0f} %",
+    )
+
+
+def results_table(cells: list[Cell], markdown: bool = False) -> str:
+    """Success and mean time to success per cell (round trip: median; holds and late ticks: share of ticks)."""
+    rows = [TABLE_COLUMNS, *(_row(c) for c in cells)]
+    if markdown:
+        lines = ["| " + " | ".join(r) + " |" for r in rows]
+        lines.insert(1, "|" + "---|" * len(TABLE_COLUMNS))
+        return "\n".join(lines)
+    widths = [max(len(r[i]) for r in rows) for i in range(len(TABLE_COLUMNS))]
+    lines = ["  ".join(v.ljust(w) for v, w in zip(r, widths, strict=True)) for r in rows]
+    lines.insert(1, "-" * len(lines[0]))
     return "\n".join(lines)
 
 
@@ -231,6 +249,7 @@ def run_demo(config: DemoConfig) -> dict:
         },
     }
     (config.workdir / "report.json").write_text(json.dumps(report, indent=1) + "\n")
+    (config.workdir / "table.md").write_text(results_table(cells, markdown=True) + "\n")
     if headline is not None:
         print(
             f"\nheadline: {100 * headline.success_rate:.0f} % success over {len(headline.episodes)} unseen layouts "

@@ -126,9 +126,10 @@ def sample_blocks(task: TaskConfig, rng: np.random.Generator, viewpoint: np.ndar
 
 
 def static_boxes() -> list[Box]:
-    """Table (top at z = 0), floor, and the wall behind the robot."""
+    """Table (top at z = 0), floor, and a wall 2 m behind the robot: over 3 m from the camera, the
+    depth the official preprocessing truncates, as a room's far wall usually is."""
     return [
         Box(np.array([0.5, 0.0, -0.025]), np.eye(3), np.array([0.55, 0.7, 0.025]), TABLE_COLOUR, "table"),
         Box(np.array([0.5, 0.0, -0.8]), np.eye(3), np.array([4.0, 4.0, 0.05]), FLOOR_COLOUR, "floor"),
-        Box(np.array([-0.35, 0.0, 0.5]), np.eye(3), np.array([0.05, 4.0, 1.5]), WALL_COLOUR, "wall"),
+        Box(np.array([-2.0, 0.0, 0.5]), np.eye(3), np.array([0.05, 4.0, 1.5]), WALL_COLOUR, "wall"),
     ]

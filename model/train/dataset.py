@@ -243,10 +243,18 @@ class DemoDataset:
         return self.poses[d][rows], self.widths[d][rows]
 
     def describe(self) -> dict:
+        """What the data is, for rise-config.json: sizes, cameras, and what the scenes' metadata says."""
+        notes: dict[str, set] = {}
+        for folder in sorted({d.folder for d in self.demos}):
+            meta = json.loads((folder / "metadata.json").read_text())
+            for key in ("task", "recorded_by", "camera"):
+                if isinstance(meta.get(key), str):
+                    notes.setdefault(key, set()).add(meta[key])
         return {
-            "root": str(self.root),
+            "name": self.root.name,
             "scenes": len({d.folder for d in self.demos}),
             "cameras": sorted({d.serial for d in self.demos}),
             "frames": sum(len(d.timestamps) for d in self.demos),
             "samples": len(self.samples),
+            **{key: sorted(values) for key, values in notes.items()},
         }
