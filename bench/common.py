@@ -7,19 +7,16 @@ import statistics
 from pathlib import Path
 
 from rise_serve.client.sim.server_process import ServeProcess
+from rise_serve.model import reference_data
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def shared_dir() -> Path:
-    for candidate in (
-        os.environ.get("RISE_SHARED_DIR"),
-        *(parent / "shared" for parent in REPO.parents),
-        "/work/shared",
-    ):
-        if candidate and (Path(candidate) / "data").is_dir():
-            return Path(candidate)
-    raise SystemExit("reference data not found: set RISE_SHARED_DIR to the shared/ folder")
+    found = reference_data.shared_dir()
+    if found is None:
+        raise SystemExit(f"reference data not found: set {reference_data.ENV} to the shared/ folder")
+    return found
 
 
 def default_frames() -> Path:
@@ -44,6 +41,36 @@ def golden_checkpoint(path: Path) -> Path:
     return path
 
 
+def cpu_flags() -> str:
+    """The SIMD-relevant flags of this machine's CPU (from /proc/cpuinfo), for benchmark tables."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return "unknown (no /proc/cpuinfo)"
+    flags = next((line.split(":", 1)[1].split() for line in text.splitlines() if line.startswith("flags")), [])
+    model = next((line.split(":", 1)[1].strip() for line in text.splitlines() if line.startswith("model name")), "?")
+    wanted = [f for f in flags if f.startswith(("avx", "amx", "fma", "f16c")) or f in ("sse4_2",)]
+    return f"{model}, {os.cpu_count()} cpus: {' '.join(wanted)}"
+
+
+def end_to_end(pipeline, frames: list, noise) -> dict[str, float]:
+    """One batch, RGB-D in -> chunks out: ms per stage and in total (preprocessing timed here)."""
+    import time
+
+    start = time.perf_counter()
+    clouds = [pipeline.prepare(f) for f in frames]
+    prep = (time.perf_counter() - start) * 1e3
+    t = pipeline.run(clouds, noise).times
+    total = (time.perf_counter() - start) * 1e3
+    return {
+        "preprocess": prep,
+        "encoder": t.encoder,
+        "transformer": t.transformer,
+        "diffusion": t.diffusion,
+        "total": total,
+    }
+
+
 def median(values: list[float]) -> float:
     return statistics.median(values)
 
@@ -55,7 +82,11 @@ def percentile(values: list[float], q: float) -> float:
 
 class Server(ServeProcess):
     """A rise-serve process on free loopback ports (for benchmarks); ckpt None serves the untrained
-    official-size demo model (--untrained-demo), the size the benchmarks measure."""
+    official-size demo model (--untrained-demo), the size the benchmarks measure.
+
+    nice > 0 runs it at a lower CPU priority, e.g. so that a robot-side loop on the same machine
+    is measured as if the server ran elsewhere.
+    """
 
     def __init__(
         self,
@@ -63,9 +94,10 @@ class Server(ServeProcess):
         *extra: str,
         log: Path = Path("/tmp/rise-bench/server.log"),
         ready_timeout: float = 1800,
+        nice: int = 0,
     ):
         demo = () if ckpt is not None else ("--untrained-demo",)
-        super().__init__(ckpt, log, key_prefix=None, extra=(*demo, "--log-level", "WARNING", *extra))
+        super().__init__(ckpt, log, key_prefix=None, extra=(*demo, "--log-level", "WARNING", *extra), nice=nice)
         try:
             self.start(ready_timeout)
         except (RuntimeError, TimeoutError) as exc:

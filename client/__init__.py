@@ -5,13 +5,15 @@
 See README.md for a complete control loop.
 """
 
-from .actions import Command
+from ..protocol.calibration import Calibration, load_calibration, load_official_calibration
+from ..protocol.frames import RGBD, Intrinsics
+from ..protocol.recordings.reader import RecordedFrames
+from ..protocol.recordings.realsense import RealSenseCamera, RealSenseConfig
+from ..protocol.recordings.writer import FrameRecorder
+from .actions import Command, Pose
 from .arm import Arm, FlexivArm, SimulatedArm
-from .calibration import Calibration, load_calibration, load_official_calibration
 from .config import ClientConfig
 from .ensemble import available_modes
-from .frames import RGBD, Intrinsics
-from .recorded import RecordedFrames
 from .rise_client import RiseClient
 from .safety import SafetyConfig
 
@@ -22,7 +24,11 @@ __all__ = [
     "ClientConfig",
     "Command",
     "FlexivArm",
+    "FrameRecorder",
     "Intrinsics",
+    "Pose",
+    "RealSenseCamera",
+    "RealSenseConfig",
     "RecordedFrames",
     "RiseClient",
     "SafetyConfig",

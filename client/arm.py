@@ -8,8 +8,8 @@ from typing import Protocol
 
 import numpy as np
 
+from ..protocol.rotation import rotation_angle, slerp
 from .actions import Command
-from .rotation import rotation_angle, slerp
 
 
 class Arm(Protocol):
@@ -43,6 +43,8 @@ class SimulatedArm:
     def send(self, command: Command) -> None:
         if not command.is_move:
             raise ValueError("the arm only receives move commands; a hold sends nothing")
+        # a move has all three
+        assert command.position is not None and command.rotation is not None and command.width is not None
         if not (np.isfinite(command.position).all() and np.isfinite(command.rotation).all()):
             raise ValueError("refusing a non-finite pose")
         with self._lock:
@@ -84,12 +86,13 @@ class FlexivArm:
     def send(self, command: Command) -> None:
         self._send_pose(command.flexiv_pose())
         if command.gripper_changed:
+            assert command.width is not None  # flexiv_pose() refused a hold
             self._send_width(float(command.width))
 
     def current_pose(self) -> tuple[np.ndarray, np.ndarray] | None:
         if self._read_pose is None:
             return None
-        from .calibration import tcp_pose_matrix
+        from ..protocol.calibration import tcp_pose_matrix
 
         matrix = tcp_pose_matrix(np.asarray(self._read_pose(), dtype=np.float64))
         return matrix[:3, 3], matrix[:3, :3]

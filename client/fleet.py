@@ -24,10 +24,12 @@ from dataclasses import dataclass
 
 import zenoh
 
-from .protocol import ErrorCode, ErrorReply, ProtocolError, decode_reply
+from ..protocol.defaults import LOCAL_ZENOH_ENDPOINT
+from ..protocol.keys import replica_prefix
+from ..protocol.wire import ErrorCode, ErrorReply, ProtocolError, decode_reply
+from ..protocol.zenoh_config import zenoh_config, zenoh_error_text
 from .replica_tracker import ReplicaTracker
 from .transport import TransportError, ZenohTransport
-from .zenoh_config import zenoh_config
 
 log = logging.getLogger(__name__)
 
@@ -69,7 +71,7 @@ class FleetZenohTransport:
         self,
         prefix: str,
         robot_id: str,
-        connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",),
+        connect: tuple[str, ...] = (LOCAL_ZENOH_ENDPOINT,),
         token: str | None = None,
         mode: str = "client",
         session: zenoh.Session | None = None,
@@ -89,7 +91,7 @@ class FleetZenohTransport:
         try:
             self._session = session if session is not None else zenoh.open(zenoh_config(mode, connect=connect))
         except zenoh.ZError as exc:
-            raise TransportError(f"cannot open a zenoh session to {list(connect)}: {exc}") from exc
+            raise TransportError(f"cannot open a zenoh session to {list(connect)}: {zenoh_error_text(exc)}") from exc
         try:
             self.tracker = tracker or ReplicaTracker(
                 self._session, self.prefix, self.config.quarantine_s, self.config.discovery_timeout_s
@@ -97,7 +99,7 @@ class FleetZenohTransport:
         except zenoh.ZError as exc:
             if self._owns_session:
                 self._session.close()
-            raise TransportError(f"cannot follow the replicas under {self.prefix}: {exc}") from exc
+            raise TransportError(f"cannot follow the replicas under {self.prefix}: {zenoh_error_text(exc)}") from exc
         self._lock = threading.Lock()
         self._routes: dict[str, ZenohTransport] = {}
         self._last_replica: str | None = None
@@ -136,7 +138,7 @@ class FleetZenohTransport:
     # ------------------------------------------------------------ routing
     def _route(self, replica: str | None) -> ZenohTransport:
         """A ZenohTransport on one replica's keys (or the shared keys), over the shared session."""
-        prefix = self.prefix if replica is None else f"{self.prefix}/replica/{replica}"
+        prefix = self.prefix if replica is None else replica_prefix(self.prefix, replica)
         with self._lock:
             route = self._routes.get(prefix)
             if route is None:

@@ -1,27 +1,23 @@
-"""Raw checkpoint -> cached bundle, so only the first start from a checkpoint pays for the export."""
+"""Raw checkpoint -> cached bundle, so only the first start from a checkpoint pays for the export.
+
+Entries are written like any bundle (export/publish.py): beside their place, then moved in, so
+a start that dies mid-export leaves no half-written entry for the next start to trust.
+"""
 
 from __future__ import annotations
 
 import hashlib
 import json
 import logging
-import os
 from dataclasses import asdict
 from pathlib import Path
 
 from ..model.checkpoint import sidecar_path
+from ..protocol.defaults import cache_root
 from .bundle import BUNDLE_FORMAT_VERSION, Bundle, BundleError, is_bundle, load_bundle, sha256_file
 from .exporter import ExportSettings, export_bundle
 
 log = logging.getLogger(__name__)
-
-
-def cache_root() -> Path:
-    """$RISE_SERVE_CACHE, else $XDG_CACHE_HOME/rise-serve, else ~/.cache/rise-serve."""
-    if os.environ.get("RISE_SERVE_CACHE"):
-        return Path(os.environ["RISE_SERVE_CACHE"])
-    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
-    return base / "rise-serve"
 
 
 def cache_key(checkpoint_sha256: str, settings: ExportSettings, sidecar_sha256: str | None = None) -> str:
@@ -58,5 +54,10 @@ def resolve_bundle(
             return bundle
         except BundleError as exc:
             log.warning("cached bundle unusable (%s); exporting again", exc)
-    log.info("exporting %s to %s (first start from this checkpoint)", path.name, target)
+    log.info(
+        "exporting %s to %s: the first start from this checkpoint exports it to ONNX and checks parity "
+        "(about a minute on a CPU); later starts load the cached bundle",
+        path.name,
+        target,
+    )
     return export_bundle(path, target, settings, progress=progress)

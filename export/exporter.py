@@ -3,28 +3,32 @@
 from __future__ import annotations
 
 import datetime
+import logging
 import shutil
-import tempfile
+import sys
+import time
 import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from importlib import metadata
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
-from ..client.options import option
 from ..model.checkpoint import CheckpointError, build_policy, checkpoint_processing, read_sidecar, read_state_dict
-from ..model.config import ProcessingConfig, processing_preset
+from ..model.config import ProcessingConfig
 from ..model.postprocess import ACTION_LAYOUT
 from .bundle import (
     BUNDLE_FORMAT,
     BUNDLE_FORMAT_VERSION,
     DIFFUSION_FILES,
     ENCODER_FILE,
+    ENCODER_PREFIX,
+    TORCH_FILE,
     TRANSFORMER_FILE,
     Bundle,
     load_bundle,
@@ -34,41 +38,10 @@ from .bundle import (
 )
 from .graphs import SamplerGraph, TransformerGraph, UnetStepGraph
 from .parity import PARITY_TOLERANCE, parity_report
+from .publish import check_destination, publish, work_folder
+from .settings import ExportSettings
 
-DESIGNS = tuple(DIFFUSION_FILES)
-
-
-@dataclass(frozen=True)
-class ExportSettings:
-    """Everything that changes what rise-export writes (and so keys the export cache)."""
-
-    opset: int = option("ONNX opset for the TorchScript exporter", 17)
-    preset: str = option("normalisation preset: 'official' or 'legacy-2024' (pre-Feb-2025 checkpoints)", "official")
-    steps: int = option("DDIM inference steps baked into the graph (the official setting is 20)", 20)
-    design: str = option("'unrolled': all DDIM steps in one graph; 'step': one U-Net call per step", "unrolled")
-    nheads: int | None = option("attention heads, when the checkpoint was not trained with the default 8", None)
-    num_action: int | None = option("action horizon, when the checkpoint was not trained with the default 20", None)
-
-    def __post_init__(self) -> None:
-        if not 13 <= self.opset <= 20:
-            raise ValueError(f"opset must be between 13 and 20, got {self.opset}")
-        processing_preset(self.preset)
-        if self.steps < 1:
-            raise ValueError(f"steps must be positive, got {self.steps}")
-        if self.design not in DESIGNS:
-            raise ValueError(f"design must be one of {DESIGNS}, got {self.design!r}")
-
-    @property
-    def processing(self) -> ProcessingConfig:
-        return processing_preset(self.preset)
-
-    def model_overrides(self) -> dict[str, int]:
-        overrides = {"num_inference_steps": self.steps}
-        if self.nheads is not None:
-            overrides["nheads"] = self.nheads
-        if self.num_action is not None:
-            overrides["num_action"] = self.num_action
-        return overrides
+log = logging.getLogger(__name__)
 
 
 class ExportError(RuntimeError):
@@ -76,22 +49,39 @@ class ExportError(RuntimeError):
 
 
 class Progress:
-    """A one-line-per-stage progress display (tqdm bar when interactive)."""
+    """Export stages: a tqdm bar on a terminal; anywhere else (a log file, systemd, docker) one log line each.
 
-    def __init__(self, stages: int, enabled: bool):
-        from tqdm import tqdm
+    A bar redrawn with carriage returns turns a log into one long line of repeats.
+    """
 
+    def __init__(self, stages: int, enabled: bool, stream: TextIO | None = None):
+        stream = stream or sys.stderr
+        self.total, self.done = stages, 0
+        self.logged = enabled and not stream.isatty()
+        self.started = time.monotonic()
         self.bar = tqdm(
-            total=stages, disable=not enabled, unit="stage", bar_format="{desc:<34}{bar:20} {n}/{total} {elapsed}"
+            total=stages,
+            disable=not enabled or self.logged,
+            file=stream,
+            unit="stage",
+            bar_format="{desc:<34}{bar:20} {n}/{total} {elapsed}",
         )
 
     @contextmanager
     def stage(self, name: str) -> Iterator[None]:
         self.bar.set_description_str(name)
+        if self.logged:
+            log.info("export %d/%d: %s (%.0f s so far)", self.done + 1, self.total, name, self.elapsed())
         yield
+        self.done += 1
         self.bar.update(1)
 
+    def elapsed(self) -> float:
+        return time.monotonic() - self.started
+
     def close(self) -> None:
+        if self.logged and self.done == self.total:
+            log.info("export finished in %.0f s", self.elapsed())
         self.bar.set_description_str("done")
         self.bar.close()
 
@@ -124,11 +114,16 @@ def _export_onnx(
 def export_bundle(
     checkpoint: str | Path, out: str | Path, settings: ExportSettings | None = None, progress: bool = False
 ) -> Bundle:
-    """Export `checkpoint` to the bundle directory `out` (replaced atomically) and verify it."""
+    """Export `checkpoint` to the bundle directory `out` and verify it.
+
+    `out` may be new, an empty folder or an earlier bundle, which stays intact until the new one
+    is complete and then is swapped for it (export/publish.py); anything else is refused at once.
+    """
     settings = settings or ExportSettings()
     checkpoint, out = Path(checkpoint), Path(out)
     if not checkpoint.is_file():
         raise CheckpointError(f"checkpoint {checkpoint} does not exist")
+    check_destination(out)  # before the slow part: refuse a folder that is not ours to replace
     bar = Progress(stages=5, enabled=progress)
     with bar.stage("loading checkpoint"):
         checkpoint_sha256 = sha256_file(checkpoint)
@@ -136,13 +131,16 @@ def export_bundle(
         trained = sidecar.model if sidecar is not None else {}
         processing = checkpoint_processing(checkpoint, settings.processing)
         policy = build_policy(read_state_dict(checkpoint), **{**trained, **settings.model_overrides()})
-    out.parent.mkdir(parents=True, exist_ok=True)
-    work = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    work = work_folder(out)
     try:
         with torch.no_grad():
             with bar.stage("writing encoder weights"):
                 encoder_state = {k: v.detach().clone() for k, v in policy.sparse_encoder.state_dict().items()}
                 torch.save(encoder_state, work / ENCODER_FILE)
+                rest = {
+                    k: v.detach().clone() for k, v in policy.state_dict().items() if not k.startswith(ENCODER_PREFIX)
+                }
+                torch.save(rest, work / TORCH_FILE)
             config = policy.config
             batch, tokens, width = 2, 40, config.hidden_dim  # batch > 1 so nothing specialises on size 1
             with bar.stage("exporting transformer"):
@@ -189,7 +187,7 @@ def export_bundle(
         with bar.stage("verifying parity"):
             files = {
                 name: {"sha256": sha256_file(work / name), "bytes": (work / name).stat().st_size}
-                for name in (ENCODER_FILE, TRANSFORMER_FILE, diffusion_file)
+                for name in (ENCODER_FILE, TORCH_FILE, TRANSFORMER_FILE, diffusion_file)
             }
             training = sidecar.info if sidecar is not None else {}
             manifest = _manifest(policy, settings, processing, training, checkpoint, checkpoint_sha256, files)
@@ -202,10 +200,7 @@ def export_bundle(
                     f"exported bundle departs from the eager model by {report['max_abs_diff_normalized']:.2e} "
                     f"(tolerance {PARITY_TOLERANCE:.0e}) in normalised actions; try another --opset or --diffusion"
                 )
-        if out.exists():
-            shutil.rmtree(out)
-        work.chmod(0o755)  # mkdtemp makes it private; a served model is often read by another user
-        work.rename(out)
+        publish(work, out)
     finally:
         if work.exists():
             shutil.rmtree(work)

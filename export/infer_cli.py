@@ -5,20 +5,22 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import numpy as np
-import torch
-
-from ..client.recorded import RecordedFrames
-from ..model.checkpoint import CheckpointError, checkpoint_processing, load_policy
-from ..model.config import processing_preset
-from ..model.inference import EagerPipeline, Pipeline, noise_from_seed
-from ..model.policy import EmptyCloudError
+from ..protocol.arguments import add_options, build_config
+from ..protocol.command_line import EXIT_USAGE, configure_logging
+from ..protocol.options import OneOf, option, section
 from .bundle import BundleError, is_bundle
-from .cache import resolve_bundle
-from .exporter import ExportError, ExportSettings
-from .runtime import OnnxPipeline, RuntimeOptions
+from .runtime_options import RuntimeOptions
+from .settings import ExportSettings
+
+if TYPE_CHECKING:  # numpy, Pillow and the model load after the arguments are checked: --help stays fast
+    import numpy as np
+
+    from ..model.inference import Pipeline
+    from ..protocol.frames import RGBD
 
 DESCRIPTION = """\
 Run a RISE checkpoint on one RGB-D frame (or a point cloud) and write the action chunk.
@@ -40,85 +42,168 @@ examples:
 """
 
 
+ENGINES = ("onnx", "torch", "eager")
+SOURCE = OneOf("source", required=True)
+NOISE = OneOf("noise")
+
+
+@dataclass(frozen=True)
+class InferConfig:
+    """One rise-infer run: which model, which input, which noise, where the chunk goes."""
+
+    ckpt: Path = option("official RISE checkpoint, or a bundle directory")
+    out: Path = option("output .npz", metavar="FILE")
+    engine: str = option(
+        "onnx: the exported bundle in ONNX Runtime; torch: the bundle in PyTorch (CUDA graphs on cuda); "
+        "eager: the PyTorch model (reference, checkpoints only)",
+        "onnx",
+        choices=ENGINES,
+    )
+    frames: Path | None = option(
+        "recorded-frame folder (color/, depth/, intrinsics.json)", None, metavar="DIR", one_of=SOURCE
+    )
+    cloud: Path | None = option(
+        "float32 [N, 6] .npy: camera-frame xyz metres + rgb in [0, 1]", None, metavar="FILE", one_of=SOURCE
+    )
+    index: int = option("frame number within --frames (color/{I:06d}.png)", 0)
+    noise: Path | None = option(
+        "initial diffusion noise, float32 .npy [T, 10] or [1, T, 10]", None, metavar="FILE", one_of=NOISE
+    )
+    seed: int = option("seed for numpy-generated initial noise (numpy.random.default_rng)", 0, one_of=NOISE)
+    export: ExportSettings = section("how a checkpoint is exported", ExportSettings, group="model")
+    runtime: RuntimeOptions = section("how the pipeline uses the hardware", RuntimeOptions, group="hardware")
+
+    def __post_init__(self) -> None:
+        if self.engine not in ENGINES:
+            raise ValueError(f"engine must be one of {ENGINES}, got {self.engine!r}")
+        if (self.frames is None) == (self.cloud is None):
+            raise ValueError("give exactly one input: --frames DIR or --cloud FILE.npy")
+        if self.engine != "eager" and self.runtime.backend not in ("auto", self.engine):
+            raise ValueError(f"--engine {self.engine} and --backend {self.runtime.backend} disagree: give one of them")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="rise-infer", description=DESCRIPTION, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument("--ckpt", required=True, type=Path, help="official RISE checkpoint, or a bundle directory")
-    p.add_argument(
-        "--engine",
-        choices=("onnx", "eager"),
-        default="onnx",
-        help="onnx: exported bundle (default); eager: the PyTorch model (reference)",
-    )
-    source = p.add_mutually_exclusive_group(required=True)
-    source.add_argument("--frames", type=Path, help="recorded-frame folder (color/, depth/, intrinsics.json)")
-    source.add_argument("--cloud", type=Path, help="float32 [N, 6] .npy: camera-frame xyz metres + rgb in [0, 1]")
-    p.add_argument("--index", type=int, default=0, help="frame number within --frames (color/{I:06d}.png)")
-    noise = p.add_mutually_exclusive_group()
-    noise.add_argument("--noise", type=Path, help="initial diffusion noise, float32 .npy [T, 10] or [1, T, 10]")
-    noise.add_argument("--seed", type=int, default=0, help="seed for numpy-generated initial noise (default 0)")
-    p.add_argument(
-        "--legacy-ranges",
-        action="store_true",
-        help="normalisation ranges of checkpoints trained before Feb 2025 (translation +-0.35 m, z 0-0.7 m)",
-    )
-    p.add_argument("--nheads", type=int, help="attention heads, if the checkpoint was not trained with 8")
-    p.add_argument("--num-action", type=int, help="action horizon, if the checkpoint was not trained with 20")
-    p.add_argument("--threads", type=int, default=0, help="CPU threads for torch and ONNX Runtime (0 = all cores)")
-    p.add_argument("--out", required=True, type=Path, help="output .npz")
+    add_options(p, InferConfig)
     return p
 
 
-def load_noise(path: Path, horizon: int, action_dim: int) -> np.ndarray:
-    noise = np.load(path)
-    if noise.ndim == 3 and noise.shape[0] == 1:
-        noise = noise[0]
-    if noise.shape != (horizon, action_dim) or noise.dtype != np.float32:
-        raise ValueError(f"{path}: noise must be float32 [{horizon}, {action_dim}], got {noise.dtype} {noise.shape}")
+def read_input(config: InferConfig) -> tuple[RGBD | np.ndarray, np.ndarray | None]:
+    """The frame (or cloud) and the noise file, read before any model loads, so a wrong path,
+    intrinsics.json or --index fails in a second rather than after the model has loaded."""
+    import numpy as np
+
+    from ..protocol.recordings.reader import RecordedFrames
+
+    if not config.ckpt.exists():
+        raise FileNotFoundError(f"--ckpt {config.ckpt}: no such checkpoint file or bundle directory")
+    source: RGBD | np.ndarray
+    if config.frames is not None:
+        source = RecordedFrames(config.frames).frame(config.index)
+    else:
+        assert config.cloud is not None  # InferConfig requires one of the two
+        source = _load_npy(config.cloud, "--cloud")
+        if source.dtype != np.float32 or source.ndim != 2 or source.shape[1] != 6:
+            raise ValueError(f"--cloud {config.cloud}: expected float32 [N, 6], got {source.dtype} {source.shape}")
+    noise = None
+    if config.noise is not None:
+        noise = _load_npy(config.noise, "--noise")
+        noise = noise[0] if noise.ndim == 3 and noise.shape[0] == 1 else noise
+        if noise.dtype != np.float32 or noise.ndim != 2:
+            raise ValueError(f"--noise {config.noise}: expected float32 [T, 10], got {noise.dtype} {noise.shape}")
+    return source, noise
+
+
+def _load_npy(path: Path, flag: str) -> np.ndarray:
+    import numpy as np
+
+    if not path.is_file():
+        raise FileNotFoundError(f"{flag} {path}: no such file")
+    try:
+        return np.load(path, allow_pickle=False)
+    except (ValueError, OSError) as exc:
+        raise ValueError(f"{flag} {path} is not a .npy array ({exc})") from None
+
+
+def check_noise_shape(noise: np.ndarray, path: Path | None, horizon: int, action_dim: int) -> np.ndarray:
+    if noise.shape != (horizon, action_dim):
+        raise ValueError(f"--noise {path}: this model needs float32 [{horizon}, {action_dim}], got {noise.shape}")
     return noise
 
 
-def build_pipeline(args: argparse.Namespace) -> Pipeline:
-    preset = "legacy-2024" if args.legacy_ranges else "official"
-    if args.engine == "eager":
-        if is_bundle(args.ckpt):
+def build_pipeline(config: InferConfig) -> Pipeline:
+    import torch
+
+    from ..model.checkpoint import checkpoint_processing, load_policy
+    from ..model.inference import EagerPipeline
+    from .backends import create_pipeline
+    from .cache import resolve_bundle
+    from .devices import require_device
+
+    settings, runtime = config.export, config.runtime
+    if config.engine == "eager":
+        if is_bundle(config.ckpt):
             raise ValueError("--engine eager needs the checkpoint itself, not a bundle")
-        if args.threads:
-            torch.set_num_threads(args.threads)
-        overrides = {k: v for k, v in (("nheads", args.nheads), ("num_action", args.num_action)) if v is not None}
-        processing = checkpoint_processing(args.ckpt, processing_preset(preset))
-        return EagerPipeline(load_policy(args.ckpt, **overrides), processing)
-    settings = ExportSettings(preset=preset, nheads=args.nheads, num_action=args.num_action)
-    bundle = resolve_bundle(args.ckpt, settings, progress=sys.stderr.isatty())
-    return OnnxPipeline(bundle, RuntimeOptions(threads=args.threads))
+        if runtime.threads:
+            torch.set_num_threads(runtime.threads)
+        policy = load_policy(config.ckpt, **settings.model_overrides())
+        device = str(require_device(runtime.device))
+        processing = checkpoint_processing(config.ckpt, settings.processing)
+        return EagerPipeline(policy, processing, device=device, preprocess=runtime.preprocess)
+    runtime = replace(runtime, backend=config.engine)
+    require_device(runtime.device)  # before a first-use export, which takes a while
+    bundle = resolve_bundle(config.ckpt, settings, progress=True)  # a bar on a terminal, lines in a log
+    return create_pipeline(bundle, runtime)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    configure_logging("INFO")  # a first use of a checkpoint exports it: say so
     try:
-        pipeline = build_pipeline(args)
-        config = pipeline.config
-        if args.noise is not None:
-            noise = load_noise(args.noise, config.num_action, config.action_dim)
+        config = build_config(InferConfig, args)
+        source, noise = read_input(config)
+    except (FileNotFoundError, ValueError) as exc:
+        return _fail(exc)
+    # torch, onnxruntime and open3d only once the arguments and the input are known to be good
+    from ..model.checkpoint import CheckpointError
+    from ..model.inference import noise_from_seed
+    from ..model.policy import EmptyCloudError
+    from .devices import DeviceError
+    from .exporter import ExportError
+
+    # what a user can fix (a wrong path, file, device or argument): one line on stderr, exit code 2
+    user_errors = (
+        CheckpointError,
+        BundleError,
+        DeviceError,
+        ExportError,
+        EmptyCloudError,
+        FileNotFoundError,
+        ValueError,
+    )
+
+    try:
+        pipeline = build_pipeline(config)
+        model = pipeline.config
+        if noise is not None:
+            noise = check_noise_shape(noise, config.noise, model.num_action, model.action_dim)
         else:
-            noise = noise_from_seed(args.seed, config.num_action, config.action_dim)
+            noise = noise_from_seed(config.seed, model.num_action, model.action_dim)
         start = time.perf_counter()
-        if args.frames is not None:
-            source = RecordedFrames(args.frames).frame(args.index)
-        else:
-            source = np.load(args.cloud)
-            if source.dtype != np.float32:
-                raise ValueError(f"{args.cloud}: point cloud must be float32 [N, 6], got {source.dtype}")
         cloud = pipeline.prepare(source)
         preprocess_ms = (time.perf_counter() - start) * 1e3
         out = pipeline.run([cloud], noise[None])
-    except (CheckpointError, BundleError, ExportError, EmptyCloudError, FileNotFoundError, ValueError) as exc:
-        print(f"rise-infer: error: {exc}", file=sys.stderr)
-        return 2
+    except user_errors as exc:
+        return _fail(exc)
     chunk = out.chunks[0]
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(args.out, actions=chunk.actions, actions_normalized=chunk.actions_normalized, num_tokens=chunk.num_tokens)
+    config.out.parent.mkdir(parents=True, exist_ok=True)
+    import numpy as np
+
+    np.savez(
+        config.out, actions=chunk.actions, actions_normalized=chunk.actions_normalized, num_tokens=chunk.num_tokens
+    )
     times = out.times
     rows = [
         ("preprocess", preprocess_ms),
@@ -127,11 +212,16 @@ def main(argv: list[str] | None = None) -> int:
         ("diffusion", times.diffusion),
         ("total", preprocess_ms + times.total()),
     ]
-    print(f"{len(cloud)} points, {chunk.num_tokens} tokens -> {args.out}")
+    print(f"{len(cloud)} points, {chunk.num_tokens} tokens -> {config.out}")
     print(f"{'stage':<12} {'ms':>8}")
     for name, ms in rows:
         print(f"{name:<12} {ms:8.1f}")
     return 0
+
+
+def _fail(exc: Exception) -> int:
+    print(f"rise-infer: error: {exc}", file=sys.stderr)
+    return EXIT_USAGE
 
 
 if __name__ == "__main__":

@@ -5,65 +5,19 @@ A batch of B frames is one encoder call and one call per ONNX model.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from ..client.frames import RGBD
-from ..client.options import option
 from ..model.batching import collate
 from ..model.ddim import DDIMSchedule
 from ..model.encoder import Sparse3DEncoder, require_tokens
-from ..model.inference import BatchOutput, Chunk, StageTimes, Stopwatch, check_noise, prepare_checked
-from ..model.postprocess import unnormalize_actions
-from ..model.preprocess import Cloud
+from ..model.inference import BatchOutput, Stopwatch, batch_output, check_noise, prepare_checked
+from ..model.preprocess import Cloud, make_preprocessor
+from ..protocol.frames import RGBD
 from .bundle import DIFFUSION_FILES, ENCODER_FILE, TRANSFORMER_FILE, Bundle, BundleError
-
-_PROVIDERS = {
-    "cpu": "CPUExecutionProvider",
-    "cuda": "CUDAExecutionProvider",
-    "tensorrt": "TensorrtExecutionProvider",
-}
-
-
-@dataclass(frozen=True)
-class RuntimeOptions:
-    """How the pipeline uses the hardware."""
-
-    device: str = option("'cpu' or 'cuda' (the encoder's torch device and the default ONNX provider)", "cpu")
-    threads: int = option("CPU threads for torch and ONNX Runtime; 0 = one per core", 0)
-    providers: tuple[str, ...] = option(
-        "ONNX Runtime providers in priority order: cpu, cuda, tensorrt; empty = chosen from the device", ()
-    )
-
-    def __post_init__(self) -> None:
-        if self.device not in ("cpu", "cuda"):
-            raise ValueError(f"device must be 'cpu' or 'cuda', got {self.device!r}")
-        if self.threads < 0:
-            raise ValueError("threads must be >= 0")
-        unknown = [p for p in self.providers if p not in _PROVIDERS]
-        if unknown:
-            raise ValueError(f"unknown providers {unknown}; choose from {sorted(_PROVIDERS)}")
-
-    def resolved_threads(self) -> int:
-        return self.threads or os.cpu_count() or 1
-
-    def ort_providers(self) -> list[str]:
-        import onnxruntime as ort
-
-        wanted = list(self.providers) or (["cuda", "cpu"] if self.device == "cuda" else ["cpu"])
-        available = set(ort.get_available_providers())
-        missing = [p for p in wanted if _PROVIDERS[p] not in available]
-        if missing:
-            raise RuntimeError(
-                f"ONNX Runtime providers {missing} are not available here (available: {sorted(available)}); "
-                "install onnxruntime-gpu for cuda/tensorrt or run with --device cpu"
-            )
-        names = [_PROVIDERS[p] for p in wanted]
-        return names if "CPUExecutionProvider" in names else [*names, "CPUExecutionProvider"]
+from .runtime_options import RuntimeOptions
 
 
 def _session(path, options: RuntimeOptions):
@@ -92,6 +46,7 @@ class OnnxPipeline:
         self.design = bundle.diffusion_design
         self.diffusion = _session(bundle.path(DIFFUSION_FILES[self.design]), self.options)
         self.schedule = DDIMSchedule.official(self.config.num_train_timesteps, self.config.num_inference_steps)
+        self.preprocessor = make_preprocessor(self.options.preprocess, self.options.device)
 
     def _load_encoder(self) -> Sparse3DEncoder:
         c = self.config
@@ -106,7 +61,7 @@ class OnnxPipeline:
         return encoder.eval().to(self.device)
 
     def prepare(self, frame: RGBD | np.ndarray) -> Cloud:
-        return prepare_checked(frame, self.processing)
+        return prepare_checked(frame, self.processing, self.preprocessor)
 
     def run(self, clouds: Sequence[Cloud], noise: np.ndarray) -> BatchOutput:
         noise = check_noise(noise, len(clouds), self.config)
@@ -124,13 +79,7 @@ class OnnxPipeline:
             readout = self.transformer.run(None, {"tokens": token_np, "pos": pos_np, "padding_mask": mask_np})[0]
         with watch.stage("diffusion"):
             normalized = self._sample(readout, noise)
-        actions = unnormalize_actions(normalized, self.processing)
-        counts = tokens.num_tokens.tolist()
-        chunks = tuple(
-            Chunk(actions=actions[i], actions_normalized=normalized[i], num_tokens=int(counts[i]))
-            for i in range(len(clouds))
-        )
-        return BatchOutput(chunks=chunks, times=StageTimes(**watch.ms))
+        return batch_output(normalized, tokens.num_tokens, self.processing, watch.ms)
 
     def _sample(self, readout: np.ndarray, noise: np.ndarray) -> np.ndarray:
         if self.design == "unrolled":

@@ -21,6 +21,7 @@ from typing import Any
 
 import torch
 
+from .checkpoint_file import describe_content, describe_unreadable
 from .config import ProcessingConfig, RiseConfig
 from .policy import RISE
 
@@ -45,9 +46,10 @@ def read_state_dict(path: str | Path) -> StateDict:
     try:
         loaded = torch.load(path, map_location="cpu", weights_only=True)
     except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, OSError) as exc:
-        raise CheckpointError(f"{path} is not a weights-only torch checkpoint: {exc}") from exc
+        # from None: torch's message (and its weights_only=False advice) is not for our users
+        raise CheckpointError(describe_unreadable(path, exc)) from None
     if not isinstance(loaded, Mapping) or not all(isinstance(v, torch.Tensor) for v in loaded.values()):
-        raise CheckpointError(f"{path} does not hold a bare state_dict (a mapping of names to tensors)")
+        raise CheckpointError(describe_content(path, loaded))
     return strip_module_prefix(dict(loaded))
 
 
@@ -74,7 +76,7 @@ def infer_config(state_dict: StateDict, **overrides: Any) -> RiseConfig:
     sd = state_dict
     conv1 = _shape(sd, _ENCODER + "conv1.kernel")
     planes = tuple(_shape(sd, f"{_ENCODER}layer{i}.0.conv1.kernel")[2] for i in range(1, 5))
-    down_dims = []
+    down_dims: list[int] = []
     while f"{_UNET}down_modules.{len(down_dims)}.0.blocks.0.block.0.weight" in sd:
         down_dims.append(_shape(sd, f"{_UNET}down_modules.{len(down_dims)}.0.blocks.0.block.0.weight")[0])
     unet_conv = _shape(sd, f"{_UNET}down_modules.0.0.blocks.0.block.0.weight")

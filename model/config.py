@@ -11,7 +11,7 @@ import math
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
-from ..client.options import option
+from ..protocol.options import option
 
 Vec3 = tuple[float, float, float]
 
@@ -74,7 +74,7 @@ class RiseConfig:
         unknown = set(data) - known
         if unknown:
             raise ValueError(f"unknown RiseConfig fields: {sorted(unknown)}")
-        converted = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+        converted: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
         return cls(**converted)
 
 
@@ -115,7 +115,7 @@ class ProcessingConfig:
         unknown = set(data) - known
         if unknown:
             raise ValueError(f"unknown ProcessingConfig fields: {sorted(unknown)}")
-        converted = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+        converted: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
         return cls(**converted)
 
 

@@ -15,12 +15,12 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from ..client.frames import RGBD
+from ..protocol.frames import RGBD
 from .batching import collate
 from .config import ProcessingConfig, RiseConfig
 from .policy import RISE, EmptyCloudError
 from .postprocess import unnormalize_actions
-from .preprocess import Cloud, prepare_array, prepare_frame
+from .preprocess import DEFAULT_PREPROCESS, Cloud, Preprocessor, make_preprocessor
 
 
 @dataclass(frozen=True)
@@ -57,7 +57,7 @@ class Pipeline(Protocol):
     config: RiseConfig
     processing: ProcessingConfig
 
-    def prepare(self, frame: RGBD) -> Cloud: ...
+    def prepare(self, frame: RGBD | np.ndarray) -> Cloud: ...
 
     def run(self, clouds: Sequence[Cloud], noise: np.ndarray) -> BatchOutput: ...
 
@@ -81,9 +81,16 @@ def check_noise(noise: np.ndarray, batch: int, config: RiseConfig) -> np.ndarray
     return noise
 
 
-def prepare_checked(frame: RGBD | np.ndarray, processing: ProcessingConfig) -> Cloud:
+def prepare_checked(
+    frame: RGBD | np.ndarray, processing: ProcessingConfig, preprocessor: Preprocessor | None = None
+) -> Cloud:
     """Preprocess a frame (or a raw [N, 6] point array) and refuse an empty workspace crop."""
-    cloud = prepare_array(frame, processing) if isinstance(frame, np.ndarray) else prepare_frame(frame, processing)
+    preprocessor = preprocessor or make_preprocessor()
+    cloud = (
+        preprocessor.points(frame, processing)
+        if isinstance(frame, np.ndarray)
+        else preprocessor.frame(frame, processing)
+    )
     if len(cloud) == 0:
         lo, hi = processing.workspace_min, processing.workspace_max
         raise EmptyCloudError(
@@ -91,6 +98,19 @@ def prepare_checked(frame: RGBD | np.ndarray, processing: ProcessingConfig) -> C
             "depth_scale and that the scene lies within the workspace"
         )
     return cloud
+
+
+def batch_output(
+    normalized: np.ndarray, num_tokens: torch.Tensor, processing: ProcessingConfig, stage_ms: dict[str, float]
+) -> BatchOutput:
+    """A batch's chunks from its normalised actions [B, T, A] and tokens per frame."""
+    actions = unnormalize_actions(normalized, processing)
+    counts = num_tokens.tolist()
+    chunks = tuple(
+        Chunk(actions=actions[i], actions_normalized=normalized[i], num_tokens=int(counts[i]))
+        for i in range(len(normalized))
+    )
+    return BatchOutput(chunks=chunks, times=StageTimes(**stage_ms))
 
 
 class Stopwatch:
@@ -111,14 +131,17 @@ class Stopwatch:
 class EagerPipeline:
     """The RISE model in eager PyTorch; the reference the exported pipeline is checked against."""
 
-    def __init__(self, policy: RISE, processing: ProcessingConfig, device: str = "cpu"):
+    def __init__(
+        self, policy: RISE, processing: ProcessingConfig, device: str = "cpu", preprocess: str = DEFAULT_PREPROCESS
+    ):
         self.policy = policy.eval().to(device)
         self.config = policy.config
         self.processing = processing
         self.device = torch.device(device)
+        self.preprocessor = make_preprocessor(preprocess, device)  # a registry name: exact, open3d, fast
 
     def prepare(self, frame: RGBD | np.ndarray) -> Cloud:
-        return prepare_checked(frame, self.processing)
+        return prepare_checked(frame, self.processing, self.preprocessor)
 
     @torch.inference_mode()
     def run(self, clouds: Sequence[Cloud], noise: np.ndarray) -> BatchOutput:
@@ -130,11 +153,4 @@ class EagerPipeline:
             readout = self.policy.readout(tokens)
         with watch.stage("diffusion"):
             normalized = self.policy.action_decoder.predict_action(readout, torch.from_numpy(noise).to(self.device))
-        normalized_np = normalized.cpu().numpy()
-        actions = unnormalize_actions(normalized_np, self.processing)
-        counts = tokens.num_tokens.tolist()
-        chunks = tuple(
-            Chunk(actions=actions[i], actions_normalized=normalized_np[i], num_tokens=int(counts[i]))
-            for i in range(len(clouds))
-        )
-        return BatchOutput(chunks=chunks, times=StageTimes(**watch.ms))
+        return batch_output(normalized.cpu().numpy(), tokens.num_tokens, self.processing, watch.ms)

@@ -5,32 +5,41 @@ from __future__ import annotations
 import importlib.util
 import logging
 import signal
+import socket
 import threading
 from collections.abc import Callable
 from pathlib import Path
 from types import FrameType
+from typing import TYPE_CHECKING
 
 import uvicorn
 
-from ..client.zenoh_config import zenoh_config
+from ..export.backends import create_pipeline
 from ..export.cache import cache_root, resolve_bundle
+from ..export.devices import require_device
 from ..export.exporter import ExportSettings
 from ..export.parity import synthetic_scene
-from ..export.runtime import OnnxPipeline
-from .config import ServeConfig, parse_host_port
+from .config import ServeConfig
 from .demo import demo_checkpoint, trained_demo_checkpoint
 from .engine import Engine
 from .http_app import create_app
+from .listeners import Listeners
 from .metadata import build_metadata
 from .metrics import ServerMetrics
 from .service import InferenceService
+
+if TYPE_CHECKING:  # start() imports it, only when Zenoh is served
+    from .zenoh_server import ZenohServer
 
 log = logging.getLogger("rise_serve.server")
 
 
 class RiseServer:
-    def __init__(self, config: ServeConfig):
-        self.config = config
+    """The model behind `listeners`, which the caller opened first (server/listeners.py) and this closes."""
+
+    def __init__(self, config: ServeConfig, listeners: Listeners):
+        self.config, self.listeners = config, listeners
+        require_device(config.runtime.device)  # before a first-start export, which takes a while
         untrained = config.ckpt is None and config.untrained_demo
         if config.ckpt is not None:
             source = config.ckpt
@@ -51,33 +60,22 @@ class RiseServer:
                 "pass --ckpt for your own policy"
             )
         self.metrics = ServerMetrics.create(config.engine.max_batch)
-        self.pipeline = OnnxPipeline(self.bundle, config.runtime)
+        self.pipeline = create_pipeline(self.bundle, config.runtime)
         self.engine = Engine(self.pipeline, config.engine, self.metrics)
         metadata = build_metadata(self.bundle, config.model_name, untrained, config.max_payload_bytes)
         self.service = InferenceService(self.engine, metadata, self.metrics, config.token, config.max_payload_bytes)
         self.ready = threading.Event()
         self.stopping = threading.Event()
-        self.zenoh_session = None
-        self.zenoh_server = None
+        self.zenoh_server: ZenohServer | None = None
 
     # ------------------------------------------------------------ lifecycle
     def start(self) -> None:
         self.engine.start()
-        if self.config.zenoh:
-            import zenoh
-
+        if self.listeners.zenoh is not None:
             from .zenoh_server import ZenohServer
 
             c = self.config
-            self.zenoh_session = zenoh.open(
-                zenoh_config(
-                    c.zenoh_mode,
-                    c.zenoh_listen,
-                    c.zenoh_connect,
-                    config_file=str(c.zenoh_config) if c.zenoh_config else None,
-                )
-            )
-            self.zenoh_server = ZenohServer(self.service, self.zenoh_session, c.prefix)
+            self.zenoh_server = ZenohServer(self.service, self.listeners.zenoh, c.prefix)
             log.info(
                 "zenoh %s mode on %s, keys %s/{infer,metadata}, replica %s",
                 c.zenoh_mode,
@@ -120,15 +118,15 @@ class RiseServer:
         self.engine.shutdown()
         if self.zenoh_server is not None:
             self.zenoh_server.close()
-            self.zenoh_session.close()
+        self.listeners.close()
         log.info("stopped")
 
     # ------------------------------------------------------------ main loop
     def serve_forever(self) -> None:
         self.start()
         try:
-            if self.config.http is not None:
-                self._run_http()
+            if self.listeners.http is not None:
+                self._run_http(self.listeners.http)
             else:
                 self._wait_for_signal()
         finally:
@@ -140,14 +138,12 @@ class RiseServer:
             signal.signal(sig, lambda *_: done.set())
         done.wait()
 
-    def _run_http(self) -> None:
-        host, port = parse_host_port(self.config.http)
+    def _run_http(self, sock: socket.socket) -> None:
+        host, port = sock.getsockname()[:2]
         app = create_app(self.service, self.ready.is_set, title=f"rise-serve: {self.service.metadata.model_name}")
         server = _DrainingUvicorn(
             uvicorn.Config(
                 app,
-                host=host,
-                port=port,
                 log_level="warning",
                 loop=_best("uvloop", "auto"),
                 http=_best("httptools", "auto"),
@@ -155,12 +151,12 @@ class RiseServer:
             ),
             on_exit=self.begin_drain,
         )
-        log.info("http on http://%s:%d (docs at /docs)", host, port)
+        log.info("http on http://%s (docs at /docs)", f"[{host}]:{port}" if ":" in host else f"{host}:{port}")
         # uvicorn re-raises the stop signal after its own shutdown, through the handler that was
         # installed before it started: make that one drain, so stop() still runs and exits 0.
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: self.begin_drain())
-        server.run()
+        server.run(sockets=[sock])
 
 
 def _best(module: str, fallback: str) -> str:

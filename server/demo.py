@@ -10,17 +10,18 @@
 
 from __future__ import annotations
 
+import os
+import tempfile
 from pathlib import Path
 
 import torch
 
 from ..model.checkpoint import save_checkpoint
 from ..model.policy import RISE
+from ..protocol.defaults import DEMO_MODEL_NAME, UNTRAINED_DEMO_NAME
 
-DEMO_NAME = "rise-demo-untrained"
 DEMO_SEED = 20261213
-TRAINED_DEMO_NAME = "rise-demo"
-TRAINED_DEMO_CHECKPOINT = Path(__file__).with_name("demo_model") / f"{TRAINED_DEMO_NAME}.ckpt"
+TRAINED_DEMO_CHECKPOINT = Path(__file__).with_name("demo_model") / f"{DEMO_MODEL_NAME}.ckpt"
 
 
 def trained_demo_checkpoint() -> Path:
@@ -34,7 +35,7 @@ def trained_demo_checkpoint() -> Path:
 
 def demo_checkpoint(folder: Path) -> Path:
     """Write the demo weights once (the same bytes on every machine with this torch version)."""
-    path = folder / f"{DEMO_NAME}.ckpt"
+    path = folder / f"{UNTRAINED_DEMO_NAME}.ckpt"
     if not path.exists():
         folder.mkdir(parents=True, exist_ok=True)
         generator_state = torch.random.get_rng_state()
@@ -43,7 +44,9 @@ def demo_checkpoint(folder: Path) -> Path:
             model = RISE()
         finally:
             torch.random.set_rng_state(generator_state)
-        tmp = path.with_suffix(".tmp")
+        # a private temporary name: two servers starting at once must not write into one file
+        handle, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=folder)
+        os.close(handle)
         save_checkpoint(model, tmp)
-        tmp.rename(path)
+        Path(tmp).rename(path)
     return path

@@ -18,28 +18,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..client.options import option
-from ..client.protocol import ErrorCode, InferRequest, ProtocolError, ServerTimings
 from ..model.inference import Chunk, Pipeline, noise_from_seed
 from ..model.policy import EmptyCloudError
 from ..model.preprocess import Cloud
+from ..protocol.wire import ErrorCode, InferRequest, ProtocolError, ServerTimings
+from .config import EngineConfig
 from .metrics import ServerMetrics
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class EngineConfig:
-    max_batch: int = option("largest batch run at once", 8)
-    max_delay_ms: float = option("how long the first request of a batch waits for company", 5.0)
-    queue_size: int = option("requests admitted but not finished; beyond it: overloaded", 32)
-    preprocess_threads: int = option("threads for RGB-D -> point cloud preprocessing", 1)
-
-    def __post_init__(self) -> None:
-        if self.max_batch < 1 or self.queue_size < 1 or self.preprocess_threads < 1:
-            raise ValueError("max_batch, queue_size and preprocess_threads must be at least 1")
-        if not 0 <= self.max_delay_ms <= 10_000:
-            raise ValueError("max_delay_ms must be between 0 and 10000")
 
 
 @dataclass(frozen=True)
@@ -58,6 +44,11 @@ class _Job:
     ready_at: float = 0.0
     preprocess_ms: float = 0.0
     prep_wait_ms: float = 0.0
+
+    def prepared_cloud(self) -> Cloud:
+        if self.cloud is None:
+            raise RuntimeError(f"request {self.request.request_id} was batched before it was preprocessed")
+        return self.cloud
 
     def expired(self, now: float) -> bool:
         return self.request.deadline_ms is not None and (now - self.received) * 1e3 > self.request.deadline_ms
@@ -210,7 +201,7 @@ class Engine:
         noise = np.stack([self._noise(job, config.num_action, config.action_dim) for job in batch])
         self.metrics.batch_size.observe(len(batch))
         try:
-            out = self.pipeline.run([job.cloud for job in batch], noise)
+            out = self.pipeline.run([job.prepared_cloud() for job in batch], noise)
         except Exception as exc:
             log.exception("batch of %d failed: %s", len(batch), [job.request.request_id for job in batch])
             for job in batch:

@@ -5,22 +5,23 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import re
 import signal
 import sys
 import threading
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import zenoh
 
-from ..client.zenoh_config import zenoh_config
+from ..protocol.addresses import check_zenoh_endpoint
+from ..protocol.arguments import add_options, build_config
+from ..protocol.command_line import EXIT_USAGE, add_log_level, configure_logging
+from ..protocol.options import option
+from ..protocol.zenoh_config import zenoh_config, zenoh_error_text
 
 log = logging.getLogger("rise_serve.router")
 
 DEFAULT_LISTEN = "tcp/0.0.0.0:7447"
-# proto/address, e.g. tcp/0.0.0.0:7447, tls/router.lan:7447, udp/[::1]:7447, unixsock-stream//tmp/z.sock
-_ENDPOINT = re.compile(r"^[a-z][a-z0-9-]*/\S+$")
 
 DESCRIPTION = f"""\
 Run a Zenoh router: robots and rise-serve replicas connect to it in client mode, and it
@@ -49,46 +50,44 @@ then:
 
 @dataclass(frozen=True)
 class RouterConfig:
-    listen: tuple[str, ...] = field(default=(DEFAULT_LISTEN,))
-    connect: tuple[str, ...] = ()
-    config_file: Path | None = None
+    listen: tuple[str, ...] = option(
+        "endpoint to accept clients and peers on (repeatable; not listened on by default with --config)",
+        (DEFAULT_LISTEN,),
+        metavar="ENDPOINT",
+        repeatable=True,
+    )
+    connect: tuple[str, ...] = option(
+        "another router to mesh with (repeatable)", (), metavar="ENDPOINT", repeatable=True
+    )
+    config: Path | None = option("JSON5 Zenoh config to start from (TLS, ACL)", None, metavar="FILE")
 
     def __post_init__(self) -> None:
-        for endpoint in (*self.listen, *self.connect):
-            if not _ENDPOINT.match(endpoint):
-                raise ValueError(f"expected a Zenoh endpoint PROTO/ADDRESS (e.g. {DEFAULT_LISTEN}), got {endpoint!r}")
-        if self.config_file is not None and not self.config_file.is_file():
-            raise FileNotFoundError(f"zenoh config file {self.config_file} does not exist")
-        if not self.listen and self.config_file is None:
+        for endpoint in self.listen:
+            check_zenoh_endpoint(endpoint, "--listen")
+        for endpoint in self.connect:
+            check_zenoh_endpoint(endpoint, "--connect")
+        if self.config is not None and not self.config.is_file():
+            raise FileNotFoundError(f"zenoh config file {self.config} does not exist")
+        if not self.listen and self.config is None:
             raise ValueError("a router needs a listen endpoint or a config file that has one")
 
     def zenoh(self) -> zenoh.Config:
-        return zenoh_config(
-            "router", self.listen, self.connect, config_file=str(self.config_file) if self.config_file else None
-        )
+        return zenoh_config("router", self.listen, self.connect, config_file=str(self.config) if self.config else None)
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="rise-router", description=DESCRIPTION, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument(
-        "--listen",
-        action="append",
-        metavar="ENDPOINT",
-        help=f"endpoint to accept clients and peers on (repeatable; default {DEFAULT_LISTEN} without --config)",
-    )
-    p.add_argument("--connect", action="append", metavar="ENDPOINT", help="another router to mesh with (repeatable)")
-    p.add_argument("--config", type=Path, metavar="FILE", help="JSON5 Zenoh config to start from (TLS, ACL)")
-    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    add_options(p, RouterConfig)
+    add_log_level(p)
     return p
 
 
 def config_from_args(args: argparse.Namespace) -> RouterConfig:
-    listen = tuple(args.listen or ())
-    if not listen and args.config is None:
-        listen = (DEFAULT_LISTEN,)
-    return RouterConfig(listen=listen, connect=tuple(args.connect or ()), config_file=args.config)
+    # a config file brings its own endpoints: the default listener only without one
+    overrides = {"listen": ()} if args.config is not None and not args.listen else {}
+    return build_config(RouterConfig, args, **overrides)
 
 
 def _on_transport(event: zenoh.TransportEvent) -> None:
@@ -105,14 +104,17 @@ def _endpoints(config: zenoh.Config, key: str) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)-7s %(name)s: %(message)s")
+    configure_logging(args.log_level)
     try:
         config = config_from_args(args)
         zconfig = config.zenoh()
         session = zenoh.open(zconfig)
-    except (ValueError, FileNotFoundError, zenoh.ZError) as exc:
+    except (ValueError, FileNotFoundError) as exc:
         print(f"rise-router: error: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
+    except zenoh.ZError as exc:
+        print(f"rise-router: error: cannot start the router: {zenoh_error_text(exc)}", file=sys.stderr)
+        return EXIT_USAGE
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

@@ -12,7 +12,8 @@ import time
 from concurrent.futures import Future
 from dataclasses import dataclass, replace
 
-from ..client.protocol import (
+from ..model.postprocess import ACTION_LAYOUT
+from ..protocol.wire import (
     ActionChunk,
     ErrorCode,
     ErrorReply,
@@ -25,7 +26,6 @@ from ..client.protocol import (
     encode_metadata,
     encode_reply,
 )
-from ..model.postprocess import ACTION_LAYOUT
 from .engine import Engine, EngineResult
 from .metrics import STAGES, ServerMetrics
 
@@ -62,15 +62,14 @@ class InferenceService:
         given = token.encode() if isinstance(token, str) else token
         return hmac.compare_digest(given, self._token)  # constant time
 
-    def unauthorized_reason(self, token: str | bytes | None) -> str:
-        return (
-            (
-                "missing access token: send 'Authorization: Bearer <token>' (HTTP) or the token as the query "
-                "attachment (Zenoh)"
-            )
-            if token is None
-            else "wrong access token"
+    @staticmethod
+    def unauthorized_reason(token: str | bytes | None) -> str:
+        # the Python fix first: most callers are RiseClient or rise-load, not hand-written requests
+        fix = (
+            "pass the server's token: ClientConfig(token=...) in Python, --token (or $RISE_SERVE_TOKEN) for "
+            "rise-load; on the wire, 'Authorization: Bearer <token>' (HTTP) or the query attachment (Zenoh)"
         )
+        return f"missing access token: {fix}" if token is None else f"wrong access token: {fix}"
 
     def metadata_body(self, token: str | bytes | None) -> Outcome:
         if not self.authorized(token):

@@ -8,11 +8,11 @@ import sys
 import numpy as np
 import pytest
 
-from rise_serve.client.frames import RGBD
-from rise_serve.client.recorded import RecordedFrames
 from rise_serve.model.config import ProcessingConfig, processing_preset
 from rise_serve.model.inference import EagerPipeline, noise_from_seed
 from rise_serve.model.policy import EmptyCloudError
+from rise_serve.protocol.frames import RGBD
+from rise_serve.protocol.recordings.reader import RecordedFrames
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:
@@ -26,7 +26,7 @@ def pipeline(golden_policy):
     return EagerPipeline(golden_policy, ProcessingConfig())
 
 
-@pytest.mark.parametrize("engine", ["eager", "onnx"])
+@pytest.mark.parametrize("engine", ["eager", "onnx", "torch"])
 def test_cli_reproduces_the_official_actions(golden_ckpt, golden_bundle, frames_dir, golden, tmp_path, engine):
     out = tmp_path / "chunk.npz"
     # the golden noise is numpy default_rng(1000), which is what --seed uses
@@ -55,11 +55,11 @@ def test_cli_reproduces_the_official_actions(golden_ckpt, golden_bundle, frames_
 
 
 def test_cli_cloud_input_and_noise_file(golden_ckpt, frames_dir, golden, tmp_path, pipeline):
-    from rise_serve.model.preprocess import rgbd_to_points
+    from rise_serve.model.backproject import backproject
 
     frame = RecordedFrames(frames_dir).frame(0)
-    points = rgbd_to_points(frame, ProcessingConfig())
-    cloud = np.concatenate([np.asarray(points.points), np.asarray(points.colors)], 1).astype(np.float32)
+    points, colors = backproject(frame, ProcessingConfig().depth_trunc)  # open3d's back-projection, bit for bit
+    cloud = np.concatenate([points, colors]).T.astype(np.float32)
     np.save(tmp_path / "cloud.npy", cloud)
     np.save(tmp_path / "noise.npy", golden["noise"])
     out = tmp_path / "chunk.npz"

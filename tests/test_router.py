@@ -9,7 +9,7 @@ import time
 import zenoh
 from fleet_helpers import RouterProcess
 
-from rise_serve.client.zenoh_config import zenoh_config
+from rise_serve.protocol.zenoh_config import zenoh_config
 
 ROUTER = [sys.executable, "-m", "rise_serve.server.router"]
 
@@ -23,7 +23,7 @@ def test_help_explains_the_router():
 
 def test_bad_arguments_are_refused_with_a_reason(tmp_path):
     cases = {
-        ("--listen", "7447"): "PROTO/ADDRESS",
+        ("--listen", "7447"): "PROTOCOL/ADDRESS",
         ("--config", str(tmp_path / "missing.json5")): "does not exist",
     }
     for args, reason in cases.items():

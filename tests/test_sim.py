@@ -82,10 +82,10 @@ def test_depth_holes_and_noise_resemble_a_realsense(world):
 def test_recorded_frame_back_projects_onto_the_block(world, tmp_path):
     """Official preprocessing (open3d) of a rendered frame, moved to the base frame by the official
     calibration files rise-sim writes, puts the red points where the red block is."""
-    from rise_serve.client.calibration import load_official_calibration
     from rise_serve.client.sim.official_layout import default_calibration_pose, write_calibration
     from rise_serve.model.config import ProcessingConfig
     from rise_serve.model.preprocess import prepare_frame
+    from rise_serve.protocol.calibration import load_official_calibration
 
     model = world.camera.model
     write_calibration(

@@ -12,8 +12,8 @@ from functools import lru_cache
 
 import numpy as np
 
-from ..frames import RGBD, Intrinsics
-from ..options import option
+from ...protocol.frames import RGBD, Intrinsics
+from ...protocol.options import option
 from .geometry import Box
 from .raycast import ray_box
 

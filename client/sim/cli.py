@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
 from pathlib import Path
 
-from ..options import add_options, from_options
+from ...protocol.arguments import add_options, build_config
+from ...protocol.command_line import EXIT_USAGE, add_log_level, configure_logging
 from .expert import ExpertConfig, ScriptedExpert
 from .record import RecordConfig, RecordedDemo, record
 from .world import SimConfig, Tabletop
@@ -42,17 +42,17 @@ def build_parser() -> argparse.ArgumentParser:
     exp = sub.add_parser("expert", help="the scripted expert's success rate")
     exp.add_argument("--episodes", type=int, default=20, help="layouts to try (default %(default)s)")
     exp.add_argument("--seed", type=int, default=0, help="first layout seed (default %(default)s)")
-    add_options(exp, SimConfig, prefix="sim_")
+    add_options(exp, SimConfig)
     ren = sub.add_parser("render", help="save one rendered frame")
     ren.add_argument("--seed", type=int, default=0, help="layout seed (default %(default)s)")
     ren.add_argument("--out", type=Path, default=Path("frame.png"), help="colour PNG; depth goes to <out>-depth.png")
-    add_options(ren, SimConfig, prefix="sim_")
-    p.add_argument("--log-level", default="WARNING", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    add_options(ren, SimConfig)
+    add_log_level(p, "WARNING")
     return p
 
 
 def _record(args: argparse.Namespace) -> int:
-    config = from_options(RecordConfig, args)
+    config = build_config(RecordConfig, args)
 
     def report(demo: RecordedDemo) -> None:
         state = "ok" if demo.success else "FAILED (left out)"
@@ -67,7 +67,7 @@ def _record(args: argparse.Namespace) -> int:
 
 
 def _expert(args: argparse.Namespace) -> int:
-    sim = from_options(SimConfig, args, prefix="sim_")
+    sim = build_config(SimConfig, args)
     wins = 0
     for i in range(args.episodes):
         world = Tabletop(sim, args.seed + i)
@@ -86,7 +86,7 @@ def _render(args: argparse.Namespace) -> int:
     import numpy as np
     from PIL import Image
 
-    sim = from_options(SimConfig, args, prefix="sim_")
+    sim = build_config(SimConfig, args)
     frame = Tabletop(sim, args.seed).render()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     Image.fromarray(frame.color).save(args.out)
@@ -104,13 +104,13 @@ def _render(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)-7s %(name)s: %(message)s")
+    configure_logging(args.log_level)
     commands = {"record": _record, "expert": _expert, "render": _render}
     try:
         return commands[args.command](args)
     except (ValueError, FileExistsError, RuntimeError) as exc:
         print(f"rise-sim: error: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     except KeyboardInterrupt:
         return 130
 

@@ -12,15 +12,15 @@ import json
 import logging
 import sys
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
-from ..calibration import Calibration, load_official_calibration
+from ...protocol.calibration import Calibration, load_official_calibration
+from ...protocol.options import option, section
 from ..config import ClientConfig
 from ..ensemble import available_modes
-from ..options import option
 from ..rise_client import RiseClient, make_transport
 from .camera import CAMERA_MODELS
 from .episode import ArmSlot, EpisodeResult, run_episode
@@ -37,13 +37,13 @@ KEY_PREFIX = "rise/sim-demo"
 
 @dataclass(frozen=True)
 class DemoConfig:
-    ckpt: Path | None = option("checkpoint to serve (default: rise-serve's built-in demo model)", None)
+    ckpt: Path | None = option("checkpoint to serve (none: rise-serve's built-in demo model)", None)
     train: bool = option("record demonstrations and train a demo model first (the documented recipe)", False)
     demos: int = option("demonstrations to record for --train", 100)
     workdir: Path = option("where recordings, checkpoints, logs and the report go", Path("rise-demo-out"))
-    images: Path | None = option("folder for the per-mode pictures (default: <workdir>/img)", None)
+    images: Path | None = option("folder for the per-mode pictures (none: <workdir>/img)", None)
     episodes: int = option("closed-loop episodes per cell of the table", 10)
-    headline_episodes: int = option("episodes for the headline success rate (default mode, 0 ms, Zenoh)", 50)
+    headline_episodes: int = option("episodes for the headline success rate (the default mode, 0 ms, Zenoh)", 50)
     modes: tuple[str, ...] = option("ensembling modes to compare", ("new", "avg", "rise-act", "act", "hato", "blend"))
     latency_ms: tuple[float, ...] = option("injected one-way network latencies, milliseconds", (0.0, 200.0, 500.0))
     transports: tuple[str, ...] = option("transports to compare", ("zenoh", "http"))
@@ -54,7 +54,7 @@ class DemoConfig:
     request_horizon_s: float | None = option("ask for a chunk when fewer seconds remain (None: the client's)", 1.7)
     max_action_age_s: float | None = option("use chunks from frames up to this old (None: the client's)", 2.0)
     seed: int = option("first evaluation layout seed (demonstrations use seeds below 1,000,000)", EVAL_SEED_BASE)
-    sim: SimConfig = field(default_factory=SimConfig)
+    sim: SimConfig = section("the simulated tabletop (its defaults)", SimConfig, cli=False)
 
     def __post_init__(self) -> None:
         unknown = [m for m in (*self.modes, self.default_mode) if m not in available_modes()]

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
 
-from ..options import add_options, from_options
+from ...protocol.arguments import add_options, build_config
+from ...protocol.command_line import EXIT_USAGE, add_log_level, configure_logging
 from .demo import DemoConfig, run_demo
 
 DESCRIPTION = """\
@@ -35,19 +35,24 @@ examples:
 """
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="rise-demo", description=DESCRIPTION, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    add_options(parser, DemoConfig, skip=("sim",))
-    parser.add_argument("--log-level", default="WARNING", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    add_options(parser, DemoConfig)
+    add_log_level(parser, "WARNING")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)-7s %(name)s: %(message)s")
+    configure_logging(args.log_level)
     try:
-        run_demo(from_options(DemoConfig, args))
+        run_demo(build_config(DemoConfig, args))
     except (ValueError, RuntimeError, TimeoutError, FileNotFoundError) as exc:
         print(f"rise-demo: error: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     except KeyboardInterrupt:
         return 130
     return 0

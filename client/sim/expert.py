@@ -10,9 +10,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ...protocol.options import option
+from ...protocol.rotation import rotation_angle, slerp
 from ..actions import Command
-from ..options import option
-from ..rotation import rotation_angle, slerp
 from .geometry import rot_z, wrap_quarter_turn, yaw_of
 from .scene import READY_ROTATION
 from .world import Tabletop

@@ -24,9 +24,9 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
-from ..calibration import OFFICIAL_INHAND_CAM_TCP, OFFICIAL_INHAND_CAMERA_SERIAL, invert_rigid
-from ..frames import RGBD, Intrinsics
-from ..rotation import matrix_to_quaternion, pose_to_matrix, rot6d_to_matrix
+from ...protocol.calibration import OFFICIAL_INHAND_CAM_TCP, OFFICIAL_INHAND_CAMERA_SERIAL, invert_rigid
+from ...protocol.frames import RGBD, Intrinsics
+from ...protocol.rotation import matrix_to_quaternion, pose_to_matrix, rot6d_to_matrix
 
 GRIPPER_FULL_SCALE_M = 0.095  # the official decode_gripper_width: permillage / 1000 * 0.095
 

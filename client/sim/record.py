@@ -6,11 +6,11 @@ import logging
 import shutil
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
-from ..options import option, required
-from ..rotation import pose_to_matrix
+from ...protocol.options import option, section
+from ...protocol.rotation import pose_to_matrix
 from .camera import CAMERA_MODELS
 from .expert import ExpertConfig, ScriptedExpert
 from .official_layout import SceneWriter, default_calibration_pose, write_calibration
@@ -24,13 +24,13 @@ EVAL_SEED_BASE = 1_000_000  # closed-loop episodes draw layouts from here: never
 
 @dataclass(frozen=True)
 class RecordConfig:
-    out: Path = required("dataset folder to create (official layout: <out>/<split>/<scene>/cam_<serial>/...)")
+    out: Path = option("dataset folder to create (official layout: <out>/<split>/<scene>/cam_<serial>/...)")
     demos: int = option("number of demonstrations", 50)
     seed: int = option("first layout seed; demonstration i uses seed + i", 0)
     split: str = option("split folder the official loader reads ('train', 'val')", "train")
     control_hz: float = option("frame and command rate, Hz (one action per frame)", 10.0)
-    sim: SimConfig = field(default_factory=SimConfig)
-    expert: ExpertConfig = field(default_factory=ExpertConfig)
+    sim: SimConfig = section("the simulated tabletop", SimConfig, group="simulation")
+    expert: ExpertConfig = section("the scripted expert (its defaults)", ExpertConfig, cli=False)
 
     def __post_init__(self) -> None:
         if self.demos < 1 or self.control_hz <= 0:

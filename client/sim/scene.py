@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..options import option
+from ...protocol.options import option
 from .geometry import Box, Colour, rot_z
 
 TABLE_COLOUR: Colour = (0.72, 0.62, 0.48)

@@ -21,11 +21,17 @@ class ServeProcess:
     """rise-serve on free loopback ports (HTTP and Zenoh), its output in `log`; a context manager."""
 
     def __init__(
-        self, ckpt: Path | None, log: Path, key_prefix: str | None = "rise/sim-demo", extra: tuple[str, ...] = ()
+        self,
+        ckpt: Path | None,
+        log: Path,
+        key_prefix: str | None = "rise/sim-demo",
+        extra: tuple[str, ...] = (),
+        nice: int = 0,
     ):
         self.http_port, self.zenoh_port = free_port(), free_port()
         self.key_prefix, self.log = key_prefix, log
         self.args = [
+            *(["nice", "-n", str(nice)] if nice else []),
             sys.executable,
             "-m",
             "rise_serve.server.cli",

@@ -8,14 +8,14 @@ moves rigidly with the TCP and drops back onto the table when the fingers open.
 from __future__ import annotations
 
 import threading
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
+from ...protocol.frames import RGBD
+from ...protocol.options import option, section
+from ...protocol.rotation import pose_to_matrix
 from ..arm import SimulatedArm
-from ..frames import RGBD
-from ..options import option
-from ..rotation import pose_to_matrix
 from .camera import CAMERA_MODELS, DepthNoise, VirtualCamera
 from .geometry import Box, look_at, rot_z, wrap_quarter_turn, yaw_of
 from .scene import READY_POSITION, READY_ROTATION, Block, GripperGeometry, TaskConfig, sample_blocks, static_boxes
@@ -30,9 +30,9 @@ class SimConfig:
     camera_target: tuple[float, float, float] = option("point the camera looks at (base frame)", (0.5, 0.0, 0.16))
     open_width: float = option("gripper opening when open, metres", 0.08)
     arm_speed: float = option("arm translation speed limit, metres per second", 0.5)
-    noise: DepthNoise = field(default_factory=DepthNoise)
-    task: TaskConfig = field(default_factory=TaskConfig)
-    gripper: GripperGeometry = field(default_factory=GripperGeometry)
+    noise: DepthNoise = section("the virtual camera's depth noise and holes", DepthNoise, group="depth noise")
+    task: TaskConfig = section("block placement, grasp tolerances, success", TaskConfig, group="task")
+    gripper: GripperGeometry = section("the two-finger gripper", GripperGeometry, group="gripper")
 
     def __post_init__(self) -> None:
         if self.camera not in CAMERA_MODELS:

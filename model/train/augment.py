@@ -17,23 +17,35 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ...client.options import option
+from ...protocol.options import option
 
 Range3 = tuple[float, float, float]
 
 
 @dataclass(frozen=True)
 class AugmentConfig:
-    spatial: bool = option("random rotation + translation of cloud and actions (official --aug)", True)
-    trans_min: Range3 = option("translation minimum per axis, metres", (-0.2, -0.2, -0.2))
-    trans_max: Range3 = option("translation maximum per axis, metres", (0.2, 0.2, 0.2))
-    rot_min_deg: Range3 = option("rotation minimum per axis, degrees", (-30.0, -30.0, -30.0))
-    rot_max_deg: Range3 = option("rotation maximum per axis, degrees", (30.0, 30.0, 30.0))
-    jitter: bool = option("colour jitter (official --aug_jitter)", True)
-    jitter_params: tuple[float, float, float, float] = option(
-        "ColorJitter brightness, contrast, saturation, hue", (0.4, 0.4, 0.2, 0.1)
+    spatial: bool = option(
+        "random rotation + translation of cloud and actions (official --aug)",
+        True,
+        flag="--no-augment-spatial",
+        off="no random rotation + translation of cloud and actions (official --aug off)",
     )
-    jitter_prob: float = option("probability that a sample is colour-jittered", 0.2)
+    trans_min: Range3 = option("translation minimum per axis, metres", (-0.2, -0.2, -0.2), flag="--augment-trans-min")
+    trans_max: Range3 = option("translation maximum per axis, metres", (0.2, 0.2, 0.2), flag="--augment-trans-max")
+    rot_min_deg: Range3 = option(
+        "rotation minimum per axis, degrees", (-30.0, -30.0, -30.0), flag="--augment-rot-min-deg"
+    )
+    rot_max_deg: Range3 = option("rotation maximum per axis, degrees", (30.0, 30.0, 30.0), flag="--augment-rot-max-deg")
+    jitter: bool = option(
+        "colour jitter (official --aug_jitter)",
+        True,
+        flag="--no-augment-jitter",
+        off="no colour jitter (official --aug_jitter off)",
+    )
+    jitter_params: tuple[float, float, float, float] = option(
+        "ColorJitter brightness, contrast, saturation, hue", (0.4, 0.4, 0.2, 0.1), flag="--augment-jitter-params"
+    )
+    jitter_prob: float = option("probability that a sample is colour-jittered", 0.2, flag="--augment-jitter-prob")
 
     def __post_init__(self) -> None:
         for lo, hi in ((self.trans_min, self.trans_max), (self.rot_min_deg, self.rot_max_deg)):

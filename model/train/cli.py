@@ -3,13 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
 
-from ...client.options import add_options, from_options
-from ..checkpoint import CheckpointError
+from ...protocol.arguments import add_options, build_config
+from ...protocol.command_line import EXIT_USAGE, add_log_level, configure_logging
 from .config import MODEL_SIZES, TrainConfig
-from .dataset import DatasetError
 
 DESCRIPTION = """\
 Train a RISE policy without MinkowskiEngine, from the data you already have: the official
@@ -47,15 +45,18 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     add_options(parser, TrainConfig)
-    parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    add_log_level(parser)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)-7s %(name)s: %(message)s")
+    configure_logging(args.log_level)
+    from ..checkpoint import CheckpointError  # torch loads after the arguments are checked: --help stays fast
+    from .dataset import DatasetError
+
     try:
-        config = from_options(TrainConfig, args)
+        config = build_config(TrainConfig, args)
         from .trainer import Trainer
 
         trainer = Trainer(config)
@@ -67,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
         result = trainer.train()
     except (DatasetError, CheckpointError, FileNotFoundError, ValueError, RuntimeError) as exc:
         print(f"rise-train: error: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     except KeyboardInterrupt:
         return 130
     print(f"final loss {result.final_loss:.5f} after {result.steps} steps -> {result.checkpoint}")

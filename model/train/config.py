@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
-from ...client.options import option, required
+from ...protocol.options import option, section
 from ..config import ProcessingConfig, RiseConfig, processing_preset
 from .augment import AugmentConfig
 
@@ -50,16 +50,16 @@ def model_size(name: str) -> RiseConfig:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    data: Path = required("dataset root in the official layout (<data>/<split>/<scene>/cam_<serial>/..., <data>/calib)")
-    ckpt_dir: Path = required("where checkpoints, rise-config.json and the training state go")
+    data: Path = option("dataset root in the official layout (<data>/<split>/<scene>/cam_<serial>/..., <data>/calib)")
+    ckpt_dir: Path = option("where checkpoints, rise-config.json and the training state go")
     split: str = option("split folder under the dataset root", "train")
-    cameras: tuple[str, ...] | None = option("camera serials to train on (default: every global camera)", None)
+    cameras: tuple[str, ...] | None = option("camera serials to train on (none: every global camera)", None)
     size: str = option(f"architecture, one of {sorted(MODEL_SIZES)}", "official")
     num_action: int = option("action chunk length (official 20)", 20)
     preset: str = option("normalisation and workspace constants: 'official' or 'legacy-2024'", "official")
-    voxel_size: float | None = option("voxel edge in metres (default: the preset's 0.005)", None)
+    voxel_size: float | None = option("voxel edge in metres (none: the preset's 0.005)", None)
     workspace_min: tuple[float, float, float] | None = option(
-        "camera-frame crop minimum in metres (default: the preset's; set it to your scene as the official README says)",
+        "camera-frame crop minimum in metres (none: the preset's; set it to your scene as the official README says)",
         None,
     )
     workspace_max: tuple[float, float, float] | None = option("camera-frame crop maximum in metres", None)
@@ -79,7 +79,7 @@ class TrainConfig:
     resume: bool = option("continue from the training state in ckpt_dir (same settings)", False)
     progress: bool = option("progress bars", True)
     cache_frames: bool = option("keep preprocessed frames in the rise-serve cache for the next run", True)
-    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    augment: AugmentConfig = section("the official augmentations", AugmentConfig, group="augmentation")
 
     def __post_init__(self) -> None:
         model_size(self.size)

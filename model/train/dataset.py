@@ -22,13 +22,13 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageStat
 
-from ...client.calibration import (
+from ...protocol.calibration import (
     OFFICIAL_INHAND_CAMERA_SERIAL,
     load_object_npy,
     load_official_calibration,
     tcp_pose_matrix,
 )
-from ...client.frames import RGBD, Intrinsics
+from ...protocol.frames import RGBD, Intrinsics
 from ..config import ProcessingConfig
 from ..preprocess import prepare_frame
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ...client.rotation import matrix_to_rot6d
+from ...protocol.rotation import matrix_to_rot6d
 from ..config import ProcessingConfig
 from ..postprocess import normalize_actions
 from ..preprocess import Cloud

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ...protocol.defaults import cache_root
 from ..batching import collate
 from ..checkpoint import load_strict, read_state_dict, save_checkpoint, write_sidecar
 from ..policy import RISE
@@ -30,8 +31,6 @@ log = logging.getLogger(__name__)
 
 
 def frames_cache_dir() -> Path:
-    from ...export.cache import cache_root
-
     return cache_root() / "train-frames"
 
 
@@ -174,6 +173,7 @@ class Trainer:
         except KeyboardInterrupt:
             bar.close()
             self._save("policy_interrupted.ckpt")
+            self._write_sidecar(status="interrupted", wall_s=time.monotonic() - start)
             log.warning("interrupted at step %d: saved; continue with --resume", self.position.step)
             raise
         bar.close()

@@ -9,6 +9,7 @@ that says what to fix.
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import asdict, dataclass, field
 from enum import Enum
 from typing import Any
@@ -95,6 +96,11 @@ class ServerTimings:
     encode: float = 0.0
     batch_size: int = 1
 
+    @property
+    def compute_ms(self) -> float:
+        """How long the server worked on the request: every stage but the queue wait."""
+        return self.decode + self.preprocess + self.encoder + self.transformer + self.diffusion + self.encode
+
 
 @dataclass(frozen=True)
 class ActionChunk:
@@ -171,10 +177,15 @@ def unpack_array(value: Any, name: str) -> np.ndarray:
 
 
 def encode_request(request: InferRequest, color_encoding: str = "raw", depth_encoding: str = "raw") -> bytes:
+    return _pack_with_views(request_message(request, color_encoding, depth_encoding))
+
+
+def request_message(request: InferRequest, color_encoding: str = "raw", depth_encoding: str = "raw") -> dict[str, Any]:
+    """The request as a msgpack-ready map; raw image data are views of the frame's arrays."""
     frame = request.frame
     if color_encoding not in COLOR_ENCODINGS or depth_encoding not in DEPTH_ENCODINGS:
         raise ValueError(f"colour encodings: {COLOR_ENCODINGS}; depth encodings: {DEPTH_ENCODINGS}")
-    message = {
+    return {
         "v": PROTOCOL_VERSION,
         "type": "infer",
         "request_id": request.request_id,
@@ -188,16 +199,43 @@ def encode_request(request: InferRequest, color_encoding: str = "raw", depth_enc
         "noise": None if request.noise is None else pack_array(np.asarray(request.noise, dtype=np.float32)),
         "deadline_ms": request.deadline_ms,
     }
-    return msgpack.packb(message, use_bin_type=True)
 
 
 def _image_field(array: np.ndarray, encoding: str) -> dict[str, Any]:
-    return {
-        "encoding": encoding,
-        "dtype": array.dtype.str,
-        "shape": list(array.shape),
-        "data": encode_image(array, encoding),
-    }
+    # raw images travel as views of the arrays: their bytes are copied once, into the message
+    data = np.ascontiguousarray(array).data.cast("B") if encoding == "raw" else encode_image(array, encoding)
+    return {"encoding": encoding, "dtype": array.dtype.str, "shape": list(array.shape), "data": data}
+
+
+def _pack_with_views(message: dict[str, Any]) -> bytes:
+    """Exactly msgpack.packb(message, use_bin_type=True), with one copy of the image bytes instead of three.
+
+    Copying each image to bytes and packing those made fresh multi-MiB buffers per request
+    and page-faulted them in (~2700 faults, 13-26 ms here), all under the GIL: the robot's
+    control loop waited for it. Here only the small fields go through msgpack; the image
+    bytes are joined in once, into memory the allocator reuses from the previous request.
+    """
+    packer = msgpack.Packer(use_bin_type=True)
+    parts: list[bytes | memoryview] = []
+
+    def pack(value: Any) -> None:
+        if isinstance(value, dict):
+            parts.append(packer.pack_map_header(len(value)))
+            for key, item in value.items():
+                parts.append(packer.pack(key))
+                pack(item)
+        elif isinstance(value, bytes | memoryview) and len(value) >= 1 << 16:
+            parts.append(_bin_header(len(value)))
+            parts.append(value)
+        else:
+            parts.append(packer.pack(value))
+
+    pack(message)
+    return b"".join(parts)
+
+
+def _bin_header(size: int) -> bytes:
+    return b"\xc6" + struct.pack(">I", size)  # msgpack bin 32: only values of 64 KiB and more come here
 
 
 def _unpack_map(payload: bytes) -> dict[str, Any]:
@@ -221,10 +259,8 @@ def _short_str(value: Any) -> str | None:
     return value if isinstance(value, str) and len(value) <= MAX_ID_LENGTH else None
 
 
-def _require_str(message: dict[str, Any], key: str, limit: int = MAX_ID_LENGTH, optional: bool = False) -> str | None:
+def _require_str(message: dict[str, Any], key: str, limit: int = MAX_ID_LENGTH) -> str:
     value = message.get(key)
-    if value is None and optional:
-        return None
     if not isinstance(value, str) or not value or len(value) > limit:
         raise ProtocolError(ErrorCode.BAD_REQUEST, f"{key} must be a non-empty string of at most {limit} characters")
     return value
@@ -245,7 +281,8 @@ def _decode_image(message: dict[str, Any], key: str, encodings: tuple[str, ...],
     value = message.get(key)
     if not isinstance(value, dict):
         raise ProtocolError(ErrorCode.BAD_REQUEST, f"{key} must be an image map (encoding, dtype, shape, data)")
-    encoding, shape = value.get("encoding"), value.get("shape")
+    encoding = value.get("encoding")
+    shape: Any = value.get("shape")  # checked below before it is used
     if encoding not in encodings:
         raise ProtocolError(ErrorCode.BAD_REQUEST, f"{key}.encoding must be one of {encodings}, got {encoding!r}")
     if value.get("dtype") != np.dtype(dtype).str:
@@ -281,7 +318,7 @@ def decode_request(payload: bytes) -> InferRequest:
         values = {name: _finite_number(v, f"intrinsics.{name}") for name, v in zip(names, intrinsics, strict=True)}
         color = _decode_image(message, "color", COLOR_ENCODINGS, "uint8", 3)
         depth = _decode_image(message, "depth", DEPTH_ENCODINGS, "<u2", 2)
-        depth_scale = _finite(message, "depth_scale")
+        depth_scale = _finite_number(message.get("depth_scale"), "depth_scale")
         if not 0 < depth_scale <= 1:
             raise ProtocolError(
                 ErrorCode.BAD_REQUEST, f"depth_scale is metres per depth unit, in (0, 1]; got {depth_scale}"
@@ -292,7 +329,7 @@ def decode_request(payload: bytes) -> InferRequest:
                 depth=depth,
                 intrinsics=Intrinsics(**values),
                 depth_scale=depth_scale,
-                capture_time=_finite(message, "capture_time"),
+                capture_time=_finite_number(message.get("capture_time"), "capture_time"),
             )
         except ValueError as exc:
             raise ProtocolError(ErrorCode.BAD_REQUEST, str(exc)) from None
