@@ -7,6 +7,7 @@ left of near surfaces (stereo occlusion) and a few isolated dropouts.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -99,7 +100,7 @@ class VirtualCamera:
         rows, cols = np.mgrid[v0 : v1 + 1, u0 : u1 + 1]
         return (rows * m.width + cols).reshape(-1)
 
-    def render_clean(self, boxes: list[Box], static: list[Box] = ()) -> tuple[np.ndarray, np.ndarray]:
+    def render_clean(self, boxes: list[Box], static: Sequence[Box] = ()) -> tuple[np.ndarray, np.ndarray]:
         """Noise-free z-depth [H, W] float32 (inf = nothing hit) and colour [H, W, 3] float32 in [0, 255].
 
         `static` boxes (table, floor) are rendered once and reused: they cover every pixel
@@ -114,7 +115,7 @@ class VirtualCamera:
         m = self.model
         return depth.reshape(m.height, m.width), colour.reshape(m.height, m.width, 3)
 
-    def _cast(self, boxes: list[Box], depth: np.ndarray, colour: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _cast(self, boxes: Sequence[Box], depth: np.ndarray, colour: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Z-buffer `boxes` into flat depth [H*W] and colour [H*W, 3] buffers."""
         for box in boxes:
             index = self._candidate_pixels(box)
@@ -131,7 +132,7 @@ class VirtualCamera:
         return depth, colour
 
     def render(
-        self, boxes: list[Box], rng: np.random.Generator, capture_time: float = 0.0, static: list[Box] = ()
+        self, boxes: list[Box], rng: np.random.Generator, capture_time: float = 0.0, static: Sequence[Box] = ()
     ) -> RGBD:
         """A noisy frame: uint8 colour and uint16 depth registered to it (0 = no measurement)."""
         depth, colour = self.render_clean(boxes, static)

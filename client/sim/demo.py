@@ -132,16 +132,17 @@ def run_cell(
     transport: str,
     n: int,
 ) -> Cell:
-    timing = {"request_horizon_s": config.request_horizon_s} if config.request_horizon_s is not None else {}
-    safety = ClientConfig().safety
+    defaults = ClientConfig()
+    horizon = config.request_horizon_s if config.request_horizon_s is not None else defaults.request_horizon_s
+    safety = defaults.safety
     if config.max_action_age_s is not None:
         safety = replace(safety, max_action_age_s=config.max_action_age_s)
     client_config = ClientConfig(
-        **timing,
+        request_horizon_s=horizon,
         safety=safety,
         transport=transport,
         endpoint=server.zenoh_endpoint if transport == "zenoh" else server.url,
-        key_prefix=server.key_prefix,
+        key_prefix=server.key_prefix or KEY_PREFIX,
         calibration=calibration,
         ensemble=mode,
         robot_id=f"sim-{mode}-{int(latency_ms)}ms-{transport}",

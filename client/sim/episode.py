@@ -16,20 +16,20 @@ import numpy as np
 from ..actions import Command
 from ..rise_client import RiseClient
 from .geometry import yaw_of
-from .world import SimConfig, Tabletop
+from .world import SimArm, SimConfig, Tabletop
 
 
 class ArmSlot:
     """The arm RiseClient drives, re-pointed at each episode's fresh simulated arm."""
 
     def __init__(self) -> None:
-        self.arm = None
+        self.arm: SimArm | None = None
 
     def send(self, command: Command) -> None:
         if self.arm is not None:
             self.arm.send(command)
 
-    def current_pose(self):
+    def current_pose(self) -> tuple[np.ndarray, np.ndarray] | None:
         return None if self.arm is None else self.arm.current_pose()
 
 
@@ -75,7 +75,8 @@ def run_episode(
     period = 1.0 / control_hz
     start = clock()
     next_tick = start
-    path, round_trips = [], []
+    path: list[np.ndarray] = []
+    round_trips: list[float] = []
     ticks = holds = late = 0
     try:
         while True:

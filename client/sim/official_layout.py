@@ -60,9 +60,11 @@ def write_calibration(
         serial: invert_rigid(base_from_camera) @ marker_in_base,
         OFFICIAL_INHAND_CAMERA_SERIAL: invert_rigid(inhand_in_base) @ marker_in_base,
     }
-    np.save(folder / "extrinsics.npy", extrinsics, allow_pickle=True)
+    np.save(folder / "extrinsics.npy", np.array(extrinsics, dtype=object), allow_pickle=True)  # the official 0-d dict
     np.save(folder / "tcp.npy", tcp_vector(calibration_tcp[:3, 3], calibration_tcp[:3, :3]))
-    np.save(folder / "intrinsics.npy", {serial: intrinsics_matrix(intrinsics)}, allow_pickle=True)
+    np.save(
+        folder / "intrinsics.npy", np.array({serial: intrinsics_matrix(intrinsics)}, dtype=object), allow_pickle=True
+    )
 
 
 def tcp_vector(position: np.ndarray, rotation: np.ndarray) -> np.ndarray:

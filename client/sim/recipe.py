@@ -2,7 +2,8 @@
 
 The architecture is the `demo` size; the crop box is the part of the camera's view that the
 task happens in (the official README: set WORKSPACE to your scene); everything else is the
-official recipe except the schedule, shortened to fit a 2-core CPU.
+official recipe except the schedule, shortened to fit a 2-core CPU shared with other work
+(560 steps; the shipped model is exactly this run on 100 demonstrations).
 """
 
 from __future__ import annotations
@@ -12,10 +13,10 @@ DEMO_TRAIN_ARGS: tuple[str, ...] = (
     "--workspace-min", "-0.35", "-0.15", "0.3",
     "--workspace-max", "0.35", "0.155", "1.0",
     "--batch-size", "32",
-    "--epochs", "40",
+    "--epochs", "4",
     "--lr", "1e-3",
-    "--warmup-steps", "200",
-    "--save-epochs", "10",
+    "--warmup-steps", "50",
+    "--save-epochs", "1",
     "--no-augment-spatial",
     "--seed", "0",
 )  # fmt: skip

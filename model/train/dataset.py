@@ -188,7 +188,7 @@ class DemoDataset:
         return digest.hexdigest()[:20]
 
     def _write_cache(self, path: Path) -> None:
-        flat = [f for frames in self.frames for f in frames]
+        flat = [f for frames in self.frames for f in frames if f is not None]  # all loaded by now
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(path.name + ".tmp.npz")
         np.savez(
