@@ -14,7 +14,7 @@ from pathlib import Path
 
 from ..model.checkpoint import sidecar_path
 from ..protocol.defaults import cache_root
-from .bundle import BUNDLE_FORMAT_VERSION, Bundle, BundleError, is_bundle, load_bundle, sha256_file
+from .bundle import BUNDLE_FORMAT_VERSION, GRAPH_REVISION, Bundle, BundleError, is_bundle, load_bundle, sha256_file
 from .exporter import ExportSettings, export_bundle
 
 log = logging.getLogger(__name__)
@@ -25,6 +25,7 @@ def cache_key(checkpoint_sha256: str, settings: ExportSettings, sidecar_sha256: 
     described = json.dumps(
         {
             "format": BUNDLE_FORMAT_VERSION,
+            "graphs": GRAPH_REVISION,
             **asdict(settings),
             **({"sidecar": sidecar_sha256} if sidecar_sha256 else {}),
         },

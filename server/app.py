@@ -1,18 +1,18 @@
-"""Assembles a running server: bundle -> pipeline -> engine -> service -> HTTP and Zenoh."""
+"""Assembles a running server: bundle -> pipeline -> engine -> service -> front-ends.
+
+The front-ends (HTTP, Zenoh, openpi's WebSocket: server/frontends/) claim their addresses
+before the model loads (rise-serve's main); they serve from start(), are told when the model
+is ready, and on a stop signal the server drains: every front-end
+withdraws its readiness, the engine refuses new work and finishes what it admitted, then the
+front-ends close.
+"""
 
 from __future__ import annotations
 
-import importlib.util
 import logging
 import signal
-import socket
 import threading
-from collections.abc import Callable
 from pathlib import Path
-from types import FrameType
-from typing import TYPE_CHECKING
-
-import uvicorn
 
 from ..export.backends import create_pipeline
 from ..export.cache import cache_root, resolve_bundle
@@ -22,23 +22,19 @@ from ..export.parity import synthetic_scene
 from .config import ServeConfig
 from .demo import demo_checkpoint, trained_demo_checkpoint
 from .engine import Engine
-from .http_app import create_app
-from .listeners import Listeners
+from .frontends import FrontEnd, close_frontends
 from .metadata import build_metadata
 from .metrics import ServerMetrics
 from .service import InferenceService
-
-if TYPE_CHECKING:  # start() imports it, only when Zenoh is served
-    from .zenoh_server import ZenohServer
 
 log = logging.getLogger("rise_serve.server")
 
 
 class RiseServer:
-    """The model behind `listeners`, which the caller opened first (server/listeners.py) and this closes."""
+    """The model behind `frontends`, which the caller opened first (frontends.open_frontends) and this stops."""
 
-    def __init__(self, config: ServeConfig, listeners: Listeners):
-        self.config, self.listeners = config, listeners
+    def __init__(self, config: ServeConfig, frontends: list[FrontEnd]):
+        self.config, self.frontends = config, frontends
         require_device(config.runtime.device)  # before a first-start export, which takes a while
         untrained = config.ckpt is None and config.untrained_demo
         if config.ckpt is not None:
@@ -66,34 +62,27 @@ class RiseServer:
         self.service = InferenceService(self.engine, metadata, self.metrics, config.token, config.max_payload_bytes)
         self.ready = threading.Event()
         self.stopping = threading.Event()
-        self.zenoh_server: ZenohServer | None = None
+        self._readiness = threading.Lock()  # warm-up's "ready" and a drain's "not ready" do not interleave
 
     # ------------------------------------------------------------ lifecycle
     def start(self) -> None:
+        """Start the engine and serve on every front-end, then warm up."""
         self.engine.start()
-        if self.listeners.zenoh is not None:
-            from .zenoh_server import ZenohServer
-
-            c = self.config
-            self.zenoh_server = ZenohServer(self.service, self.listeners.zenoh, c.prefix)
-            log.info(
-                "zenoh %s mode on %s, keys %s/{infer,metadata}, replica %s",
-                c.zenoh_mode,
-                ", ".join(c.zenoh_listen or c.zenoh_connect),
-                c.prefix,
-                self.zenoh_server.replica_id,
-            )
+        for frontend in self.frontends:
+            frontend.start(self.service)
+        log.info("front-ends: %s", ", ".join(f.name for f in self.frontends))
         threading.Thread(target=self._warm_up, name="rise-warmup", daemon=True).start()
 
     def _warm_up(self) -> None:
         scenes = [synthetic_scene(seed) for seed in range(min(2, self.config.engine.max_batch))]
         self.engine.warm_up(scenes)
-        if self.stopping.is_set():
-            return
-        self.ready.set()
-        self.metrics.ready.set(1)
-        if self.zenoh_server is not None:
-            self.zenoh_server.set_ready(True)
+        with self._readiness:
+            if self.stopping.is_set():
+                return
+            self.ready.set()
+            self.metrics.ready.set(1)
+            for frontend in self.frontends:
+                frontend.set_ready(True)
         log.info(
             "ready: model %s (%s), max batch %d",
             self.service.metadata.model_name,
@@ -102,74 +91,33 @@ class RiseServer:
         )
 
     def begin_drain(self) -> None:
-        """Stop being ready: withdraw liveliness and refuse new work; admitted work finishes."""
-        if self.stopping.is_set():
-            return
-        self.stopping.set()
-        self.ready.clear()
-        self.metrics.ready.set(0)
-        if self.zenoh_server is not None:
-            self.zenoh_server.set_ready(False)
+        """Stop being ready: every front-end withdraws its readiness, the engine refuses new work."""
+        with self._readiness:
+            if self.stopping.is_set():
+                return
+            self.stopping.set()
+            self.ready.clear()
+            self.metrics.ready.set(0)
+            for frontend in self.frontends:
+                frontend.set_ready(False)
         self.engine.stop_accepting()
         log.info("draining: finishing %d admitted request(s)", self.engine.pending)
 
     def stop(self) -> None:
         self.begin_drain()
-        self.engine.shutdown()
-        if self.zenoh_server is not None:
-            self.zenoh_server.close()
-        self.listeners.close()
+        self.engine.shutdown()  # admitted work is answered before any front-end closes
+        frontends, self.frontends = self.frontends, []  # stopped once
+        close_frontends(frontends)
         log.info("stopped")
 
     # ------------------------------------------------------------ main loop
     def serve_forever(self) -> None:
-        self.start()
-        try:
-            if self.listeners.http is not None:
-                self._run_http(self.listeners.http)
-            else:
-                self._wait_for_signal()
-        finally:
-            self.stop()
-
-    def _wait_for_signal(self) -> None:
+        """Serve until SIGINT or SIGTERM, then drain and stop."""
         done = threading.Event()
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: done.set())
-        done.wait()
-
-    def _run_http(self, sock: socket.socket) -> None:
-        host, port = sock.getsockname()[:2]
-        app = create_app(self.service, self.ready.is_set, title=f"rise-serve: {self.service.metadata.model_name}")
-        server = _DrainingUvicorn(
-            uvicorn.Config(
-                app,
-                log_level="warning",
-                loop=_best("uvloop", "auto"),
-                http=_best("httptools", "auto"),
-                timeout_graceful_shutdown=30,
-            ),
-            on_exit=self.begin_drain,
-        )
-        log.info("http on http://%s (docs at /docs)", f"[{host}]:{port}" if ":" in host else f"{host}:{port}")
-        # uvicorn re-raises the stop signal after its own shutdown, through the handler that was
-        # installed before it started: make that one drain, so stop() still runs and exits 0.
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: self.begin_drain())
-        server.run(sockets=[sock])
-
-
-def _best(module: str, fallback: str) -> str:
-    return module if importlib.util.find_spec(module) else fallback
-
-
-class _DrainingUvicorn(uvicorn.Server):
-    """uvicorn that tells the server to drain as soon as a stop signal arrives."""
-
-    def __init__(self, config: uvicorn.Config, on_exit: Callable[[], None]):
-        super().__init__(config)
-        self._on_exit = on_exit
-
-    def handle_exit(self, sig: int, frame: FrameType | None) -> None:
-        self._on_exit()
-        super().handle_exit(sig, frame)
+        try:
+            self.start()
+            done.wait()
+        finally:
+            self.stop()

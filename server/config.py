@@ -47,6 +47,13 @@ class ServeConfig:
         "HTTP address", LOCAL_HTTP_ADDRESS, metavar="HOST:PORT", off="do not serve HTTP", group=TRANSPORTS
     )
     zenoh: bool = option("serve over Zenoh", True, off="do not serve Zenoh", group=TRANSPORTS)
+    websocket: str | None = option(
+        "serve openpi's WebSocket policy protocol here too (openpi_client.WebsocketClientPolicy connects "
+        "unmodified; docs/protocol.md)",
+        None,
+        metavar="HOST:PORT",
+        group=TRANSPORTS,
+    )
     zenoh_listen: tuple[str, ...] = option(
         "Zenoh endpoint to listen on, peer mode (repeatable; not listened on by default when --zenoh-connect is given)",
         (LOCAL_ZENOH_ENDPOINT,),
@@ -81,14 +88,17 @@ class ServeConfig:
     def __post_init__(self) -> None:
         if self.ckpt is not None and self.untrained_demo:
             raise ValueError("--untrained-demo replaces --ckpt: pass one of them")
-        if self.http is not None:
-            parse_host_port(self.http, "--http")
+        addresses = {
+            flag: parse_host_port(a, flag) for flag, a in (("--http", self.http), ("--websocket", self.websocket)) if a
+        }
+        if len(addresses) == 2 and addresses["--http"][1] == addresses["--websocket"][1] != 0:
+            raise ValueError("--http and --websocket need a port each (openpi's clients connect to their own)")
         for endpoint in self.zenoh_listen:
             check_zenoh_endpoint(endpoint, "--zenoh-listen")
         for endpoint in self.zenoh_connect:
             check_zenoh_endpoint(endpoint, "--zenoh-connect")
-        if not self.zenoh and self.http is None:
-            raise ValueError("nothing to serve on: enable HTTP or Zenoh")
+        if not self.zenoh and not addresses:
+            raise ValueError("nothing to serve on: enable HTTP, Zenoh or the WebSocket")
         if self.zenoh and not (self.zenoh_listen or self.zenoh_connect or self.zenoh_config):
             raise ValueError("Zenoh needs a listen or connect endpoint (or a config file)")
         if not 0 < self.max_payload_mb <= 1024:

@@ -9,7 +9,7 @@ from rise_serve.client.config import ClientConfig
 from rise_serve.client.policy_client import PolicyClient
 from rise_serve.client.sim.demo import DemoConfig, demo_calibration, run_cell
 from rise_serve.client.sim.server_process import ServeProcess
-from rise_serve.client.transport import HttpTransport
+from rise_serve.protocol.transport import HttpTransport
 
 
 @pytest.fixture(scope="module")

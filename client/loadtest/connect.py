@@ -18,9 +18,9 @@ from typing import Any
 
 from ...protocol.defaults import LOCAL_ZENOH_ENDPOINT
 from ...protocol.keys import DISCOVERY_KEY, metadata_key
+from ...protocol.transport import HttpTransport, Transport, TransportError, ZenohTransport
+from ...protocol.transport.discovery import discover
 from ...protocol.wire import ErrorCode, ModelMetadata, ProtocolError, decode_metadata
-from ..discovery import discover
-from ..transport import HttpTransport, Transport, TransportError, ZenohTransport
 from .config import LoadConfig
 
 

@@ -21,7 +21,8 @@ from ...protocol.calibration import Calibration, load_official_calibration
 from ...protocol.options import option, section
 from ..config import ClientConfig
 from ..ensemble import available_modes
-from ..rise_client import RiseClient, make_transport
+from ..rise_client import RiseClient
+from ..transports import make_transport
 from .camera import CAMERA_MODELS
 from .episode import ArmSlot, EpisodeResult, run_episode
 from .latency import DelayedTransport

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 
-from ..transport import Transport
+from ...protocol.transport import Transport
 
 
 class DelayedTransport:
