@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -17,7 +18,9 @@ from ..model.encoder import Sparse3DEncoder, require_tokens
 from ..model.inference import BatchOutput, Stopwatch, batch_output, check_noise, prepare_checked
 from ..model.preprocess import Cloud, make_preprocessor
 from ..protocol.frames import RGBD
+from . import ort_cache
 from .bundle import DIFFUSION_FILES, ENCODER_FILE, GRAPH_REVISION, TRANSFORMER_FILE, Bundle, BundleError
+from .cache import cache_root
 from .runtime_options import RuntimeOptions
 
 log = logging.getLogger(__name__)
@@ -33,7 +36,8 @@ def _session(path, options: RuntimeOptions):
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     # Two sessions and torch's pool share the cores; a spinning pool steals them from the next stage.
     so.add_session_config_entry("session.intra_op.allow_spinning", "1" if options.spin else "0")
-    return ort.InferenceSession(str(path), so, providers=options.ort_providers())
+    # a restart loads the graph ONNX Runtime optimised the first time (the same graph, much faster)
+    return ort_cache.session(Path(path), so, options.ort_providers(), cache_root() / "ort-optimised")
 
 
 class OnnxPipeline:

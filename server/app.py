@@ -1,10 +1,16 @@
-"""Assembles a running server: bundle -> pipeline -> engine -> service -> front-ends.
+"""Assembles a running server: front-ends first, then bundle -> pipeline -> engine, warmed up.
 
-The front-ends (HTTP, Zenoh, openpi's WebSocket: server/frontends/) claim their addresses
-before the model loads (rise-serve's main); they serve from start(), are told when the model
-is ready, and on a stop signal the server drains: every front-end
-withdraws its readiness, the engine refuses new work and finishes what it admitted, then the
-front-ends close.
+rise-serve's main claims every front-end's address before anything loads
+(frontends.open_frontends: a busy or foreign address is one line and exit 2 within a second).
+This serves on them at once while the model loads in the background, so from the first second
+a client gets an answer: /healthz alive, /readyz 503 "starting", and every request (HTTP or
+Zenoh) a structured `overloaded` error with a retry hint, never a refused connection or an empty
+Zenoh reply. Readiness (the liveliness token, /readyz 200, openpi's WebSocket listening) follows
+once the model is warmed up.
+
+A stop signal drains: every front-end withdraws its readiness, new requests are answered
+`overloaded` while the listeners stay open, admitted ones finish, --drain-grace-s passes; then
+the front-ends close and the process exits. A second signal stops at once.
 """
 
 from __future__ import annotations
@@ -12,22 +18,23 @@ from __future__ import annotations
 import logging
 import signal
 import threading
+import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from ..export.backends import create_pipeline
 from ..export.cache import cache_root, resolve_bundle
-from ..export.devices import require_device
-from ..export.exporter import ExportSettings
-from ..export.parity import synthetic_scene
+from ..export.settings import ExportSettings
 from .config import ServeConfig
-from .demo import demo_checkpoint, trained_demo_checkpoint
-from .engine import Engine
 from .frontends import FrontEnd, close_frontends
 from .metadata import build_metadata
 from .metrics import ServerMetrics
 from .service import InferenceService
 
+if TYPE_CHECKING:  # imported while loading: torch and the pipeline import behind the front-ends
+    from .engine import Engine
+
 log = logging.getLogger("rise_serve.server")
+DRAIN_TIMEOUT_S = 30
 
 
 class RiseServer:
@@ -35,47 +42,85 @@ class RiseServer:
 
     def __init__(self, config: ServeConfig, frontends: list[FrontEnd]):
         self.config, self.frontends = config, frontends
-        require_device(config.runtime.device)  # before a first-start export, which takes a while
-        untrained = config.ckpt is None and config.untrained_demo
-        if config.ckpt is not None:
-            source = config.ckpt
+        self.metrics = ServerMetrics.create(config.engine.max_batch)
+        self.service = InferenceService(self.metrics, config.token, config.max_payload_bytes, config.max_frame_pixels)
+        self.engine: Engine | None = None
+        self.ready = threading.Event()
+        self.stopping = threading.Event()
+        self.load_error: BaseException | None = None  # why loading failed; serve_forever re-raises it
+        self._readiness = threading.Lock()  # warm-up's "ready" and a drain's "not ready" do not interleave
+        self._stop = threading.Event()  # a stop signal, or a failed load
+        self._hurry = threading.Event()  # a second stop signal: skip the rest of the drain
+        self._drain_began = 0.0
+
+    # ------------------------------------------------------------ lifecycle
+    def state(self) -> str:
+        if self.stopping.is_set():
+            return "draining"
+        return "ready" if self.ready.is_set() else "starting"
+
+    def start(self) -> None:
+        """Serve on every front-end (answering 'starting'), then load the model in the background."""
+        for frontend in self.frontends:
+            frontend.start(self.service)
+        log.info("front-ends: %s; loading the model", ", ".join(f.name for f in self.frontends))
+        threading.Thread(target=self._load, name="rise-load-model", daemon=True).start()
+
+    def _load(self) -> None:
+        try:
+            self._load_and_warm_up()
+        except BaseException as exc:  # reported by serve_forever, which exits with status 2
+            self.load_error = exc
+            self._stop.set()
+
+    def _load_and_warm_up(self) -> None:
+        c = self.config
+        started = time.monotonic()
+        untrained = c.ckpt is None and c.untrained_demo
+        from ..export.devices import require_device
+
+        require_device(c.runtime.device)  # before a first-start export (or the demo model's file), which take a while
+        # torch, onnxruntime and open3d import while the bundle's files are hashed (which frees the GIL)
+        heavy = threading.Thread(target=_import_pipeline, name="rise-import", daemon=True)
+        heavy.start()
+        if c.ckpt is not None:
+            source = c.ckpt
         elif untrained:
+            from .demo import demo_checkpoint
+
             source = demo_checkpoint(cache_root() / "demo")
         else:
+            from .demo import trained_demo_checkpoint
+
             source = trained_demo_checkpoint()
-        settings = ExportSettings(preset="legacy-2024" if config.legacy_ranges else "official")
-        self.bundle = resolve_bundle(Path(source), settings, progress=True)
+        settings = ExportSettings(preset="legacy-2024" if c.legacy_ranges else "official")
+        bundle = resolve_bundle(Path(source), settings, progress=True)
+        heavy.join()
+        from ..export.backends import create_pipeline
+        from ..export.parity import synthetic_scene
+        from .engine import Engine
+
         if untrained:
             log.warning(
                 "serving the built-in DEMO model: untrained deterministic weights, its actions are "
                 "meaningless; pass --ckpt for a real policy"
             )
-        elif config.ckpt is None:
+        elif c.ckpt is None:
             log.info(
                 "serving the built-in demo model, trained on simulated demonstrations (rise-sim pick task); "
                 "pass --ckpt for your own policy"
             )
-        self.metrics = ServerMetrics.create(config.engine.max_batch)
-        self.pipeline = create_pipeline(self.bundle, config.runtime)
-        self.engine = Engine(self.pipeline, config.engine, self.metrics)
-        metadata = build_metadata(self.bundle, config.model_name, untrained, config.max_payload_bytes)
-        self.service = InferenceService(self.engine, metadata, self.metrics, config.token, config.max_payload_bytes)
-        self.ready = threading.Event()
-        self.stopping = threading.Event()
-        self._readiness = threading.Lock()  # warm-up's "ready" and a drain's "not ready" do not interleave
-
-    # ------------------------------------------------------------ lifecycle
-    def start(self) -> None:
-        """Start the engine and serve on every front-end, then warm up."""
-        self.engine.start()
-        for frontend in self.frontends:
-            frontend.start(self.service)
-        log.info("front-ends: %s", ", ".join(f.name for f in self.frontends))
-        threading.Thread(target=self._warm_up, name="rise-warmup", daemon=True).start()
-
-    def _warm_up(self) -> None:
-        scenes = [synthetic_scene(seed) for seed in range(min(2, self.config.engine.max_batch))]
-        self.engine.warm_up(scenes)
+        resolved = time.monotonic()
+        pipeline = create_pipeline(bundle, c.runtime)
+        loaded = time.monotonic()
+        engine = Engine(pipeline, c.engine, self.metrics)
+        engine.start()
+        self.engine = engine
+        if self.stopping.is_set():
+            return
+        engine.warm_up([synthetic_scene(seed) for seed in range(min(2, c.engine.max_batch))])
+        warmed = time.monotonic()
+        self.service.attach(engine, build_metadata(bundle, c.model_name, untrained, c.max_payload_bytes))
         with self._readiness:
             if self.stopping.is_set():
                 return
@@ -84,10 +129,15 @@ class RiseServer:
             for frontend in self.frontends:
                 frontend.set_ready(True)
         log.info(
-            "ready: model %s (%s), max batch %d",
-            self.service.metadata.model_name,
-            self.bundle.model_id[:12],
-            self.config.engine.max_batch,
+            "ready: model %s (%s), max batch %d; bundle and imports %.1f s, pipeline %.1f s, warm-up %.1f s "
+            "(batch 1: %.0f ms)",
+            c.model_name,
+            bundle.model_id[:12],
+            c.engine.max_batch,
+            resolved - started,
+            loaded - resolved,
+            warmed - loaded,
+            engine.times.batch(1) * 1e3,
         )
 
     def begin_drain(self) -> None:
@@ -95,29 +145,54 @@ class RiseServer:
         with self._readiness:
             if self.stopping.is_set():
                 return
+            self._drain_began = time.monotonic()
             self.stopping.set()
             self.ready.clear()
             self.metrics.ready.set(0)
             for frontend in self.frontends:
                 frontend.set_ready(False)
-        self.engine.stop_accepting()
-        log.info("draining: finishing %d admitted request(s)", self.engine.pending)
+        if self.engine is not None:
+            self.engine.stop_accepting()
+            log.info("draining: finishing %d admitted request(s)", self.engine.pending)
+        else:
+            log.info("draining: no model loaded yet")
+
+    def wait_drained(self, timeout: float = DRAIN_TIMEOUT_S) -> None:
+        """Until admitted work is answered (at most `timeout`) and --drain-grace-s has passed, or a second signal."""
+        until = time.monotonic() + timeout
+        while self.engine is not None and not self._hurry.is_set() and time.monotonic() < until:
+            if self.engine.wait_idle(0.1):
+                break
+        self._hurry.wait(max(0.0, self._drain_began + self.config.drain_grace_s - time.monotonic()))
 
     def stop(self) -> None:
         self.begin_drain()
-        self.engine.shutdown()  # admitted work is answered before any front-end closes
+        if self.engine is not None:
+            self.engine.shutdown(0.0 if self._hurry.is_set() else DRAIN_TIMEOUT_S)
         frontends, self.frontends = self.frontends, []  # stopped once
         close_frontends(frontends)
         log.info("stopped")
 
     # ------------------------------------------------------------ main loop
     def serve_forever(self) -> None:
-        """Serve until SIGINT or SIGTERM, then drain and stop."""
-        done = threading.Event()
+        """Serve until a stop signal (then drain) or a failed model load (re-raised after stopping)."""
         for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: done.set())
+            signal.signal(sig, self._on_signal)
         try:
             self.start()
-            done.wait()
+            self._stop.wait()
         finally:
+            if self.load_error is None:
+                self.begin_drain()
+                self.wait_drained()  # the front-ends keep answering 'overloaded' meanwhile
             self.stop()
+        if self.load_error is not None:
+            raise self.load_error
+
+    def _on_signal(self, *_: object) -> None:
+        (self._hurry if self._stop.is_set() else self._stop).set()
+
+
+def _import_pipeline() -> None:
+    from ..export import backends, parity  # noqa: F401  (imported for their side: loaded modules)
+    from . import engine  # noqa: F401
