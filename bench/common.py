@@ -7,6 +7,7 @@ import statistics
 import subprocess
 from pathlib import Path
 
+from rise_serve.client.sim.server_process import ServeProcess
 from rise_serve.model import reference_data
 
 REPO = Path(__file__).resolve().parents[1]
@@ -103,8 +104,9 @@ def percentile(values: list[float], q: float) -> float:
     return ordered[min(len(ordered) - 1, round(q / 100 * (len(ordered) - 1)))]
 
 
-class Server:
-    """A rise-serve process on free loopback ports (for benchmarks); ckpt None serves the demo model.
+class Server(ServeProcess):
+    """A rise-serve process on free loopback ports (for benchmarks); ckpt None serves the untrained
+    official-size demo model (--untrained-demo), the size the benchmarks measure.
 
     nice > 0 runs it at a lower CPU priority, e.g. so that a robot-side loop on the same machine
     is measured as if the server ran elsewhere.
@@ -118,55 +120,9 @@ class Server:
         ready_timeout: float = 1800,
         nice: int = 0,
     ):
-        import socket
-        import subprocess
-        import sys
-
-        def port() -> int:
-            with socket.socket() as s:
-                s.bind(("127.0.0.1", 0))
-                return s.getsockname()[1]
-
-        self.http_port, self.zenoh_port = port(), port()
-        self.log = log
-        log.parent.mkdir(parents=True, exist_ok=True)
-        args = [
-            *(["nice", "-n", str(nice)] if nice else []),
-            sys.executable,
-            "-m",
-            "rise_serve.server.cli",
-            "--http",
-            f"127.0.0.1:{self.http_port}",
-            "--zenoh-listen",
-            f"tcp/127.0.0.1:{self.zenoh_port}",
-            "--log-level",
-            "WARNING",
-        ]
-        args += ["--ckpt", str(ckpt)] if ckpt is not None else []
-        with log.open("w") as out:  # the child keeps its own copy of the descriptor
-            self.process = subprocess.Popen([*args, *extra], stdout=out, stderr=subprocess.STDOUT)
-        self.url = f"http://127.0.0.1:{self.http_port}"
-        self.zenoh_endpoint = f"tcp/127.0.0.1:{self.zenoh_port}"
-        self._wait_ready(ready_timeout)
-
-    def _wait_ready(self, timeout: float) -> None:
-        import time
-
-        import httpx
-
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self.process.poll() is not None:
-                raise SystemExit(f"rise-serve exited with {self.process.returncode}; see {self.log}")
-            try:
-                if httpx.get(f"{self.url}/readyz", timeout=1).status_code == 200:
-                    return
-            except httpx.HTTPError:
-                pass  # not listening yet (a first start exports the model)
-            time.sleep(0.5)
-        self.process.terminate()
-        raise SystemExit(f"rise-serve was not ready after {timeout:.0f} s; see {self.log}")
-
-    def stop(self) -> None:
-        self.process.terminate()
-        self.process.wait(60)
+        demo = () if ckpt is not None else ("--untrained-demo",)
+        super().__init__(ckpt, log, key_prefix=None, extra=(*demo, "--log-level", "WARNING", *extra), nice=nice)
+        try:
+            self.start(ready_timeout)
+        except (RuntimeError, TimeoutError) as exc:
+            raise SystemExit(str(exc)) from exc

@@ -9,28 +9,27 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import os
 from dataclasses import asdict
 from pathlib import Path
 
+from ..model.checkpoint import sidecar_path
+from ..protocol.defaults import cache_root
 from .bundle import BUNDLE_FORMAT_VERSION, GRAPH_REVISION, Bundle, BundleError, is_bundle, load_bundle, sha256_file
 from .settings import ExportSettings
 
 log = logging.getLogger(__name__)
 
 
-def cache_root() -> Path:
-    """$RISE_SERVE_CACHE, else $XDG_CACHE_HOME/rise-serve, else ~/.cache/rise-serve."""
-    if os.environ.get("RISE_SERVE_CACHE"):
-        return Path(os.environ["RISE_SERVE_CACHE"])
-    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
-    return base / "rise-serve"
-
-
-def cache_key(checkpoint_sha256: str, settings: ExportSettings) -> str:
-    """The checkpoint's content hash plus everything that changes the export."""
+def cache_key(checkpoint_sha256: str, settings: ExportSettings, sidecar_sha256: str | None = None) -> str:
+    """The checkpoint's content hash plus everything that changes the export (its rise-config.json too)."""
     described = json.dumps(
-        {"format": BUNDLE_FORMAT_VERSION, "graphs": GRAPH_REVISION, **asdict(settings)}, sort_keys=True
+        {
+            "format": BUNDLE_FORMAT_VERSION,
+            "graphs": GRAPH_REVISION,
+            **asdict(settings),
+            **({"sidecar": sidecar_sha256} if sidecar_sha256 else {}),
+        },
+        sort_keys=True,
     )
     return f"{checkpoint_sha256[:16]}-{hashlib.sha256(described.encode()).hexdigest()[:12]}"
 
@@ -46,7 +45,9 @@ def resolve_bundle(
         raise FileNotFoundError(f"{path} is neither a checkpoint file nor a bundle directory")
     settings = settings or ExportSettings()
     checkpoint_sha256 = sha256_file(path)
-    target = (cache or cache_root()) / cache_key(checkpoint_sha256, settings)
+    sidecar = sidecar_path(path)
+    sidecar_sha256 = sha256_file(sidecar) if sidecar.is_file() else None
+    target = (cache or cache_root()) / cache_key(checkpoint_sha256, settings, sidecar_sha256)
     if is_bundle(target):
         try:
             bundle = load_bundle(target, expect_checkpoint_sha256=checkpoint_sha256)

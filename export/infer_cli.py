@@ -136,7 +136,7 @@ def check_noise_shape(noise: np.ndarray, path: Path | None, horizon: int, action
 def build_pipeline(config: InferConfig) -> Pipeline:
     import torch
 
-    from ..model.checkpoint import load_policy
+    from ..model.checkpoint import checkpoint_processing, load_policy
     from ..model.inference import EagerPipeline
     from .backends import create_pipeline
     from .cache import resolve_bundle
@@ -150,7 +150,8 @@ def build_pipeline(config: InferConfig) -> Pipeline:
             torch.set_num_threads(runtime.threads)
         policy = load_policy(config.ckpt, **settings.model_overrides())
         device = str(require_device(runtime.device))
-        return EagerPipeline(policy, settings.processing, device=device, preprocess=runtime.preprocess)
+        processing = checkpoint_processing(config.ckpt, settings.processing)
+        return EagerPipeline(policy, processing, device=device, preprocess=runtime.preprocess)
     runtime = replace(runtime, backend=config.engine)
     require_device(runtime.device)  # before a first-use export, which takes a while
     bundle = resolve_bundle(config.ckpt, settings, progress=True)  # a bar on a terminal, lines in a log

@@ -80,19 +80,23 @@ class RiseServer:
     def _load_and_warm_up(self) -> None:
         c = self.config
         started = time.monotonic()
-        untrained = c.ckpt is None
+        untrained = c.ckpt is None and c.untrained_demo
         from ..export.devices import require_device
 
         require_device(c.runtime.device)  # before a first-start export (or the demo model's file), which take a while
         # torch, onnxruntime and open3d import while the bundle's files are hashed (which frees the GIL)
         heavy = threading.Thread(target=_import_pipeline, name="rise-import", daemon=True)
         heavy.start()
-        if c.ckpt is None:
+        if c.ckpt is not None:
+            source = c.ckpt
+        elif untrained:
             from .demo import demo_checkpoint
 
             source = demo_checkpoint(cache_root() / "demo")
         else:
-            source = c.ckpt
+            from .demo import trained_demo_checkpoint
+
+            source = trained_demo_checkpoint()
         settings = ExportSettings(preset="legacy-2024" if c.legacy_ranges else "official")
         bundle = resolve_bundle(Path(source), settings, progress=True)
         heavy.join()
@@ -104,6 +108,11 @@ class RiseServer:
             log.warning(
                 "serving the built-in DEMO model: untrained deterministic weights, its actions are "
                 "meaningless; pass --ckpt for a real policy"
+            )
+        elif c.ckpt is None:
+            log.info(
+                "serving the built-in demo model, trained on simulated demonstrations (rise-sim pick task); "
+                "pass --ckpt for your own policy"
             )
         resolved = time.monotonic()
         pipeline = create_pipeline(bundle, c.runtime)

@@ -16,8 +16,11 @@ DESCRIPTION = """\
 Serve a RISE policy: each RGB-D frame in, a 20-step action chunk (camera frame) out.
 
 --ckpt takes an official checkpoint (exported to ONNX on first start and cached) or a bundle
-made by rise-export. Without --ckpt a built-in DEMO model with untrained weights is served,
-so the quickstart works in one command; its actions are meaningless.
+made by rise-export; a rise-config.json beside the checkpoint (rise-train writes one) gives
+its architecture and normalisation. Without --ckpt the built-in demo model is served: a
+small RISE trained on simulated demonstrations (rise-sim's pick-the-red-block task), so the
+quickstart and rise-demo work in one command. --untrained-demo serves the official-size
+architecture with untrained weights instead (for load tests; its actions are meaningless).
 
 Concurrent requests from many robots are batched dynamically (--max-batch). Admission keeps
 latency bounded: a request the server predicts it cannot answer within its deadline_ms (or
@@ -33,6 +36,7 @@ endpoints:
 
 examples:
   rise-serve                                   # demo model, HTTP {LOCAL_HTTP_ADDRESS}, Zenoh {LOCAL_ZENOH_ENDPOINT}
+  rise-serve --untrained-demo                  # official-size untrained model, for load tests
   rise-serve --ckpt policy_last.ckpt --http 0.0.0.0:8000 --zenoh-listen tcp/0.0.0.0:7447
   rise-serve --ckpt model.rise --no-http --zenoh-connect tcp/router:7447   # behind a Zenoh router
   rise-serve --ckpt model.rise --websocket 0.0.0.0:8001   # openpi clients: WebsocketClientPolicy(host, 8001)

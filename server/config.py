@@ -9,7 +9,7 @@ from pathlib import Path
 from ..export.runtime_options import RuntimeOptions
 from ..export.settings import LEGACY_RANGES_HELP
 from ..protocol.addresses import check_zenoh_endpoint, parse_host_port
-from ..protocol.defaults import DEMO_MODEL_NAME, LOCAL_HTTP_ADDRESS, LOCAL_ZENOH_ENDPOINT
+from ..protocol.defaults import DEMO_MODEL_NAME, LOCAL_HTTP_ADDRESS, LOCAL_ZENOH_ENDPOINT, UNTRAINED_DEMO_NAME
 from ..protocol.fields import MAX_IMAGE_SIDE
 from ..protocol.keys import default_prefix
 from ..protocol.options import option, section
@@ -17,9 +17,9 @@ from ..protocol.options import option, section
 TRANSPORTS = "transports"
 
 
-def model_name_for(path: Path | None) -> str:
+def model_name_for(path: Path | None, untrained_demo: bool = False) -> str:
     if path is None:
-        return DEMO_MODEL_NAME
+        return UNTRAINED_DEMO_NAME if untrained_demo else DEMO_MODEL_NAME
     stem = path.name.removesuffix(".rise") if path.is_dir() else path.stem
     return re.sub(r"[^A-Za-z0-9_-]+", "-", stem).strip("-") or "rise"
 
@@ -56,7 +56,10 @@ class EngineConfig:
 
 @dataclass(frozen=True)
 class ServeConfig:
-    ckpt: Path | None = option("checkpoint or bundle directory; none: the untrained demo model", None)
+    ckpt: Path | None = option(
+        "checkpoint or bundle directory; none: the built-in demo model (trained on rise-sim demonstrations)", None
+    )
+    untrained_demo: bool = option("without --ckpt: the official-size model with untrained weights (load tests)", False)
     http: str | None = option(
         "HTTP address", LOCAL_HTTP_ADDRESS, metavar="HOST:PORT", off="do not serve HTTP", group=TRANSPORTS
     )
@@ -125,6 +128,8 @@ class ServeConfig:
     )
 
     def __post_init__(self) -> None:
+        if self.ckpt is not None and self.untrained_demo:
+            raise ValueError("--untrained-demo replaces --ckpt: pass one of them")
         addresses = {
             flag: parse_host_port(a, flag) for flag, a in (("--http", self.http), ("--websocket", self.websocket)) if a
         }
@@ -160,7 +165,7 @@ class ServeConfig:
 
     @property
     def model_name(self) -> str:
-        return model_name_for(self.ckpt)
+        return model_name_for(self.ckpt, self.untrained_demo)
 
     @property
     def prefix(self) -> str:

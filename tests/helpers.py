@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 import httpx
+
+from rise_serve.client.sim.server_process import free_port
 
 GOLDEN_TOKEN = "s3cret-token"
 GOLDEN_PREFIX = "rise/golden"
@@ -28,12 +29,6 @@ GOLDEN_SERVER_FLAGS = (
     "--body-timeout-s", "1",
     "--debug-views",  # for the /debug page's test in test_server.py
 )  # fmt: skip
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class ServerProcess:

@@ -15,9 +15,15 @@ import pytest
 
 from rise_serve.client.loadtest import cli as load_cli
 from rise_serve.client.loadtest.config import LoadConfig, Objectives
+from rise_serve.client.sim import cli as sim_cli
+from rise_serve.client.sim import demo_cli
+from rise_serve.client.sim.demo import DemoConfig
+from rise_serve.client.sim.record import RecordConfig as SimRecordConfig
 from rise_serve.export import cli as export_cli
 from rise_serve.export import infer_cli, view_cli
 from rise_serve.export.settings import ExportSettings
+from rise_serve.model.train import cli as train_cli
+from rise_serve.model.train.config import TrainConfig
 from rise_serve.protocol.recordings import cli as record_cli
 from rise_serve.server import cli as serve_cli
 from rise_serve.server import router
@@ -31,17 +37,30 @@ CLIS = [
     ("rise-load", load_cli, [LoadConfig, Objectives], ["--frames", "f", "--transport", "zenoh"]),
     ("rise-router", router, [router.RouterConfig], []),
     ("rise-record", record_cli, [record_cli.RecordConfig], ["--out", "d", "--frames", "3"]),
+    ("rise-train", train_cli, [TrainConfig], ["--data", "d", "--ckpt-dir", "c"]),
+    ("rise-demo", demo_cli, [DemoConfig], []),
+    ("rise-sim", sim_cli, [SimRecordConfig], ["--out", "d"]),  # its `record` command (record_parser below)
 ]
 IDS = [name for name, *_ in CLIS]
 
 
+def parser_of(module) -> argparse.ArgumentParser:
+    """The parser with the flags: rise-sim's is its `record` command's."""
+    parser = module.build_parser()
+    if module is sim_cli:
+        (commands,) = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+        parser = commands.choices["record"]
+    return parser
+
+
 def leaf_fields(cls: type) -> list[tuple[dataclasses.Field, typing.Any]]:
-    """(field, type) of every option, nested config dataclasses flattened."""
+    """(field, type) of every option, nested config dataclasses flattened (unless kept off the command line)."""
     hints = typing.get_type_hints(cls)
     found = []
     for f in dataclasses.fields(cls):
         if dataclasses.is_dataclass(hints[f.name]):
-            found += leaf_fields(hints[f.name])
+            if f.metadata.get("cli", True):
+                found += leaf_fields(hints[f.name])
         elif f.metadata.get("cli", True):
             found.append((f, hints[f.name]))
     return found
@@ -77,7 +96,7 @@ def help_lines(module, monkeypatch) -> dict[str, str]:
     monkeypatch.setenv("COLUMNS", "10000")
     lines: dict[str, str] = {}
     flag = None
-    for line in module.build_parser().format_help().splitlines():
+    for line in parser_of(module).format_help().splitlines():
         words = line.split()
         if line.startswith("  --"):  # an option (the description and the examples are indented otherwise)
             flag = words[0].rstrip(",")
@@ -121,7 +140,7 @@ def test_every_field_has_a_flag_and_help_shows_its_default(name, module, configs
 @pytest.mark.parametrize(("name", "module", "configs", "required"), CLIS, ids=IDS)
 def test_no_options_give_the_dataclass_defaults(name, module, configs, required, monkeypatch):
     monkeypatch.delenv("RISE_SERVE_TOKEN", raising=False)
-    args = module.build_parser().parse_args(required)
+    args = parser_of(module).parse_args(required)
     from rise_serve.protocol.arguments import build_config
 
     for config in configs:
@@ -138,7 +157,7 @@ def test_no_options_give_the_dataclass_defaults(name, module, configs, required,
 def test_every_flag_has_help_and_shows_the_default_it_has(name, module, configs, required, monkeypatch):
     """Also the flags added by hand (--log-level, --quiet, rise-export's --ckpt/--out)."""
     monkeypatch.delenv("RISE_SERVE_TOKEN", raising=False)
-    for action in module.build_parser()._actions:
+    for action in parser_of(module)._actions:
         if not action.option_strings or action.dest == "help":
             continue
         flag = action.option_strings[0]

@@ -358,8 +358,10 @@ def raw_infer(process: ServerProcess, transport: str, frame: RGBD) -> ErrorReply
         t.close()
 
 
-def test_without_a_checkpoint_the_demo_model_is_served_and_labelled(tmp_path, frames):
-    process = ServerProcess(None, tmp_path, "--max-wait-ms", "600000", zenoh=False).start(timeout=900)
+def test_the_untrained_demo_model_is_served_and_labelled(tmp_path, frames):
+    process = ServerProcess(None, tmp_path, "--untrained-demo", "--max-wait-ms", "600000", zenoh=False).start(
+        timeout=900
+    )
     try:
         client = PolicyClient(HttpTransport(process.url), "robot-demo", timeout=60)
         meta = client.metadata()
