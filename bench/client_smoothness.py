@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common import Server, cpu_flags, default_frames, percentile
+from common import BENCH_PREFIX, Server, cpu_flags, default_frames, percentile
 from rise_serve.client import RecordedFrames
 from rise_serve.client.arm import SimulatedArm
 from rise_serve.client.config import ClientConfig
@@ -145,7 +145,7 @@ def main() -> None:
     frames = [type(f)(f.color, f.depth, f.intrinsics, f.depth_scale) for f in frames]  # capture_time 0: now
     print(f"CPU flags: {cpu_flags()}; {len(frames)} frames {frames[0].width}x{frames[0].height}")
     print("starting rise-serve (a first start exports the model, about a minute) ...", flush=True)
-    server = Server(args.ckpt)
+    server = Server(args.ckpt, key_prefix=BENCH_PREFIX)
     configs = [("defaults", {})] + ([] if args.no_baseline else [("old timing", OLD_TIMING)])
     print(
         "\n| transport | injected ms | timing | moves | holds | % moving | longest hold | "
@@ -159,6 +159,7 @@ def main() -> None:
                 config = ClientConfig(
                     transport=transport,
                     endpoint=endpoint,
+                    key_prefix=BENCH_PREFIX,
                     robot_id=f"bench-{transport}",
                     calibration=Calibration(base_from_camera=LOOKING_DOWN),
                     **overrides,

@@ -26,7 +26,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
-from common import Server, cpu_flags, default_frames, percentile
+from common import BENCH_PREFIX, Server, cpu_flags, default_frames, percentile
 from rise_serve.client import RecordedFrames, policy_client
 from rise_serve.client.arm import SimulatedArm
 from rise_serve.client.config import ClientConfig
@@ -117,7 +117,7 @@ def live(args: argparse.Namespace) -> None:
         print(f"| {name} | {np.median(times):.2f} / {max(times):.2f} | {np.median(faults):.0f} |")
     frames = [recorded.frame(i) for i in recorded.indices[:6]]
     frames = [RGBD(f.color, f.depth, f.intrinsics, f.depth_scale) for f in frames]  # stamped on arrival
-    server = Server(args.ckpt, nice=args.nice_server)
+    server = Server(args.ckpt, nice=args.nice_server, key_prefix=BENCH_PREFIX)
     print(f"\nrise-serve at nice {args.nice_server}")
     print(
         "\n| transport | request encoder | ticks | step p50 / p99 / max ms | undisturbed steps p99 ms | "
@@ -131,6 +131,7 @@ def live(args: argparse.Namespace) -> None:
                 config = ClientConfig(
                     transport=transport,
                     endpoint=server.url if transport == "http" else server.zenoh_endpoint,
+                    key_prefix=BENCH_PREFIX,
                     calibration=Calibration(base_from_camera=LOOKING_DOWN),
                 )
                 run = drive(config, 0.0, frames, args.seconds, seed=0)

@@ -104,6 +104,10 @@ def percentile(values: list[float], q: float) -> float:
     return ordered[min(len(ordered) - 1, round(q / 100 * (len(ordered) - 1)))]
 
 
+# The key prefix client benchmarks serve under, whatever model they load.
+BENCH_PREFIX = "rise/bench"
+
+
 class Server(ServeProcess):
     """A rise-serve process on free loopback ports (for benchmarks); ckpt None serves the untrained
     official-size demo model (--untrained-demo), the size the benchmarks measure.
@@ -119,9 +123,10 @@ class Server(ServeProcess):
         log: Path = Path("/tmp/rise-bench/server.log"),
         ready_timeout: float = 1800,
         nice: int = 0,
+        key_prefix: str | None = None,
     ):
         demo = () if ckpt is not None else ("--untrained-demo",)
-        super().__init__(ckpt, log, key_prefix=None, extra=(*demo, "--log-level", "WARNING", *extra), nice=nice)
+        super().__init__(ckpt, log, key_prefix=key_prefix, extra=(*demo, "--log-level", "WARNING", *extra), nice=nice)
         try:
             self.start(ready_timeout)
         except (RuntimeError, TimeoutError) as exc:
