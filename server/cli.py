@@ -68,6 +68,13 @@ def main(argv: list[str] | None = None) -> int:
         config.check_files()
     except ValueError as exc:
         return _fail(exc)
+    if config.runtime.device != "cpu":  # a missing GPU is one line before any port opens (this imports torch)
+        from ..export.devices import DeviceError, require_device
+
+        try:
+            require_device(config.runtime.device)
+        except DeviceError as exc:
+            return _fail(exc)
     from .frontends import open_frontends
 
     try:
