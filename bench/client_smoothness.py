@@ -21,6 +21,7 @@ lock held by the request threads), with the longest of them.
 from __future__ import annotations
 
 import argparse
+import gc
 import itertools
 import random
 import resource
@@ -77,6 +78,7 @@ class Run:
     step_ms: list[float] = field(default_factory=list)  # wall time of each step()
     waited: list[bool] = field(default_factory=list)  # the thread slept in step(): the GIL or a lock was taken
     preempted: list[bool] = field(default_factory=list)  # another process took the CPU during step()
+    collected: list[bool] = field(default_factory=list)  # a garbage collection (any thread) began during step()
     round_trips_ms: list[float] = field(default_factory=list)
     most_in_flight: int = 0
 
@@ -96,8 +98,39 @@ class Run:
         return max(runs, default=0)
 
 
+class CollectionCounter:
+    """Counts the process's garbage collections (any thread, any generation) through gc.callbacks."""
+
+    def __init__(self) -> None:
+        self.started = 0
+
+    def __call__(self, phase: str, info: dict) -> None:
+        self.started += phase == "start"
+
+    def __enter__(self) -> CollectionCounter:
+        gc.callbacks.append(self)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        gc.callbacks.remove(self)
+
+
 def drive(config: ClientConfig, delay_s: float, frames: list, seconds: float, seed: int) -> Run:
     run = Run()
+    with CollectionCounter() as collections:
+        _drive(run, collections, config, delay_s, frames, seconds, seed)
+    return run
+
+
+def _drive(
+    run: Run,
+    collections: CollectionCounter,
+    config: ClientConfig,
+    delay_s: float,
+    frames: list,
+    seconds: float,
+    seed: int,
+) -> None:
     factory = lambda c: DelayedTransport(make_transport(c), delay_s, seed)  # noqa: E731
     with RiseClient(config, arm=SimulatedArm(), transport_factory=factory) as client:
         period, start = 0.1, time.monotonic()
@@ -106,12 +139,14 @@ def drive(config: ClientConfig, delay_s: float, frames: list, seconds: float, se
             if time.monotonic() - start >= seconds:
                 break
             frame = frames[tick % len(frames)]
-            before, t0 = resource.getrusage(resource.RUSAGE_THREAD), time.perf_counter_ns()
+            gcs, before = collections.started, resource.getrusage(resource.RUSAGE_THREAD)
+            t0 = time.perf_counter_ns()
             command = client.step(frame)
             t1, after = time.perf_counter_ns(), resource.getrusage(resource.RUSAGE_THREAD)
             run.step_ms.append((t1 - t0) / 1e6)
             run.waited.append(after.ru_nvcsw > before.ru_nvcsw)
             run.preempted.append(after.ru_nivcsw > before.ru_nivcsw)
+            run.collected.append(collections.started > gcs)
             run.kinds.append(command.is_move)
             run.most_in_flight = max(run.most_in_flight, client.requests_in_flight)
             status = client.status
@@ -119,7 +154,6 @@ def drive(config: ClientConfig, delay_s: float, frames: list, seconds: float, se
                 run.round_trips_ms.append(status.round_trip_ms)
             last_status = status
             time.sleep(max(0.0, start + (tick + 1) * period - time.monotonic()))
-    return run
 
 
 def step_summary(ms: list[float]) -> str:

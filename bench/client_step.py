@@ -1,24 +1,30 @@
 """Overhead of RiseClient.step(): in isolation, and with a live transport busy beside it.
 
     python bench/client_step.py [--steps 2000] [--chunks 3]
-    python bench/client_step.py --live [--seconds 30] [--ckpt CKPT]
+    python bench/client_step.py --live [--seconds 30] [--ckpt CKPT] [--split-cores]
 
 Isolated: chunks are placed in the client's buffer directly, as the request thread would, so
 the timing covers exactly what runs on the control loop: ensembling, the safety filter and the
 (simulated) arm. The request horizon is set so that no request is triggered.
 
 --live: RiseClient at its defaults drives a SimulatedArm at 10 Hz against a real rise-serve
-(the demo model unless --ckpt) with real 1280x720 frames, over both transports, once with the
-request encoder as it was (each image copied to bytes, then msgpack.packb of the whole message)
-and once as shipped (the image bytes joined into the message once). Each step() is classified by the
-control thread's context switches during it (getrusage): it waited (a voluntary switch: the GIL
-or a lock was held by a request thread), it was preempted (an involuntary switch: another
-process, the server among them on this machine's two cores, took the CPU), or neither.
+(the demo model unless --ckpt) with real 1280x720 frames, over both transports (--old-encoder:
+also with the request encoder as it was, each image copied to bytes, then msgpack.packb of the
+whole message). The first row is the same-run baseline: step() at the same 10 Hz spacing with
+chunks placed directly and no transport, i.e. what a tick costs on this machine when it runs
+from cold caches after a 100 ms sleep. Each step() is classified by the control thread's context
+switches during it (getrusage): it waited (a voluntary switch: the GIL or a lock was held by a
+request thread), it was preempted (an involuntary switch: another process, the server among
+them, took the CPU), and whether a garbage collection began during it (gc.callbacks).
+--split-cores pins the server to core 1 and this process to core 0, as if the server ran on
+another machine.
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
+import os
 import resource
 import time
 from pathlib import Path
@@ -54,7 +60,9 @@ def fake_chunk(rng: np.random.Generator) -> ActionChunk:
     return ActionChunk("bench", "bench", actions, tuple("x" * 10))
 
 
-def measure(mode: str, steps: int, chunks: int) -> tuple[float, float, float]:
+def measure(mode: str, steps: int, chunks: int, period_s: float = 0.0) -> list[float]:
+    """step() times (ms) with chunks placed in the buffer directly; period_s > 0 spaces the steps
+    like a control loop (sleeping between them), 0 runs them back to back."""
     config = ClientConfig(
         transport="http",
         endpoint="http://127.0.0.1:9",
@@ -66,16 +74,24 @@ def measure(mode: str, steps: int, chunks: int) -> tuple[float, float, float]:
     client = RiseClient(config, arm=SimulatedArm())
     rng = np.random.default_rng(0)
     now = time.monotonic()
-    for i in range(chunks):  # overlapping chunks, 1 s apart, each covering 20 s
-        client._buffer.add(timed_chunk(fake_chunk(rng), now - i, now, 1.0, Calibration()), now - 5)
-    frame = RGBD(np.zeros((4, 4, 3), np.uint8), np.zeros((4, 4), np.uint16), Intrinsics(1, 1, 2, 2), capture_time=now)
+    span = max(20.0, 2 * steps * period_s)  # the chunks outlast the run
+    for i in range(chunks):  # overlapping chunks, 1 s apart
+        chunk = timed_chunk(fake_chunk(rng), now - i, now, span / 20, Calibration())
+        client._buffer.add(chunk, now - 5)
+    frame = RGBD(np.zeros((4, 4, 3), np.uint8), np.zeros((4, 4), np.uint16), Intrinsics(1, 1, 2, 2))
     durations = []
     for _ in range(steps):
         start = time.perf_counter()
         command = client.step(frame)
         durations.append((time.perf_counter() - start) * 1e3)
         assert command.is_move, command.reason
+        if period_s:
+            time.sleep(period_s)
     client.close()
+    return durations
+
+
+def summary(durations: list[float]) -> tuple[float, float, float]:
     return float(np.median(durations)), percentile(durations, 99), max(durations)
 
 
@@ -83,7 +99,7 @@ def isolated(args: argparse.Namespace) -> None:
     print(f"| mode | median ms | p99 ms | max ms |   ({args.chunks} overlapping chunks, {args.steps} steps)")
     print("|---|---|---|---|")
     for mode in available_modes():
-        med, p99, worst = measure(mode, args.steps, args.chunks)
+        med, p99, worst = summary(measure(mode, args.steps, args.chunks))
         print(f"| {mode} | {med:.3f} | {p99:.3f} | {worst:.3f} |")
 
 
@@ -117,13 +133,31 @@ def live(args: argparse.Namespace) -> None:
         print(f"| {name} | {np.median(times):.2f} / {max(times):.2f} | {np.median(faults):.0f} |")
     frames = [recorded.frame(i) for i in recorded.indices[:6]]
     frames = [RGBD(f.color, f.depth, f.intrinsics, f.depth_scale) for f in frames]  # stamped on arrival
-    server = Server(args.ckpt, nice=args.nice_server, key_prefix=BENCH_PREFIX)
-    print(f"\nrise-serve at nice {args.nice_server}")
+    if args.split_cores:
+        # the robot PC and the inference box are separate machines; here they get separate cores, so the
+        # server's compute threads cannot take the control loop's CPU (the client's own transport threads,
+        # started after this, share core 0 with the control loop as they would on a robot PC)
+        server = Server(args.ckpt, "--threads", "1", nice=args.nice_server, key_prefix=BENCH_PREFIX, cpus="1")
+        os.sched_setaffinity(0, {0})
+        placement = "rise-serve pinned to core 1 (--threads 1), this process to core 0"
+    else:
+        server = Server(args.ckpt, nice=args.nice_server, key_prefix=BENCH_PREFIX)
+        placement = "rise-serve and this process share both cores"
+    if args.gc_freeze:
+        gc.freeze()  # what docs/client.md advises once a robot program has set up
+    print(f"\n{placement}; rise-serve at nice {args.nice_server}; gc.freeze(): {args.gc_freeze}")
     print(
         "\n| transport | request encoder | ticks | step p50 / p99 / max ms | undisturbed steps p99 ms | "
-        "steps that waited for the GIL or a lock (max ms) | steps preempted by other processes (max ms) |"
+        "steps that waited for the GIL or a lock (max ms) | steps preempted by other processes (max ms) | "
+        "steps during a garbage collection (max ms) |"
     )
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|")
+    ticks = round(args.seconds * 10)
+    floor = measure("rise-act", ticks, 3, period_s=0.1)
+    print(f"| none: chunks placed directly, 10 Hz | - | {ticks} | {step_summary(floor)} | - | - | - | - |", flush=True)
+    encoders = {"joined once (shipped)": wire.encode_request}
+    if args.old_encoder:
+        encoders = {"copy + msgpack.packb (before)": encode_before, **encoders}
     try:
         for transport in ("zenoh", "http"):
             for name, encoder in encoders.items():
@@ -135,10 +169,12 @@ def live(args: argparse.Namespace) -> None:
                     calibration=Calibration(base_from_camera=LOOKING_DOWN),
                 )
                 run = drive(config, 0.0, frames, args.seconds, seed=0)
+                collected = [ms for ms, c in zip(run.step_ms, run.collected, strict=True) if c]
                 print(
                     f"| {transport} | {name} | {len(run.step_ms)} | {step_summary(run.step_ms)} | "
                     f"{percentile(run.steps(waited=False, preempted=False), 99):.3f} | "
-                    f"{count_summary(run.steps(waited=True))} | {count_summary(run.steps(preempted=True))} |",
+                    f"{count_summary(run.steps(waited=True))} | {count_summary(run.steps(preempted=True))} | "
+                    f"{count_summary(collected)} |",
                     flush=True,
                 )
     finally:
@@ -160,6 +196,13 @@ def main() -> None:
         default=0,
         help="live: run rise-serve at this nice level (10: as if it ran elsewhere)",
     )
+    p.add_argument(
+        "--split-cores",
+        action="store_true",
+        help="live: pin rise-serve to core 1 and this process to core 0, as if the server ran on another machine",
+    )
+    p.add_argument("--gc-freeze", action="store_true", help="live: gc.freeze() before the control loops")
+    p.add_argument("--old-encoder", action="store_true", help="live: also drive with the request encoder as it was")
     args = p.parse_args()
     live(args) if args.live else isolated(args)
 

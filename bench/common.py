@@ -113,7 +113,8 @@ class Server(ServeProcess):
     official-size demo model (--untrained-demo), the size the benchmarks measure.
 
     nice > 0 runs it at a lower CPU priority, e.g. so that a robot-side loop on the same machine
-    is measured as if the server ran elsewhere.
+    is measured as if the server ran elsewhere; cpus ("1") pins it to those cores, which
+    separates it from a robot-side loop pinned to the others more strictly than nice does.
     """
 
     def __init__(
@@ -124,9 +125,12 @@ class Server(ServeProcess):
         ready_timeout: float = 1800,
         nice: int = 0,
         key_prefix: str | None = None,
+        cpus: str | None = None,
     ):
         demo = () if ckpt is not None else ("--untrained-demo",)
         super().__init__(ckpt, log, key_prefix=key_prefix, extra=(*demo, "--log-level", "WARNING", *extra), nice=nice)
+        if cpus is not None:  # every thread the server starts inherits the mask
+            self.args = ["taskset", "-c", cpus, *self.args]
         try:
             self.start(ready_timeout)
         except (RuntimeError, TimeoutError) as exc:

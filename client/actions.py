@@ -2,25 +2,25 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import bisect
+from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
-from ..protocol.rotation import matrix_to_quaternion, orthonormalize, quaternion_slerp, quaternion_to_matrix
+from ..protocol.rotation import matrix_to_quaternion
+from .tick_math import Quaternion, Rows, Vec3, lerp, quaternion_slerp, quaternion_to_rows, rows, vec3
 
 
-def average_rotations(rotations: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """Weighted mean of rotation matrices, projected back onto SO(3) (not a rot6d average)."""
-    mean = np.tensordot(weights, rotations, axes=1)
-    return orthonormalize(mean)
+class Prediction(NamedTuple):
+    """One chunk's proposal for one instant.
 
+    Made on the control thread every tick, so plain floats in a tuple: a frozen dataclass's
+    __init__ costs several times as much (tick_math.py says why that matters).
+    """
 
-@dataclass(frozen=True)
-class Prediction:
-    """One chunk's proposal for one instant."""
-
-    position: np.ndarray  # [3] metres, base frame
-    rotation: np.ndarray  # [3, 3]
+    position: Vec3  # metres, base frame
+    rotation: Rows  # 3x3, row by row
     width: float  # metres
     age_steps: float  # (t - capture time) / dt: how many action steps old the chunk's frame is
     capture_time: float
@@ -47,10 +47,24 @@ class TimedChunk:
     quaternions: np.ndarray  # [T, 4], the rotations again, for cheap interpolation
     expires_at: float = float("inf")  # capture_time + the action-age limit
     valid_from: float = float("-inf")
+    # the arrays again as floats, made once on arrival, so that sample() on the control thread
+    # needs no numpy call
+    _times: list[float] = field(init=False, repr=False, compare=False)
+    _positions: list[Vec3] = field(init=False, repr=False, compare=False)
+    _rotations: list[Rows] = field(init=False, repr=False, compare=False)
+    _quaternions: list[Quaternion] = field(init=False, repr=False, compare=False)
+    _widths: list[float] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_times", [float(t) for t in self.times.tolist()])
+        object.__setattr__(self, "_positions", [vec3(p) for p in self.positions.tolist()])
+        object.__setattr__(self, "_rotations", [rows(r) for r in self.rotations.tolist()])
+        object.__setattr__(self, "_quaternions", [tuple(map(float, q)) for q in self.quaternions.tolist()])
+        object.__setattr__(self, "_widths", [float(w) for w in self.widths.tolist()])
 
     @property
     def end_time(self) -> float:
-        return float(self.times[-1])
+        return self._times[-1]
 
     @property
     def usable_until(self) -> float:
@@ -89,20 +103,21 @@ class TimedChunk:
 
     def sample(self, t: float) -> Prediction | None:
         """Linear interpolation between the two actions around t; None outside the usable span."""
-        if t < self.times[0] or t < self.valid_from or t > self.times[-1] or t > self.expires_at:
+        times = self._times
+        if t < times[0] or t < self.valid_from or t > times[-1] or t > self.expires_at:
             return None
-        i = int(np.searchsorted(self.times, t, side="right")) - 1
-        if i >= len(self.times) - 1:
-            position, rotation, width = self.positions[-1], self.rotations[-1], float(self.widths[-1])
+        i = bisect.bisect_right(times, t) - 1
+        if i >= len(times) - 1:
+            position, rotation, width = self._positions[-1], self._rotations[-1], self._widths[-1]
         else:
-            frac = (t - self.times[i]) / (self.times[i + 1] - self.times[i])
-            position = (1 - frac) * self.positions[i] + frac * self.positions[i + 1]
-            width = float((1 - frac) * self.widths[i] + frac * self.widths[i + 1])
+            frac = (t - times[i]) / (times[i + 1] - times[i])
+            position = lerp(self._positions[i], self._positions[i + 1], frac)  # type: ignore[assignment]
+            width = (1 - frac) * self._widths[i] + frac * self._widths[i + 1]
             if frac == 0.0:
-                rotation = self.rotations[i]
+                rotation = self._rotations[i]
             else:
-                q = quaternion_slerp(self.quaternions[i], self.quaternions[i + 1], frac)
-                rotation = quaternion_to_matrix(q)
+                q = quaternion_slerp(self._quaternions[i], self._quaternions[i + 1], frac)
+                rotation = quaternion_to_rows(q)
         return Prediction(
             position=position,
             rotation=rotation,
@@ -110,17 +125,16 @@ class TimedChunk:
             age_steps=(t - self.capture_time) / self.dt,
             capture_time=self.capture_time,
             arrival_time=self.arrival_time,
-            end_time=self.end_time,
+            end_time=times[-1],
         )
 
 
-@dataclass(frozen=True)
-class TimedAction:
-    """The ensembled target for one instant."""
+class TimedAction(NamedTuple):
+    """The ensembled target for one instant (plain floats in a tuple, like Prediction)."""
 
     time: float
-    position: np.ndarray
-    rotation: np.ndarray
+    position: Vec3
+    rotation: Rows
     width: float
     num_predictions: int
 

@@ -8,8 +8,8 @@ from typing import Protocol
 
 import numpy as np
 
-from ..protocol.rotation import rotation_angle, slerp
 from .actions import Command
+from .tick_math import all_finite, norm, rotation_angle, rows, slerp, vec3
 
 
 class Arm(Protocol):
@@ -30,9 +30,11 @@ class SimulatedArm:
     def __init__(
         self, position=(0.5, 0.0, 0.17), rotation=None, max_speed_m_s: float = 0.5, max_rot_speed_rad_s: float = 2.0
     ):
-        self.position = np.asarray(position, dtype=np.float64)
+        # the state in plain floats: send() runs on the control thread (tick_math.py says why)
+        self._position = vec3(np.asarray(position, dtype=np.float64).tolist())
         # the official ready pose: 180 degrees about y
-        self.rotation = np.diag([-1.0, 1.0, -1.0]) if rotation is None else np.asarray(rotation, dtype=np.float64)
+        ready = np.diag([-1.0, 1.0, -1.0]) if rotation is None else np.asarray(rotation, dtype=np.float64)
+        self._rotation = rows(ready.tolist())
         self.width = 0.0
         self.max_speed, self.max_rot_speed = max_speed_m_s, max_rot_speed_rad_s
         self.commands: list[Command] = []
@@ -40,25 +42,45 @@ class SimulatedArm:
         self._last_time: float | None = None
         self._lock = threading.Lock()
 
+    @property
+    def position(self) -> np.ndarray:
+        return np.array(self._position)
+
+    @position.setter
+    def position(self, value: np.ndarray) -> None:  # e.g. a test moving the arm by hand
+        with self._lock:
+            self._position = vec3(np.asarray(value, dtype=np.float64).tolist())
+
+    @property
+    def rotation(self) -> np.ndarray:
+        return np.array(self._rotation)
+
+    @rotation.setter
+    def rotation(self, value: np.ndarray) -> None:
+        with self._lock:
+            self._rotation = rows(np.asarray(value, dtype=np.float64).tolist())
+
     def send(self, command: Command) -> None:
         if not command.is_move:
             raise ValueError("the arm only receives move commands; a hold sends nothing")
         # a move has all three
         assert command.position is not None and command.rotation is not None and command.width is not None
-        if not (np.isfinite(command.position).all() and np.isfinite(command.rotation).all()):
+        target, facing = vec3(command.position.tolist()), rows(command.rotation.tolist())
+        if not all_finite(*target, *facing[0], *facing[1], *facing[2]):
             raise ValueError("refusing a non-finite pose")
         with self._lock:
             elapsed = 0.0 if self._last_time is None else max(0.0, command.time - self._last_time)
             self._last_time = command.time
-            step = command.position - self.position
-            distance = float(np.linalg.norm(step))
+            step = tuple(t - h for t, h in zip(target, self._position, strict=True))
+            distance = norm(step)
             reach = self.max_speed * elapsed
-            self.position = command.position.copy() if distance <= reach else self.position + step * (reach / distance)
-            angle = float(rotation_angle(self.rotation, command.rotation))
+            if distance <= reach:
+                self._position = target
+            else:
+                self._position = vec3([h + d * (reach / distance) for h, d in zip(self._position, step, strict=True)])
+            angle = rotation_angle(self._rotation, facing)
             turn = self.max_rot_speed * elapsed
-            self.rotation = (
-                command.rotation.copy() if angle <= turn else slerp(self.rotation, command.rotation, turn / angle)
-            )
+            self._rotation = facing if angle <= turn else slerp(self._rotation, facing, turn / angle)
             if command.gripper_changed:
                 self.width = float(command.width)
                 self.gripper_commands.append(self.width)
@@ -66,7 +88,7 @@ class SimulatedArm:
 
     def current_pose(self) -> tuple[np.ndarray, np.ndarray]:
         with self._lock:
-            return self.position.copy(), self.rotation.copy()
+            return np.array(self._position), np.array(self._rotation)
 
 
 class FlexivArm:

@@ -16,13 +16,14 @@ steps: age = (t - capture time of the chunk's frame) / dt, so an older chunk has
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 
-import numpy as np
+from .actions import Prediction, TimedAction
+from .tick_math import mean_rotation, weighted_sum
 
-from .actions import Prediction, TimedAction, average_rotations
-
-WeightFn = Callable[[Sequence[Prediction], float], np.ndarray]
+# Weights are plain floats: they are computed on the control thread every tick (tick_math.py says why).
+WeightFn = Callable[[Sequence[Prediction], float], list[float]]
 _REGISTRY: dict[str, Callable[..., WeightFn]] = {}
 
 
@@ -48,65 +49,75 @@ def ensembler(mode: str, **params: float) -> WeightFn:
     return factory(**params)
 
 
-def _one_hot(n: int, index: int) -> np.ndarray:
-    w = np.zeros(n)
+def _one_hot(n: int, index: int) -> list[float]:
+    w = [0.0] * n
     w[index] = 1.0
     return w
 
 
-def _ages(predictions: Sequence[Prediction]) -> np.ndarray:
-    return np.array([p.age_steps for p in predictions])
+def _ages(predictions: Sequence[Prediction]) -> list[float]:
+    return [p.age_steps for p in predictions]
+
+
+def _argmin(values: list[float]) -> int:
+    return min(range(len(values)), key=values.__getitem__)  # the first of equals, as numpy's argmin
+
+
+def _argmax(values: list[float]) -> int:
+    return max(range(len(values)), key=values.__getitem__)
 
 
 @register("none", "new")
 def _newest() -> WeightFn:
-    return lambda predictions, t: _one_hot(len(predictions), int(np.argmin(_ages(predictions))))
+    return lambda predictions, t: _one_hot(len(predictions), _argmin(_ages(predictions)))
 
 
 @register("old")
 def _oldest() -> WeightFn:
-    return lambda predictions, t: _one_hot(len(predictions), int(np.argmax(_ages(predictions))))
+    return lambda predictions, t: _one_hot(len(predictions), _argmax(_ages(predictions)))
 
 
 @register("avg")
 def _average() -> WeightFn:
-    return lambda predictions, t: np.full(len(predictions), 1.0 / len(predictions))
+    return lambda predictions, t: [1.0 / len(predictions)] * len(predictions)
 
 
-def _normalised(w: np.ndarray) -> np.ndarray:
-    return w / w.sum()
+def _normalised(w: list[float]) -> list[float]:
+    total = sum(w)
+    return [x / total for x in w]
 
 
 @register("rise-act")
 def _rise_act(k: float = 0.01) -> WeightFn:
-    return lambda predictions, t: _normalised(np.exp(-k * _ages(predictions)))
+    return lambda predictions, t: _normalised([math.exp(-k * a) for a in _ages(predictions)])
 
 
 @register("act")
 def _act(k: float = 0.01) -> WeightFn:
-    def weights(predictions: Sequence[Prediction], t: float) -> np.ndarray:
+    def weights(predictions: Sequence[Prediction], t: float) -> list[float]:
         ages = _ages(predictions)
-        return _normalised(np.exp(-k * (ages.max() - ages)))
+        oldest = max(ages)
+        return _normalised([math.exp(-k * (oldest - a)) for a in ages])
 
     return weights
 
 
 @register("hato")
 def _hato(tau: float = 0.5) -> WeightFn:
-    return lambda predictions, t: _normalised(np.power(tau, _ages(predictions)))
+    return lambda predictions, t: _normalised([tau**a for a in _ages(predictions)])
 
 
 @register("blend")
 def _blend() -> WeightFn:
-    def weights(predictions: Sequence[Prediction], t: float) -> np.ndarray:
+    def weights(predictions: Sequence[Prediction], t: float) -> list[float]:
         ages = _ages(predictions)
         if len(predictions) == 1:
-            return np.ones(1)
-        newest, previous = np.argsort(ages)[:2]
+            return [1.0]
+        newest, previous = sorted(range(len(ages)), key=ages.__getitem__)[:2]
         new, old = predictions[newest], predictions[previous]
         span = old.end_time - new.arrival_time
-        fade = 1.0 if span <= 0 else float(np.clip((t - new.arrival_time) / span, 0.0, 1.0))
-        w = np.zeros(len(predictions))
+        fade = 1.0 if span <= 0 else min(1.0, max(0.0, (t - new.arrival_time) / span))
+        w = [0.0] * len(predictions)
         w[newest], w[previous] = fade, 1.0 - fade
         return w
 
@@ -116,16 +127,13 @@ def _blend() -> WeightFn:
 def combine(weight_fn: WeightFn, predictions: Sequence[Prediction], t: float) -> TimedAction:
     """Weighted average of positions and widths; rotations averaged on SO(3)."""
     weights = weight_fn(predictions, t)
-    if len(predictions) == 1 or np.count_nonzero(weights) == 1:
-        p = predictions[int(np.argmax(weights))]
+    if len(predictions) == 1 or sum(1 for w in weights if w != 0) == 1:
+        p = predictions[_argmax(weights)]
         return TimedAction(t, p.position, p.rotation, p.width, len(predictions))
-    positions = np.stack([p.position for p in predictions])
-    rotations = np.stack([p.rotation for p in predictions])
-    widths = np.array([p.width for p in predictions])
     return TimedAction(
         time=t,
-        position=weights @ positions,
-        rotation=average_rotations(rotations, weights),
-        width=float(weights @ widths),
+        position=weighted_sum(weights, [p.position for p in predictions]),  # type: ignore[arg-type]
+        rotation=mean_rotation([p.rotation for p in predictions], weights),
+        width=sum(w * p.width for w, p in zip(weights, predictions, strict=True)),
         num_predictions=len(predictions),
     )

@@ -111,8 +111,11 @@ class Requester:
             thread.start()
 
     # ------------------------------------------------------------ control loop side
-    def offer(self, frame: RGBD, now: float) -> None:
-        """Send `frame` if the actions in hand (and on the way) run out within the lead."""
+    def offer(self, frame: RGBD, capture_time: float, now: float) -> None:
+        """Send `frame`, taken at `capture_time`, if the actions in hand (and on the way) run out within the lead.
+
+        The frame is stamped with capture_time only when it is sent: most ticks send nothing.
+        """
         with self._lock:
             if self._closed or now < self._retry_at:
                 return
@@ -123,8 +126,10 @@ class Requester:
             if not failing and not self._planner.due(now, self._covered_until(now), self._last_sent):
                 return
             self._last_sent = now
+            if frame.capture_time != capture_time:
+                frame = replace(frame, capture_time=capture_time)
             token = next(self._ids)
-            self._in_flight[token] = _Request(frame.capture_time, now, self._generation)
+            self._in_flight[token] = _Request(capture_time, now, self._generation)
             self._jobs.append((token, frame))
             self._work.notify()
 

@@ -15,7 +15,6 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import replace
 
 import numpy as np
 
@@ -77,13 +76,12 @@ class RiseClient:
     # ------------------------------------------------------------ control loop side
     def step(self, rgbd: RGBD) -> Command:
         now = self.clock()
-        if rgbd.capture_time == 0.0:  # unstamped frame: taken now
-            rgbd = replace(rgbd, capture_time=now)
-        skew = rgbd.capture_time - now
+        capture_time = rgbd.capture_time or now  # 0: an unstamped frame, taken now
+        skew = capture_time - now
         if abs(skew) > self.config.clock_tolerance_s:
             return self._hold(now, self._refuse_clock(skew))
         self._requests.refuse_frame(None)
-        self._requests.offer(rgbd, now)
+        self._requests.offer(rgbd, capture_time, now)
         status = self._requests.status
         if status.error is not None and (status.unreachable or status.client_side or self.config.hold_on_error):
             return self._hold(now, status.error)

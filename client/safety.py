@@ -8,8 +8,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..protocol.options import option
-from ..protocol.rotation import rotation_angle, slerp
 from .actions import Command, Pose, TimedAction
+from .tick_math import all_finite, norm, rotation_angle, rows, slerp, vec3
 
 Vec3 = tuple[float, float, float]
 
@@ -46,10 +46,12 @@ class SafetyConfig:
 
 
 class SafetyFilter:
+    """Runs on the control thread every tick, so in plain floats (tick_math.py says why)."""
+
     def __init__(self, config: SafetyConfig):
         self.config = config
-        self._lo = np.asarray(config.workspace_min) + config.margin
-        self._hi = np.asarray(config.workspace_max) - config.margin
+        self._lo = tuple(v + config.margin for v in config.workspace_min)
+        self._hi = tuple(v - config.margin for v in config.workspace_max)
 
     def apply(self, action: TimedAction, previous: Command | Pose | None) -> Command:
         """A move toward `action` that respects the limits, or a hold if the target is unusable.
@@ -59,24 +61,24 @@ class SafetyFilter:
         """
         if isinstance(previous, Command) and not previous.is_move:
             raise ValueError("limits are measured from a move or a Pose, not from a hold")
-        if not (
-            np.isfinite(action.position).all() and np.isfinite(action.rotation).all() and math.isfinite(action.width)
-        ):
+        wanted, rotation = vec3(action.position), rows(action.rotation)
+        if not all_finite(*wanted, *rotation[0], *rotation[1], *rotation[2], action.width):
             return Command.hold(action.time, "non-finite target from the policy")
-        target = np.clip(action.position, self._lo, self._hi)
-        clipped = not np.array_equal(target, action.position)
-        rotation = action.rotation
-        width = float(np.clip(action.width, *self.config.gripper_range))
+        target = tuple(min(hi, max(lo, v)) for v, lo, hi in zip(wanted, self._lo, self._hi, strict=True))
+        clipped = target != wanted
+        low, high = self.config.gripper_range
+        width = min(high, max(low, float(action.width)))
         gripper_changed = True
         if previous is not None:
-            here, facing = previous.position, previous.rotation
-            assert here is not None and facing is not None  # a move (checked above) or a Pose has both
-            step = target - here
-            distance = float(np.linalg.norm(step))
+            assert previous.position is not None and previous.rotation is not None  # a move or a Pose has both
+            here, facing = vec3(previous.position.tolist()), rows(previous.rotation.tolist())
+            step = tuple(t - h for t, h in zip(target, here, strict=True))
+            distance = norm(step)
             if distance > self.config.max_step_m:
-                target = here + step * (self.config.max_step_m / distance)
+                scale = self.config.max_step_m / distance
+                target = tuple(h + d * scale for h, d in zip(here, step, strict=True))
                 clipped = True
-            angle = float(rotation_angle(facing, rotation))
+            angle = rotation_angle(facing, rotation)
             if angle > self.config.max_step_rad:
                 rotation = slerp(facing, rotation, self.config.max_step_rad / angle)
                 clipped = True
@@ -85,8 +87,8 @@ class SafetyFilter:
         return Command(
             kind="move",
             time=action.time,
-            position=target,
-            rotation=rotation,
+            position=np.array(target),
+            rotation=np.array(rotation),
             width=width,
             gripper_changed=gripper_changed,
             clipped=clipped,

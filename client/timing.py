@@ -32,28 +32,32 @@ def usable_span(num_actions: int, dt: float, offset_steps: int, explicit_age_s: 
 
 
 class RoundTrips:
-    """The most recent round trips (send to usable reply, on the client clock) and their p99."""
+    """The most recent round trips (send to usable reply, on the client clock) and their p99.
+
+    Percentiles are computed when a sample is added (the request thread), not when they are read
+    (every control tick).
+    """
 
     def __init__(self, window: int = 50, prior_s: float = 1.0):
         self.prior_s = prior_s
         self._samples: deque[float] = deque(maxlen=window)
+        self._p99 = self._median = prior_s
 
     def add(self, seconds: float) -> None:
         self._samples.append(seconds)
+        self._p99, self._median = self._percentile(0.99), self._percentile(0.5)
 
     def __len__(self) -> int:
         return len(self._samples)
 
     def p99(self) -> float:
         """Nearest-rank 99th percentile; until MIN_SAMPLES are in, at least the prior."""
-        return self._percentile(0.99)
+        return self._p99
 
     def median(self) -> float:
-        return self._percentile(0.5)
+        return self._median
 
     def _percentile(self, q: float) -> float:
-        if not self._samples:
-            return self.prior_s
         ordered = sorted(self._samples)
         value = ordered[min(len(ordered) - 1, round(q * (len(ordered) - 1)))]
         return value if len(ordered) >= MIN_SAMPLES else max(value, self.prior_s)

@@ -7,6 +7,9 @@ w-first (w, x, y, z) with w >= 0. All functions accept leading batch dimensions.
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
+
 import numpy as np
 
 
@@ -41,9 +44,12 @@ def orthonormalize(matrix: np.ndarray) -> np.ndarray:
     return u @ vt
 
 
-def _matrix_to_quaternion_one(m: np.ndarray) -> np.ndarray:
-    # Scalar arithmetic: a control loop converts single matrices, where array overhead dominates.
-    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = m.tolist()
+def quaternion_from_rows(rows: Sequence[Sequence[float]]) -> tuple[float, float, float, float]:
+    """One rotation matrix given as three rows of floats -> (w, x, y, z), w >= 0, in plain floats.
+
+    Scalar arithmetic: a control loop converts single matrices, where array overhead dominates.
+    """
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = rows
     trace = m00 + m11 + m22
     if trace >= max(m00, m11, m22):
         r = (1.0 + trace) ** 0.5
@@ -57,15 +63,16 @@ def _matrix_to_quaternion_one(m: np.ndarray) -> np.ndarray:
     else:
         r = (1.0 - m00 - m11 + m22) ** 0.5
         q = ((m10 - m01) / (2 * r), (m02 + m20) / (2 * r), (m12 + m21) / (2 * r), r / 2)
-    out = np.array(q) / np.linalg.norm(q)
-    return -out if out[0] < 0 else out
+    norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    sign = -1.0 if q[0] < 0 else 1.0
+    return (sign * q[0] / norm, sign * q[1] / norm, sign * q[2] / norm, sign * q[3] / norm)
 
 
 def matrix_to_quaternion(matrix: np.ndarray) -> np.ndarray:
     """[..., 3, 3] -> [..., 4] (w, x, y, z), w >= 0, choosing the best-conditioned formula."""
     m = np.asarray(matrix, dtype=np.float64)
     if m.shape == (3, 3):
-        return _matrix_to_quaternion_one(m)
+        return np.array(quaternion_from_rows(m.tolist()))
     m00, m11, m22 = m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]
     # 4 * q_i^2 for i = w, x, y, z; the largest one gives a stable division.
     squares = np.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], axis=-1)

@@ -258,8 +258,7 @@ def test_after_a_long_hold_motion_restarts_from_where_the_arm_is(sims):
     sim.run(30)
     assert sim.commands[-1].is_move
     moved_to = TARGET + np.array([0.0, -0.4, 0.0])
-    with arm._lock:  # someone moves the arm while the client is not commanding it
-        arm.position = moved_to.copy()
+    arm.position = moved_to.copy()  # someone moves the arm while the client is not commanding it
     held = sim.run(25, frame=RGBD(FRAME.color, FRAME.depth, FRAME.intrinsics, capture_time=-100.0))  # refused
     assert all(not c.is_move for c in held)
     restart = next(c for c in sim.run(40) if c.is_move)

@@ -101,7 +101,7 @@ def test_rotations_are_averaged_on_so3():
     naive = (matrix_to_rot6d(rot_z(0.6)) + matrix_to_rot6d(rot_z(-0.6))) / 2
     assert np.linalg.norm(naive[:3]) == pytest.approx(math.cos(0.6))
     c = prediction(0.0, rotation=rot_z(0.9))
-    mixed = combine(ensembler("rise-act"), [a, b, c], 0.0).rotation
+    mixed = np.array(combine(ensembler("rise-act"), [a, b, c], 0.0).rotation)
     assert np.allclose(mixed @ mixed.T, np.eye(3), atol=1e-12) and np.linalg.det(mixed) == pytest.approx(1.0)
 
 
