@@ -97,7 +97,7 @@ def read_input(config: InferConfig) -> tuple[RGBD | np.ndarray, np.ndarray | Non
 
     from ..protocol.recordings.reader import RecordedFrames
 
-    if not config.ckpt.exists():
+    if config.ckpt is not None and not config.ckpt.exists():  # rise-view --server names no checkpoint
         raise FileNotFoundError(f"--ckpt {config.ckpt}: no such checkpoint file or bundle directory")
     source: RGBD | np.ndarray
     if config.frames is not None:

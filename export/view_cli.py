@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING
 
 from ..protocol.arguments import add_options, build_config
 from ..protocol.command_line import EXIT_USAGE, configure_logging
-from ..protocol.options import option
+from ..protocol.options import OneOf, option
 from .bundle import BundleError
 from .infer_cli import InferConfig, build_pipeline, check_noise_shape, read_input
 
@@ -35,6 +35,13 @@ its picture (without actions): that is usually the frame you need to look at.
 
 The model options are rise-infer's (--engine, --preset, --device, ...). --workspace-min/max
 draw and run with another crop box, to compare it with the one the policy was trained with.
+
+With --server instead of --ckpt, the frame is sent to a live rise-serve (over HTTP or Zenoh)
+asking for its scene (docs/protocol.md, `want`): the crop, voxels, token cells, actions and
+warnings drawn are what that server computed, and the side panel says which server, key
+prefix and request id, with its timings. Only the faint full cloud is back-projected here.
+--seed or --noise travel with the request, so the actions equal rise-infer's for the same
+checkpoint and noise. A server older than this flag is reported, not silently drawn without it.
 """
 
 EPILOG = """\
@@ -43,13 +50,26 @@ examples:
   rise-view --ckpt policy_last.ckpt --frames recordings/run1 --calib calib/1700000000 \\
             --camera-serial 750612070851 --out view.png --ply view.ply
   rise-view --ckpt policy_last.ckpt --cloud cloud.npy --out view.png
+  rise-view --server http://gpu-box:8000 --token "$TOKEN" --frames recordings/run1 --index 0 --out view.png
+  rise-view --server tcp/gpu-box:7447 --transport zenoh --frames recordings/run1 --out view.png --ply view.ply
 """
 
 
-@dataclass(frozen=True)
-class ViewConfig(InferConfig):
-    """One rise-view run: rise-infer's model and input options, and what to draw."""
+TRANSPORTS = ("http", "zenoh")
+SERVER = "live server (with --server)"  # the --help section of the options that reach a server
+MODEL = OneOf("model", required=True)  # run a checkpoint here, or ask a server
 
+
+@dataclass(frozen=True, kw_only=True)
+class ViewConfig(InferConfig):
+    """One rise-view run: rise-infer's model and input options (or a live server), and what to draw."""
+
+    ckpt: Path | None = option(  # type: ignore[assignment]  # rise-infer's, optional here: or --server
+        "official RISE checkpoint, or a bundle directory, run here (or give --server instead)",
+        None,
+        metavar="CKPT",
+        one_of=MODEL,
+    )
     out: Path = option("the PNG to write", metavar="FILE")
     ply: Path | None = option(
         "also write the encoder's input cloud and the trajectory as a coloured PLY (open3d, MeshLab)",
@@ -70,13 +90,63 @@ class ViewConfig(InferConfig):
         "crop box maximum to try instead of the model's (camera frame, m)", None, metavar="M"
     )
     dpi: int = option("image resolution, dots per inch (the figure is 19 inches wide)", 90)
+    server: str | None = option(
+        "ask this live rise-serve instead of running --ckpt here: an http:// URL or a Zenoh endpoint "
+        "tcp/HOST:PORT; the frame is sent and the crop, tokens and actions drawn are the server's",
+        None,
+        metavar="ENDPOINT",
+        one_of=MODEL,
+    )
+    transport: str | None = option(
+        "how to reach --server (none: http for an http:// or https:// URL, zenoh otherwise)",
+        None,
+        choices=TRANSPORTS,
+        group=SERVER,
+    )
+    token: str | None = option(
+        "the server's access token, if it has one", None, metavar="T", env="RISE_SERVE_TOKEN", group=SERVER
+    )
+    key_prefix: str | None = option(
+        "Zenoh key prefix of the model (none: the one model answering rise/*/metadata)", None, group=SERVER
+    )
+    timeout: float = option("seconds to wait for the server's answer", 60.0, metavar="S", group=SERVER)
 
     def __post_init__(self) -> None:
+        if (self.ckpt is None) == (self.server is None):
+            raise ValueError(
+                "give exactly one of --ckpt CKPT (run the model here) or --server ENDPOINT (ask a live rise-serve)"
+            )
+        if self.server is None:
+            if self.transport is not None or self.key_prefix is not None:
+                flag = "--transport" if self.transport is not None else "--key-prefix"
+                raise ValueError(f"{flag} says how to reach --server: give --server ENDPOINT too, or drop {flag}")
+        else:
+            self._check_server()
         super().__post_init__()
         if self.calib is not None and self.calib.is_dir() and not self.camera_serial:
             raise ValueError(f"--calib {self.calib} is an official calib folder: name the camera with --camera-serial")
         if not 30 <= self.dpi <= 300:
             raise ValueError(f"--dpi must be between 30 and 300, got {self.dpi}")
+
+    def _check_server(self) -> None:
+        from ..protocol.addresses import check_zenoh_endpoint
+
+        assert self.server is not None
+        if self.transport is None:  # frozen: the transport the endpoint names is filled in once, here
+            web = self.server.startswith(("http://", "https://"))
+            object.__setattr__(self, "transport", "http" if web else "zenoh")
+        if self.transport == "http" and not self.server.startswith(("http://", "https://")):
+            raise ValueError(f"for --transport http, --server is a URL like http://127.0.0.1:8000, got {self.server!r}")
+        if self.transport == "zenoh":
+            check_zenoh_endpoint(self.server, "--server (--transport zenoh)")
+        if self.cloud is not None:
+            raise ValueError("--server takes a recorded RGB-D frame (--frames DIR --index I): a server reads images")
+        if self.workspace_min is not None or self.workspace_max is not None:
+            raise ValueError("--workspace-min/max try a crop box on the model run here: they need --ckpt, not --server")
+        if self.timeout <= 0:
+            raise ValueError(f"--timeout must be positive, got {self.timeout:g}")
+        if self.token == "":
+            raise ValueError("--token is empty; omit it for a server without a token")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -109,15 +179,13 @@ def main(argv: list[str] | None = None) -> int:
         calibration = read_calibration(config)
     except (FileNotFoundError, ValueError, CalibrationError) as exc:
         return _fail(exc)
-    from ..model.checkpoint import CheckpointError
-    from ..model.policy import EmptyCloudError
-    from .devices import DeviceError
-    from .exporter import ExportError
-
     try:
-        pipeline = build_pipeline(config)
-        scene = view_scene(config, pipeline, source, noise, calibration)
-    except (CheckpointError, BundleError, DeviceError, ExportError, EmptyCloudError, ValueError) as exc:
+        scene = (
+            served(config, source, noise, calibration)
+            if config.server
+            else computed(config, source, noise, calibration)
+        )
+    except ViewError as exc:
         return _fail(exc)
     from .view_render import render_png
 
@@ -128,6 +196,8 @@ def main(argv: list[str] | None = None) -> int:
 
         write_ply(config.ply, *scene_points(scene))
     d = scene.diagnostics
+    if scene.origin:
+        print("from the server: " + ", ".join(f"{label} {value}" for label, value in scene.origin))
     print(
         f"{d.points_in_workspace} of {d.points} points in the workspace, {d.voxels} voxels, "
         f"{len(scene.cells)} token cells, {d.tokens} tokens -> {config.out}"
@@ -136,6 +206,33 @@ def main(argv: list[str] | None = None) -> int:
     for warning in d.warnings:
         print(f"warning {warning.code}: {warning.message}")
     return 0
+
+
+class ViewError(Exception):
+    """What the user can fix (a checkpoint, a device, a server): one line, exit status 2."""
+
+
+def computed(config: ViewConfig, source, noise: np.ndarray | None, calibration: Calibration | None):
+    """The scene of the model run here (--ckpt)."""
+    from ..model.checkpoint import CheckpointError
+    from ..model.policy import EmptyCloudError
+    from .devices import DeviceError
+    from .exporter import ExportError
+
+    try:
+        return view_scene(config, build_pipeline(config), source, noise, calibration)
+    except (CheckpointError, BundleError, DeviceError, ExportError, EmptyCloudError, ValueError) as exc:
+        raise ViewError(str(exc)) from None
+
+
+def served(config: ViewConfig, source, noise: np.ndarray | None, calibration: Calibration | None):
+    """The scene a live server computed for the frame (--server)."""
+    from .view_remote import RemoteError, served_scene
+
+    try:
+        return served_scene(config, source, noise, calibration.base_from_camera if calibration else None)
+    except RemoteError as exc:
+        raise ViewError(str(exc)) from None
 
 
 def view_scene(config: ViewConfig, pipeline, source, noise: np.ndarray | None, calibration: Calibration | None):

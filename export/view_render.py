@@ -193,7 +193,14 @@ def _draw_panel(figure: Any, slot: Any, scene: ViewScene, rows: int) -> None:
     text_ax, width_ax = panel.subplots(2, 1, height_ratios=(3.2 * rows, 1))
     text_ax.axis("off")
     d = scene.diagnostics
-    lines = [("numbers", "bold", "black")]
+    lines = []
+    if scene.origin:  # drawn from a server's reply: say whose
+        lines.append(("computed by a live server", "bold", "#1f4e9c"))
+        for label, value in scene.origin:
+            for n, part in enumerate(textwrap.wrap(value, 29) or [""]):
+                lines.append((f"{label if n == 0 else '':<20} {part}", "normal", "#1f4e9c"))
+        lines.append(("", "normal", "black"))
+    lines.append(("numbers", "bold", "black"))
     for label, value in _numbers(scene):
         lines.append((f"{label:<20} {value}", "normal", "black"))
     lines.append(("", "normal", "black"))
@@ -205,9 +212,10 @@ def _draw_panel(figure: Any, slot: Any, scene: ViewScene, rows: int) -> None:
         for n, line in enumerate(wrapped):
             lines.append((("* " if n == 0 else "  ") + line, "normal", "#c00000"))
     y = 0.99
+    step = min(0.038 / rows, 0.95 / (len(lines) + 3))  # the same line height in one or two rows, unless crowded
     for text, weight, colour in lines:
         text_ax.text(0.0, y, text, family="monospace", fontsize=9, weight=weight, color=colour, va="top")
-        y -= 0.038 / rows  # the same line height in one or two rows of views
+        y -= step
     legend = (
         f"gripper axes every {AXIS_EVERY} steps: x red, y green, z blue\n"
         f"({AXIS_LENGTH_M * 100:.0f} cm long); the frames' axes likewise"

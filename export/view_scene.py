@@ -17,8 +17,9 @@ from ..model.config import ProcessingConfig, RiseConfig
 from ..model.diagnostics import add_model_counts, measure_input
 from ..protocol.diagnostics import Diagnostics
 from ..protocol.frames import RGBD
+from ..protocol.scene import Scene
 
-__all__ = ["MAX_RAW_POINTS", "ViewScene", "build_scene", "token_cells"]
+__all__ = ["MAX_RAW_POINTS", "ViewScene", "build_scene", "encoder_scene", "scene_view", "token_cells"]
 
 MAX_RAW_POINTS = 30_000  # the faint background cloud: enough to see the scene, light enough to draw
 
@@ -31,6 +32,7 @@ class ViewScene:
     cloud_xyz / cloud_rgb: float32 [N, 3] / uint8 [N, 3], the voxel means inside the workspace box,
     the encoder's input, in their true colours. cells: int64 [C, 3], the encoder's output cells
     (a cell spans cell_size metres per axis, from cells * cell_size). actions: [T, 10] camera frame.
+    origin: (label, value) rows saying who computed it, when that was a server (rise-view --server).
     """
 
     raw_xyz: np.ndarray
@@ -44,11 +46,23 @@ class ViewScene:
     diagnostics: Diagnostics
     title: str = ""
     base_from_camera: np.ndarray | None = None
+    origin: tuple[tuple[str, str], ...] = ()
 
 
 def token_cells(coords: np.ndarray, stride: int) -> np.ndarray:
     """The distinct encoder output cells of int voxel coordinates [N, 3] (strided sparse convs floor)."""
     return np.unique(np.floor_divide(coords.astype(np.int64), stride), axis=0)
+
+
+def encoder_scene(cloud: Cloud, processing: ProcessingConfig, model: RiseConfig) -> Scene:
+    """What the encoder got: the cloud's voxel means in their true colours, and its output cells."""
+    rgb = cloud.feats[:, 3:].astype(np.float64) * np.asarray(processing.img_std) + np.asarray(processing.img_mean)
+    return Scene(
+        points=np.ascontiguousarray(cloud.feats[:, :3], dtype=np.float32),
+        colors=np.clip(np.rint(rgb * 255), 0, 255).astype(np.uint8),
+        token_cells=token_cells(cloud.coords, model.encoder_stride),
+        cell_size=processing.voxel_size * model.encoder_stride,
+    )
 
 
 def build_scene(
@@ -63,24 +77,42 @@ def build_scene(
     diagnostics: Diagnostics | None = None,
 ) -> ViewScene:
     """`diagnostics` given (e.g. a server's) are shown as they are; otherwise they are measured here."""
+    if diagnostics is None:
+        diagnostics = add_model_counts(measure_input(source, processing), len(cloud), tokens)
+    scene = encoder_scene(cloud, processing, model)
+    return scene_view(source, scene, actions, processing, diagnostics, title, base_from_camera)
+
+
+def scene_view(
+    source: RGBD | np.ndarray,
+    scene: Scene,
+    actions: np.ndarray,
+    processing: ProcessingConfig,
+    diagnostics: Diagnostics,
+    title: str = "",
+    base_from_camera: np.ndarray | None = None,
+    origin: tuple[tuple[str, str], ...] = (),
+) -> ViewScene:
+    """What to draw from the encoder's `scene` (computed here or by a server) and the frame it came from.
+
+    The faint background is the frame back-projected here: it is only the frame.
+    """
     if isinstance(source, np.ndarray):
         raw = np.asarray(source[:, :3], dtype=np.float32)
     else:
         raw = backproject(source, processing.depth_trunc)[0].T.astype(np.float32)
     raw = raw[:: max(1, -(-len(raw) // MAX_RAW_POINTS))]
-    if diagnostics is None:
-        diagnostics = add_model_counts(measure_input(source, processing), len(cloud), tokens)
-    rgb = cloud.feats[:, 3:].astype(np.float64) * np.asarray(processing.img_std) + np.asarray(processing.img_mean)
     return ViewScene(
         raw_xyz=raw,
-        cloud_xyz=np.ascontiguousarray(cloud.feats[:, :3]),
-        cloud_rgb=np.clip(np.rint(rgb * 255), 0, 255).astype(np.uint8),
-        cells=token_cells(cloud.coords, model.encoder_stride),
-        cell_size=processing.voxel_size * model.encoder_stride,
+        cloud_xyz=scene.points,
+        cloud_rgb=scene.colors,
+        cells=scene.token_cells.astype(np.int64),
+        cell_size=scene.cell_size,
         actions=np.asarray(actions, dtype=np.float64),
         workspace_min=processing.workspace_min,
         workspace_max=processing.workspace_max,
         diagnostics=diagnostics,
         title=title,
         base_from_camera=base_from_camera,
+        origin=origin,
     )

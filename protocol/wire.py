@@ -12,7 +12,6 @@ type and shape without decoding a pixel (cheap: a server decides on admission wi
 
 from __future__ import annotations
 
-import math
 import struct
 from dataclasses import asdict, dataclass, field
 from enum import Enum
@@ -22,6 +21,8 @@ import msgpack
 import numpy as np
 
 from . import msgpack_views
+from .arrays import pack_array as pack_array  # the wire's array maps, re-exported
+from .arrays import unpack_array as unpack_array
 from .diagnostics import Diagnostics
 from .fields import MAX_ID_LENGTH as MAX_ID_LENGTH  # the wire's limits, re-exported
 from .fields import (
@@ -36,6 +37,7 @@ from .fields import (
 )
 from .frames import RGBD, Intrinsics
 from .images import COLOR_ENCODINGS, DEPTH_ENCODINGS, ImageDecodeError, check_header, decode_image, encode_image
+from .scene import WANTS, Scene
 
 PROTOCOL_VERSION = 1
 CONTENT_TYPE = "application/msgpack"
@@ -44,6 +46,7 @@ MAX_NOISE = 100.0  # |initial noise|: N(0, 1) draws never come near; 3e38 would 
 # "Authorization: Bearer <token>", Zenoh as the query's attachment. It is checked before
 # the body is parsed.
 MAX_TOKEN_LENGTH = 4096
+MAX_WANTS = 8  # entries of a request's `want` list
 
 
 class ErrorCode(str, Enum):
@@ -110,6 +113,7 @@ class InferRequest:
     seed: int | None = None
     noise: np.ndarray | None = None  # float32 [T, A]
     deadline_ms: float | None = None
+    want: tuple[str, ...] = ()  # extras the reply should carry, from `scene.WANTS` (e.g. "scene")
 
 
 @dataclass(frozen=True)
@@ -150,6 +154,7 @@ class InferReply:
     server_receive_time: float = 0.0  # server wall clock (unix seconds), for logs only
     server_send_time: float = 0.0
     diagnostics: Diagnostics | None = None  # telemetry about the input frame, beside timings
+    scene: Scene | None = None  # only when the request asked for it (want: ["scene"])
 
 
 @dataclass(frozen=True)
@@ -180,39 +185,6 @@ class ModelMetadata:
     training: dict[str, Any] = field(default_factory=dict)  # what the model was trained on (rise-config.json)
 
 
-# ---------------------------------------------------------------- arrays
-
-
-def pack_array(array: np.ndarray) -> dict[str, Any]:
-    array = np.ascontiguousarray(array)
-    if array.dtype.str not in _ARRAY_DTYPES:
-        raise ValueError(f"arrays of dtype {array.dtype} are not sent over the wire (only {_ARRAY_DTYPES})")
-    return {"dtype": array.dtype.str, "shape": list(array.shape), "data": array.tobytes()}
-
-
-def unpack_array(value: Any, name: str) -> np.ndarray:
-    if not isinstance(value, dict) or not {"dtype", "shape", "data"} <= set(value):
-        raise ProtocolError(ErrorCode.BAD_REQUEST, f"{name} must be an array map with dtype, shape and data")
-    dtype, shape, data = value["dtype"], value["shape"], value["data"]
-    if not isinstance(dtype, str) or dtype not in _ARRAY_DTYPES:
-        allowed = ", ".join(_ARRAY_DTYPES)
-        raise ProtocolError(ErrorCode.BAD_REQUEST, f"{name}.dtype must be one of {allowed}, got {describe(dtype)}")
-    if not isinstance(shape, list) or len(shape) > 8 or not all(is_int(d) and 0 <= d < 2**31 for d in shape):
-        raise ProtocolError(ErrorCode.BAD_REQUEST, f"{name}.shape must be a list of non-negative integers")
-    if not isinstance(data, bytes | memoryview):
-        raise ProtocolError(ErrorCode.BAD_REQUEST, f"{name}.data must be binary, got {describe(data)}")
-    dt = np.dtype(dtype)
-    if len(data) != math.prod(shape) * dt.itemsize:
-        raise ProtocolError(ErrorCode.BAD_REQUEST, f"{name}: {len(data)} bytes do not make {shape} {dt.name}")
-    return np.frombuffer(data, dtype=dt).reshape(shape)
-
-
-# Little-endian numeric dtypes (numpy's dtype strings); nothing else is ever unpacked.
-_ARRAY_DTYPES = tuple(
-    np.dtype(t).str for t in ("uint8", "int8", "uint16", "int16", "uint32", "int32", "int64", "float32", "float64")
-)
-
-
 # ---------------------------------------------------------------- requests
 
 
@@ -238,6 +210,7 @@ def request_message(request: InferRequest, color_encoding: str = "raw", depth_en
         "seed": request.seed,
         "noise": None if request.noise is None else pack_array(np.asarray(request.noise, dtype=np.float32)),
         "deadline_ms": request.deadline_ms,
+        **({"want": list(request.want)} if request.want else {}),  # absent: the request of before
     }
 
 
@@ -360,6 +333,7 @@ class RequestEnvelope:
     seed: int | None = None
     noise: np.ndarray | None = None
     deadline_ms: float | None = None
+    want: tuple[str, ...] = ()
 
     @property
     def height(self) -> int:
@@ -391,6 +365,7 @@ class RequestEnvelope:
             seed=self.seed,
             noise=self.noise,
             deadline_ms=self.deadline_ms,
+            want=self.want,
         )
 
 
@@ -455,7 +430,21 @@ def _envelope(message: dict[str, Any]) -> RequestEnvelope:
         seed=seed,
         noise=noise,
         deadline_ms=deadline,
+        want=_wants(message.get("want")),
     )
+
+
+def _wants(value: Any) -> tuple[str, ...]:
+    """The `want` list: nil or absent asks for nothing extra; anything else must be known names."""
+    if value is None:
+        return ()
+    names = ", ".join(f'"{w}"' for w in WANTS)
+    if not isinstance(value, list) or len(value) > MAX_WANTS or not all(isinstance(w, str) for w in value):
+        raise FieldError(f"want must be a list of at most {MAX_WANTS} names from {names}, got {describe(value)}")
+    unknown = [w for w in value if w not in WANTS]
+    if unknown:
+        raise FieldError(f"want: this server can return {names}, not {describe(unknown[0])}")
+    return tuple(dict.fromkeys(value))  # each once, in the order asked
 
 
 def decode_request(payload: bytes | memoryview) -> InferRequest:
@@ -488,6 +477,8 @@ def encode_reply(reply: InferReply, fields: dict[str, Any] | None = None) -> byt
     message["server_send_time"] = reply.server_send_time
     if reply.diagnostics is not None:
         message["diagnostics"] = reply.diagnostics.to_message()
+    if reply.scene is not None:
+        message["scene"] = reply.scene.to_message()
     return msgpack.packb(message, use_bin_type=True)
 
 
@@ -546,7 +537,8 @@ def decode_reply(payload: bytes | memoryview) -> InferReply | ErrorReply:
             frame=message["frame"],
             num_tokens=int(message.get("num_tokens", 0)),
         )
-    except (KeyError, TypeError) as exc:
+        scene = None if message.get("scene") is None else Scene.from_message(message["scene"])
+    except (KeyError, TypeError, FieldError) as exc:
         raise ProtocolError(ErrorCode.BAD_REQUEST, f"malformed chunk reply ({exc})") from None
     if actions.ndim != 2 or actions.shape[1] != len(chunk.layout) or not np.isfinite(actions).all():
         raise ProtocolError(ErrorCode.BAD_REQUEST, f"chunk actions must be finite [T, {len(chunk.layout)}]")
@@ -556,6 +548,7 @@ def decode_reply(payload: bytes | memoryview) -> InferReply | ErrorReply:
         server_receive_time=float(message.get("server_receive_time", 0)),
         server_send_time=float(message.get("server_send_time", 0)),
         diagnostics=_diagnostics(message),
+        scene=scene,
     )
 
 

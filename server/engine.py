@@ -23,12 +23,14 @@ from enum import Enum
 
 import numpy as np
 
+from ..export.view_scene import encoder_scene
 from ..model.diagnostics import add_model_counts, measure_input
 from ..model.inference import Chunk, Pipeline, noise_from_seed
 from ..model.policy import EmptyCloudError
 from ..model.preprocess import Cloud
 from ..protocol.diagnostics import Diagnostics
 from ..protocol.frames import RGBD
+from ..protocol.scene import SCENE, Scene
 from ..protocol.wire import ErrorCode, InferRequest, ProtocolError, RequestEnvelope, ServerTimings
 from .config import EngineConfig
 from .frame_checks import check_projection
@@ -53,6 +55,7 @@ class EngineResult:
     timings: ServerTimings
     diagnostics: Diagnostics | None = None
     frame: RGBD | None = None  # the decoded frame, for the /debug page's views
+    scene: Scene | None = None  # what the encoder got, only for a request that asked (want: ["scene"])
 
 
 @dataclass
@@ -376,7 +379,14 @@ class Engine:
             voxels = len(_cloud(job))
             measured = job.diagnostics and add_model_counts(job.diagnostics, voxels, chunk.num_tokens)
             frame = job.request.frame if job.request is not None else None
-            job.future.set_result(EngineResult(chunk=chunk, timings=timings, diagnostics=measured, frame=frame))
+            scene = self._scene(job) if SCENE in job.envelope.want else None
+            job.future.set_result(
+                EngineResult(chunk=chunk, timings=timings, diagnostics=measured, frame=frame, scene=scene)
+            )
+
+    def _scene(self, job: _Job) -> Scene:
+        # the very cloud the encoder got (no second preprocessing): a few ms of copying for the reply
+        return encoder_scene(_cloud(job), self.pipeline.processing, self.pipeline.config)
 
     @staticmethod
     def _noise(job: _Job, horizon: int, action_dim: int) -> np.ndarray:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from ..export.bundle import Bundle
 from ..protocol.images import COLOR_ENCODINGS, DEPTH_ENCODINGS
+from ..protocol.scene import WANTS
 from ..protocol.wire import MAX_IMAGE_SIDE, ModelMetadata
 
 
@@ -34,5 +35,6 @@ def build_metadata(bundle: Bundle, model_name: str, untrained: bool, max_payload
             "max_image_side": MAX_IMAGE_SIDE,
             "max_payload_bytes": max_payload_bytes,
             "noise": f"optional float32 [{model['horizon']}, {model['action_dim']}]",
+            "want": list(WANTS),  # extras a request may ask for; a server without this key knows none
         },
     )

@@ -213,6 +213,7 @@ class InferenceService:
                 server_receive_time=received_wall,
                 server_send_time=time.time(),
                 diagnostics=outcome.diagnostics,
+                scene=outcome.scene,
             ),
             fields,
         )

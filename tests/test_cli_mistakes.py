@@ -24,6 +24,7 @@ from rise_serve.protocol.recordings.writer import FrameRecorder
 LOG_LINE = re.compile(r"^\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d+ (INFO|WARNING) ")
 SERVE = [sys.executable, "-m", "rise_serve.server.cli"]
 INFER = [sys.executable, "-m", "rise_serve.export.infer_cli"]
+VIEW = [sys.executable, "-m", "rise_serve.export.view_cli"]
 
 
 def run(command: list[str], cache: Path, timeout: float = 120) -> subprocess.CompletedProcess:
@@ -163,3 +164,25 @@ def test_rise_infer_says_what_is_wrong_with_the_checkpoint(tmp_path, junk_ckpt):
     line = one_clear_line(result, "rise-infer")
     assert "junk.ckpt is not a torch checkpoint: it is a text file (starting 'not a checkpoint')" in line, line
     assert "weights_only" not in line
+
+
+def test_rise_view_runs_a_checkpoint_or_asks_a_server(tmp_path, junk_ckpt):
+    frames = ["--frames", str(one_frame_folder(tmp_path / "one")), "--out", str(tmp_path / "v.png")]
+    nobody = f"http://127.0.0.1:{free_port()}"
+    for args, says in [  # argparse's own usage errors: its usage lines, then the one error line
+        (["--ckpt", str(junk_ckpt), "--server", nobody], "argument --server: not allowed with argument --ckpt"),
+        ([], "one of the arguments --ckpt --server is required"),
+    ]:
+        result = run([*VIEW, *frames, *args], tmp_path / "cache")
+        assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
+        assert result.stderr.strip().splitlines()[-1] == f"rise-view: error: {says}", result.stderr
+    cases = {
+        "transport alone": (["--ckpt", str(junk_ckpt), "--transport", "zenoh"], "--transport says how to reach"),
+        "url for zenoh": (["--server", nobody, "--transport", "zenoh"], "is a URL: a Zenoh endpoint is"),
+        "unreachable": (["--server", nobody, "--timeout", "5"], f"rise-serve at {nobody} did not answer"),
+    }
+    for name, (args, says) in cases.items():
+        line = one_clear_line(run([*VIEW, *frames, *args], tmp_path / "cache"), "rise-view")
+        assert says in line, (name, line)
+        assert "junk.ckpt" not in line, f"{name}: the arguments are checked before the checkpoint is read"
+    assert not (tmp_path / "v.png").exists()
