@@ -50,8 +50,15 @@ class ViewScene:
 
 
 def token_cells(coords: np.ndarray, stride: int) -> np.ndarray:
-    """The distinct encoder output cells of int voxel coordinates [N, 3] (strided sparse convs floor)."""
-    return np.unique(np.floor_divide(coords.astype(np.int64), stride), axis=0)
+    """The distinct encoder output cells of int voxel coordinates [N, 3] (strided sparse convs floor),
+    in lexicographic order. One flat key per row: ~20x faster than np.unique(axis=0) (ms per frame)."""
+    cells = np.floor_divide(np.asarray(coords, dtype=np.int64).reshape(-1, 3), stride)
+    if not len(cells):
+        return cells
+    low = cells.min(axis=0)
+    span = tuple(int(n) for n in cells.max(axis=0) - low + 1)
+    keys = np.unique(np.ravel_multi_index(tuple((cells - low).T), span))
+    return np.stack(np.unravel_index(keys, span), axis=1).astype(np.int64) + low
 
 
 def encoder_scene(cloud: Cloud, processing: ProcessingConfig, model: RiseConfig) -> Scene:

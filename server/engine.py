@@ -72,6 +72,7 @@ class _Job:
     decode_ms: float = 0.0
     preprocess_ms: float = 0.0
     diagnostics: Diagnostics | None = None  # the input's numbers, measured with preprocessing
+    scene: Scene | None = None  # what the encoder gets, for a request that asked (want: ["scene"])
 
     @property
     def request_id(self) -> str:
@@ -272,6 +273,8 @@ class Engine:
             job.decode_ms = (job.admitted - job.received + decoded - start) * 1e3  # parsing counts too
             job.diagnostics = measure_input(job.request.frame, self.pipeline.processing)
             job.cloud = self.pipeline.prepare(job.request.frame)
+            if SCENE in job.envelope.want:  # the very cloud the encoder gets, not a second preprocessing
+                job.scene = encoder_scene(job.cloud, self.pipeline.processing, self.pipeline.config)
             job.preprocess_ms = (self.clock() - decoded) * 1e3
         except ProtocolError as err:
             self._drop(job, err.code, err.message)
@@ -379,14 +382,9 @@ class Engine:
             voxels = len(_cloud(job))
             measured = job.diagnostics and add_model_counts(job.diagnostics, voxels, chunk.num_tokens)
             frame = job.request.frame if job.request is not None else None
-            scene = self._scene(job) if SCENE in job.envelope.want else None
             job.future.set_result(
-                EngineResult(chunk=chunk, timings=timings, diagnostics=measured, frame=frame, scene=scene)
+                EngineResult(chunk=chunk, timings=timings, diagnostics=measured, frame=frame, scene=job.scene)
             )
-
-    def _scene(self, job: _Job) -> Scene:
-        # the very cloud the encoder got (no second preprocessing): a few ms of copying for the reply
-        return encoder_scene(_cloud(job), self.pipeline.processing, self.pipeline.config)
 
     @staticmethod
     def _noise(job: _Job, horizon: int, action_dim: int) -> np.ndarray:
