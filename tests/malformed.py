@@ -138,6 +138,8 @@ def cases(frame: RGBD) -> dict[str, tuple[bytes, set[ErrorCode]]]:
             ),
             bad,
         ),
+        "want is a string": (with_fields(frame, want="scene"), bad),
+        "want names an unknown extra": (with_fields(frame, want=["scene", "weights"]), bad),
         "type is a map": (with_fields(frame, type={"x": 1}), bad),
         "shape of floats": (
             with_fields(frame, depth=image_map("raw", "<u2", [float(h), float(w)], frame.depth.tobytes())),

@@ -13,6 +13,7 @@ from hypothesis.extra import numpy as hnp
 
 from rise_serve.protocol.fields import describe
 from rise_serve.protocol.frames import RGBD, Intrinsics
+from rise_serve.protocol.scene import Scene
 from rise_serve.protocol.wire import (
     ActionChunk,
     ErrorCode,
@@ -56,6 +57,7 @@ def requests(draw) -> tuple[InferRequest, str, str]:
         seed=draw(st.none() | st.integers(0, 2**63 - 1)),
         noise=noise,
         deadline_ms=draw(st.none() | st.floats(1e-3, 1e9)),
+        want=draw(st.sampled_from([(), ("scene",)])),
     )
     return request, draw(st.sampled_from(["raw", "png"])), draw(st.sampled_from(["raw", "png"]))
 
@@ -73,6 +75,7 @@ def test_a_request_decodes_to_what_was_encoded(case):
     assert got.intrinsics == sent.intrinsics and got.depth_scale == sent.depth_scale
     assert got.capture_time == sent.capture_time
     assert decoded.seed == request.seed and decoded.deadline_ms == request.deadline_ms
+    assert decoded.want == request.want
     if request.noise is None:
         assert decoded.noise is None
     else:
@@ -110,6 +113,27 @@ def test_a_reply_decodes_to_what_was_encoded(actions, tokens, queue, batch):
 
 
 @SETTINGS
+@given(n=st.integers(0, 300), cells=st.integers(0, 40), size=st.floats(1e-3, 1.0), data=st.data())
+def test_a_scene_decodes_to_what_was_encoded(n, cells, size, data):
+    points = data.draw(hnp.arrays(np.float32, (n, 3), elements=st.floats(-2, 2, width=32)))
+    colors = data.draw(hnp.arrays(np.uint8, (n, 3)))
+    token_cells = data.draw(hnp.arrays(np.int32, (cells, 3), elements=st.integers(-(2**31), 2**31 - 1)))
+    layout = ("x", "y", "z", "r00", "r01", "r02", "r10", "r11", "r12", "width")
+    chunk = ActionChunk("r-1", "model", np.zeros((20, 10), np.float32), layout)
+    decoded = decode_reply(encode_reply(InferReply(chunk=chunk, scene=Scene(points, colors, token_cells, size))))
+    assert isinstance(decoded, InferReply) and decoded.scene is not None
+    for got, sent in zip(
+        (decoded.scene.points, decoded.scene.colors, decoded.scene.token_cells),
+        (points, colors, token_cells),
+        strict=True,
+    ):
+        assert got.dtype == sent.dtype
+        np.testing.assert_array_equal(got, sent)
+    assert decoded.scene.cell_size == size
+    assert decode_reply(encode_reply(InferReply(chunk=chunk))).scene is None
+
+
+@SETTINGS
 @given(
     code=st.sampled_from(list(ErrorCode)),
     message=st.text(max_size=300),
@@ -143,7 +167,7 @@ def _valid_message() -> dict:
 
 
 @SETTINGS
-@given(key=st.sampled_from(sorted(_valid_message())), value=msgpack_values)
+@given(key=st.sampled_from(sorted({*_valid_message(), "want"})), value=msgpack_values)
 def test_any_field_value_is_accepted_or_refused_with_a_protocol_error(key, value):
     message = _valid_message()
     message[key] = value
