@@ -7,7 +7,9 @@ golden noise), not against our own preprocessing.
 
 from __future__ import annotations
 
+import json
 import re
+import shutil
 
 import msgpack
 import numpy as np
@@ -116,3 +118,18 @@ def test_rise_view_says_in_one_line_when_the_server_refuses(golden_server, frame
     assert len(error) == 1 and error[0].startswith("rise-view: error: "), error
     assert "refused the token" in error[0] and "--token" in error[0]
     assert not (tmp_path / "v.png").exists()
+
+
+def test_a_frame_the_server_cannot_crop_is_still_drawn_with_its_warning(golden_server, frames_dir, tmp_path, capsys):
+    wrong = tmp_path / "frames"  # millimetres read as metres: nothing within the 3 m truncation
+    for part in ("color", "depth"):
+        (wrong / part).mkdir(parents=True)
+        shutil.copy(frames_dir / part / "000000.png", wrong / part)
+    meta = json.loads((frames_dir / "intrinsics.json").read_text())
+    (wrong / "intrinsics.json").write_text(json.dumps({**meta, "depth_scale": 1.0}))
+    out = tmp_path / "v.png"
+    args = ["--server", golden_server.url, "--token", GOLDEN_TOKEN, "--frames", str(wrong), "--out", str(out)]
+    assert view_cli.main([*args, "--dpi", str(DPI)]) == 0
+    captured = capsys.readouterr()
+    assert "the server did not run the model" in captured.err and "warning depth_scale:" in captured.out
+    assert "0 voxels, 0 token cells" in captured.out and out.read_bytes().startswith(b"\x89PNG")
