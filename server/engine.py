@@ -23,12 +23,14 @@ from enum import Enum
 
 import numpy as np
 
+from ..export.view_scene import encoder_scene
 from ..model.diagnostics import add_model_counts, measure_input
 from ..model.inference import Chunk, Pipeline, noise_from_seed
 from ..model.policy import EmptyCloudError
 from ..model.preprocess import Cloud
 from ..protocol.diagnostics import Diagnostics
 from ..protocol.frames import RGBD
+from ..protocol.scene import SCENE, Scene
 from ..protocol.wire import ErrorCode, InferRequest, ProtocolError, RequestEnvelope, ServerTimings
 from .config import EngineConfig
 from .frame_checks import check_projection
@@ -53,6 +55,7 @@ class EngineResult:
     timings: ServerTimings
     diagnostics: Diagnostics | None = None
     frame: RGBD | None = None  # the decoded frame, for the /debug page's views
+    scene: Scene | None = None  # what the encoder got, only for a request that asked (want: ["scene"])
 
 
 @dataclass
@@ -69,6 +72,7 @@ class _Job:
     decode_ms: float = 0.0
     preprocess_ms: float = 0.0
     diagnostics: Diagnostics | None = None  # the input's numbers, measured with preprocessing
+    scene: Scene | None = None  # what the encoder gets, for a request that asked (want: ["scene"])
 
     @property
     def request_id(self) -> str:
@@ -269,6 +273,8 @@ class Engine:
             job.decode_ms = (job.admitted - job.received + decoded - start) * 1e3  # parsing counts too
             job.diagnostics = measure_input(job.request.frame, self.pipeline.processing)
             job.cloud = self.pipeline.prepare(job.request.frame)
+            if SCENE in job.envelope.want:  # the very cloud the encoder gets, not a second preprocessing
+                job.scene = encoder_scene(job.cloud, self.pipeline.processing, self.pipeline.config)
             job.preprocess_ms = (self.clock() - decoded) * 1e3
         except ProtocolError as err:
             self._drop(job, err.code, err.message)
@@ -376,7 +382,9 @@ class Engine:
             voxels = len(_cloud(job))
             measured = job.diagnostics and add_model_counts(job.diagnostics, voxels, chunk.num_tokens)
             frame = job.request.frame if job.request is not None else None
-            job.future.set_result(EngineResult(chunk=chunk, timings=timings, diagnostics=measured, frame=frame))
+            job.future.set_result(
+                EngineResult(chunk=chunk, timings=timings, diagnostics=measured, frame=frame, scene=job.scene)
+            )
 
     @staticmethod
     def _noise(job: _Job, horizon: int, action_dim: int) -> np.ndarray:
