@@ -125,15 +125,18 @@ class Engine:
 
     def warm_up(self, frames: list[np.ndarray]) -> None:
         """Run the pipeline before serving, so the first robot does not pay for lazy setup, and
-        measure batch 1 and 2, so admission has service times from the first request on (the
-        first run's setup makes its estimate a little pessimistic; the next batches correct it)."""
+        measure batch 1 and 2 after that first run, so admission has service times from the
+        first request on."""
         config = self.pipeline.config
         clouds = [self.pipeline.prepare(points) for points in frames]
-        for batch in [1] + ([2] if self.config.max_batch >= 2 and len(clouds) >= 2 else []):
+        # the first run pays for lazy setup (allocations, kernel selection): run it, then measure
+        setup, *measured = [1, 1] + ([2] if self.config.max_batch >= 2 and len(clouds) >= 2 else [])
+        for batch, observe in [(setup, False)] + [(b, True) for b in measured]:
             noise = np.stack([noise_from_seed(k, config.num_action, config.action_dim) for k in range(batch)])
             start = self.clock()
             self.pipeline.run(clouds[:batch], noise)
-            self.times.observe_batch(batch, self.clock() - start)
+            if observe:
+                self.times.observe_batch(batch, self.clock() - start)
         with self._cond:
             if self._state is State.STARTING:
                 self._state = State.READY
@@ -225,6 +228,12 @@ class Engine:
                 retry_after_ms(retry),
             )
         finish = self._predict(job)
+        if finish > job.due and self._pending == 0 and job.received + self.times.fastest_answer() <= job.due:
+            # An idle server admits what it could still answer in time on a good run: refusing would only
+            # leave it idle, and estimates learnt in a slow spell (or from the warm-up) would then never be
+            # re-measured, so that the server refused everything for good.
+            self.metrics.idle_admissions.inc()
+            return
         if finish > job.due:
             budget = (job.due - job.received) * 1e3
             whose = "its deadline_ms" if job.envelope.deadline_ms is not None else "the server's --max-wait-ms"

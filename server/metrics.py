@@ -22,6 +22,7 @@ class ServerMetrics:
     stage_seconds: Histogram
     queue_depth: Gauge
     refusals: Counter
+    idle_admissions: Counter
     batch_size: Histogram
     ready: Gauge
     model_info: Gauge
@@ -60,6 +61,12 @@ class ServerMetrics:
                 "rise_refusals",
                 "Requests refused 'overloaded' at arrival, by reason (predicted_wait, queue_full, starting, draining)",
                 ["reason"],
+                registry=registry,
+            ),
+            idle_admissions=Counter(
+                "rise_idle_admissions",
+                "Requests an idle server admitted although its estimates predicted them late (each one "
+                "re-measures the service times; many of them mean the estimates were stale or the deadlines tight)",
                 registry=registry,
             ),
             batch_size=Histogram(

@@ -20,10 +20,15 @@ DEVIATIONS = 1.0
 class _Estimate:
     mean: float
     deviation: float = 0.0
+    fastest: float = float("inf")
+
+    def __post_init__(self) -> None:
+        self.fastest = min(self.fastest, self.mean)
 
     def add(self, value: float) -> None:
         self.deviation += WEIGHT * (abs(value - self.mean) - self.deviation)
         self.mean += WEIGHT * (value - self.mean)
+        self.fastest = min(self.fastest, value)
 
     @property
     def planned(self) -> float:
@@ -62,6 +67,14 @@ class ServiceTimes:
         """Planned seconds to decode and preprocess one frame (0 until one was measured)."""
         with self._lock:
             return self._prepare.planned if self._prepare is not None else 0.0
+
+    def fastest_answer(self) -> float:
+        """The quickest a lone request was ever prepared and run (0 until measured): a budget
+        shorter than this could not be met even by an idle server on its best day."""
+        with self._lock:
+            prepare = self._prepare.fastest if self._prepare is not None else 0.0
+            single = min((e.fastest for e in self._batch.values()), default=0.0)
+            return prepare + single
 
     def batch(self, size: int) -> float:
         """Planned seconds to run a batch of `size` (0 until any batch was measured)."""

@@ -112,6 +112,33 @@ def test_predicted_wait_beyond_max_wait_is_refused_at_arrival_before_decoding(pi
     assert error.code is ErrorCode.BAD_REQUEST and error.message.startswith("depth: ")
 
 
+def test_an_idle_engine_admits_despite_stale_estimates_and_relearns_them(pipeline, engines):
+    engines.append(engine := make_engine(pipeline, max_wait_ms=1500))
+    engine.times = times(b1=0.5)  # as warmed up
+    for _ in range(30):  # then a slow spell: every prediction now says ~10 s, past the 1.5 s budget
+        engine.times.observe_batch(1, 10.0)
+    assert engine.times.batch(1) > 9
+    answered = [engine.submit(envelope(tag), time.monotonic()).result(5) for tag in range(1, 41)]
+    assert all(isinstance(r, EngineResult) for r in answered), "an idle engine never refuses for good"
+    assert engine.metrics.idle_admissions._value.get() >= 1
+    assert engine.times.batch(1) < 1.5, "the idle admissions re-measured the (instant) batch time"
+    admitted_normally = engine.metrics.idle_admissions._value.get()
+    engine.submit(envelope(41), time.monotonic()).result(5)
+    assert engine.metrics.idle_admissions._value.get() == admitted_normally, "relearnt: predicted in time"
+    # a busy engine keeps its promises: behind a held batch, a request predicted late is refused
+    pipeline.run_gate.close()
+    held = engine.submit(envelope(42), time.monotonic())
+    running(pipeline)
+    engine.times = times(b1=10.0)
+    assert refusal(lambda: engine.submit(envelope(43), time.monotonic())).code is ErrorCode.OVERLOADED
+    pipeline.run_gate.open()
+    assert isinstance(held.result(10), EngineResult)
+    # and an idle one refuses a budget shorter than the fastest answer it ever gave
+    engine.times = times(b1=1.0)
+    impossible = refusal(lambda: engine.submit(envelope(44, deadline_ms=500), time.monotonic()))
+    assert impossible.code is ErrorCode.OVERLOADED and "deadline_ms" in impossible.message
+
+
 def test_a_full_queue_refuses_with_a_retry_hint(pipeline, engines):
     engines.append(engine := make_engine(pipeline, queue_size=2))
     pipeline.run_gate.close()
