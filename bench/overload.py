@@ -5,8 +5,10 @@ and health endpoints while saturated. One server, one run, numbers against their
 
 Per transport:
 1. batch-1 service time S1: lone requests one after the other (median round trip).
-2. capacity C: 8 robots in a closed loop (each sends its next frame when answered; a refusal is
-   retried after its hint), every request with the budget deadline_ms = BUDGET x S1.
+2. capacity, 8 robots in a closed loop (each sends its next frame when answered; a refusal is
+   retried after its hint): C_sat with no budget that could refuse them (the server batches as
+   it likes, answers come ~1 s late), and C with every request's deadline_ms = BUDGET x S1, the
+   most the server answers within the latency goal below. Offered loads are multiples of C_sat.
 3. 2C and 4C offered open loop by 8 robots (rise-load, the same deadline_ms), with /healthz,
    /readyz and /metrics probed every 100 ms during 4C; and 4C once more without deadline_ms
    (the server's --max-wait-ms default, 1 s, is the budget then).
@@ -36,6 +38,7 @@ from rise_serve.protocol.wire import ErrorCode, InferReply
 PREFIX = "rise/golden"
 ROBOTS = 8
 BUDGET = 1.8  # deadline_ms = BUDGET x S1: under 2 S1, leaving room for the transport
+SATURATION_DEADLINE_MS = 600_000  # a budget no saturated server misses: capacity is measured unrefused
 
 
 def client(server: Server, transport: str, robot: str) -> PolicyClient:
@@ -131,20 +134,25 @@ def main() -> int:
     p.add_argument("--seconds", type=float, default=20.0, help="measured seconds per load level")
     p.add_argument("--warmup", type=float, default=3.0)
     p.add_argument("--out", type=Path, default=REPO / "out" / "overload")
+    p.add_argument("--serve-args", default="", help="extra rise-serve options, e.g. '--threads 1'")
     args = p.parse_args()
     args.frames = args.frames or default_frames()
     args.out.mkdir(parents=True, exist_ok=True)
     recorded = RecordedFrames(args.frames)
     frames = [recorded.frame(i) for i in recorded.indices[:4]]
     print(cpu_line())
-    server = Server(args.ckpt or golden_checkpoint(Path("/tmp/rise-bench/golden.ckpt")), log=args.out / "server.log")
+    checkpoint = args.ckpt or golden_checkpoint(Path("/tmp/rise-bench/golden.ckpt"))
+    server = Server(checkpoint, *args.serve_args.split(), log=args.out / "server.log")
+    print(f"rise-serve {args.serve_args or '(defaults)'}")
     rows = []
     try:
         for transport in args.transports:
             s1 = batch1_ms(server, transport, frames)
             deadline = BUDGET * s1
+            saturated = capacity(server, transport, frames, SATURATION_DEADLINE_MS, args.seconds)
             c = capacity(server, transport, frames, deadline, args.seconds)
-            print(f"{transport}: S1 {s1:.0f} ms, deadline_ms {deadline:.0f}, capacity C {c:.2f} frames/s", flush=True)
+            print(f"{transport}: S1 {s1:.0f} ms, deadline_ms {deadline:.0f}, C_sat {saturated:.2f} frames/s, "
+                  f"C {c:.2f} frames/s within deadline_ms", flush=True)  # fmt: skip
             if c <= 0:  # nothing answered within the budget: the machine is slower than its own S1 now
                 print(f"  {transport}: no request answered within {deadline:.0f} ms in {args.seconds:g} s; skipped")
                 continue
@@ -152,26 +160,28 @@ def main() -> int:
                 probe = HealthProbe(server.url)
                 probe.start()
                 name = f"{transport}-{factor}C-{'deadline' if budget else 'max-wait'}"
-                result = rise_load(server, transport, factor * c / ROBOTS, args, name, budget, c)
+                result = rise_load(server, transport, factor * saturated / ROBOTS, args, name, budget, c)
                 probe.halt.set()
                 probe.join()
-                rows.append((transport, s1, c, factor, budget, result, probe.ms))
+                rows.append((transport, s1, c, saturated, factor, budget, result, probe.ms))
                 print(f"  {name}: goodput {result['goodput_hz']:.2f}/s", flush=True)
     finally:
         server.stop()
     print(
-        "\n| transport | offered | request budget | goodput /s | goodput / C | answered p50 ms | answered p99 ms "
-        "| p99 / 2 S1 | refused | refusal p99 ms | other errors | health p99 ms (healthz / readyz / metrics) |"
+        "\n| transport | offered | request budget | goodput /s | goodput / C | goodput / C_sat | answered p50 ms "
+        "| answered p99 ms | p99 / 2 S1 | refused | refusal p99 ms | other errors "
+        "| health p99 ms (healthz / readyz / metrics) |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
-    for transport, s1, c, factor, budget, r, health in rows:
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for transport, s1, c, saturated, factor, budget, r, health in rows:
         lat = r["latency_ms"] or {"p50": float("nan"), "p99": float("nan")}
         refusal = f"{r['refusal_ms']['p99']:.1f}" if r["refusal_ms"] else "-"
         others = ", ".join(f"{k} {v}" for k, v in r["errors"].items() if k != "overloaded") or "0"
         probes = " / ".join(f"{percentile(v, 99):.1f}" if v else "-" for v in health.values())
         budget_text = f"deadline_ms {budget:.0f}" if budget else "--max-wait-ms 1000"
-        print(f"| {transport} (S1 {s1:.0f} ms, C {c:.2f}/s) | {factor}C = {r['offered_rate_hz']:.1f}/s | {budget_text} "
-              f"| {r['goodput_hz']:.2f} | {r['goodput_hz'] / c:.2f} | {lat['p50']:.0f} | {lat['p99']:.0f} "
+        print(f"| {transport} (S1 {s1:.0f} ms, C {c:.2f}/s, C_sat {saturated:.2f}/s) | {factor} C_sat = "
+              f"{r['offered_rate_hz']:.1f}/s | {budget_text} | {r['goodput_hz']:.2f} | {r['goodput_hz'] / c:.2f} "
+              f"| {r['goodput_hz'] / saturated:.2f} | {lat['p50']:.0f} | {lat['p99']:.0f} "
               f"| {lat['p99'] / (2 * s1):.2f} | {r['refused']} | {refusal} | {others} | {probes} |")  # fmt: skip
     print(f"\nreports and plots: {args.out}")
     return 0

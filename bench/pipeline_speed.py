@@ -207,7 +207,7 @@ def make_engines(kinds: list[str], ckpt: Path, bundle: Bundle, threads: list[int
             if kind == "eager":
                 pipeline = EagerPipeline(policy, ProcessingConfig())
             else:
-                pipeline = OnnxPipeline(bundle, RuntimeOptions(threads=t))
+                pipeline = OnnxPipeline(bundle, RuntimeOptions(threads=t, encoder_threads=t))
             engines.append(Engine(f"{kind}-{t}t", pipeline, t))
     return engines
 
@@ -234,7 +234,7 @@ def main() -> None:
     )
     start = time.perf_counter()
     load_bundle(bundle.root)
-    OnnxPipeline(bundle, RuntimeOptions(threads=args.threads[-1]))
+    OnnxPipeline(bundle, RuntimeOptions(threads=args.threads[-1], encoder_threads=args.threads[-1]))
     load_ms = (time.perf_counter() - start) * 1e3
 
     engines = make_engines(["eager", "bundle"], ckpt, bundle, args.threads)

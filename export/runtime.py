@@ -57,7 +57,7 @@ class OnnxPipeline:
         self.config = bundle.config
         self.processing = bundle.processing
         self.device = torch.device(self.options.device)
-        torch.set_num_threads(self.options.resolved_threads())
+        torch.set_num_threads(self.options.resolved_encoder_threads())  # torch runs only the encoder here
         self.encoder = self._load_encoder()
         self.transformer = _session(bundle.path(TRANSFORMER_FILE), self.options)
         self.design = bundle.diffusion_design

@@ -29,6 +29,12 @@ class RuntimeOptions:
         choices=BACKENDS,
     )
     threads: int = option("CPU threads for torch and ONNX Runtime; 0 = one per core", 0, metavar="N")
+    encoder_threads: int = option(
+        "torch threads for the sparse encoder of the ONNX backend; 0 = --threads. Its many small operations "
+        "gain little from more, and a thread pool stalls whenever another thread takes one of its cores",
+        1,
+        metavar="N",
+    )
     providers: tuple[str, ...] = option(
         "ONNX Runtime providers in priority order; none given: chosen from --device", (), choices=tuple(_PROVIDERS)
     )
@@ -44,8 +50,8 @@ class RuntimeOptions:
             raise ValueError(f"device must be 'cpu' or 'cuda', got {self.device!r}")
         if self.backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
-        if self.threads < 0:
-            raise ValueError("threads must be >= 0")
+        if self.threads < 0 or self.encoder_threads < 0:
+            raise ValueError("threads and encoder_threads must be >= 0")
         unknown = [p for p in self.providers if p not in _PROVIDERS]
         if unknown:
             raise ValueError(f"unknown providers {unknown}; choose from {sorted(_PROVIDERS)}")
@@ -54,6 +60,9 @@ class RuntimeOptions:
 
     def resolved_threads(self) -> int:
         return self.threads or os.cpu_count() or 1
+
+    def resolved_encoder_threads(self) -> int:
+        return self.encoder_threads or self.resolved_threads()
 
     def resolved_backend(self) -> str:
         """The backend 'auto' stands for here: onnx on the CPU and where ONNX Runtime has CUDA, else torch."""

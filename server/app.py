@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -28,6 +29,7 @@ from .config import ServeConfig
 from .frontends import FrontEnd, close_frontends
 from .metadata import build_metadata
 from .metrics import ServerMetrics
+from .priority import lower_this_thread
 from .robot_log import RobotLog
 from .service import InferenceService
 
@@ -35,6 +37,10 @@ if TYPE_CHECKING:  # imported while loading: torch and the pipeline import behin
     from .engine import Engine
 
 log = logging.getLogger("rise_serve.server")
+
+# An I/O thread waiting for the GIL gets it within this, not the default 5 ms, while preprocessing and the
+# encoder hold it: refusals and replies go out sooner (refusal p99 ~15 % lower under overload, docs/benchmarks.md).
+GIL_SWITCH_S = 0.001
 DRAIN_TIMEOUT_S = 30
 
 
@@ -65,6 +71,7 @@ class RiseServer:
 
     def start(self) -> None:
         """Serve on every front-end (answering 'starting'), then load the model in the background."""
+        sys.setswitchinterval(GIL_SWITCH_S)
         for frontend in self.frontends:
             frontend.start(self.service)
         log.info("front-ends: %s; loading the model", ", ".join(f.name for f in self.frontends))
@@ -115,6 +122,7 @@ class RiseServer:
                 "pass --ckpt for your own policy"
             )
         resolved = time.monotonic()
+        lower_this_thread(c.engine.compute_nice)  # the runtimes' worker pools start from this thread
         pipeline = create_pipeline(bundle, c.runtime)
         loaded = time.monotonic()
         engine = Engine(pipeline, c.engine, self.metrics)

@@ -44,10 +44,18 @@ class EngineConfig:
         flag="--queue",
     )
     preprocess_threads: int = option("threads that decode images and preprocess frames to point clouds", 1)
+    compute_nice: int = option(
+        "nice value added to the threads that decode, preprocess and run the model (0-19), so that the "
+        "threads answering refusals, health checks and metrics get a busy CPU first; 0 = same priority",
+        5,
+        metavar="N",
+    )
 
     def __post_init__(self) -> None:
         if self.max_batch < 1 or self.queue_size < 1 or self.preprocess_threads < 1:
             raise ValueError("max_batch, queue_size and preprocess_threads must be at least 1")
+        if not 0 <= self.compute_nice <= 19:
+            raise ValueError("compute_nice must be between 0 and 19")
         if not 0 <= self.max_delay_ms <= 10_000:
             raise ValueError("max_delay_ms must be between 0 and 10000")
         if not 0 < self.max_wait_ms <= 600_000:

@@ -36,6 +36,7 @@ from .config import EngineConfig
 from .frame_checks import check_projection
 from .metrics import ServerMetrics
 from .planner import STARTING_RETRY_MS, Planned, finish_time, ready_times, retry_after_ms, take_batch
+from .priority import lower_this_thread
 from .service_times import ServiceTimes
 
 log = logging.getLogger(__name__)
@@ -67,6 +68,7 @@ class _Job:
     request: InferRequest | None = None  # once decoded
     cloud: Cloud | None = None  # once preprocessed
     admitted: float = 0.0  # clock() once parsed and admitted
+    predicted: float = 0.0  # clock() when admission expected to answer it
     started: float | None = None  # preparation began
     ready_at: float | None = None  # preparation ended
     decode_ms: float = 0.0
@@ -116,7 +118,9 @@ class Engine:
         self._state = State.STARTING
         self._stopping = False
         self._worker_free = 0.0  # when the running batch is planned to end
-        self._prep = ThreadPoolExecutor(config.preprocess_threads, thread_name_prefix="rise-preprocess")
+        self._running = 0  # size of the batch running now (0: none)
+        self._prep = ThreadPoolExecutor(config.preprocess_threads, thread_name_prefix="rise-preprocess",
+                                        initializer=lower_this_thread, initargs=(config.compute_nice,))  # fmt: skip
         self._worker = threading.Thread(target=self._run_batches, name="rise-inference", daemon=True)
 
     # ------------------------------------------------------------ lifecycle
@@ -227,7 +231,7 @@ class Engine:
                 f"{self._pending} requests are admitted (limit {self.config.queue_size}); retry later or add replicas",
                 retry_after_ms(retry),
             )
-        finish = self._predict(job)
+        finish = job.predicted = self._predict(job)
         if finish > job.due and self._pending == 0 and job.received + self.times.fastest_answer() <= job.due:
             # An idle server admits what it could still answer in time on a good run: refusing would only
             # leave it idle, and estimates learnt in a slow spell (or from the warm-up) would then never be
@@ -261,7 +265,10 @@ class Engine:
         planned = [Planned(j.ready_at if j.ready_at is not None else ready[id(j)], j.due) for j in self._waiting]
         planned.append(Planned(ready[id(job)], job.due))
         batch_s = self.times.table(self.config.max_batch)
-        return finish_time(max(now, self._worker_free), planned, batch_s, self.config.max_batch, len(planned) - 1)
+        free = self._worker_free
+        if self._running and free < now:  # the running batch overran its plan: it is slow, not over
+            free = now + self.times.spread(self._running)
+        return finish_time(max(now, free), planned, batch_s, self.config.max_batch, len(planned) - 1)
 
     def _release(self, _: Future) -> None:
         with self._cond:
@@ -309,6 +316,7 @@ class Engine:
 
     # ------------------------------------------------------------ batching
     def _run_batches(self) -> None:
+        lower_this_thread(self.config.compute_nice)
         while True:
             batch, expired = self._next_batch()
             for job in expired:  # answered outside the lock: replies go out from future callbacks
@@ -317,6 +325,8 @@ class Engine:
                 return
             if batch:
                 self._infer(batch)
+                with self._cond:
+                    self._running = 0
 
     def _next_batch(self) -> tuple[list[_Job] | None, list[_Job]]:
         """The next batch to run (None: stop), and the requests found past their deadline."""
@@ -344,6 +354,7 @@ class Engine:
                     continue
                 self._waiting = [j for j in self._waiting if j not in chosen]
                 self._worker_free = now + batch_s[len(chosen)]
+                self._running = len(chosen)
                 return chosen, []
 
     def _joining_soon(self, chosen: list[_Job], now: float, window_end: float, batch_s: list[float]) -> float | None:
@@ -372,7 +383,12 @@ class Engine:
             for job in batch:
                 job.fail(ErrorCode.INTERNAL, _internal_message("inference", job))
             return
-        self.times.observe_batch(len(batch), self.clock() - start)
+        end = self.clock()
+        self.times.observe_batch(len(batch), end - start)
+        for job in batch:
+            if end > job.due:
+                self.metrics.late_answers.inc()
+                log.debug("request_id=%s %s", job.request_id, _lateness(job, start, end, len(batch)))
         t = out.times
         for job, chunk in zip(batch, out.chunks, strict=True):
             if not np.isfinite(chunk.actions).all():
@@ -409,6 +425,18 @@ def _cloud(job: _Job) -> Cloud:
     if job.cloud is None:
         raise RuntimeError(f"request {job.request_id} was batched before it was preprocessed")
     return job.cloud
+
+
+def _lateness(job: _Job, start: float, end: float, size: int) -> str:
+    """Where a late answer's time went, against what admission predicted (ms after receipt)."""
+    began = job.started if job.started is not None else start
+    ready = job.ready_at if job.ready_at is not None else start
+    return (
+        f"answered {(end - job.due) * 1e3:.0f} ms late: predicted {(job.predicted - job.received) * 1e3:.0f} ms, "
+        f"took {(end - job.received) * 1e3:.0f} ms (to preparation {(began - job.received) * 1e3:.0f}, "
+        f"preparation {(ready - began) * 1e3:.0f}, to batch {(start - ready) * 1e3:.0f}, "
+        f"batch of {size} {(end - start) * 1e3:.0f})"
+    )
 
 
 def _expired_message(job: _Job) -> str:

@@ -23,6 +23,7 @@ class ServerMetrics:
     queue_depth: Gauge
     refusals: Counter
     idle_admissions: Counter
+    late_answers: Counter
     batch_size: Histogram
     ready: Gauge
     model_info: Gauge
@@ -67,6 +68,12 @@ class ServerMetrics:
                 "rise_idle_admissions",
                 "Requests an idle server admitted although its estimates predicted them late (each one "
                 "re-measures the service times; many of them mean the estimates were stale or the deadlines tight)",
+                registry=registry,
+            ),
+            late_answers=Counter(
+                "rise_late_answers",
+                "Answers given after the time admission promised (deadline_ms or --max-wait-ms after receipt): "
+                "the service-time estimates were too optimistic for this machine's load",
                 registry=registry,
             ),
             batch_size=Histogram(

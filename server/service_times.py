@@ -13,7 +13,7 @@ import threading
 from dataclasses import dataclass
 
 WEIGHT = 0.2  # of the newest observation: the estimate follows a machine whose load changes
-DEVIATIONS = 1.0
+DEVIATIONS = 2.0
 
 
 @dataclass
@@ -80,6 +80,12 @@ class ServiceTimes:
         """Planned seconds to run a batch of `size` (0 until any batch was measured)."""
         with self._lock:
             return _planned(self._batch, size)
+
+    def spread(self, size: int) -> float:
+        """The margin batch(size) plans above a typical run of that size (0 until it was run)."""
+        with self._lock:
+            known = self._batch.get(size)
+            return DEVIATIONS * known.deviation if known is not None else 0.0
 
     def table(self, largest: int) -> list[float]:
         """batch(b) for b = 0..largest in one lock (index 0 is 0), for a planner's inner loop."""

@@ -139,6 +139,27 @@ def test_an_idle_engine_admits_despite_stale_estimates_and_relearns_them(pipelin
     assert impossible.code is ErrorCode.OVERLOADED and "deadline_ms" in impossible.message
 
 
+def test_a_batch_running_past_its_plan_is_predicted_to_run_on_and_its_lateness_is_counted(pipeline, engines):
+    engines.append(engine := make_engine(pipeline, max_wait_ms=60_000))
+    engine.times = times(b1=0.2)
+    engine.times.observe_batch(1, 1.2)  # mean 0.4 s, deviation 0.2 s: planned 0.4 + 2 x 0.2, spread 0.4
+    planned, spread = engine.times.batch(1), engine.times.spread(1)
+    assert spread > 0.1
+    pipeline.run_gate.close()
+    held = engine.submit(envelope(1, deadline_ms=planned * 1e3 + 100), time.monotonic())
+    running(pipeline)
+    time.sleep(planned + 0.15)  # the batch is now past the end admission planned for it, and past its due
+    # were it over, the next would be answered after its own batch; since it runs on, that is too late
+    budget_ms = (planned + spread / 2) * 1e3
+    late = refusal(lambda: engine.submit(envelope(2, deadline_ms=budget_ms), time.monotonic()))
+    assert late.code is ErrorCode.OVERLOADED and "deadline_ms" in late.message
+    pipeline.run_gate.open()
+    assert isinstance(held.result(10), EngineResult), "admitted work is answered, late or not"
+    assert engine.metrics.late_answers._value.get() == 1, "answered after the promised time"
+    on_time = engine.submit(envelope(3, deadline_ms=budget_ms), time.monotonic()).result(10)
+    assert isinstance(on_time, EngineResult) and engine.metrics.late_answers._value.get() == 1
+
+
 def test_a_full_queue_refuses_with_a_retry_hint(pipeline, engines):
     engines.append(engine := make_engine(pipeline, queue_size=2))
     pipeline.run_gate.close()

@@ -7,7 +7,7 @@ import math
 import pytest
 
 from rise_serve.server.planner import Planned, finish_time, ready_times, take_batch
-from rise_serve.server.service_times import WEIGHT, ServiceTimes
+from rise_serve.server.service_times import DEVIATIONS, WEIGHT, ServiceTimes
 
 LINEAR = [0.0, 1.0, 2.0, 3.0, 4.0]  # a batch of b takes b seconds
 
@@ -58,6 +58,7 @@ def test_estimates_plan_for_the_slow_runs():
     times.observe_batch(1, 2.0)
     mean = 1.0 + WEIGHT * 1.0
     deviation = WEIGHT * 1.0
-    assert times.batch(1) == pytest.approx(mean + deviation)
+    assert times.batch(1) == pytest.approx(mean + DEVIATIONS * deviation)
+    assert times.spread(1) == pytest.approx(DEVIATIONS * deviation)
     times.observe_prepare(0.1)
     assert times.prepare() == pytest.approx(0.1)
