@@ -38,6 +38,7 @@ from rise_serve.protocol.wire import ErrorCode, InferReply
 PREFIX = "rise/golden"
 ROBOTS = 8
 BUDGET = 1.8  # deadline_ms = BUDGET x S1: under 2 S1, leaving room for the transport
+LEVELS = ("2C-deadline", "4C-deadline", "4C-max-wait")
 SATURATION_DEADLINE_MS = 600_000  # a budget no saturated server misses: capacity is measured unrefused
 
 
@@ -88,6 +89,12 @@ def capacity(server: Server, transport: str, frames: list, deadline_ms: float, s
     return sum(counted) / seconds
 
 
+def late_answers(server: Server) -> float:
+    """The server's count of answers given after the time admission promised (rise_late_answers_total)."""
+    text = httpx.get(f"{server.url}/metrics", timeout=10).text
+    return sum(float(line.split()[-1]) for line in text.splitlines() if line.startswith("rise_late_answers_total"))
+
+
 class HealthProbe(threading.Thread):
     """GET /healthz, /readyz and /metrics in turn every 100 ms; latencies per endpoint."""
 
@@ -134,6 +141,7 @@ def main() -> int:
     p.add_argument("--seconds", type=float, default=20.0, help="measured seconds per load level")
     p.add_argument("--warmup", type=float, default=3.0)
     p.add_argument("--out", type=Path, default=REPO / "out" / "overload")
+    p.add_argument("--levels", nargs="+", choices=LEVELS, default=list(LEVELS), help="load levels to run")
     p.add_argument("--serve-args", default="", help="extra rise-serve options, e.g. '--threads 1'")
     args = p.parse_args()
     args.frames = args.frames or default_frames()
@@ -157,22 +165,26 @@ def main() -> int:
                 print(f"  {transport}: no request answered within {deadline:.0f} ms in {args.seconds:g} s; skipped")
                 continue
             for factor, budget in ((2, deadline), (4, deadline), (4, None)):
+                name = f"{transport}-{factor}C-{'deadline' if budget else 'max-wait'}"
+                if name.split("-", 1)[1] not in args.levels:
+                    continue
+                late_before = late_answers(server)
                 probe = HealthProbe(server.url)
                 probe.start()
-                name = f"{transport}-{factor}C-{'deadline' if budget else 'max-wait'}"
                 result = rise_load(server, transport, factor * saturated / ROBOTS, args, name, budget, c)
                 probe.halt.set()
                 probe.join()
+                result["late_answers"] = late_answers(server) - late_before
                 rows.append((transport, s1, c, saturated, factor, budget, result, probe.ms))
                 print(f"  {name}: goodput {result['goodput_hz']:.2f}/s", flush=True)
     finally:
         server.stop()
     print(
         "\n| transport | offered | request budget | goodput /s | goodput / C | goodput / C_sat | answered p50 ms "
-        "| answered p99 ms | p99 / 2 S1 | refused | refusal p99 ms | other errors "
+        "| answered p99 ms | p99 / 2 S1 | late (server) | refused | refusal p99 ms | other errors "
         "| health p99 ms (healthz / readyz / metrics) |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for transport, s1, c, saturated, factor, budget, r, health in rows:
         lat = r["latency_ms"] or {"p50": float("nan"), "p99": float("nan")}
         refusal = f"{r['refusal_ms']['p99']:.1f}" if r["refusal_ms"] else "-"
@@ -182,7 +194,8 @@ def main() -> int:
         print(f"| {transport} (S1 {s1:.0f} ms, C {c:.2f}/s, C_sat {saturated:.2f}/s) | {factor} C_sat = "
               f"{r['offered_rate_hz']:.1f}/s | {budget_text} | {r['goodput_hz']:.2f} | {r['goodput_hz'] / c:.2f} "
               f"| {r['goodput_hz'] / saturated:.2f} | {lat['p50']:.0f} | {lat['p99']:.0f} "
-              f"| {lat['p99'] / (2 * s1):.2f} | {r['refused']} | {refusal} | {others} | {probes} |")  # fmt: skip
+              f"| {lat['p99'] / (2 * s1):.2f} | {r['late_answers']:.0f} of {r['ok']} | {r['refused']} | {refusal} "
+              f"| {others} | {probes} |")  # fmt: skip
     print(f"\nreports and plots: {args.out}")
     return 0
 

@@ -41,6 +41,9 @@ from .service_times import ServiceTimes
 
 log = logging.getLogger(__name__)
 
+# Predicted waits are stretched by this before they are compared with a budget: each batch ahead of a
+# request adds its own error, and a machine that slows down slows all of them at once.
+WAIT_HEADROOM = 0.1
 _MIN_WAIT_S = 0.0005  # a request due to be ready "now" is late: poll for it gently
 
 
@@ -232,22 +235,23 @@ class Engine:
                 retry_after_ms(retry),
             )
         finish = job.predicted = self._predict(job)
-        if finish > job.due and self._pending == 0 and job.received + self.times.fastest_answer() <= job.due:
+        wait, budget = finish - job.received, job.due - job.received
+        if wait * (1 + WAIT_HEADROOM) <= budget:
+            return
+        if self._pending == 0 and self.times.fastest_answer() <= budget:
             # An idle server admits what it could still answer in time on a good run: refusing would only
             # leave it idle, and estimates learnt in a slow spell (or from the warm-up) would then never be
             # re-measured, so that the server refused everything for good.
             self.metrics.idle_admissions.inc()
             return
-        if finish > job.due:
-            budget = (job.due - job.received) * 1e3
-            whose = "its deadline_ms" if job.envelope.deadline_ms is not None else "the server's --max-wait-ms"
-            self._refuse(
-                job,
-                "predicted_wait",
-                f"the server would answer in about {(finish - job.received) * 1e3:.0f} ms, later than {whose} "
-                f"({budget:.0f} ms); retry after the hinted delay or send to another replica",
-                retry_after_ms(finish - job.due),
-            )
+        whose = "its deadline_ms" if job.envelope.deadline_ms is not None else "the server's --max-wait-ms"
+        self._refuse(
+            job,
+            "predicted_wait",
+            f"the server would answer in about {wait * 1e3:.0f} ms, too close to or past {whose} "
+            f"({budget * 1e3:.0f} ms); retry after the hinted delay or send to another replica",
+            retry_after_ms(wait - budget / (1 + WAIT_HEADROOM)),  # when the queue will have drained enough
+        )
 
     def _refuse(self, job: _Job, reason: str, message: str, retry_after_ms: int) -> None:
         self.metrics.refusals.labels(reason).inc()

@@ -98,7 +98,8 @@ def test_predicted_wait_beyond_max_wait_is_refused_at_arrival_before_decoding(pi
     # behind 1.0 s of running batch plus its own 1.0 s: refused, and never decoded (it would fail)
     refused = refusal(lambda: engine.submit(envelope(2, damaged=True), time.monotonic()))
     assert refused.code is ErrorCode.OVERLOADED and "--max-wait-ms" in refused.message
-    assert refused.retry_after_ms is not None and 0 < refused.retry_after_ms <= 500
+    # ~0.64 s: until the 2 s predicted wait, with its headroom, fits the 1.5 s budget
+    assert refused.retry_after_ms is not None and 500 < refused.retry_after_ms <= 700
     # its own deadline_ms is its budget: one that allows 10 s is admitted behind the same batch
     patient = engine.submit(envelope(3, deadline_ms=10_000), time.monotonic())
     hurried = refusal(lambda: engine.submit(envelope(4, deadline_ms=100), time.monotonic()))
