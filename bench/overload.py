@@ -39,6 +39,7 @@ PREFIX = "rise/golden"
 ROBOTS = 8
 BUDGET = 1.8  # deadline_ms = BUDGET x S1: under 2 S1, leaving room for the transport
 LEVELS = ("2C-deadline", "4C-deadline", "4C-max-wait")
+MAX_WAIT_MS = 1000.0  # rise-serve's default --max-wait-ms: the budget of a request without deadline_ms
 SATURATION_DEADLINE_MS = 600_000  # a budget no saturated server misses: capacity is measured unrefused
 
 
@@ -126,6 +127,8 @@ def rise_load(server: Server, transport: str, hz: float, args, name: str, deadli
     ]  # fmt: skip
     if deadline_ms is not None:
         options += ["--send-deadline", "--deadline-ms", f"{deadline_ms:.0f}"]
+    else:  # the server's budget is the report's and the plot's deadline line, but is not sent
+        options += ["--deadline-ms", f"{MAX_WAIT_MS:.0f}"]
     done = subprocess.run([sys.executable, "-m", "rise_serve.client.loadtest.cli", *options], capture_output=True,
                           text=True)  # fmt: skip
     if done.returncode not in (0, 1):
@@ -190,7 +193,7 @@ def main() -> int:
         refusal = f"{r['refusal_ms']['p99']:.1f}" if r["refusal_ms"] else "-"
         others = ", ".join(f"{k} {v}" for k, v in r["errors"].items() if k != "overloaded") or "0"
         probes = " / ".join(f"{percentile(v, 99):.1f}" if v else "-" for v in health.values())
-        budget_text = f"deadline_ms {budget:.0f}" if budget else "--max-wait-ms 1000"
+        budget_text = f"deadline_ms {budget:.0f}" if budget else f"--max-wait-ms {MAX_WAIT_MS:.0f}"
         print(f"| {transport} (S1 {s1:.0f} ms, C {c:.2f}/s, C_sat {saturated:.2f}/s) | {factor} C_sat = "
               f"{r['offered_rate_hz']:.1f}/s | {budget_text} | {r['goodput_hz']:.2f} | {r['goodput_hz'] / c:.2f} "
               f"| {r['goodput_hz'] / saturated:.2f} | {lat['p50']:.0f} | {lat['p99']:.0f} "
