@@ -13,8 +13,12 @@ import threading
 
 
 def lower_this_thread(niceness: int) -> None:
-    """Add `niceness` (0..19) to the calling thread's nice value; nothing elsewhere than Linux."""
+    """Run the calling thread `niceness` (0..19) below the process's main thread; nothing elsewhere
+    than Linux. Idempotent: a thread that inherited the lower priority keeps it, not twice lowered."""
     if niceness <= 0 or not sys.platform.startswith("linux"):
         return
+    main = os.getpriority(os.PRIO_PROCESS, os.getpid())  # the main thread's id is the process id
     thread = threading.get_native_id()
-    os.setpriority(os.PRIO_PROCESS, thread, min(19, os.getpriority(os.PRIO_PROCESS, thread) + niceness))
+    target = min(19, main + niceness)
+    if os.getpriority(os.PRIO_PROCESS, thread) < target:
+        os.setpriority(os.PRIO_PROCESS, thread, target)

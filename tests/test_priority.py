@@ -32,11 +32,14 @@ def test_lowering_one_thread_leaves_the_others_and_is_inherited_by_the_threads_i
         started = threading.Thread(target=child)  # as a runtime's worker pool is started
         started.start()
         started.join()
+        lower_this_thread(5)  # again, as a worker started from a lowered thread does
+        seen["again"] = _nice(threading.get_native_id())
 
     thread = threading.Thread(target=compute)
     thread.start()
     thread.join()
     assert seen["after"] == min(19, seen["before"] + 5)
+    assert seen["again"] == seen["after"], "lowered once, not once per call"
     assert seen["child"] == seen["after"], "a thread starts with its creator's priority"
     assert _nice(threading.get_native_id()) == seen["before"], "the calling thread only"
 

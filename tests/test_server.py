@@ -9,6 +9,7 @@ import sys
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 
 import httpx
 import msgpack
@@ -279,6 +280,20 @@ def test_eight_concurrent_robots_are_batched(server, frames):
     batches = metric(server, "rise_batch_size_count") - batches_before
     singles = metric(server, "rise_batch_size_bucket", le="1.0") - singles_before
     assert batches < 8 and batches - singles >= 1, "some requests must have shared a batch"
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread nice values are Linux's")
+def test_compute_threads_run_below_the_threads_that_answer(server, both, frames):
+    both["zenoh"].infer(frames.frame(0), seed=0)  # the preprocessing thread starts with the first request
+    pid = server.process.pid
+    nice = {int(task.name): int(Path(task, "stat").read_text().rsplit(")", 1)[1].split()[16])
+            for task in Path(f"/proc/{pid}/task").iterdir()}  # fmt: skip
+    main = nice[pid]
+    lowered = [tid for tid, value in nice.items() if value == min(19, main + 5)]
+    # the inference worker, the preprocessing thread and ONNX Runtime's pool threads (one per session)
+    assert len(lowered) >= 3, nice
+    assert sum(value == main for value in nice.values()) >= 3, "the main, Zenoh and HTTP intake threads stay"
+    assert set(nice.values()) <= {main, min(19, main + 5)}, "each lowered once, never twice"
 
 
 def test_overload_is_refused_at_once(server, frames):
