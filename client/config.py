@@ -49,7 +49,9 @@ class ClientConfig:
     deadline_ms: float | None = option("server-side deadline per request (None: none)", None)
     hold_on_error: bool = option("hold the arm after a server error until a fresh chunk arrives", True)
     backoff_min_s: float = option("first retry delay after a failure", 0.1)
-    backoff_max_s: float = option("longest retry delay (reconnect attempts are bounded by it)", 2.0)
+    backoff_max_s: float = option(
+        "longest retry delay, also for a server's retry_after_ms hint (reconnect attempts are bounded by it)", 2.0
+    )
     color_encoding: str = option(f"colour payload encoding, one of {COLOR_ENCODINGS}", "raw")
     depth_encoding: str = option(f"depth payload encoding, one of {DEPTH_ENCODINGS}", "raw")
     safety: SafetyConfig = field(default_factory=SafetyConfig, metadata={"help": "limits applied before the arm"})

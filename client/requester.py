@@ -30,6 +30,7 @@ from .timing import PRIOR_CHUNK_STEPS, RequestPlanner, usable_span
 
 log = logging.getLogger(__name__)
 MAX_LOGGED_ERRORS = 64  # distinct client-side errors logged with a traceback, per client
+FAILURE_LOG_EVERY_S = 10.0  # a failure that repeats (a busy server's refusals) is logged once per this
 
 
 class FrameSink(Protocol):
@@ -101,6 +102,8 @@ class Requester:
         )
         self._connection = SharedConnection(self._connect)
         self._logged: set[str] = set()
+        self._next_failure_log: dict[str, float] = {}  # per kind of failure: when it may be logged again
+        self._unlogged_failures: dict[str, int] = {}  # per kind: failures since it was last logged
         self._warned: set[str] = set()  # warning codes already logged: each once per client (one robot)
         self._closed = False
         self._threads = [
@@ -202,13 +205,17 @@ class Requester:
                     self._connection.retire(policy)
                     raise
         except (TransportError, ProtocolError, OSError) as exc:
-            self._failed(f"server unreachable: {exc}", unreachable=True)
+            self._failed(f"server unreachable: {exc}", unreachable=True, kind="unreachable")
             return
         arrival = self.clock()
         self._log_new_warnings(result.reply.diagnostics)
         if isinstance(result.reply, ErrorReply):
+            error = result.reply
             self._failed(
-                f"server error {result.reply.code.value}: {result.reply.message}", diagnostics=result.reply.diagnostics
+                f"server error {error.code.value}: {error.message}",
+                diagnostics=error.diagnostics,
+                kind=error.code.value,
+                retry_after_s=None if error.retry_after_ms is None else error.retry_after_ms / 1e3,
             )
             return
         chunk = timed_chunk(
@@ -271,7 +278,11 @@ class Requester:
         client_side: bool = False,
         quiet: bool = False,
         diagnostics: Diagnostics | None = None,
+        kind: str = "client",
+        retry_after_s: float | None = None,
     ) -> None:
+        """Hold on `reason` and retry: after the server's hint when it gave one (it knows when it
+        will have room), else after an exponential backoff."""
         with self._lock:
             if self._closed:
                 return  # close() cut the transport under a request still out
@@ -284,7 +295,18 @@ class Requester:
                 consecutive_failures=failures,
                 diagnostics=diagnostics or self._status.diagnostics,
             )
-            delay = min(self.config.backoff_max_s, self.config.backoff_min_s * 2 ** (failures - 1))
-            self._retry_at = self.clock() + delay
-        if not quiet:
-            log.warning("robot %s holding: %s (retry in %.2f s)", self.config.robot_id, reason, delay)
+            if retry_after_s is not None:
+                delay = min(self.config.backoff_max_s, max(0.0, retry_after_s))
+            else:
+                delay = min(self.config.backoff_max_s, self.config.backoff_min_s * 2 ** (failures - 1))
+            now = self.clock()
+            self._retry_at = now + delay
+            if quiet:
+                return
+            if now < self._next_failure_log.get(kind, -math.inf):
+                self._unlogged_failures[kind] = self._unlogged_failures.get(kind, 0) + 1
+                return
+            self._next_failure_log[kind] = now + FAILURE_LOG_EVERY_S
+            since = self._unlogged_failures.pop(kind, 0)
+        more = f"; {since} more like it since the last such message" if since else ""
+        log.warning("robot %s holding: %s (retry in %.2f s)%s", self.config.robot_id, reason, delay, more)

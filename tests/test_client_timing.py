@@ -22,7 +22,16 @@ from rise_serve.client.safety import SafetyConfig
 from rise_serve.protocol.frames import RGBD
 from rise_serve.protocol.rotation import matrix_to_rot6d
 from rise_serve.protocol.transport import TransportError
-from rise_serve.protocol.wire import ActionChunk, InferReply, ServerTimings, decode_request, encode_reply
+from rise_serve.protocol.wire import (
+    ActionChunk,
+    ErrorCode,
+    ErrorReply,
+    InferReply,
+    ServerTimings,
+    decode_request,
+    encode_error,
+    encode_reply,
+)
 
 TICK = 0.1
 READY = np.diag([-1.0, 1.0, -1.0])  # SimulatedArm's rotation
@@ -66,9 +75,10 @@ class FakeClock:
 class FakeServer:
     """Stands in for rise-serve: replies with a fixed 20-step chunk after `latency(i)` fake seconds."""
 
-    def __init__(self, clock: FakeClock, latency, target=TARGET, compute_ms: float = 0.0):
+    def __init__(self, clock: FakeClock, latency, target=TARGET, compute_ms: float = 0.0, refuse=lambda i: None):
         self.clock, self.latency, self.target = clock, latency, np.asarray(target, float)
         self.compute_ms = compute_ms  # what the server says it spent (part of the latency)
+        self.refuse = refuse  # request index -> retry_after_ms of an `overloaded` refusal, or None to answer
         self.sent_at: list[float] = []
         self.concurrent = self.most_concurrent = 0
         self._lock = threading.Lock()
@@ -85,6 +95,10 @@ class FakeServer:
             self.clock.sleep_until(self.sent_at[index] + min(latency, timeout))
             if latency > timeout:
                 raise TransportError("timed out")
+            retry_after_ms = self.refuse(index)
+            if retry_after_ms is not None:
+                message = "the server would answer too late; retry after the hinted delay"
+                return encode_error(ErrorReply(ErrorCode.OVERLOADED, message, request.request_id, retry_after_ms))
             actions = np.zeros((20, 10), np.float32)
             actions[:, :3] = self.target
             actions[:, 3:9] = matrix_to_rot6d(READY)
@@ -116,9 +130,10 @@ SIMULATED = object()  # Sim's default arm: a SimulatedArm at the policy's target
 
 
 class Sim:
-    def __init__(self, latency, arm=SIMULATED, frame=FRAME, target=TARGET, compute_ms=0.0, **overrides):
+    def __init__(self, latency, arm=SIMULATED, frame=FRAME, target=TARGET, compute_ms=0.0, refuse=lambda i: None,
+                 **overrides):  # fmt: skip
         self.clock = FakeClock()
-        self.server = FakeServer(self.clock, latency, target, compute_ms)
+        self.server = FakeServer(self.clock, latency, target, compute_ms, refuse)
         config = ClientConfig(**{"transport": "http", "endpoint": "http://fake:1", **overrides})
         arm = SimulatedArm(position=target) if arm is SIMULATED else arm
         self.arm = arm
@@ -236,6 +251,39 @@ def test_an_explicit_request_horizon_is_used_as_given(sims):
     sim = sims(lambda i: 0.2, request_horizon_s=1.5)
     sim.run(100)
     assert np.allclose(np.diff(sim.server.sent_at[2:]), 0.4, atol=TICK + 1e-9)
+
+
+# ------------------------------------------------------------------------- refusals
+
+
+def test_a_refused_request_is_retried_after_the_servers_hint_not_a_blind_backoff(sims, caplog):
+    # the first six requests are refused with a 0.7 s hint; exponential backoff would wait 0.1, 0.2, 0.4 ...
+    sim = sims(lambda i: 0.05, refuse=lambda i: 700 if i < 6 else None)
+    with caplog.at_level(logging.WARNING, logger="rise_serve.client.requester"):
+        sim.run(80)
+    retries = np.diff(sim.server.sent_at[:7])
+    assert np.allclose(retries, 0.7 + 0.05, atol=TICK + 1e-9), retries  # hint after each 50 ms round trip
+    assert any(c.is_move for c in sim.commands), "answered once the server had room"
+    assert sim.client.status.error is None
+    held = [r.getMessage() for r in caplog.records if "holding" in r.getMessage()]
+    assert len(held) == 1 and "overloaded" in held[0], "a repeated refusal is logged once per 10 s, not six times"
+
+
+def test_a_refusal_hint_is_capped_by_backoff_max(sims):
+    sim = sims(lambda i: 0.05, refuse=lambda i: 60_000 if i < 2 else None, backoff_max_s=1.5)
+    sim.run(60)
+    assert np.allclose(np.diff(sim.server.sent_at[:3]), 1.5 + 0.05, atol=TICK + 1e-9)
+
+
+def test_repeated_refusals_are_summed_up_in_the_next_message(sims, caplog):
+    sim = sims(lambda i: 0.05, refuse=lambda i: 300)  # a server that never has room
+    with caplog.at_level(logging.WARNING, logger="rise_serve.client.requester"):
+        sim.run(150)  # 15 s: refused every ~0.4 s
+    held = [r.getMessage() for r in caplog.records if "holding" in r.getMessage()]
+    assert len(held) == 2, held
+    assert "more like it since the last such message" in held[1]
+    count = int(held[1].rsplit("; ", 1)[1].split()[0])
+    assert 20 <= count <= 26, held[1]  # the ~24 refusals of the 10 s between the two messages
 
 
 # ------------------------------------------------------------------------- first move
