@@ -167,10 +167,10 @@ def main() -> int:
             if c <= 0:  # nothing answered within the budget: the machine is slower than its own S1 now
                 print(f"  {transport}: no request answered within {deadline:.0f} ms in {args.seconds:g} s; skipped")
                 continue
-            for factor, budget in ((2, deadline), (4, deadline), (4, None)):
-                name = f"{transport}-{factor}C-{'deadline' if budget else 'max-wait'}"
-                if name.split("-", 1)[1] not in args.levels:
-                    continue
+            levels = {"2C-deadline": (2, deadline), "4C-deadline": (4, deadline), "4C-max-wait": (4, None)}
+            for level in args.levels:
+                factor, budget = levels[level]
+                name = f"{transport}-{level}"
                 late_before = late_answers(server)
                 probe = HealthProbe(server.url)
                 probe.start()

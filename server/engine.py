@@ -136,9 +136,9 @@ class Engine:
         first request on."""
         config = self.pipeline.config
         clouds = [self.pipeline.prepare(points) for points in frames]
-        # the first run pays for lazy setup (allocations, kernel selection): run it, then measure
-        setup, *measured = [1, 1] + ([2] if self.config.max_batch >= 2 and len(clouds) >= 2 else [])
-        for batch, observe in [(setup, False)] + [(b, True) for b in measured]:
+        measured = [1] + ([2] if self.config.max_batch >= 2 and len(clouds) >= 2 else [])
+        # the first run pays for lazy setup (allocations, kernel selection): run it unmeasured
+        for batch, observe in [(1, False)] + [(b, True) for b in measured]:
             noise = np.stack([noise_from_seed(k, config.num_action, config.action_dim) for k in range(batch)])
             start = self.clock()
             self.pipeline.run(clouds[:batch], noise)
@@ -234,8 +234,8 @@ class Engine:
                 f"{self._pending} requests are admitted (limit {self.config.queue_size}); retry later or add replicas",
                 retry_after_ms(retry),
             )
-        finish = job.predicted = self._predict(job)
-        wait, budget = finish - job.received, job.due - job.received
+        job.predicted = self._predict(job)
+        wait, budget = job.predicted - job.received, job.due - job.received
         if wait * (1 + WAIT_HEADROOM) <= budget:
             return
         if self._pending == 0 and self.times.fastest_answer() <= budget:
@@ -389,12 +389,11 @@ class Engine:
             return
         end = self.clock()
         self.times.observe_batch(len(batch), end - start)
-        for job in batch:
+        t = out.times
+        for job, chunk in zip(batch, out.chunks, strict=True):
             if end > job.due:
                 self.metrics.late_answers.inc()
                 log.debug("request_id=%s %s", job.request_id, _lateness(job, start, end, len(batch)))
-        t = out.times
-        for job, chunk in zip(batch, out.chunks, strict=True):
             if not np.isfinite(chunk.actions).all():
                 job.fail(ErrorCode.INTERNAL, "the model produced non-finite actions; check the initial noise")
                 continue

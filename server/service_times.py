@@ -10,7 +10,7 @@ to start.
 from __future__ import annotations
 
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 WEIGHT = 0.2  # of the newest observation: the estimate follows a machine whose load changes
 DEVIATIONS = 2.0
@@ -20,10 +20,10 @@ DEVIATIONS = 2.0
 class _Estimate:
     mean: float
     deviation: float = 0.0
-    fastest: float = float("inf")
+    fastest: float = field(init=False)
 
     def __post_init__(self) -> None:
-        self.fastest = min(self.fastest, self.mean)
+        self.fastest = self.mean
 
     def add(self, value: float) -> None:
         self.deviation += WEIGHT * (abs(value - self.mean) - self.deviation)
@@ -31,8 +31,13 @@ class _Estimate:
         self.fastest = min(self.fastest, value)
 
     @property
+    def margin(self) -> float:
+        """How much slower than a typical run the plan allows for."""
+        return DEVIATIONS * self.deviation
+
+    @property
     def planned(self) -> float:
-        return self.mean + DEVIATIONS * self.deviation
+        return self.mean + self.margin
 
 
 class ServiceTimes:
@@ -85,7 +90,7 @@ class ServiceTimes:
         """The margin batch(size) plans above a typical run of that size (0 until it was run)."""
         with self._lock:
             known = self._batch.get(size)
-            return DEVIATIONS * known.deviation if known is not None else 0.0
+            return known.margin if known is not None else 0.0
 
     def table(self, largest: int) -> list[float]:
         """batch(b) for b = 0..largest in one lock (index 0 is 0), for a planner's inner loop."""
