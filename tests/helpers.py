@@ -2,16 +2,12 @@
 
 from __future__ import annotations
 
-import os
-import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import httpx
 
-from rise_serve.client.sim.server_process import free_port
+from rise_serve.client.sim.server_process import ServeProcess, free_port
 
 GOLDEN_TOKEN = "s3cret-token"
 GOLDEN_PREFIX = "rise/golden"
@@ -31,8 +27,8 @@ GOLDEN_SERVER_FLAGS = (
 )  # fmt: skip
 
 
-class ServerProcess:
-    """`rise-serve` in a subprocess, with its log in a file; a context manager."""
+class ServerProcess(ServeProcess):
+    """`rise-serve` in a subprocess for a test: INFO logs in a fresh file under `log_dir`, no key prefix."""
 
     def __init__(
         self,
@@ -46,81 +42,32 @@ class ServerProcess:
         zenoh_port: int | None = None,
         zenoh_connect: str | None = None,
     ):
-        self.http_port = (http_port or free_port()) if http else None
-        # zenoh_connect: client mode behind a router (no listening port); otherwise peer mode on a free port
-        self.zenoh_port = (zenoh_port or free_port()) if zenoh and zenoh_connect is None else None
-        self.log_path = log_dir / f"server-{self.http_port or self.zenoh_port}-{time.monotonic_ns()}.log"
-        args = [sys.executable, "-m", "rise_serve.server.cli", "--log-level", "INFO"]
-        if ckpt is not None:
-            args += ["--ckpt", str(ckpt)]
-        args += ["--http", f"127.0.0.1:{self.http_port}"] if http else ["--no-http"]
-        if not zenoh:
-            args += ["--no-zenoh"]
-        elif zenoh_connect is not None:
-            args += ["--zenoh-connect", zenoh_connect]
-        else:
-            args += ["--zenoh-listen", f"tcp/127.0.0.1:{self.zenoh_port}"]
-        self.args = [*args, *extra]
-        self.env = {**os.environ, **(env or {})}
-        self.process: subprocess.Popen | None = None
+        port = http_port or zenoh_port or free_port()
+        super().__init__(
+            ckpt,
+            log_dir / f"server-{port}-{time.monotonic_ns()}.log",
+            key_prefix=None,
+            extra=("--log-level", "INFO", *extra),
+            http=http,
+            zenoh=zenoh,
+            zenoh_connect=zenoh_connect,
+            http_port=http_port,
+            zenoh_port=zenoh_port,
+            env=env or {},
+        )
 
-    @property
-    def url(self) -> str:
-        return f"http://127.0.0.1:{self.http_port}"
-
-    @property
-    def zenoh_endpoint(self) -> str:
-        return f"tcp/127.0.0.1:{self.zenoh_port}"
-
-    def start(self, wait_ready: bool = True, timeout: float = 300) -> ServerProcess:
-        self._log = open(self.log_path, "w")  # noqa: SIM115  closed in stop()
-        self.process = subprocess.Popen(self.args, stdout=self._log, stderr=subprocess.STDOUT, env=self.env)
-        if wait_ready:
-            self.wait_ready(timeout)
+    def start(self, wait_ready: bool = True, timeout: float = 300) -> ServerProcess:  # type: ignore[override]
+        super().start(timeout, wait_ready)
         return self
 
-    def wait_ready(self, timeout: float = 300) -> None:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self.process.poll() is not None:
-                raise RuntimeError(f"rise-serve exited with {self.process.returncode}:\n{self.log()}")
-            if self.http_port is None:
-                if "ready: model" in self.log():
-                    return
-            else:
-                try:
-                    if httpx.get(f"{self.url}/readyz", timeout=1).status_code == 200:
-                        return
-                except httpx.HTTPError:
-                    pass
-            time.sleep(0.2)
-        raise TimeoutError(f"rise-serve not ready after {timeout} s:\n{self.log()}")
-
-    def log(self) -> str:
-        return self.log_path.read_text() if self.log_path.exists() else ""
-
-    def stop(self, timeout: float = 60) -> int:
-        if self.process is None or self.process.poll() is not None:
-            return self.process.returncode if self.process else 0
-        self.process.send_signal(signal.SIGTERM)
+    def wait_ready(self, timeout: float = 300) -> None:  # type: ignore[override]
         try:
-            return self.process.wait(timeout)
-        except subprocess.TimeoutExpired:
-            self.process.kill()
-            return self.process.wait()
-        finally:
-            self._log.close()
+            super().wait_ready(timeout)
+        except (RuntimeError, TimeoutError) as exc:
+            raise type(exc)(f"{exc}:\n{self.log()}") from None
 
-    def kill(self) -> None:
-        if self.process is not None and self.process.poll() is None:
-            self.process.kill()
-            self.process.wait()
-
-    def __enter__(self) -> ServerProcess:
-        return self.start()
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
+    def stop(self, timeout: float = 60) -> int:  # type: ignore[override]
+        return super().stop(timeout)
 
 
 def metric(server: ServerProcess, name: str, **labels: str) -> float:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import socket
 import subprocess
 import sys
@@ -18,7 +19,11 @@ def free_port() -> int:
 
 
 class ServeProcess:
-    """rise-serve on free loopback ports (HTTP and Zenoh), its output in `log`; a context manager."""
+    """rise-serve on free loopback ports, its output in the file `log_path`; a context manager.
+
+    HTTP and Zenoh are both on by default (Zenoh as a listening peer, or a client of the
+    router `zenoh_connect`); readiness is /readyz, or the "ready: model" log line without HTTP.
+    """
 
     def __init__(
         self,
@@ -27,23 +32,37 @@ class ServeProcess:
         key_prefix: str | None = "rise/sim-demo",
         extra: tuple[str, ...] = (),
         nice: int = 0,
+        *,
+        http: bool = True,
+        zenoh: bool = True,
+        zenoh_connect: str | None = None,
+        http_port: int | None = None,
+        zenoh_port: int | None = None,
+        env: dict[str, str] | None = None,
     ):
-        self.http_port, self.zenoh_port = free_port(), free_port()
-        self.key_prefix, self.log = key_prefix, log
+        self.http_port = (http_port or free_port()) if http else None
+        self.zenoh_port = (zenoh_port or free_port()) if zenoh and zenoh_connect is None else None
+        self.key_prefix, self.log_path = key_prefix, log
+        self.env = None if env is None else {**os.environ, **env}
         self.args = [
             *(["nice", "-n", str(nice)] if nice else []),
             sys.executable,
             "-m",
             "rise_serve.server.cli",
-            "--http",
-            f"127.0.0.1:{self.http_port}",
-            "--zenoh-listen",
-            self.zenoh_endpoint,
+            *(["--http", f"127.0.0.1:{self.http_port}"] if http else ["--no-http"]),
+            *self._zenoh_args(zenoh, zenoh_connect),
             *(["--key-prefix", key_prefix] if key_prefix is not None else []),
             *(["--ckpt", str(ckpt)] if ckpt is not None else []),
             *extra,
         ]
         self.process: subprocess.Popen | None = None
+
+    def _zenoh_args(self, zenoh: bool, zenoh_connect: str | None) -> list[str]:
+        if not zenoh:
+            return ["--no-zenoh"]
+        if zenoh_connect is not None:
+            return ["--zenoh-connect", zenoh_connect]
+        return ["--zenoh-listen", self.zenoh_endpoint]
 
     @property
     def url(self) -> str:
@@ -53,37 +72,61 @@ class ServeProcess:
     def zenoh_endpoint(self) -> str:
         return f"tcp/127.0.0.1:{self.zenoh_port}"
 
-    def start(self, timeout_s: float = 1800.0) -> ServeProcess:
-        """Start and wait until /readyz answers (a first start from a checkpoint exports it first)."""
-        self.log.parent.mkdir(parents=True, exist_ok=True)
-        with self.log.open("w") as out:  # the child keeps its own descriptor
-            self.process = subprocess.Popen(self.args, stdout=out, stderr=subprocess.STDOUT)
+    def log(self) -> str:
+        """What the server has written so far."""
+        return self.log_path.read_text() if self.log_path.exists() else ""
+
+    def start(self, timeout_s: float = 1800.0, wait_ready: bool = True) -> ServeProcess:
+        """Start and (by default) wait until it is ready (a first start from a checkpoint exports it first)."""
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        with self.log_path.open("w") as out:  # the child keeps its own descriptor
+            self.process = subprocess.Popen(self.args, stdout=out, stderr=subprocess.STDOUT, env=self.env)
+        if wait_ready:
+            self.wait_ready(timeout_s)
+        return self
+
+    def wait_ready(self, timeout_s: float = 1800.0) -> None:
+        assert self.process is not None, "start() first"
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if self.process.poll() is not None:
-                raise RuntimeError(f"rise-serve exited with status {self.process.returncode}; see {self.log}")
-            try:
-                if httpx.get(f"{self.url}/readyz", timeout=1.0).status_code == 200:
-                    return self
-            except httpx.HTTPError:
-                pass  # not listening yet
-            time.sleep(0.5)
+                raise RuntimeError(f"rise-serve exited with status {self.process.returncode}; see {self.log_path}")
+            if self._ready():
+                return
+            time.sleep(0.2)
         self.stop()
-        raise TimeoutError(f"rise-serve was not ready after {timeout_s:.0f} s; see {self.log}")
+        raise TimeoutError(f"rise-serve was not ready after {timeout_s:.0f} s; see {self.log_path}")
 
-    def stop(self) -> None:
-        if self.process is not None and self.process.poll() is None:
+    def _ready(self) -> bool:
+        if self.http_port is None:
+            return "ready: model" in self.log()
+        try:
+            return httpx.get(f"{self.url}/readyz", timeout=1.0).status_code == 200
+        except httpx.HTTPError:
+            return False  # not listening yet
+
+    def stop(self, timeout_s: float = 60.0) -> int:
+        """SIGTERM (the server drains), then kill after `timeout_s`; the exit status."""
+        if self.process is None:
+            return 0
+        if self.process.poll() is None:
             self.process.terminate()
             try:
-                self.process.wait(60)
+                self.process.wait(timeout_s)
             except subprocess.TimeoutExpired:
                 self.process.kill()
                 self.process.wait()
+        return self.process.returncode
+
+    def kill(self) -> None:
+        if self.process is not None and self.process.poll() is None:
+            self.process.kill()
+            self.process.wait()
 
     def __enter__(self) -> ServeProcess:
         return self.start()
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.stop()
 
 
