@@ -136,6 +136,45 @@ def test_training_lowers_the_loss_and_resumes_exactly(sim_data, dataset, tmp_pat
         assert torch.equal(loaded.state_dict()[key], value), key
 
 
+def test_noise_samples_estimate_the_same_loss_with_less_variance(sim_data, dataset, tmp_path):
+    """--noise-samples K averages K (noise, timestep) draws per observation: the expectation is the
+    official loss's (K = 1), and the spread over draws shrinks (about 1/K for independent draws)."""
+    one = Trainer(_config(sim_data, tmp_path / "k1"), dataset)
+    eight = Trainer(_config(sim_data, tmp_path / "k8", noise_samples=8), dataset)
+    eight.policy.load_state_dict(one.policy.state_dict())
+    clouds, actions = one.batch(0, 0)
+
+    def losses(trainer: Trainer) -> np.ndarray:
+        trainer.policy.eval()  # fixed batch norm and no dropout: only the diffusion draws vary
+        with torch.no_grad():
+            return np.array([float(trainer.loss(clouds, actions, torch.Generator().manual_seed(s))) for s in range(40)])
+
+    k1, k8 = losses(one), losses(eight)
+    assert k8.var() < k1.var() / 3, (k1.var(), k8.var())
+    assert abs(k8.mean() - k1.mean()) < 3 * np.sqrt(k1.var() / 40 + k8.var() / 40), (k1.mean(), k8.mean())
+
+
+def test_a_task_action_range_is_the_normalisation_trained_and_recorded(sim_data, tmp_path):
+    """--action-trans-min/max (the official TRANS_MIN/MAX, set to the task's range) map the
+    camera-frame targets linearly onto [-1, 1], and rise-config.json records them for serving."""
+    from rise_serve.model.train.samples import make_sample
+
+    lo, hi = (-0.25, -0.10, 0.55), (0.25, 0.20, 0.95)
+    config = _config(sim_data, tmp_path, action_trans_min=lo, action_trans_max=hi, max_steps=1)
+    assert config.processing.trans_min == lo and config.processing.trans_max == hi
+    data = DemoDataset(sim_data, config.processing)
+    _, actions = make_sample(data, 3, AugmentConfig(spatial=False, jitter=False), np.random.default_rng(0))
+    poses, _ = data.targets(3)
+    expected = (poses[:, :3, 3] - np.array(lo)) / (np.array(hi) - np.array(lo)) * 2 - 1
+    np.testing.assert_allclose(actions[:, :3], expected, atol=1e-6)
+    assert np.all(np.abs(actions[:, :3]) < 1), "the sim task's actions lie inside the demo range"
+    result = Trainer(config, data).train()
+    recorded = read_sidecar(result.checkpoint).processing
+    assert (recorded.trans_min, recorded.trans_max) == (lo, hi)
+    with pytest.raises(ValueError, match="trans"):
+        _config(sim_data, tmp_path, action_trans_min=hi, action_trans_max=lo).processing  # noqa: B018
+
+
 def _eager_and_bundle_agree(checkpoint: Path, frame, steps: int = 20) -> float:
     from rise_serve.export.cache import resolve_bundle
     from rise_serve.export.exporter import ExportSettings

@@ -41,9 +41,10 @@ def pair_conv(feats: torch.Tensor, kmap: KernelMap, kernel: torch.Tensor) -> tor
     scattered = blocks[-1][1].stop  # the pairs that need a gather and a scatter come first
     gathered = feats.index_select(0, kmap.in_rows[:scattered])
     if torch.is_grad_enabled() and (feats.requires_grad or kernel.requires_grad):
-        for offset, rows in blocks:  # out= products are not differentiable
-            out = out.index_add(0, kmap.out_rows[rows], gathered[rows] @ kernel[offset])
-        return out
+        # out= products are not differentiable: concatenate them instead, and still scatter once
+        # (one index_add per offset would copy the whole output once per offset)
+        products = torch.cat([gathered[rows] @ kernel[offset] for offset, rows in blocks])
+        return out.index_add(0, kmap.out_rows[:scattered], products)
     # Inference: every product into one preallocated slab, then a single scatter-add; the sums
     # per output still run in block order, as above.
     products = feats.new_empty(scattered, kernel.shape[-1])

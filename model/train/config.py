@@ -63,10 +63,23 @@ class TrainConfig:
         None,
     )
     workspace_max: tuple[float, float, float] | None = option("camera-frame crop maximum in metres", None)
+    action_trans_min: tuple[float, float, float] | None = option(
+        "camera-frame action translation that normalises to -1, metres (none: the preset's; the official "
+        "TRANS_MIN: narrow it to the range your task's actions use and they are learned at a finer scale)",
+        None,
+    )
+    action_trans_max: tuple[float, float, float] | None = option(
+        "camera-frame action translation that normalises to +1, metres (none: the preset's TRANS_MAX)", None
+    )
     batch_size: int = option("samples per optimiser step (official 240; drop_last as the official loader)", 240)
     epochs: int = option("passes over the data (official 1000)", 1000)
     max_steps: int | None = option(
         "stop after this many steps (a smoke run; the schedule still spans all epochs)", None
+    )
+    noise_samples: int = option(
+        "diffusion noise draws per observation in a batch (official 1); the loss is their mean, the same "
+        "objective with less variance, and the encoder runs once for all of them",
+        1,
     )
     lr: float = option("peak AdamW learning rate", 3e-4)
     betas: tuple[float, float] = option("AdamW betas", (0.95, 0.999))
@@ -84,7 +97,7 @@ class TrainConfig:
     def __post_init__(self) -> None:
         model_size(self.size)
         self.processing  # noqa: B018  validates the preset and the overrides
-        for name in ("batch_size", "epochs", "save_epochs", "num_action"):
+        for name in ("batch_size", "epochs", "save_epochs", "num_action", "noise_samples"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
         if self.max_steps is not None and self.max_steps < 1:
@@ -96,11 +109,14 @@ class TrainConfig:
 
     @property
     def processing(self) -> ProcessingConfig:
-        changes = {
-            name: getattr(self, name)
-            for name in ("voxel_size", "workspace_min", "workspace_max")
-            if getattr(self, name) is not None
+        names = {
+            "voxel_size": "voxel_size",
+            "workspace_min": "workspace_min",
+            "workspace_max": "workspace_max",
+            "action_trans_min": "trans_min",
+            "action_trans_max": "trans_max",
         }
+        changes = {field: getattr(self, name) for name, field in names.items() if getattr(self, name) is not None}
         return replace(processing_preset(self.preset), **changes)
 
     @property

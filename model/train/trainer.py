@@ -122,6 +122,9 @@ class Trainer:
         sparse = collate(clouds, self.device)
         tokens = self.policy.encode(sparse, len(clouds), [c.coords for c in clouds])
         readout = self.policy.readout(tokens)
+        k = self.config.noise_samples
+        if k > 1:  # each observation's readout is reused for k independent (noise, timestep) draws
+            readout, actions = readout.repeat_interleave(k, 0), actions.repeat_interleave(k, 0)
         return diffusion_loss(self.policy.action_decoder.model, self.schedule, readout, actions, generator)
 
     def train(self, on_step: Callable[[int, float], None] | None = None) -> TrainResult:
@@ -205,6 +208,7 @@ class Trainer:
             "epochs": c.epochs,
             "steps": self.position.step,
             "batch_size": c.batch_size,
+            "noise_samples": c.noise_samples,
             "seed": c.seed,
             "augment": {"spatial": c.augment.spatial, "jitter": c.augment.jitter},
             "loss_history": self.history[-20:],
