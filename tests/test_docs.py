@@ -197,3 +197,13 @@ def test_troubleshooting_quotes_the_messages_the_code_gives(tmp_path):
     page = (REPO / "docs" / "troubleshooting.md").read_text()
     for message in messages:
         assert message in page, f"docs/troubleshooting.md does not quote: {message}"
+
+
+def test_the_readme_sim_sequence_is_the_demo_recipe():
+    """The shipped demo model was trained by client/sim/recipe.py; the README's commands are that recipe."""
+    from rise_serve.client.sim.recipe import DEMO_DEMONSTRATIONS, DEMO_TRAIN_ARGS
+
+    block = logical_lines(code_blocks(section(README, "## Simulate, train, serve, measure"), "bash")[0])
+    strip = [line.split("#")[0].strip() for line in block]
+    assert f"rise-sim record --out sim-data --demos {DEMO_DEMONSTRATIONS}" in strip
+    assert f"rise-train --data sim-data --ckpt-dir runs/demo {' '.join(DEMO_TRAIN_ARGS)}" in strip

@@ -27,7 +27,7 @@ from .camera import CAMERA_MODELS
 from .episode import ArmSlot, EpisodeResult, run_episode
 from .latency import DelayedTransport
 from .official_layout import default_calibration_pose, write_calibration
-from .recipe import DEMO_TRAIN_ARGS
+from .recipe import DEMO_DEMONSTRATIONS, DEMO_TRAIN_ARGS
 from .record import CALIB_TIMESTAMP, EVAL_SEED_BASE, RecordConfig, record
 from .server_process import ServeProcess, run_training
 from .world import SimConfig
@@ -40,7 +40,7 @@ KEY_PREFIX = "rise/sim-demo"
 class DemoConfig:
     ckpt: Path | None = option("checkpoint to serve (none: rise-serve's built-in demo model)", None)
     train: bool = option("record demonstrations and train a demo model first (the documented recipe)", False)
-    demos: int = option("demonstrations to record for --train", 100)
+    demos: int = option("demonstrations to record for --train", DEMO_DEMONSTRATIONS)
     workdir: Path = option("where recordings, checkpoints, logs and the report go", Path("rise-demo-out"))
     images: Path | None = option("folder for the per-mode pictures (none: <workdir>/img)", None)
     episodes: int = option("closed-loop episodes per cell of the table", 10)
@@ -50,10 +50,10 @@ class DemoConfig:
     transports: tuple[str, ...] = option("transports to compare", ("zenoh", "http"))
     default_mode: str = option("the client's default ensembling mode (the headline's)", ClientConfig().ensemble)
     control_hz: float = option("control loop rate, Hz", 10.0)
-    # ClientConfig's own defaults (1.0 s and 1.0 s) leave a gap before every new chunk at the
-    # round trips of a CPU server (issue 15); None uses them anyway.
-    request_horizon_s: float | None = option("ask for a chunk when fewer seconds remain (None: the client's)", 1.7)
-    max_action_age_s: float | None = option("use chunks from frames up to this old (None: the client's)", 2.0)
+    # None keeps RiseClient's own defaults (derived from the measured round trips), so the
+    # table is evidence for what a robot gets out of the box.
+    request_horizon_s: float | None = option("ask for a chunk when fewer seconds remain (None: the client's)", None)
+    max_action_age_s: float | None = option("use chunks from frames up to this old (None: the client's)", None)
     seed: int = option("first evaluation layout seed (demonstrations use seeds below 1,000,000)", EVAL_SEED_BASE)
     sim: SimConfig = section("the simulated tabletop (its defaults)", SimConfig, cli=False)
 
@@ -211,7 +211,7 @@ def run_demo(config: DemoConfig) -> dict:
     started = time.monotonic()
     cells: list[Cell] = []
     with ServeProcess(ckpt, config.workdir / "server.log", KEY_PREFIX) as server:
-        print(f"rise-serve ready ({ckpt or 'built-in demo model'}); log {server.log}", file=sys.stderr)
+        print(f"rise-serve ready ({ckpt or 'built-in demo model'}); log {server.log_path}", file=sys.stderr)
         headline = None
         if config.headline_episodes:
             headline = run_cell(
