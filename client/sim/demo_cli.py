@@ -30,7 +30,7 @@ EPILOG = """\
 examples:
   rise-demo                                                   # the built-in model, full table (~1 h)
   rise-demo --episodes 3 --headline-episodes 0 --modes rise-act --latency-ms 0 200
-  rise-demo --train --workdir runs/demo                        # record + train first (~20 min on 2 cores)
+  rise-demo --train --workdir runs/demo                        # record + train first (~30 min on 2 cores)
   rise-demo --ckpt runs/demo/train/policy_last.ckpt --images docs/img
 """
 
