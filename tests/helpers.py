@@ -30,6 +30,8 @@ GOLDEN_SERVER_FLAGS = (
 class ServerProcess(ServeProcess):
     """`rise-serve` in a subprocess for a test: INFO logs in a fresh file under `log_dir`, no key prefix."""
 
+    ready_timeout_s = 300.0
+
     def __init__(
         self,
         ckpt: Path | None,
@@ -56,18 +58,11 @@ class ServerProcess(ServeProcess):
             env=env or {},
         )
 
-    def start(self, wait_ready: bool = True, timeout: float = 300) -> ServerProcess:  # type: ignore[override]
-        super().start(timeout, wait_ready)
-        return self
-
-    def wait_ready(self, timeout: float = 300) -> None:  # type: ignore[override]
+    def wait_ready(self, timeout_s: float | None = None) -> None:
         try:
-            super().wait_ready(timeout)
-        except (RuntimeError, TimeoutError) as exc:
+            super().wait_ready(timeout_s)
+        except (RuntimeError, TimeoutError) as exc:  # the failing test shows what the server said
             raise type(exc)(f"{exc}:\n{self.log()}") from None
-
-    def stop(self, timeout: float = 60) -> int:  # type: ignore[override]
-        return super().stop(timeout)
 
 
 def metric(server: ServerProcess, name: str, **labels: str) -> float:

@@ -375,7 +375,7 @@ def raw_infer(process: ServerProcess, transport: str, frame: RGBD) -> ErrorReply
 
 def test_the_untrained_demo_model_is_served_and_labelled(tmp_path, frames):
     process = ServerProcess(None, tmp_path, "--untrained-demo", "--max-wait-ms", "600000", zenoh=False).start(
-        timeout=900
+        timeout_s=900
     )
     try:
         client = PolicyClient(HttpTransport(process.url), "robot-demo", timeout=60)

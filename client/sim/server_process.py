@@ -25,6 +25,8 @@ class ServeProcess:
     router `zenoh_connect`); readiness is /readyz, or the "ready: model" log line without HTTP.
     """
 
+    ready_timeout_s = 1800.0  # a first start from an official-size checkpoint exports it first
+
     def __init__(
         self,
         ckpt: Path | None,
@@ -76,7 +78,7 @@ class ServeProcess:
         """What the server has written so far."""
         return self.log_path.read_text() if self.log_path.exists() else ""
 
-    def start(self, timeout_s: float = 1800.0, wait_ready: bool = True) -> ServeProcess:
+    def start(self, timeout_s: float | None = None, wait_ready: bool = True) -> ServeProcess:
         """Start and (by default) wait until it is ready (a first start from a checkpoint exports it first)."""
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         with self.log_path.open("w") as out:  # the child keeps its own descriptor
@@ -85,8 +87,10 @@ class ServeProcess:
             self.wait_ready(timeout_s)
         return self
 
-    def wait_ready(self, timeout_s: float = 1800.0) -> None:
+    def wait_ready(self, timeout_s: float | None = None) -> None:
+        """Until /readyz (or the log) says ready; None waits `ready_timeout_s`."""
         assert self.process is not None, "start() first"
+        timeout_s = self.ready_timeout_s if timeout_s is None else timeout_s
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if self.process.poll() is not None:
