@@ -90,7 +90,9 @@ def test_sampler_from_golden_readout(golden_policy, golden):
         actions = golden_policy.action_decoder.predict_action(
             torch.from_numpy(golden["readout"]), torch.from_numpy(golden["noise"])
         )
-    np.testing.assert_allclose(actions.numpy(), golden["actions_normalized"], atol=1e-5, rtol=0)
+    # 20 DDIM steps amplify float rounding, which depends on the CPU's kernels: 1.8e-5 worst on an
+    # AVX2 EPYC, under 1e-5 on AVX-512 Xeons; 1e-4 is the parity bound the product promises.
+    np.testing.assert_allclose(actions.numpy(), golden["actions_normalized"], atol=1e-4, rtol=0)
 
 
 def test_end_to_end_from_rgbd(golden_policy, frame, golden):

@@ -8,6 +8,7 @@ import sys
 import numpy as np
 import pytest
 
+from rise_serve.export.parity import PARITY_TOLERANCE
 from rise_serve.model.config import ProcessingConfig, processing_preset
 from rise_serve.model.inference import EagerPipeline, noise_from_seed
 from rise_serve.model.policy import EmptyCloudError
@@ -113,7 +114,11 @@ def test_batch_equals_single_inference(pipeline, frames_dir):
     for i, cloud in enumerate(clouds):
         single = pipeline.run([cloud], noise[i : i + 1]).chunks[0]
         assert single.num_tokens == batched[i].num_tokens
-        np.testing.assert_allclose(batched[i].actions_normalized, single.actions_normalized, atol=2e-5, rtol=0)
+        # Batch size changes the GEMMs' summation order and so the rounding, by CPU: worst 2.0e-5 on an
+        # AVX2 EPYC, so the bound is the parity bound the product promises for any change of kernels.
+        np.testing.assert_allclose(
+            batched[i].actions_normalized, single.actions_normalized, atol=PARITY_TOLERANCE, rtol=0
+        )
 
 
 def test_empty_workspace_is_a_clear_error(pipeline, frames_dir):

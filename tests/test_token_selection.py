@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from rise_serve.export.parity import PARITY_TOLERANCE
 from rise_serve.model.batching import collate
 from rise_serve.model.config import ProcessingConfig
 from rise_serve.model.inference import EagerPipeline, noise_from_seed, prepare_checked
@@ -51,4 +52,8 @@ def test_crowded_samples_are_batch_invariant(golden_policy, crowded, golden):
     assert [c.num_tokens for c in batched] == [100, 33, 100]
     for i, cloud in enumerate(clouds):
         single = pipeline.run([cloud], noise[i : i + 1]).chunks[0]
-        np.testing.assert_allclose(batched[i].actions_normalized, single.actions_normalized, atol=2e-5, rtol=0)
+        # Batch size changes the GEMMs' summation order and so the rounding, by CPU: worst 2.0e-5 on an
+        # AVX2 EPYC, so the bound is the parity bound the product promises for any change of kernels.
+        np.testing.assert_allclose(
+            batched[i].actions_normalized, single.actions_normalized, atol=PARITY_TOLERANCE, rtol=0
+        )
