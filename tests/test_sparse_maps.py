@@ -3,7 +3,6 @@ convolution strategies against each other (values, gradients, thread counts)."""
 
 from __future__ import annotations
 
-import importlib
 import itertools
 
 import numpy as np
@@ -18,7 +17,6 @@ from rise_serve.model.sparse.coords import CoordinateManager
 from rise_serve.model.sparse.flops import conv_flops, conv_work
 
 # the package exports the function `quantize`, which hides the module of the same name
-quantize_module = importlib.import_module("rise_serve.model.sparse.quantize")
 
 
 def random_coords(seed: int, n: int = 400, span: int = 12, batches: int = 2) -> torch.Tensor:
@@ -37,9 +35,8 @@ def unique_first(coords: torch.Tensor) -> torch.Tensor:
 
 @pytest.fixture
 def no_grid(monkeypatch):
-    """Force the sorted-key fallbacks that very large bounding boxes take."""
+    """Force the sorted-key fallbacks that very large or very sparse bounding boxes take."""
     monkeypatch.setattr(coords_module, "DENSE_GRID_MAX_CELLS", 0)
-    monkeypatch.setattr(quantize_module, "DENSE_GRID_MAX_CELLS", 0)
 
 
 def oracle_pairs(source: torch.Tensor, target: torch.Tensor, in_stride: int, kernel_size: int) -> set:

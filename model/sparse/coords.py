@@ -7,7 +7,7 @@ coordinate set of each tensor stride and every neighbour map built between them.
 Finding neighbours is the expensive part of a sparse convolution. Each coordinate set
 keeps a dense lookup grid over its (padded) bounding box when that grid is small, which
 turns a neighbour query into one array read; a tabletop cloud at 5 mm needs well under
-a million cells. Larger sets fall back to sorted keys and binary search.
+a million cells. Larger or much sparser sets fall back to sorted keys and binary search.
 """
 
 from __future__ import annotations
@@ -25,6 +25,11 @@ _COORD_MASK = (1 << _COORD_BITS) - 1
 COORD_LIMIT = 1 << 16  # |x|, |y|, |z| in voxels; leaves room in each key field for offsets
 MAX_BATCH = 1 << (63 - 3 * _COORD_BITS)
 DENSE_GRID_MAX_CELLS = 1 << 24  # 128 MiB of int64
+# A grid costs one pass over all its cells (fresh memory, so page faults too); sorted keys cost a
+# sort of the rows and a binary search per query. Real frames have ~20 cells of bounding box per
+# voxel at any batch size; a batch of 32 simulated frames has ~330 (47 k rows in a 15.7 M-cell
+# box), and there sorting deduplicates in 7 ms where filling the grid alone took 45 ms.
+GRID_MAX_CELLS_PER_ROW = 256
 _GRID_PAD = 2  # cells of margin around the bounding box: covers k<=3 kernels at stride ratio <=2
 
 
@@ -49,6 +54,11 @@ def unpack_keys(keys: torch.Tensor) -> torch.Tensor:
         (keys & _COORD_MASK) - _COORD_OFFSET,
     ]
     return torch.stack(fields, dim=1)
+
+
+def grid_pays(cells: int, rows: int) -> bool:
+    """Whether a dense lookup grid of `cells` cells is worth building for `rows` coordinates."""
+    return cells <= DENSE_GRID_MAX_CELLS and cells <= GRID_MAX_CELLS_PER_ROW * max(rows, 1)
 
 
 def check_coordinate_range(coords: torch.Tensor) -> None:
@@ -109,7 +119,7 @@ class CoordinateSet:
             self._batches = values[6] + 1
         else:
             self._low, self._extent, self._batches = [0, 0, 0], [1, 1, 1], 1
-        if index_grid and self._cells() <= DENSE_GRID_MAX_CELLS:
+        if index_grid and grid_pays(self._cells(), len(coords)):
             grid = torch.full((self._cells(),), len(coords), dtype=torch.int64, device=coords.device)
             grid[self.linear()] = torch.arange(len(coords), device=coords.device)
             self._grid = grid
@@ -123,7 +133,7 @@ class CoordinateSet:
         None when the box is too large for a grid (`quantize` then sorts keys instead).
         """
         raw = cls(coords, 1, index_grid=False)
-        if not len(coords) or raw._cells() > DENSE_GRID_MAX_CELLS:
+        if not len(coords) or not grid_pays(raw._cells(), len(coords)):
             return None
         at, rows_in = raw.linear(), torch.arange(len(coords), device=coords.device)
         grid = torch.full((raw._cells(),), len(coords), dtype=torch.int64, device=coords.device)
@@ -182,7 +192,7 @@ class CoordinateSet:
             at = base.linear() if base is self else self._linear(base.coords)
             query = delta.unsqueeze(1) + at.unsqueeze(0) if offset_major else at.unsqueeze(1) + delta.unsqueeze(0)
             return self._grid.index_select(0, query.reshape(-1)).reshape(shape)
-        rows = self._search(base.coords, offsets)
+        rows = self._search(base, offsets)
         return rows if offset_major else rows.t().contiguous()
 
     def _fits(self, base: CoordinateSet, offsets: torch.Tensor) -> bool:
@@ -223,20 +233,29 @@ class CoordinateSet:
         coords = torch.cat((b.unsqueeze(1), spatial), dim=1)
         return CoordinateSet._from_grid(coords, out_stride, low, extent, self._batches, grid), grid[at]
 
-    def _search(self, base: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
-        if self._sorted is None:
-            self._sorted = torch.sort(pack_keys(self.coords))
-        keys, rows = self._sorted
+    def _search(self, base: CoordinateSet, offsets: torch.Tensor) -> torch.Tensor:
+        keys, rows = self._sorted_keys()
         delta = (offsets[:, 0] << (2 * _COORD_BITS)) + (offsets[:, 1] << _COORD_BITS) + offsets[:, 2]
-        query = (delta.unsqueeze(1) + pack_keys(base).unsqueeze(0)).reshape(-1)
+        # Binary search over ascending needles reads the keys in order and is ~4x faster than over
+        # the base's own row order, so search in key order and put the answers back afterwards.
+        base_keys, base_rows = base._sorted_keys()
+        query = (delta.unsqueeze(1) + base_keys.unsqueeze(0)).reshape(-1)
         if query.device.type == "cpu":
-            # numpy's binary search is about 3x faster than torch's for int64 on CPU.
+            # numpy's binary search is faster than torch's for int64 on CPU.
             pos = torch.from_numpy(np.searchsorted(keys.numpy(), query.numpy()))
         else:
             pos = torch.searchsorted(keys, query)
         pos = pos.clamp_(max=len(keys) - 1)
         found = torch.where(keys[pos] == query, rows[pos], torch.full_like(pos, len(keys)))
-        return found.reshape(len(offsets), len(base))
+        out = torch.empty_like(found).reshape(len(offsets), len(base))
+        out[:, base_rows] = found.reshape(len(offsets), len(base))
+        return out
+
+    def _sorted_keys(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The packed keys in ascending order and the row of each (cached)."""
+        if self._sorted is None:
+            self._sorted = torch.sort(pack_keys(self.coords))
+        return self._sorted
 
 
 class CoordinateManager:

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .coords import DENSE_GRID_MAX_CELLS, pack_keys
+from .coords import grid_pays, pack_keys
 
 
 @dataclass(frozen=True)
@@ -55,7 +55,7 @@ def _grid_cells(coords: torch.Tensor) -> tuple[torch.Tensor, int] | None:
     cells = 1
     for e in extent:
         cells *= e
-    if cells > DENSE_GRID_MAX_CELLS:
+    if not grid_pays(cells, len(coords)):
         return None
     rel = c - low
     return ((rel[:, 0] * extent[1] + rel[:, 1]) * extent[2] + rel[:, 2]) * extent[3] + rel[:, 3], cells
