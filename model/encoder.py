@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -74,6 +74,20 @@ class Tokens:
     padding_mask: torch.Tensor  # [B, T] bool, True = padding
     num_tokens: torch.Tensor  # [B] int64, unmasked tokens per sample
     num_cells: torch.Tensor  # [B] int64, encoder output cells per sample before truncation
+
+    def trimmed(self) -> Tokens:
+        """The same tokens padded only to the batch's longest sample instead of `max_num_token`.
+
+        The transformer masks padded keys and nothing reads padded queries, so the readout is
+        the same function; training uses it because simulated frames give 5-12 tokens of 100.
+        """
+        length = max(int(self.num_tokens.max()), 1) if len(self.num_tokens) else 1
+        return replace(
+            self,
+            tokens=self.tokens[:, :length],
+            pos=self.pos[:, :length],
+            padding_mask=self.padding_mask[:, :length],
+        )
 
 
 def require_tokens(tokens: Tokens) -> Tokens:

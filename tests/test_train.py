@@ -154,6 +154,36 @@ def test_noise_samples_estimate_the_same_loss_with_less_variance(sim_data, datas
     assert abs(k8.mean() - k1.mean()) < 3 * np.sqrt(k1.var() / 40 + k8.var() / 40), (k1.mean(), k8.mean())
 
 
+def test_the_frame_cache_is_found_again_under_a_relative_path(sim_data, dataset, tmp_path, monkeypatch):
+    """The preprocessed-frame cache is keyed by the data, not by how its folder was named."""
+    cache = tmp_path / "cache"
+    first = DemoDataset(sim_data, dataset.processing, cache_dir=cache)
+    assert len(list(cache.iterdir())) == 1
+    monkeypatch.chdir(sim_data.parent)
+    again = DemoDataset(Path(sim_data.name), dataset.processing, cache_dir=cache)
+    assert len(list(cache.iterdir())) == 1
+    assert np.array_equal(again.observation(5).xyz, first.observation(5).xyz)
+
+
+def test_training_pads_tokens_only_to_the_longest_sample(sim_data, dataset, tmp_path):
+    """Training trims the padding to the batch's longest sample (sim frames give a handful of the
+    100 token slots). Padded keys are masked and padded queries are never read, so the readout
+    must be the 100-slot readout, while the trimmed batch really is shorter."""
+    from rise_serve.model.batching import collate
+
+    trainer = Trainer(_config(sim_data, tmp_path / "trim"), dataset)
+    trainer.policy.eval()
+    clouds, _ = trainer.batch(0, 0)
+    with torch.no_grad():
+        tokens = trainer.policy.encode(collate(clouds), len(clouds), [c.coords for c in clouds])
+        trimmed = tokens.trimmed()
+        full, short = trainer.policy.readout(tokens), trainer.policy.readout(trimmed)
+    assert tokens.tokens.shape[1] == trainer.config.model.max_num_token
+    assert trimmed.tokens.shape[1] == int(tokens.num_tokens.max()) < tokens.tokens.shape[1]
+    assert torch.equal(trimmed.padding_mask, tokens.padding_mask[:, : trimmed.tokens.shape[1]])
+    np.testing.assert_allclose(short.numpy(), full.numpy(), atol=1e-5, rtol=0)
+
+
 def test_a_task_action_range_is_the_normalisation_trained_and_recorded(sim_data, tmp_path):
     """--action-trans-min/max (the official TRANS_MIN/MAX, set to the task's range) map the
     camera-frame targets linearly onto [-1, 1], and rise-config.json records them for serving."""

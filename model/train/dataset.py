@@ -179,11 +179,13 @@ class DemoDataset:
     def _cache_key(self, jobs: list[tuple[int, int, Intrinsics]]) -> str:
         """Changes whenever a frame file, an intrinsics value or the preprocessing would."""
         digest = hashlib.sha256(json.dumps(self.processing.to_dict(), sort_keys=True).encode())
+        digest.update(str(self.root.resolve()).encode())  # the same data named relatively or absolutely
         for d, i, intrinsics in jobs:
             demo = self.demos[d]
+            camera = demo.camera.relative_to(self.root)
             for sub in ("color", "depth"):
                 stat = (demo.camera / sub / f"{demo.timestamps[i]}.png").stat()
-                digest.update(f"{demo.camera}/{sub}/{demo.timestamps[i]}:{stat.st_size}:{stat.st_mtime_ns}".encode())
+                digest.update(f"{camera}/{sub}/{demo.timestamps[i]}:{stat.st_size}:{stat.st_mtime_ns}".encode())
             digest.update(repr(intrinsics.as_tuple()).encode())
         return digest.hexdigest()[:20]
 

@@ -120,7 +120,7 @@ class Trainer:
     def loss(self, clouds: list, actions: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         """The official training loss for one batch (the policy must be in train mode for BN and dropout)."""
         sparse = collate(clouds, self.device)
-        tokens = self.policy.encode(sparse, len(clouds), [c.coords for c in clouds])
+        tokens = self.policy.encode(sparse, len(clouds), [c.coords for c in clouds]).trimmed()
         readout = self.policy.readout(tokens)
         k = self.config.noise_samples
         if k > 1:  # each observation's readout is reused for k independent (noise, timestep) draws
