@@ -5,7 +5,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -70,7 +70,7 @@ class RobotLog:
             with_views = [r for r, last in self._robots.items() if last.frame is not None]
             for robot in with_views[: max(0, len(with_views) - self.max_views)]:  # drop the oldest frames
                 last = self._robots[robot]
-                self._robots[robot] = LastRequest(**{**last.__dict__, "frame": None, "actions": None})
+                self._robots[robot] = replace(last, frame=None, actions=None)
 
     def recent(self, window_s: float) -> list[LastRequest]:
         """Robots seen within `window_s`, most recent first."""
