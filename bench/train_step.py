@@ -30,7 +30,7 @@ PARTS = ("batch", "forward", "backward", "optimiser")
 WARMUP = 2
 
 
-def worker(data: Path, steps: int, noise_samples: int | None) -> None:
+def worker(data: Path, steps: int, noise_samples: int) -> None:
     import torch
 
     from rise_serve.client.sim.recipe import DEMO_TRAIN_ARGS
@@ -40,8 +40,7 @@ def worker(data: Path, steps: int, noise_samples: int | None) -> None:
     from rise_serve.protocol.arguments import build_config
 
     argv = [*DEMO_TRAIN_ARGS, "--data", str(data), "--ckpt-dir", tempfile.mkdtemp(), "--no-progress"]
-    if noise_samples is not None:
-        argv += ["--noise-samples", str(noise_samples)]
+    argv += ["--noise-samples", str(noise_samples)]
     trainer = Trainer(build_config(TrainConfig, build_parser().parse_args(argv)))
     trainer.policy.train()
     times: dict[str, list[float]] = {part: [] for part in PARTS}
@@ -62,11 +61,10 @@ def worker(data: Path, steps: int, noise_samples: int | None) -> None:
     print(json.dumps({"times": times, "threads": torch.get_num_threads()}))
 
 
-def run_engine(path: Path | None, args: argparse.Namespace, noise_samples: int | None) -> dict:
-    env = dict(os.environ) if path is None else {**os.environ, "PYTHONPATH": str(path)}
+def run_engine(path: Path | None, args: argparse.Namespace, noise_samples: int) -> dict:
+    env = None if path is None else {**os.environ, "PYTHONPATH": str(path)}
     command = [sys.executable, __file__, "--worker", "--data", str(args.data), "--steps", str(args.steps)]
-    if noise_samples is not None:
-        command += ["--noise-samples", str(noise_samples)]
+    command += ["--noise-samples", str(noise_samples)]
     done = subprocess.run(command, env=env, cwd=REPO / "bench", check=True, capture_output=True, text=True)
     return json.loads(done.stdout.strip().splitlines()[-1])
 
@@ -85,25 +83,28 @@ def main() -> None:
     )
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
-    if args.worker:
-        worker(args.data.resolve(), args.steps, args.noise_samples)
-        return
     args.data = args.data.resolve()
+    if args.worker:
+        worker(args.data, args.steps, args.noise_samples)
+        return
     with tempfile.TemporaryDirectory() as scratch:
-        engines: dict[str, tuple[Path | None, int | None]] = {
+        engines: dict[str, tuple[Path | None, int]] = {
             "baseline": (baseline_tree(args.ref, Path(scratch)), args.noise_samples),
             "now": (None, args.noise_samples),  # the installed package: this checkout
         }
         if args.also_noise_samples:
             engines[f"now, noise-samples {args.also_noise_samples}"] = (None, args.also_noise_samples)
         results: dict[str, dict[str, list[float]]] = {name: {p: [] for p in PARTS} for name in engines}
+        threads: set[int] = set()
         for round_index in range(args.rounds):
             for name, (path, noise_samples) in engines.items():
                 print(f"round {round_index + 1}/{args.rounds}: {name}", file=sys.stderr, flush=True)
-                for part, values in run_engine(path, args, noise_samples)["times"].items():
+                result = run_engine(path, args, noise_samples)
+                threads.add(result["threads"])
+                for part, values in result["times"].items():
                     results[name][part].extend(values)
     print(
-        f"\n{cpu_line()}; torch threads: default; recipe: client/sim/recipe.py with --noise-samples "
+        f"\n{cpu_line()}; torch threads: {sorted(threads)}; recipe: client/sim/recipe.py with --noise-samples "
         f"{args.noise_samples}; baseline ref {args.ref}"
     )
     print(f"medians over {args.rounds} x {args.steps} steps, ms\n")

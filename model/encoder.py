@@ -81,7 +81,7 @@ class Tokens:
         The transformer masks padded keys and nothing reads padded queries, so the readout is
         the same function; training uses it because simulated frames give 5-12 tokens of 100.
         """
-        length = max(int(self.num_tokens.max()), 1) if len(self.num_tokens) else 1
+        length = int(self.num_tokens.max())  # >= 1: `require_tokens` refuses samples without tokens
         return replace(
             self,
             tokens=self.tokens[:, :length],

@@ -16,8 +16,6 @@ from rise_serve.model.sparse import coords as coords_module
 from rise_serve.model.sparse.coords import CoordinateManager
 from rise_serve.model.sparse.flops import conv_flops, conv_work
 
-# the package exports the function `quantize`, which hides the module of the same name
-
 
 def random_coords(seed: int, n: int = 400, span: int = 12, batches: int = 2) -> torch.Tensor:
     """Duplicated, negative and multi-sample voxel coordinates (batch, x, y, z)."""

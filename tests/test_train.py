@@ -14,6 +14,7 @@ import torch
 from rise_serve.client.sim.expert import ExpertConfig
 from rise_serve.client.sim.record import RecordConfig, record
 from rise_serve.export.parity import PARITY_TOLERANCE
+from rise_serve.model.batching import collate
 from rise_serve.model.checkpoint import load_policy, read_sidecar
 from rise_serve.model.train.augment import AugmentConfig
 from rise_serve.model.train.config import TrainConfig
@@ -169,8 +170,6 @@ def test_training_pads_tokens_only_to_the_longest_sample(sim_data, dataset, tmp_
     """Training trims the padding to the batch's longest sample (sim frames give a handful of the
     100 token slots). Padded keys are masked and padded queries are never read, so the readout
     must be the 100-slot readout, while the trimmed batch really is shorter."""
-    from rise_serve.model.batching import collate
-
     trainer = Trainer(_config(sim_data, tmp_path / "trim"), dataset)
     trainer.policy.eval()
     clouds, _ = trainer.batch(0, 0)
@@ -180,7 +179,7 @@ def test_training_pads_tokens_only_to_the_longest_sample(sim_data, dataset, tmp_
         full, short = trainer.policy.readout(tokens), trainer.policy.readout(trimmed)
     assert tokens.tokens.shape[1] == trainer.config.model.max_num_token
     assert trimmed.tokens.shape[1] == int(tokens.num_tokens.max()) < tokens.tokens.shape[1]
-    assert torch.equal(trimmed.padding_mask, tokens.padding_mask[:, : trimmed.tokens.shape[1]])
+    assert torch.equal((~trimmed.padding_mask).sum(1), tokens.num_tokens)  # every real token still unmasked
     np.testing.assert_allclose(short.numpy(), full.numpy(), atol=1e-5, rtol=0)
 
 
