@@ -26,6 +26,7 @@ from rise_serve.model.train.augment import AugmentConfig
 from rise_serve.model.train.dataset import DemoDataset
 from rise_serve.model.train.samples import make_sample
 from rise_serve.model.train.trainer import frames_cache_dir
+from rise_serve.protocol.rotation import rot6d_to_matrix, rotation_angle
 
 STEPS = (0, 4, 9, 19)  # chunk elements reported: the next action, 0.5 s, 1 s and 2 s ahead
 
@@ -57,12 +58,17 @@ def main() -> None:
     pred, true = np.concatenate(predicted), np.concatenate(recorded)
     mean = true[:, :, :3].mean(axis=0)
     print(f"{args.ckpt} on {args.data}: {len(pred)} samples (every {args.every}th)")
-    print("chunk step | error median | p90     | mean-action baseline median")
+    print("chunk step | error median | p90     | mean-action baseline median | rotation error median | p90")
     for t in STEPS:
         error = np.linalg.norm(pred[:, t, :3] - true[:, t, :3], axis=1) * 100
         baseline = np.linalg.norm(mean[t] - true[:, t, :3], axis=1) * 100
         p90 = np.percentile(error, 90)
-        print(f"{t:10d} | {np.median(error):9.2f} cm | {p90:5.2f} cm | {np.median(baseline):6.2f} cm")
+        # The grasp needs the fingers within ~15 degrees of the block's faces (TaskConfig.grasp_yaw_deg).
+        turn = np.degrees(rotation_angle(rot6d_to_matrix(pred[:, t, 3:9]), rot6d_to_matrix(true[:, t, 3:9])))
+        print(
+            f"{t:10d} | {np.median(error):9.2f} cm | {p90:5.2f} cm | {np.median(baseline):6.2f} cm"
+            f" | {np.median(turn):6.1f} deg | {np.percentile(turn, 90):5.1f} deg"
+        )
     width = np.abs(pred[:, :, 9] - true[:, :, 9]).mean() * 100
     print(f"gripper width error, mean over the chunk: {width:.2f} cm")
 

@@ -10,6 +10,7 @@ Strategies (`--preprocess`):
   exact   open3d 0.20's rows and row order, bit for bit, replayed in numpy (default; no open3d)
   open3d  open3d itself (needs it installed; for checking the replay)
   fast    torch on the inference device (CPU or CUDA); voxels in key order, not open3d's
+  workspace  exact's rows in pixel order, averaging only voxels near the workspace box (training)
 """
 
 from __future__ import annotations
@@ -68,13 +69,26 @@ def _fast(device: str) -> Preprocessor:
     return FastPreprocessor(device)
 
 
-PREPROCESSORS: dict[str, Callable[[str], Preprocessor]] = {"exact": _exact, "open3d": _open3d, "fast": _fast}
+def _workspace(device: str) -> Preprocessor:
+    from .preprocess_workspace import WorkspacePreprocessor
+
+    return WorkspacePreprocessor()
+
+
+PREPROCESSORS: dict[str, Callable[[str], Preprocessor]] = {
+    "exact": _exact,
+    "open3d": _open3d,
+    "fast": _fast,
+    "workspace": _workspace,
+}
 DEFAULT_PREPROCESS = "exact"
 PREPROCESS_HELP = (
     "RGB-D -> point cloud: exact = the official open3d 0.20 cloud bit for bit, replayed in numpy "
     "(default; open3d not needed); open3d = open3d itself (for checking; must be installed); "
     "fast = torch on the inference device (meant for CUDA), the same voxels in key order instead of "
-    "open3d's (normalised actions move by up to ~1.5e-3)"
+    "open3d's (normalised actions move by up to ~1.5e-3); workspace = exact's cloud in pixel order "
+    "instead of open3d's, averaging only the voxels near the workspace box (what rise-train uses: "
+    "cheaper when the box is a small part of the view)"
 )
 
 

@@ -28,7 +28,16 @@ import numpy as np
 
 from .stl_hash_order import hash_eigen3, unordered_map_order
 
-__all__ = ["BLOCK_POINTS", "ArrayBlocks", "Grid", "PointBlocks", "VoxelMeans", "voxel_down_sample", "voxel_means"]
+__all__ = [
+    "BLOCK_POINTS",
+    "ArrayBlocks",
+    "Grid",
+    "PointBlocks",
+    "VoxelMeans",
+    "voxel_down_sample",
+    "voxel_means",
+    "voxel_means_first_seen",
+]
 
 BLOCK_POINTS = 40_960  # points per block: a block's dozen float64 temporaries fit in L2
 _INT_MAX = 2**31 - 1
@@ -71,6 +80,20 @@ class Grid:
         key *= self.nz
         key += self._index(xyz[2], 2)
         return key
+
+    def meets(self, xyz: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+        """Which points (xyz: float64 [3, b]) lie in a voxel whose mean can lie in [low, high].
+
+        A voxel's mean lies between its points, and a point's voxel index never decreases as
+        the point moves up an axis (the same rounding as `keys`), so such a voxel's index lies
+        between those of low and high on every axis.
+        """
+        inside = np.ones(xyz.shape[1], dtype=bool)
+        for axis in range(3):
+            index = self._index(xyz[axis], axis)
+            bounds = self._index(np.array([low[axis], high[axis]], dtype=np.float64), axis)
+            inside &= (index >= bounds[0]) & (index <= bounds[1])
+        return inside
 
     def decode(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """int64 keys -> (ix, iy, iz)."""
@@ -130,6 +153,21 @@ def voxel_down_sample(points: np.ndarray, colors: np.ndarray, voxel_size: float)
 
 def voxel_means(blocks: PointBlocks, grid: Grid) -> VoxelMeans:
     """Per-voxel means of a cloud (at least one point) in open3d's row order."""
+    means, keys = _first_seen_means(blocks, grid)
+    return _rows(means[:, unordered_map_order(hash_eigen3(*grid.decode(keys)))])
+
+
+def voxel_means_first_seen(blocks: PointBlocks, grid: Grid) -> VoxelMeans:
+    """The same means as `voxel_means`, in order of each voxel's first point instead of open3d's."""
+    return _rows(_first_seen_means(blocks, grid)[0])
+
+
+def _rows(means: np.ndarray) -> VoxelMeans:
+    return VoxelMeans(points=means[:3].T.copy(), colors=means[3:].T.copy())
+
+
+def _first_seen_means(blocks: PointBlocks, grid: Grid) -> tuple[np.ndarray, np.ndarray]:
+    """float64 [6, M] voxel means and int64 [M] voxel keys, voxels in order of first occurrence."""
     # Pass 1: run-length encoded voxel keys, block by block (runs never span blocks).
     starts, keys, offset = [], [], 0
     for block in range(len(blocks)):
@@ -150,10 +188,7 @@ def voxel_means(blocks: PointBlocks, grid: Grid) -> VoxelMeans:
         runs = slice(block_runs[block], block_runs[block + 1])
         _accumulate(sums, counts, run_voxel[runs], run_lengths[runs], blocks.values(block))
     sums /= counts
-
-    order = unordered_map_order(hash_eigen3(*grid.decode(run_keys[first_runs])))
-    means = sums[:, order]
-    return VoxelMeans(points=means[:3].T.copy(), colors=means[3:].T.copy())
+    return sums, run_keys[first_runs]
 
 
 def _accumulate(sums: np.ndarray, counts: np.ndarray, voxel: np.ndarray, lengths: np.ndarray, values: np.ndarray):

@@ -17,7 +17,7 @@ def test_registry_names_and_default():
     assert DEFAULT_PREPROCESS == "exact"
     assert {"exact", "open3d", "fast"} <= set(PREPROCESSORS)
     assert make_preprocessor("exact").name == "exact"
-    with pytest.raises(ValueError, match=r"choose one of \['exact', 'fast', 'open3d'\]"):
+    with pytest.raises(ValueError, match=r"choose one of \['exact', 'fast', 'open3d', 'workspace'\]"):
         make_preprocessor("sorted")
 
 

@@ -119,6 +119,28 @@ def test_expert_succeeds_on_its_own():
     assert all(_run_expert(Tabletop(SimConfig(), seed)) for seed in range(8))
 
 
+def test_spread_starts_turn_and_move_the_tool_but_keep_the_layout_and_the_expert_succeeds():
+    from rise_serve.client.sim.record import spread_start
+    from rise_serve.client.sim.scene import READY_POSITION
+    from rise_serve.protocol.rotation import rotation_angle
+
+    turns, offsets = [], []
+    for seed in range(6):
+        plain, spread = Tabletop(SimConfig(), seed), Tabletop(SimConfig(), seed)
+        spread_start(spread, 0.06, 30.0, np.random.default_rng([seed, 2]))
+        (p0, r0), (p1, r1) = plain.tcp(), spread.tcp()
+        assert np.allclose(r1[:, 2], r0[:, 2]), "a turn about the vertical: the tool still points down"
+        turns.append(np.degrees(rotation_angle(r0, r1)))
+        offsets.append(p1 - p0)
+        for a, b in zip(plain.blocks, spread.blocks, strict=True):
+            assert np.array_equal(a.position, b.position) and np.array_equal(a.rotation, b.rotation)
+        assert _run_expert(spread), f"the expert recovers from the spread start of seed {seed}"
+    turns_deg, offsets_m = np.abs(np.array(turns)), np.abs(np.array(offsets))
+    assert turns_deg.max() <= 30.0 and turns_deg.max() > 10.0
+    assert offsets_m.max() <= 0.06 and offsets_m.max() > 0.02
+    assert np.allclose(np.asarray(READY_POSITION), Tabletop(SimConfig(), 0).tcp()[0], atol=0.02)
+
+
 def test_closing_beside_the_block_grasps_nothing_and_opening_drops_it():
     from rise_serve.client.actions import Command
 

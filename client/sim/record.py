@@ -9,10 +9,13 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from ...protocol.options import option, section
 from ...protocol.rotation import pose_to_matrix
 from .camera import CAMERA_MODELS
 from .expert import ExpertConfig, ScriptedExpert
+from .geometry import rot_z
 from .official_layout import SceneWriter, default_calibration_pose, write_calibration
 from .world import SimConfig, Tabletop
 
@@ -29,12 +32,25 @@ class RecordConfig:
     seed: int = option("first layout seed; demonstration i uses seed + i", 0)
     split: str = option("split folder the official loader reads ('train', 'val')", "train")
     control_hz: float = option("frame and command rate, Hz (one action per frame)", 10.0)
+    # Every closed-loop episode starts unturned near the ready pose. Demonstrations that all
+    # start there too teach a policy to continue the turn it sees on the gripper instead of
+    # reading the block's (measured: 20-33 degree errors on first frames, failed grasps).
+    start_spread_m: float = option(
+        "demonstrations start up to this far from the task's start pose along each axis, metres", 0.06
+    )
+    start_turn_deg: float = option(
+        "demonstrations start with the tool turned about the vertical by up to this many degrees", 30.0
+    )
     sim: SimConfig = section("the simulated tabletop", SimConfig, group="simulation")
     expert: ExpertConfig = section("the scripted expert (its defaults)", ExpertConfig, cli=False)
 
     def __post_init__(self) -> None:
         if self.demos < 1 or self.control_hz <= 0:
             raise ValueError("demos and control_hz must be positive")
+        if not 0 <= self.start_spread_m <= 0.07:
+            raise ValueError("start_spread_m must be in [0, 0.07]: further, the start can reach the block height")
+        if not 0 <= self.start_turn_deg <= 90:
+            raise ValueError("start_turn_deg must be in [0, 90]")
         if self.seed + self.demos > EVAL_SEED_BASE:
             raise ValueError(f"demonstration seeds must stay below {EVAL_SEED_BASE} (the evaluation layouts)")
 
@@ -47,10 +63,19 @@ class RecordedDemo:
     success: bool
 
 
+def spread_start(world: Tabletop, spread_m: float, turn_deg: float, rng: np.random.Generator) -> None:
+    """Move the arm's start pose by a random offset and turn about the vertical (its own rng stream,
+    so the block layout of a seed stays the one the closed-loop episodes would see)."""
+    position, rotation = world.tcp()
+    world.arm.position = position + rng.uniform(-1, 1, 3) * spread_m
+    world.arm.rotation = rot_z(np.radians(rng.uniform(-turn_deg, turn_deg))) @ rotation
+
+
 def record_demo(config: RecordConfig, index: int) -> RecordedDemo:
     """Run the expert on layout seed + index at simulated time (no real-time pacing) and write it."""
     seed = config.seed + index
     world = Tabletop(config.sim, seed)
+    spread_start(world, config.start_spread_m, config.start_turn_deg, np.random.default_rng([seed, 2]))
     expert = ScriptedExpert(world, config.expert)
     serial = world.camera.model.serial
     writer = SceneWriter(

@@ -32,6 +32,10 @@ from ...protocol.frames import RGBD, Intrinsics
 from ..config import ProcessingConfig
 from ..preprocess import prepare_frame
 
+# The served (exact) cloud up to row order, which carries no meaning in training; it averages
+# only the voxels near the workspace box, several times cheaper for a tabletop crop.
+TRAINING_PREPROCESS = "workspace"
+
 log = logging.getLogger(__name__)
 
 # dataset/constants.py INTRINSICS: used when a calibration folder has no intrinsics.npy entry.
@@ -179,6 +183,7 @@ class DemoDataset:
     def _cache_key(self, jobs: list[tuple[int, int, Intrinsics]]) -> str:
         """Changes whenever a frame file, an intrinsics value or the preprocessing would."""
         digest = hashlib.sha256(json.dumps(self.processing.to_dict(), sort_keys=True).encode())
+        digest.update(TRAINING_PREPROCESS.encode())
         digest.update(str(self.root.resolve()).encode())  # the same data named relatively or absolutely
         for d, i, intrinsics in jobs:
             demo = self.demos[d]
@@ -224,7 +229,7 @@ class DemoDataset:
         with Image.open(demo.camera / "depth" / f"{stamp}.png") as img:
             depth = np.asarray(img).astype(np.uint16)
         frame = RGBD(color, depth, intrinsics, depth_scale_for(demo.serial))
-        cloud = prepare_frame(frame, self.processing)
+        cloud = prepare_frame(frame, self.processing, TRAINING_PREPROCESS)
         rgb = cloud.feats[:, 3:] * np.asarray(self.processing.img_std) + np.asarray(self.processing.img_mean)
         return FrameData(xyz=cloud.feats[:, :3].copy(), rgb=rgb.astype(np.float16), grey_mean=grey_mean)
 

@@ -79,8 +79,14 @@ class Trainer:
         torch.manual_seed(config.seed)
         self.policy = RISE(config.model).to(self.device)
         self.schedule = NoiseSchedule(config.model.num_train_timesteps)
+        # foreach: one multi-tensor update rather than a loop over the parameter tensors (the CPU
+        # default); the same arithmetic, ~5 ms less of a ~220 ms demo step measured here
         self.optimizer = torch.optim.AdamW(
-            self.policy.parameters(), lr=config.lr, betas=config.betas, weight_decay=config.weight_decay
+            self.policy.parameters(),
+            lr=config.lr,
+            betas=config.betas,
+            weight_decay=config.weight_decay,
+            foreach=True,
         )
         self.scheduler = warmup_cosine_scheduler(self.optimizer, config.warmup_steps, self.total_steps)
         self.position = Position()

@@ -1,0 +1,65 @@
+"""The `workspace` preprocessing: exact's cloud up to row order, averaging only what the crop keeps.
+
+The official pipeline averages every voxel of the view and then crops to the workspace box;
+when the box holds a small part of the view (a tabletop crop that leaves out the table, the
+floor and the room) most of that averaging is thrown away. Here the grid is still open3d's
+(its origin comes from the whole cloud), but only the voxels whose mean can land in the box
+are averaged, each with all its points in their order (`Grid.meets`), so every row the crop
+keeps is exact's, bit for bit. Rows come in order of each voxel's first pixel, not open3d's
+hash order, so this suits training (where row order carries no meaning) rather than
+bit-for-bit parity with the official eval.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..protocol.frames import RGBD
+from .backproject import FrameBlocks
+from .cloud import Cloud, check_point_array, finish_cloud
+from .config import ProcessingConfig
+from .voxel_grid import ArrayBlocks, Grid, PointBlocks, voxel_means_first_seen
+
+# the crop compares float32 means with the bounds: a voxel whose float64 mean lies this close
+# outside may still be kept, so it is averaged too (float32 spacing near 10 m is ~1e-6 m)
+SLACK_M = 1e-4
+
+
+class WorkspacePreprocessor:
+    name = "workspace"
+
+    def frame(self, frame: RGBD, config: ProcessingConfig) -> Cloud:
+        blocks = FrameBlocks(frame, config.depth_trunc)
+        if blocks.count == 0:
+            return _empty(config)
+        return _near_box_means(blocks, Grid(*blocks.bounds(), config.voxel_size), config)
+
+    def points(self, points: np.ndarray, config: ProcessingConfig) -> Cloud:
+        check_point_array(points)
+        if len(points) == 0:
+            return _empty(config)
+        xyz = np.ascontiguousarray(points[:, :3].T, dtype=np.float64)
+        rgb = np.ascontiguousarray(points[:, 3:].T, dtype=np.float64)
+        grid = Grid(xyz.min(axis=1), xyz.max(axis=1), config.voxel_size)
+        return _near_box_means(ArrayBlocks(xyz, rgb), grid, config)
+
+
+def _near_box_means(blocks: PointBlocks, grid: Grid, config: ProcessingConfig) -> Cloud:
+    low = np.asarray(config.workspace_min, dtype=np.float64) - SLACK_M
+    high = np.asarray(config.workspace_max, dtype=np.float64) + SLACK_M
+    kept = []
+    for block in range(len(blocks)):
+        near = grid.meets(blocks.xyz(block), low, high)
+        if near.any():
+            kept.append(blocks.values(block)[:, near])
+    if not kept:
+        return _empty(config)
+    values = np.concatenate(kept, axis=1)
+    means = voxel_means_first_seen(
+        ArrayBlocks(np.ascontiguousarray(values[:3]), np.ascontiguousarray(values[3:])), grid
+    )
+    return finish_cloud(means.points, means.colors, config)
+
+
+def _empty(config: ProcessingConfig) -> Cloud:
+    return finish_cloud(np.zeros((0, 3)), np.zeros((0, 3)), config)
