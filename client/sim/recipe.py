@@ -21,7 +21,7 @@ DEMO_TRAIN_ARGS: tuple[str, ...] = (
     "--action-trans-max", "0.25", "0.20", "0.95",
     "--batch-size", "32",
     "--noise-samples", "4",
-    "--epochs", "18",
+    "--epochs", "15",
     "--lr", "1e-3",
     "--warmup-steps", "50",
     "--save-epochs", "2",
