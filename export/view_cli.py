@@ -240,6 +240,7 @@ def view_scene(config: ViewConfig, pipeline, source, noise: np.ndarray | None, c
     import numpy as np
 
     from ..model.cloud import Cloud
+    from ..model.diagnostics import few_tokens_below
     from ..model.inference import noise_from_seed, prepare_checked
     from ..model.policy import EmptyCloudError
     from .view_scene import build_scene
@@ -268,7 +269,11 @@ def view_scene(config: ViewConfig, pipeline, source, noise: np.ndarray | None, c
         actions = np.zeros((0, model.action_dim))
     title = f"{config.frames.name} #{config.index}" if config.frames else str(config.cloud)
     base = calibration.base_from_camera if calibration is not None else None
-    return build_scene(source, cloud, actions, tokens, processing, model, title=title, base_from_camera=base)
+    bundle = getattr(pipeline, "bundle", None)  # the exported pipelines carry their training record
+    few_tokens = few_tokens_below(bundle.manifest["model"].get("training") if bundle is not None else None)
+    return build_scene(
+        source, cloud, actions, tokens, processing, model, title=title, base_from_camera=base, few_tokens=few_tokens
+    )
 
 
 def _fail(exc: Exception) -> int:

@@ -14,7 +14,7 @@ import numpy as np
 from ..model.backproject import backproject
 from ..model.cloud import Cloud
 from ..model.config import ProcessingConfig, RiseConfig
-from ..model.diagnostics import add_model_counts, measure_input
+from ..model.diagnostics import FEW_TOKENS, add_model_counts, measure_input
 from ..protocol.diagnostics import Diagnostics
 from ..protocol.frames import RGBD
 from ..protocol.scene import Scene
@@ -82,10 +82,12 @@ def build_scene(
     title: str = "",
     base_from_camera: np.ndarray | None = None,
     diagnostics: Diagnostics | None = None,
+    few_tokens: int = FEW_TOKENS,
 ) -> ViewScene:
-    """`diagnostics` given (e.g. a server's) are shown as they are; otherwise they are measured here."""
+    """`diagnostics` given (e.g. a server's) are shown as they are; otherwise they are measured here
+    (`few_tokens`: the model's warning threshold, `few_tokens_below` of its training record)."""
     if diagnostics is None:
-        diagnostics = add_model_counts(measure_input(source, processing), len(cloud), tokens)
+        diagnostics = add_model_counts(measure_input(source, processing), len(cloud), tokens, few_tokens)
     scene = encoder_scene(cloud, processing, model)
     return scene_view(source, scene, actions, processing, diagnostics, title, base_from_camera)
 

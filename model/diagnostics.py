@@ -9,6 +9,7 @@ this point: `RGBD` refuses them, and nothing on our path resizes an image.)
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import replace
 from typing import Any
 
@@ -19,7 +20,7 @@ from ..protocol.frames import RGBD
 from .backproject import valid_depth_units
 from .config import ProcessingConfig
 
-__all__ = ["FEW_TOKENS", "MIN_WORKSPACE_FRACTION", "add_model_counts", "measure_input"]
+__all__ = ["FEW_TOKENS", "MIN_WORKSPACE_FRACTION", "add_model_counts", "few_tokens_below", "measure_input"]
 
 MIN_WORKSPACE_FRACTION = 0.01
 FEW_TOKENS = 5  # below this the transformer reads out almost nothing
@@ -58,15 +59,31 @@ def measure_input(frame: RGBD | np.ndarray, processing: ProcessingConfig) -> Dia
     return _with_input_warnings(diagnostics, frame)
 
 
-def add_model_counts(diagnostics: Diagnostics, voxels: int, tokens: int | None) -> Diagnostics:
-    """Add what preprocessing and the encoder produced (tokens None: the model did not run)."""
+def few_tokens_below(training: Mapping[str, Any] | None) -> int:
+    """The token count below which a frame warns `few_tokens` for a model.
+
+    FEW_TOKENS in general; lower for a model trained on frames that gave fewer (a small
+    workspace crop around a few objects, like the simulated tabletop's): it reads those fine.
+    `training` is the model's training record (rise-config.json's info, the bundle's).
+    """
+    seen = ((training or {}).get("tokens_per_sample") or {}).get("min")
+    return min(FEW_TOKENS, seen) if isinstance(seen, int) and seen >= 1 else FEW_TOKENS
+
+
+def add_model_counts(
+    diagnostics: Diagnostics, voxels: int, tokens: int | None, few_tokens: int = FEW_TOKENS
+) -> Diagnostics:
+    """Add what preprocessing and the encoder produced (tokens None: the model did not run).
+
+    `few_tokens`: warn below this many tokens (`few_tokens_below` of the model's training record).
+    """
     warnings = list(diagnostics.warnings)
-    if tokens is not None and tokens < FEW_TOKENS and WarningCode.FEW_POINTS_IN_WORKSPACE not in diagnostics.codes:
+    if tokens is not None and tokens < few_tokens and WarningCode.FEW_POINTS_IN_WORKSPACE not in diagnostics.codes:
         warnings.append(
             InputWarning(
                 WarningCode.FEW_TOKENS.value,
-                f"the encoder made only {tokens} tokens from {voxels} voxels: the scene barely overlaps the "
-                "workspace box, or the depth scale or camera intrinsics are wrong",
+                f"the encoder made only {tokens} tokens from {voxels} voxels (fewer than {few_tokens}): the scene "
+                "barely overlaps the workspace box, or the depth scale or camera intrinsics are wrong",
             )
         )
     return replace(diagnostics, voxels=voxels, tokens=tokens, warnings=tuple(warnings))

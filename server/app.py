@@ -109,6 +109,7 @@ class RiseServer:
         heavy.join()
         from ..export.backends import create_pipeline
         from ..export.parity import synthetic_scene
+        from ..model.diagnostics import few_tokens_below
         from .engine import Engine
 
         if untrained:
@@ -125,7 +126,9 @@ class RiseServer:
         lower_this_thread(c.engine.compute_nice)  # the runtimes' worker pools start from this thread
         pipeline = create_pipeline(bundle, c.runtime)
         loaded = time.monotonic()
-        engine = Engine(pipeline, c.engine, self.metrics)
+        engine = Engine(
+            pipeline, c.engine, self.metrics, few_tokens=few_tokens_below(bundle.manifest["model"].get("training"))
+        )
         engine.start()
         self.engine = engine
         if self.stopping.is_set():

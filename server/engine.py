@@ -24,7 +24,7 @@ from enum import Enum
 import numpy as np
 
 from ..export.view_scene import encoder_scene
-from ..model.diagnostics import add_model_counts, measure_input
+from ..model.diagnostics import FEW_TOKENS, add_model_counts, measure_input
 from ..model.inference import Chunk, Pipeline, noise_from_seed
 from ..model.policy import EmptyCloudError
 from ..model.preprocess import Cloud
@@ -112,8 +112,10 @@ class Engine:
         config: EngineConfig,
         metrics: ServerMetrics,
         clock: Callable[[], float] = time.monotonic,
+        few_tokens: int = FEW_TOKENS,
     ):
         self.pipeline, self.config, self.metrics, self.clock = pipeline, config, metrics, clock
+        self.few_tokens = few_tokens  # fewer tokens than this warn (the model's, few_tokens_below)
         self.times = ServiceTimes()
         self._cond = threading.Condition(threading.Lock())
         self._waiting: list[_Job] = []  # admitted, not yet in a batch, in arrival order
@@ -408,7 +410,7 @@ class Engine:
                 batch_size=len(batch),
             )
             voxels = len(_cloud(job))
-            measured = job.diagnostics and add_model_counts(job.diagnostics, voxels, chunk.num_tokens)
+            measured = job.diagnostics and add_model_counts(job.diagnostics, voxels, chunk.num_tokens, self.few_tokens)
             frame = job.request.frame if job.request is not None else None
             job.future.set_result(
                 EngineResult(chunk=chunk, timings=timings, diagnostics=measured, frame=frame, scene=job.scene)

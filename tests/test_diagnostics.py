@@ -88,6 +88,19 @@ def test_few_tokens_warn_once_the_encoder_ran(frame):
     assert (few.voxels, few.tokens, few.codes) == (12, 2, (WarningCode.FEW_TOKENS.value,))
 
 
+def test_a_model_trained_on_few_tokens_lowers_the_warning_threshold(frame):
+    from rise_serve.model.diagnostics import FEW_TOKENS, few_tokens_below
+
+    assert few_tokens_below(None) == few_tokens_below({}) == FEW_TOKENS == 5
+    assert few_tokens_below({"tokens_per_sample": {"min": 3, "median": 7, "max": 12}}) == 3
+    assert few_tokens_below({"tokens_per_sample": {"min": 40}}) == FEW_TOKENS  # never above the general floor
+    assert few_tokens_below({"tokens_per_sample": {"min": 0}}) == few_tokens_below({"tokens_per_sample": None}) == 5
+    d = measure_input(frame, OFFICIAL)
+    assert add_model_counts(d, voxels=1200, tokens=4, few_tokens=3).codes == ()
+    few = add_model_counts(d, voxels=1200, tokens=2, few_tokens=3)
+    assert few.codes == (WarningCode.FEW_TOKENS.value,) and "fewer than 3" in few.warnings[0].message
+
+
 def test_intrinsics_of_another_resolution_warn(frame):
     half = RGBD(frame.color[::2, ::2].copy(), frame.depth[::2, ::2].copy(), frame.intrinsics, 0.001)
     assert WarningCode.INTRINSICS_SIZE.value in measure_input(half, OFFICIAL).codes

@@ -30,6 +30,44 @@ def test_the_default_model_is_the_trained_demo(served):
     assert meta.processing["workspace_max"][1] == 0.155, "the crop comes from the shipped rise-config.json"
 
 
+def test_frames_the_demo_model_was_trained_on_do_not_warn_few_tokens(served):
+    """The tabletop crop gives the demo model 3-12 tokens a frame, fewer than the general few-token
+    floor at times (the gripper next to the block); it was trained on such frames, so the server
+    must not blame the camera for them."""
+    from rise_serve.client.sim.expert import ScriptedExpert
+    from rise_serve.client.sim.world import SimConfig, Tabletop
+    from rise_serve.export.view_scene import token_cells
+    from rise_serve.model.config import ProcessingConfig, RiseConfig
+    from rise_serve.model.diagnostics import FEW_TOKENS
+    from rise_serve.model.preprocess import prepare_frame
+    from rise_serve.protocol.diagnostics import WarningCode
+
+    server, _ = served
+    client = PolicyClient(HttpTransport(server.url), "probe", timeout=30)
+    meta = client.metadata()
+    trained_min = meta.training["tokens_per_sample"]["min"]
+    assert 1 <= trained_min < FEW_TOKENS, "the shipped model saw frames with few tokens in training"
+    processing, stride = ProcessingConfig.from_dict(meta.processing), RiseConfig.from_dict(meta.config).encoder_stride
+    # frames of an expert's pick whose encoder cells (counted here from the voxels, independently
+    # of the server) are fewer than the general floor but not fewer than the model was trained on
+    few = []
+    world = Tabletop(SimConfig(), 1_000_000)  # 4 cells from the descent on
+    expert = ScriptedExpert(world)
+    for step in range(60):
+        world.advance(step * 0.1)
+        frame = world.render(capture_time=step * 0.1)
+        cells = len(token_cells(prepare_frame(frame, processing).coords, stride))
+        if trained_min <= cells < FEW_TOKENS:
+            few.append((frame, cells))
+        world.arm.send(expert.command(step * 0.1))
+    assert few, "the pick passes through frames with fewer than FEW_TOKENS tokens"
+    for frame, cells in few[:4]:
+        diagnostics = client.infer(frame, seed=0).reply.diagnostics
+        assert diagnostics.tokens == cells
+        assert WarningCode.FEW_TOKENS.value not in diagnostics.codes, diagnostics.codes
+    client.close()
+
+
 def test_an_episode_closes_the_loop(served):
     server, folder = served
     config = DemoConfig(workdir=folder, episodes=1)

@@ -91,6 +91,9 @@ class Trainer:
         self.scheduler = warmup_cosine_scheduler(self.optimizer, config.warmup_steps, self.total_steps)
         self.position = Position()
         self.history: list[dict[str, float]] = []
+        # how many tokens the training samples gave (this run's steps): the server warns
+        # `few_tokens` only below what the model was trained on (few_tokens_below)
+        self.token_histogram = np.zeros(config.model.max_num_token + 1, dtype=np.int64)
         config.ckpt_dir.mkdir(parents=True, exist_ok=True)
         if config.resume:
             self._resume()
@@ -127,6 +130,7 @@ class Trainer:
         """The official training loss for one batch (the policy must be in train mode for BN and dropout)."""
         sparse = collate(clouds, self.device)
         tokens = self.policy.encode(sparse, len(clouds), [c.coords for c in clouds]).trimmed()
+        self.token_histogram += np.bincount(tokens.num_tokens.cpu().numpy(), minlength=len(self.token_histogram))
         readout = self.policy.readout(tokens)
         k = self.config.noise_samples
         if k > 1:  # each observation's readout is reused for k independent (noise, timestep) draws
@@ -204,6 +208,14 @@ class Trainer:
         save_state(self.config.ckpt_dir, name, self.position, self.optimizer, self.scheduler, self.history, self.config)
         return path
 
+    def _token_summary(self) -> dict[str, Any]:
+        seen = np.flatnonzero(self.token_histogram)
+        if not len(seen):
+            return {}
+        cumulative = np.cumsum(self.token_histogram)
+        median = int(np.searchsorted(cumulative, (cumulative[-1] + 1) // 2))
+        return {"tokens_per_sample": {"min": int(seen[0]), "median": median, "max": int(seen[-1])}}
+
     def _write_sidecar(self, **extra: Any) -> None:
         c = self.config
         info = {
@@ -218,6 +230,7 @@ class Trainer:
             "seed": c.seed,
             "augment": {"spatial": c.augment.spatial, "jitter": c.augment.jitter},
             "loss_history": self.history[-20:],
+            **self._token_summary(),
             **extra,
         }
         write_sidecar(c.ckpt_dir, c.model, self.processing, info)
