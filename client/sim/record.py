@@ -34,7 +34,7 @@ class RecordConfig:
     control_hz: float = option("frame and command rate, Hz (one action per frame)", 10.0)
     # Every closed-loop episode starts unturned near the ready pose. Demonstrations that all
     # start there too teach a policy to continue the turn it sees on the gripper instead of
-    # reading the block's (measured: 20-33 degree errors on first frames, failed grasps).
+    # reading the block's (measured: 10-33 degree errors on 4 of 10 first frames, failed grasps).
     start_spread_m: float = option(
         "demonstrations start up to this far from the task's start pose along each axis, metres", 0.06
     )
