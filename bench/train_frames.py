@@ -27,16 +27,15 @@ from rise_serve.protocol.frames import RGBD
 STRATEGIES = ("exact", "workspace")
 
 
-def recipe_processing() -> ProcessingConfig:
+def recipe_processing(data: Path) -> ProcessingConfig:
+    """The processing the demo recipe trains with, through rise-train's own flags and config."""
     from rise_serve.client.sim.recipe import DEMO_TRAIN_ARGS
+    from rise_serve.model.train.cli import build_parser
+    from rise_serve.model.train.config import TrainConfig
+    from rise_serve.protocol.arguments import build_config
 
-    args = list(DEMO_TRAIN_ARGS)
-
-    def triple(flag: str) -> tuple[float, float, float]:
-        i = args.index(flag)
-        return float(args[i + 1]), float(args[i + 2]), float(args[i + 3])
-
-    return ProcessingConfig(workspace_min=triple("--workspace-min"), workspace_max=triple("--workspace-max"))
+    argv = [*DEMO_TRAIN_ARGS, "--data", str(data), "--ckpt-dir", "unused"]
+    return build_config(TrainConfig, build_parser().parse_args(argv)).processing
 
 
 def main() -> None:
@@ -45,21 +44,21 @@ def main() -> None:
     p.add_argument("--demos", type=int, default=10, help="demonstrations whose frames are timed")
     p.add_argument("--rounds", type=int, default=3, help="alternating rounds")
     args = p.parse_args()
-    processing = recipe_processing()
+    processing = recipe_processing(args.data)
     paths = []
     for demo in scan(args.data)[: args.demos]:
         k = camera_intrinsics(args.data / "calib" / demo.calib_timestamp, demo.serial)
         scale = depth_scale_for(demo.serial)
         paths += [(demo.camera / "color" / f"{t}.png", demo.camera / "depth" / f"{t}.png", k, scale)
                   for t in demo.timestamps]  # fmt: skip
-    decode: list[list[float]] = [[] for _ in paths]
+    decode: list[float] = []
     times: dict[str, list[list[float]]] = {s: [[] for _ in paths] for s in STRATEGIES}
     frames = []
-    for i, (colour, depth, k, scale) in enumerate(paths):
+    for colour, depth, k, scale in paths:
         start = time.perf_counter()
         with Image.open(colour) as c, Image.open(depth) as d:
             frames.append(RGBD(np.asarray(c.convert("RGB")), np.asarray(d).astype(np.uint16), k, scale))
-        decode[i].append(time.perf_counter() - start)
+        decode.append(time.perf_counter() - start)
     preprocessors = {s: make_preprocessor(s) for s in STRATEGIES}
     same = True
     for _ in range(args.rounds):
@@ -77,7 +76,7 @@ def main() -> None:
     print(f"{len(frames)} frames of {args.demos} demonstrations in {args.data}, demo recipe crop, one thread")
     print("| step | ms per frame (median) |")
     print("|---|---|")
-    print(f"| PNG decode (colour + depth) | {median([t[0] for t in decode]) * 1000:.1f} |")
+    print(f"| PNG decode (colour + depth) | {median(decode) * 1000:.1f} |")
     for name in STRATEGIES:
         print(f"| {name} cloud | {per_frame[name]:.1f} |")
     print(f"exact / workspace: {per_frame['exact'] / per_frame['workspace']:.2f}x; same rows up to order: {same}")

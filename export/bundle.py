@@ -71,6 +71,11 @@ class Bundle:
         return ProcessingConfig.from_dict(self.manifest["model"]["processing"])
 
     @property
+    def training(self) -> dict[str, Any]:
+        """What the model was trained on (rise-config.json's info; empty for official checkpoints)."""
+        return dict(self.manifest["model"].get("training") or {})
+
+    @property
     def diffusion_design(self) -> str:
         return str(self.manifest["diffusion"]["design"])
 

@@ -270,7 +270,7 @@ def view_scene(config: ViewConfig, pipeline, source, noise: np.ndarray | None, c
     title = f"{config.frames.name} #{config.index}" if config.frames else str(config.cloud)
     base = calibration.base_from_camera if calibration is not None else None
     bundle = getattr(pipeline, "bundle", None)  # the exported pipelines carry their training record
-    few_tokens = few_tokens_below(bundle.manifest["model"].get("training") if bundle is not None else None)
+    few_tokens = few_tokens_below(bundle.training if bundle is not None else None)
     return build_scene(
         source, cloud, actions, tokens, processing, model, title=title, base_from_camera=base, few_tokens=few_tokens
     )

@@ -13,7 +13,7 @@ from ..protocol.frames import RGBD
 from .backproject import FrameBlocks
 from .cloud import Cloud, check_point_array, finish_cloud
 from .config import ProcessingConfig
-from .voxel_grid import Grid, VoxelMeans, voxel_down_sample, voxel_means
+from .voxel_grid import Grid, VoxelMeans, point_rows, voxel_down_sample, voxel_means
 
 
 class ExactPreprocessor:
@@ -27,10 +27,7 @@ class ExactPreprocessor:
 
     def points(self, points: np.ndarray, config: ProcessingConfig) -> Cloud:
         check_point_array(points)
-        # open3d's Vector3dVector widens to float64 too; rows per axis suit the voxel pass.
-        xyz = np.ascontiguousarray(points[:, :3].T, dtype=np.float64)
-        rgb = np.ascontiguousarray(points[:, 3:].T, dtype=np.float64)
-        return _finish(voxel_down_sample(xyz, rgb, config.voxel_size), config)
+        return _finish(voxel_down_sample(*point_rows(points), config.voxel_size), config)
 
 
 def _finish(means: VoxelMeans, config: ProcessingConfig) -> Cloud:

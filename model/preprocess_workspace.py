@@ -18,7 +18,7 @@ from ..protocol.frames import RGBD
 from .backproject import FrameBlocks
 from .cloud import Cloud, check_point_array, finish_cloud
 from .config import ProcessingConfig
-from .voxel_grid import ArrayBlocks, Grid, PointBlocks, voxel_means_first_seen
+from .voxel_grid import ArrayBlocks, Grid, PointBlocks, point_rows, voxel_means_first_seen
 
 # the crop compares float32 means with the bounds: a voxel whose float64 mean lies this close
 # outside may still be kept, so it is averaged too (float32 spacing near 10 m is ~1e-6 m)
@@ -38,10 +38,8 @@ class WorkspacePreprocessor:
         check_point_array(points)
         if len(points) == 0:
             return _empty(config)
-        xyz = np.ascontiguousarray(points[:, :3].T, dtype=np.float64)
-        rgb = np.ascontiguousarray(points[:, 3:].T, dtype=np.float64)
-        grid = Grid(xyz.min(axis=1), xyz.max(axis=1), config.voxel_size)
-        return _near_box_means(ArrayBlocks(xyz, rgb), grid, config)
+        xyz, rgb = point_rows(points)
+        return _near_box_means(ArrayBlocks(xyz, rgb), Grid.around(xyz, config.voxel_size), config)
 
 
 def _near_box_means(blocks: PointBlocks, grid: Grid, config: ProcessingConfig) -> Cloud:
@@ -49,6 +47,8 @@ def _near_box_means(blocks: PointBlocks, grid: Grid, config: ProcessingConfig) -
     high = np.asarray(config.workspace_max, dtype=np.float64) + SLACK_M
     kept = []
     for block in range(len(blocks)):
+        # coordinates first, colours only for bands that keep a point (colouring every point once
+        # instead was no faster in bench/train_frames.py: the ratio to exact stayed at ~3.2x)
         near = grid.meets(blocks.xyz(block), low, high)
         if near.any():
             kept.append(blocks.values(block)[:, near])

@@ -34,6 +34,7 @@ __all__ = [
     "Grid",
     "PointBlocks",
     "VoxelMeans",
+    "point_rows",
     "voxel_down_sample",
     "voxel_means",
     "voxel_means_first_seen",
@@ -71,6 +72,11 @@ class Grid:
                 f"a {nx} x {self.ny} x {self.nz} voxel grid is too large for the exact replay's packed keys; "
                 "use --preprocess open3d for a cloud this wide"
             )
+
+    @classmethod
+    def around(cls, points: np.ndarray, voxel_size: float) -> Grid:
+        """open3d's grid over a cloud held in memory (points: float64 [3, N], N >= 1)."""
+        return cls(points.min(axis=1), points.max(axis=1), voxel_size)
 
     def keys(self, xyz: np.ndarray) -> np.ndarray:
         """(ix * ny + iy) * nz + iz of each point (xyz: float64 [3, b]), packed in float64 (exact)."""
@@ -147,8 +153,16 @@ def voxel_down_sample(points: np.ndarray, colors: np.ndarray, voxel_size: float)
     """points, colors: float64 [3, N] (one contiguous row per axis / channel), in point order."""
     if points.shape[1] == 0:
         return VoxelMeans(points=np.zeros((0, 3)), colors=np.zeros((0, 3)))
-    grid = Grid(points.min(axis=1), points.max(axis=1), voxel_size)
-    return voxel_means(ArrayBlocks(points, colors), grid)
+    return voxel_means(ArrayBlocks(points, colors), Grid.around(points, voxel_size))
+
+
+def point_rows(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """An [N, 6] cloud (xyz + rgb) as float64 [3, N] points and colours, one contiguous row per axis
+    and channel (open3d's Vector3dVector widens to float64 too; rows per axis suit the voxel pass)."""
+    return (
+        np.ascontiguousarray(points[:, :3].T, dtype=np.float64),
+        np.ascontiguousarray(points[:, 3:].T, dtype=np.float64),
+    )
 
 
 def voxel_means(blocks: PointBlocks, grid: Grid) -> VoxelMeans:

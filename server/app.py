@@ -126,9 +126,7 @@ class RiseServer:
         lower_this_thread(c.engine.compute_nice)  # the runtimes' worker pools start from this thread
         pipeline = create_pipeline(bundle, c.runtime)
         loaded = time.monotonic()
-        engine = Engine(
-            pipeline, c.engine, self.metrics, few_tokens=few_tokens_below(bundle.manifest["model"].get("training"))
-        )
+        engine = Engine(pipeline, c.engine, self.metrics, few_tokens=few_tokens_below(bundle.training))
         engine.start()
         self.engine = engine
         if self.stopping.is_set():

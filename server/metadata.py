@@ -22,7 +22,7 @@ def build_metadata(bundle: Bundle, model_name: str, untrained: bool, max_payload
         config=model["config"],
         processing=model["processing"],
         diffusion=manifest["diffusion"],
-        training=dict(model.get("training", {})),
+        training=bundle.training,
         inputs={
             "color": {"dtype": "uint8", "shape": "[H, W, 3] RGB", "encodings": list(COLOR_ENCODINGS)},
             "depth": {

@@ -54,6 +54,8 @@ def test_frames_the_demo_model_was_trained_on_do_not_warn_few_tokens(served):
     world = Tabletop(SimConfig(), 1_000_000)  # 4 cells from the descent on
     expert = ScriptedExpert(world)
     for step in range(60):
+        if len(few) == 4:
+            break
         world.advance(step * 0.1)
         frame = world.render(capture_time=step * 0.1)
         cells = len(token_cells(prepare_frame(frame, processing).coords, stride))
@@ -61,7 +63,7 @@ def test_frames_the_demo_model_was_trained_on_do_not_warn_few_tokens(served):
             few.append((frame, cells))
         world.arm.send(expert.command(step * 0.1))
     assert few, "the pick passes through frames with fewer than FEW_TOKENS tokens"
-    for frame, cells in few[:4]:
+    for frame, cells in few:
         diagnostics = client.infer(frame, seed=0).reply.diagnostics
         assert diagnostics.tokens == cells
         assert WarningCode.FEW_TOKENS.value not in diagnostics.codes, diagnostics.codes

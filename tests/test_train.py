@@ -139,22 +139,23 @@ def test_training_lowers_the_loss_and_resumes_exactly(sim_data, dataset, tmp_pat
 
 def test_the_sidecar_records_how_many_tokens_training_samples_gave(sim_data, dataset, tmp_path):
     from rise_serve.export.view_scene import token_cells
-    from rise_serve.model.train.samples import make_sample
 
     config = _config(sim_data, tmp_path / "tokens", epochs=2, augment=AugmentConfig(spatial=False))
     trainer = Trainer(config, dataset)
     result = trainer.train()
     recorded = read_sidecar(result.checkpoint).info["tokens_per_sample"]
-    # independently: the distinct cells of each sample's voxels at the encoder's stride (what
-    # strided sparse convolutions keep), capped at the token limit; colour jitter moves no point
+    # independently: every batch the run drew (batches are a function of epoch and index), each
+    # sample's distinct voxel cells at the encoder's stride (what strided sparse convolutions
+    # keep), capped at the token limit; colour jitter moves no point
     stride, cap = trainer.policy.config.encoder_stride, trainer.policy.config.max_num_token
-    rng = np.random.default_rng(0)
-    counts = [
-        min(cap, len(token_cells(make_sample(dataset, i, config.augment, rng)[0].coords, stride)))
-        for i in range(len(dataset))
-    ]
-    assert min(counts) <= recorded["min"] <= recorded["median"] <= recorded["max"] <= max(counts)
-    assert recorded["min"] >= 1 and recorded["max"] > recorded["min"]
+    counts = sorted(
+        min(cap, len(token_cells(cloud.coords, stride)))
+        for epoch in range(config.epochs)
+        for b in range(trainer.steps_per_epoch)
+        for cloud in trainer.batch(epoch, b)[0]
+    )
+    assert recorded == {"min": counts[0], "median": counts[(len(counts) - 1) // 2], "max": counts[-1]}
+    assert counts[0] >= 1 and counts[-1] > counts[0]
 
 
 def test_noise_samples_estimate_the_same_loss_with_less_variance(sim_data, dataset, tmp_path):

@@ -80,7 +80,7 @@ class Trainer:
         self.policy = RISE(config.model).to(self.device)
         self.schedule = NoiseSchedule(config.model.num_train_timesteps)
         # foreach: one multi-tensor update rather than a loop over the parameter tensors (the CPU
-        # default); the same arithmetic, ~5 ms less of a ~220 ms demo step measured here
+        # default); the same arithmetic, 11.6 -> 8.5 ms of a ~216 ms demo step (bench/train_step.py)
         self.optimizer = torch.optim.AdamW(
             self.policy.parameters(),
             lr=config.lr,
