@@ -36,6 +36,7 @@ import numpy as np
 import torch
 
 from common import REPO, cpu_flags, golden_checkpoint, median, shared_dir
+from rise_serve.model.allocator import retain_freed_memory
 from rise_serve.model.batching import collate
 from rise_serve.model.checkpoint import load_policy
 from rise_serve.model.encoder import Sparse3DEncoder
@@ -224,6 +225,7 @@ def main() -> None:
         "(only meaningful with --threads 1)",
     )
     args = p.parse_args()
+    retain_freed_memory()  # as rise-serve runs the encoder
     global clock
     clock = CLOCKS[args.clock]
     if args.clock == "cpu" and args.threads != [1]:

@@ -1,13 +1,16 @@
 """The exported bundle against the eager PyTorch pipeline, and every model stage against its floor.
 
-    python bench/pipeline_speed.py [--runs 9] [--threads 1 2] [--batch 8]
+    python bench/pipeline_speed.py [--runs 9] [--threads 1 2] [--batch 8] [--system-malloc] [--no-as-filed]
 
 Everything is measured in one process, configurations interleaved run by run, medians
 reported, so the ratios are fair on a shared, noisy machine. Prints the CPU and four tables:
 
 1. End to end at batch 1 (real 1280x720 frame 0, RGB-D in -> chunk out, exact preprocessing):
-   eager and bundle at every thread count, per stage; the best thread count of each and the
-   bundle's total as a share of eager's.
+   eager, eager-as-filed and bundle at every thread count, per stage; the best thread count of
+   each and the bundle's total as a share of each eager one's. `eager` is today's eager model,
+   which shares the bundle's preprocessing and encoder; `eager-as-filed` is the eager pipeline
+   issue 10 measured at the official pipeline's speed (open3d preprocessing, every sparse
+   convolution a dense gather), the stand-in for the official eval script.
 2. Floors: each model stage's arithmetic, the sgemm rate this machine reaches on exactly those
    products, the floor that gives and the bundle's measured / floor (floors.py says what is
    counted). The products run alone interleaved with the stages, so both see the same load.
@@ -15,11 +18,15 @@ reported, so the ratios are fair on a shared, noisy machine. Prints the CPU and 
    runs; preprocessing happens per request as frames arrive) and end to end, against the
    ceiling that the same products give sgemm (also interleaved).
 4. Bundle load time and peak memory (one subprocess per engine).
+
+The process keeps freed memory mapped, as rise-serve does (`model/allocator.py`); run it again
+with --system-malloc for glibc's defaults.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import subprocess
 import sys
@@ -35,12 +42,16 @@ from floors import Floor, FloorTimer, Gemm, encoder_gemms, transformer_gemms, un
 from rise_serve.export.bundle import Bundle, load_bundle
 from rise_serve.export.cache import resolve_bundle
 from rise_serve.export.runtime import OnnxPipeline, RuntimeOptions
+from rise_serve.model.allocator import retain_freed_memory
 from rise_serve.model.checkpoint import load_policy
 from rise_serve.model.config import ProcessingConfig
 from rise_serve.model.inference import EagerPipeline, Pipeline, noise_from_seed
+from rise_serve.model.sparse import SparseConv3d
 from rise_serve.protocol.recordings.reader import RecordedFrames
 
 WORK = Path("/tmp/rise-bench")
+AS_FILED = "eager-as-filed"  # open3d preprocessing + dense-gather encoder: the issue's eager pipeline
+KINDS = ("eager", AS_FILED, "bundle")
 STAGES = ("preprocess", "encoder", "transformer", "diffusion")
 TARGETS = {"encoder": 3.0, "transformer": 2.0, "diffusion": 1.5}
 
@@ -82,23 +93,28 @@ def interleaved(engines: list[Engine], runs: int, frames, noise) -> dict[str, di
 def end_to_end_table(engines: list[Engine], runs: int, frames, noise) -> dict[str, Engine]:
     stats = interleaved(engines, runs, frames[:1], noise[:1])
     best = {}
-    for kind in ("eager", "bundle"):
-        candidates = [e for e in engines if e.name.startswith(kind)]
-        best[kind] = min(candidates, key=lambda e: stats[e.name]["total"])
-    eager_total = stats[best["eager"].name]["total"]
+    for kind in KINDS:
+        candidates = [e for e in engines if e.name.rsplit("-", 1)[0] == kind]
+        if candidates:
+            best[kind] = min(candidates, key=lambda e: stats[e.name]["total"])
+    bases = [kind for kind in ("eager", AS_FILED) if kind in best]
     print(f"\n### 1. End to end, batch 1, frame 0: median ms over {runs} interleaved runs\n")
-    print("| engine | threads | " + " | ".join(STAGES) + " | total | share of eager (best) |")
-    print("|---|---|" + "---|" * (len(STAGES) + 2))
+    shares = " | ".join(f"share of {kind} (best)" for kind in bases)
+    print("| engine | threads | " + " | ".join(STAGES) + f" | total | {shares} |")
+    print("|---|---|" + "---|" * (len(STAGES) + 1 + len(bases)))
     for e in engines:
         s = stats[e.name]
         mark = " (best)" if e in best.values() else ""
         cells = " | ".join(f"{s[k]:.1f}" for k in STAGES)
-        print(f"| {e.name}{mark} | {e.threads} | {cells} | {s['total']:.1f} | {100 * s['total'] / eager_total:.0f} % |")
-    b, ea = stats[best["bundle"].name], stats[best["eager"].name]
-    print(
-        f"\nBest of each: bundle {b['total']:.1f} ms = {100 * b['total'] / ea['total']:.0f} % of eager "
-        f"{ea['total']:.1f} ms ({ea['total'] / b['total']:.2f}x); target <= 30 %."
-    )
+        share = " | ".join(f"{100 * s['total'] / stats[best[kind].name]['total']:.0f} %" for kind in bases)
+        print(f"| {e.name}{mark} | {e.threads} | {cells} | {s['total']:.1f} | {share} |")
+    b = stats[best["bundle"].name]["total"]
+    for kind in bases:
+        base = stats[best[kind].name]["total"]
+        print(
+            f"\nBest of each: bundle {b:.1f} ms = {100 * b / base:.1f} % of {kind} {base:.1f} ms "
+            f"({base / b:.2f}x); target <= 30 %."
+        )
     return best
 
 
@@ -199,13 +215,26 @@ def memory_child(name: str, ckpt: Path, bundle: Bundle, threads: int) -> None:
     print(json.dumps({"peak_rss_mb": hwm_kb / 1024}))
 
 
+def as_filed(policy):
+    """The eager model as issue 10 measured it (at the official pipeline's speed): every sparse
+    convolution a dense 27-neighbour gather. Its kernel maps are today's, which are faster than
+    that version's, so this baseline errs on the fast side."""
+    clone = copy.deepcopy(policy)
+    for module in clone.modules():
+        if isinstance(module, SparseConv3d):
+            module.strategy = "dense"
+    return clone
+
+
 def make_engines(kinds: list[str], ckpt: Path, bundle: Bundle, threads: list[int]) -> list[Engine]:
     engines = []
-    policy = load_policy(ckpt) if "eager" in kinds else None
+    policy = load_policy(ckpt) if any(k.startswith("eager") for k in kinds) else None
     for kind in kinds:
         for t in threads:
             if kind == "eager":
-                pipeline = EagerPipeline(policy, ProcessingConfig())
+                pipeline = EagerPipeline(policy, ProcessingConfig(), frame_threads=t)
+            elif kind == AS_FILED:
+                pipeline = EagerPipeline(as_filed(policy), ProcessingConfig(), preprocess="open3d")
             else:
                 pipeline = OnnxPipeline(bundle, RuntimeOptions(threads=t, encoder_threads=t))
             engines.append(Engine(f"{kind}-{t}t", pipeline, t))
@@ -218,8 +247,18 @@ def main() -> None:
     p.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="thread counts to try for each engine")
     p.add_argument("--batch", type=int, default=8, help="batch size compared with batch 1")
     p.add_argument("--no-memory", action="store_true", help="skip the peak-memory subprocesses")
+    p.add_argument(
+        "--system-malloc",
+        action="store_true",
+        help="leave glibc's malloc as it is (the baseline of the allocator A/B); by default freed memory is kept "
+        "mapped, as rise-serve does (RuntimeOptions.retain_memory)",
+    )
+    p.add_argument(
+        "--no-as-filed", action="store_true", help=f"skip {AS_FILED} (open3d preprocessing, dense-gather encoder)"
+    )
     p.add_argument("--memory-child", help=argparse.SUPPRESS)
     args = p.parse_args()
+    allocator = "glibc defaults" if args.system_malloc or not retain_freed_memory() else "freed memory kept mapped"
     ckpt = golden_checkpoint(WORK / "golden.ckpt")
     # The cache key includes the exporter's graph revision, so a stale bundle is exported again.
     bundle = resolve_bundle(ckpt, cache=WORK / "bundles", progress=True)
@@ -228,6 +267,7 @@ def main() -> None:
         return
 
     print(f"CPU: {cpu_flags()}")
+    print(f"malloc: {allocator}")
     print(
         f"torch {torch.__version__}, bundle {bundle.root.name} (graph revision "
         f"{bundle.manifest['export'].get('graph_revision', 1)})"
@@ -237,7 +277,8 @@ def main() -> None:
     OnnxPipeline(bundle, RuntimeOptions(threads=args.threads[-1], encoder_threads=args.threads[-1]))
     load_ms = (time.perf_counter() - start) * 1e3
 
-    engines = make_engines(["eager", "bundle"], ckpt, bundle, args.threads)
+    kinds = [k for k in KINDS if not (args.no_as_filed and k == AS_FILED)]
+    engines = make_engines(kinds, ckpt, bundle, args.threads)
     recorded = RecordedFrames(default_frames())
     frames = [recorded.frame(i) for i in recorded.indices[: args.batch]]
     noise = np.stack([noise_from_seed(i, 20, 10) for i in range(args.batch)])
@@ -253,7 +294,8 @@ def main() -> None:
         print("\nPeak resident memory after 3 inferences (separate process per engine):\n")
         for kind in ("eager", "bundle"):
             out = subprocess.run(
-                [sys.executable, __file__, "--memory-child", kind, "--threads", str(bundle_engine.threads)],
+                [sys.executable, __file__, "--memory-child", kind, "--threads", str(bundle_engine.threads)]
+                + (["--system-malloc"] if args.system_malloc else []),
                 capture_output=True,
                 text=True,
                 check=True,

@@ -24,6 +24,7 @@ import torch
 
 from common import cpu_flags, default_frames, golden_checkpoint, median
 from rise_serve.model import preprocess_open3d
+from rise_serve.model.allocator import retain_freed_memory
 from rise_serve.model.backproject import backproject
 from rise_serve.model.checkpoint import load_policy
 from rise_serve.model.config import ProcessingConfig
@@ -45,8 +46,9 @@ def timed(fn, *args) -> tuple[float, object]:
 def time_child(strategy: str, folder: Path, indices: list[int], runs: int, threads: int) -> None:
     """One process, one strategy: ms per run of every frame (after a warm-up), as JSON."""
     torch.set_num_threads(threads)
+    retain_freed_memory()  # as rise-serve runs it, for every strategy
     frames = RecordedFrames(folder)
-    prep = make_preprocessor(strategy)
+    prep = make_preprocessor(strategy, threads=threads)
     out = {}
     for index in indices:
         frame = frames.frame(index)
@@ -121,7 +123,7 @@ def main() -> None:
     p.add_argument("--runs", type=int, default=3, help="timed runs per frame, strategy and round (after a warm-up)")
     p.add_argument("--rounds", type=int, default=3, help="alternating rounds of one process per strategy")
     p.add_argument("--every", type=int, default=1, help="use every k-th frame of the shared set")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (the fast strategy)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (fast) and one frame's threads (exact)")
     p.add_argument("--frames", type=Path, default=None, help="recorded-frame folder (default: the shared set)")
     p.add_argument("--ckpt", type=Path, default=Path("/tmp/rise-bench/golden.ckpt"))
     p.add_argument("--no-actions", action="store_true", help="skip fast mode's action deviation")
@@ -135,7 +137,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     frames = RecordedFrames(folder)
     indices = frames.indices[:: args.every]
-    print(f"CPU: {cpu_flags()}; torch threads {args.threads}; numpy single-threaded")
+    print(f"CPU: {cpu_flags()}; torch threads and exact's frame threads {args.threads}")
     print(f"load average at start (1/5/15 min): {load_average()}")
 
     per_frame = frame_timings(folder, indices, args.runs, args.rounds, args.threads)

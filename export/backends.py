@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+from ..model.allocator import retain_freed_memory
 from ..model.inference import Pipeline
 from .bundle import Bundle
 from .devices import require_device
@@ -17,4 +18,6 @@ PIPELINES: dict[str, Callable[[Bundle, RuntimeOptions], Pipeline]] = {"onnx": On
 def create_pipeline(bundle: Bundle, options: RuntimeOptions) -> Pipeline:
     """The pipeline `options.backend` names ('auto' resolved for `options.device`); DeviceError if unusable."""
     require_device(options.device)
+    if options.retain_memory:
+        retain_freed_memory()  # process-wide: this factory is where a serving process makes its pipeline
     return PIPELINES[options.resolved_backend()](bundle, options)

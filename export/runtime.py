@@ -63,7 +63,9 @@ class OnnxPipeline:
         self.design = bundle.diffusion_design
         self.diffusion = _session(bundle.path(DIFFUSION_FILES[self.design]), self.options)
         self.schedule = DDIMSchedule.official(self.config.num_train_timesteps, self.config.num_inference_steps)
-        self.preprocessor = make_preprocessor(self.options.preprocess, self.options.device)
+        self.preprocessor = make_preprocessor(
+            self.options.preprocess, self.options.device, self.options.resolved_frame_threads()
+        )
 
     def _load_encoder(self) -> Sparse3DEncoder:
         c = self.config

@@ -39,10 +39,22 @@ class RuntimeOptions:
         "ONNX Runtime providers in priority order; none given: chosen from --device", (), choices=tuple(_PROVIDERS)
     )
     preprocess: str = option(PREPROCESS_HELP, DEFAULT_PREPROCESS, choices=tuple(PREPROCESSORS))
+    frame_threads: int = option(
+        "CPU threads for one frame's exact preprocessing (it splits in two: coordinates and colours, the "
+        "same sums at any count); 0 = --threads",
+        0,
+        metavar="N",
+    )
     spin: bool = option(
         "let ONNX Runtime's worker threads busy-wait between operators: slightly lower latency on cores nothing "
         "else uses, several times higher when other processes or the encoder's threads share them",
         False,
+    )
+    retain_memory: bool = option(
+        "keep memory a request frees mapped for the next one (glibc malloc) instead of returning it to the "
+        "kernel: the encoder's 5-70 MB per-batch buffers are then not faulted in again at every request "
+        "(a batch of 8 ran its encoder ~1.5x faster); resident memory stays at its peak",
+        True,
     )
 
     def __post_init__(self) -> None:
@@ -50,8 +62,8 @@ class RuntimeOptions:
             raise ValueError(f"device must be 'cpu' or 'cuda', got {self.device!r}")
         if self.backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
-        if self.threads < 0 or self.encoder_threads < 0:
-            raise ValueError("threads and encoder_threads must be >= 0")
+        if self.threads < 0 or self.encoder_threads < 0 or self.frame_threads < 0:
+            raise ValueError("threads, encoder_threads and frame_threads must be >= 0")
         unknown = [p for p in self.providers if p not in _PROVIDERS]
         if unknown:
             raise ValueError(f"unknown providers {unknown}; choose from {sorted(_PROVIDERS)}")
@@ -63,6 +75,9 @@ class RuntimeOptions:
 
     def resolved_encoder_threads(self) -> int:
         return self.encoder_threads or self.resolved_threads()
+
+    def resolved_frame_threads(self) -> int:
+        return self.frame_threads or self.resolved_threads()
 
     def resolved_backend(self) -> str:
         """The backend 'auto' stands for here: onnx on the CPU and where ONNX Runtime has CUDA, else torch."""

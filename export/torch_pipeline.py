@@ -55,7 +55,9 @@ class TorchPipeline:
         self.bundle = bundle
         self.config = bundle.config
         self.processing = bundle.processing
-        self.preprocessor = make_preprocessor(self.options.preprocess, self.options.device)
+        self.preprocessor = make_preprocessor(
+            self.options.preprocess, self.options.device, self.options.resolved_frame_threads()
+        )
         torch.set_num_threads(self.options.resolved_threads())
         # Built on the CPU, then moved: the fused sampler precomputes its tables from CPU timesteps.
         policy = load_bundle_policy(bundle)

@@ -76,12 +76,20 @@ class FrameBlocks:
 
     def values(self, block: int) -> np.ndarray:
         xyz = self.xyz(block)
-        rows = self._rows(block)
-        rgb = self.pixels[rows][self.valid[rows]].view(np.uint8).reshape(-1, 3)
         values = np.empty((6, xyz.shape[1]))
         values[:3] = xyz
-        np.divide(rgb.T, 255.0, out=values[3:])
+        self._colors(block, out=values[3:])
         return values
+
+    def colors(self, block: int) -> np.ndarray:
+        return self._colors(block, out=None)
+
+    def _colors(self, block: int, out: np.ndarray | None) -> np.ndarray:
+        rows = self._rows(block)
+        rgb = self.pixels[rows][self.valid[rows]].view(np.uint8).reshape(-1, 3)
+        if out is None:
+            out = np.empty((3, len(rgb)))
+        return np.divide(rgb.T, 255.0, out=out)
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Per-axis (min, max) of all the points, from each column's and row's depth extremes.

@@ -132,13 +132,18 @@ class EagerPipeline:
     """The RISE model in eager PyTorch; the reference the exported pipeline is checked against."""
 
     def __init__(
-        self, policy: RISE, processing: ProcessingConfig, device: str = "cpu", preprocess: str = DEFAULT_PREPROCESS
+        self,
+        policy: RISE,
+        processing: ProcessingConfig,
+        device: str = "cpu",
+        preprocess: str = DEFAULT_PREPROCESS,
+        frame_threads: int = 1,
     ):
         self.policy = policy.eval().to(device)
         self.config = policy.config
         self.processing = processing
         self.device = torch.device(device)
-        self.preprocessor = make_preprocessor(preprocess, device)  # a registry name: exact, open3d, fast
+        self.preprocessor = make_preprocessor(preprocess, device, frame_threads)  # a registry name: exact, open3d, ...
 
     def prepare(self, frame: RGBD | np.ndarray) -> Cloud:
         return prepare_checked(frame, self.processing, self.preprocessor)

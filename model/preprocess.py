@@ -24,7 +24,6 @@ import numpy as np
 from ..protocol.frames import RGBD
 from .cloud import Cloud, check_point_array, finish_cloud
 from .config import ProcessingConfig
-from .preprocess_exact import ExactPreprocessor
 
 __all__ = [
     "DEFAULT_PREPROCESS",
@@ -48,11 +47,13 @@ class Preprocessor(Protocol):
     def points(self, points: np.ndarray, config: ProcessingConfig) -> Cloud: ...
 
 
-def _exact(device: str) -> Preprocessor:
-    return ExactPreprocessor()
+def _exact(device: str, threads: int) -> Preprocessor:
+    from .preprocess_exact import ExactPreprocessor  # imports torch: command lines list the strategies without it
+
+    return ExactPreprocessor(threads)
 
 
-def _open3d(device: str) -> Preprocessor:
+def _open3d(device: str, threads: int) -> Preprocessor:
     try:
         from .preprocess_open3d import Open3dPreprocessor
     except ImportError as exc:
@@ -63,19 +64,19 @@ def _open3d(device: str) -> Preprocessor:
     return Open3dPreprocessor()
 
 
-def _fast(device: str) -> Preprocessor:
+def _fast(device: str, threads: int) -> Preprocessor:
     from .preprocess_fast import FastPreprocessor
 
     return FastPreprocessor(device)
 
 
-def _workspace(device: str) -> Preprocessor:
+def _workspace(device: str, threads: int) -> Preprocessor:
     from .preprocess_workspace import WorkspacePreprocessor
 
     return WorkspacePreprocessor()
 
 
-PREPROCESSORS: dict[str, Callable[[str], Preprocessor]] = {
+PREPROCESSORS: dict[str, Callable[[str, int], Preprocessor]] = {
     "exact": _exact,
     "open3d": _open3d,
     "fast": _fast,
@@ -93,13 +94,14 @@ PREPROCESS_HELP = (
 
 
 @cache
-def make_preprocessor(name: str = DEFAULT_PREPROCESS, device: str = "cpu") -> Preprocessor:
-    """The strategy called `name`; `device` is where `fast` runs (the others use the CPU)."""
+def make_preprocessor(name: str = DEFAULT_PREPROCESS, device: str = "cpu", threads: int = 1) -> Preprocessor:
+    """The strategy called `name`; `device` is where `fast` runs (the others use the CPU);
+    `threads`: CPU threads one frame may use (`exact` uses two at most; the others ignore it)."""
     try:
         factory = PREPROCESSORS[name]
     except KeyError:
         raise ValueError(f"unknown preprocessing {name!r}; choose one of {sorted(PREPROCESSORS)}") from None
-    return factory(device)
+    return factory(device, threads)
 
 
 def prepare_frame(frame: RGBD, config: ProcessingConfig, method: str = DEFAULT_PREPROCESS) -> Cloud:

@@ -1,11 +1,15 @@
 """The `exact` preprocessing: open3d 0.20's output replayed in numpy, without open3d.
 
 Back-projection (`backproject`) and voxel averaging (`voxel_grid`) give bit-identical
-float64 rows in open3d's order, so the cloud equals the official one bit for bit. Single
-threaded numpy throughout: the result cannot depend on the thread count.
+float64 rows in open3d's order, so the cloud equals the official one bit for bit. With
+threads > 1 a helper thread sums the voxels' coordinates while the caller sums their
+colours: every sum still runs point by point, so the cloud is the same at any thread count.
 """
 
 from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+from functools import cached_property
 
 import numpy as np
 
@@ -19,15 +23,26 @@ from .voxel_grid import Grid, VoxelMeans, point_rows, voxel_down_sample, voxel_m
 class ExactPreprocessor:
     name = "exact"
 
+    def __init__(self, threads: int = 1):
+        if threads < 1:
+            raise ValueError(f"threads must be >= 1, got {threads}")
+        self.threads = threads
+
+    @cached_property
+    def _helper(self) -> ThreadPoolExecutor | None:
+        # the work splits in two (coordinates, colours), so one helper is all more threads can use;
+        # created on first use, by the caller's thread, whose scheduling priority it inherits
+        return ThreadPoolExecutor(max_workers=1, thread_name_prefix="rise-exact") if self.threads > 1 else None
+
     def frame(self, frame: RGBD, config: ProcessingConfig) -> Cloud:
         blocks = FrameBlocks(frame, config.depth_trunc)
         if blocks.count == 0:
             return _finish(voxel_down_sample(np.zeros((3, 0)), np.zeros((3, 0)), config.voxel_size), config)
-        return _finish(voxel_means(blocks, Grid(*blocks.bounds(), config.voxel_size)), config)
+        return _finish(voxel_means(blocks, Grid(*blocks.bounds(), config.voxel_size), self._helper), config)
 
     def points(self, points: np.ndarray, config: ProcessingConfig) -> Cloud:
         check_point_array(points)
-        return _finish(voxel_down_sample(*point_rows(points), config.voxel_size), config)
+        return _finish(voxel_down_sample(*point_rows(points), config.voxel_size, self._helper), config)
 
 
 def _finish(means: VoxelMeans, config: ProcessingConfig) -> Cloud:

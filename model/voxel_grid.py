@@ -14,17 +14,21 @@ The cloud is walked in blocks of ~40 k points, small enough to stay in cache, tw
 1. voxel keys, run-length encoded (neighbouring pixels mostly share a voxel: frame 0's
    919 k points are 137 k runs); one sort over the runs then numbers the voxels by first
    occurrence;
-2. the sums: `np.add.at` adds one point at a time in point order into each voxel's running
-   sum, exactly open3d's sequential accumulation, continued block after block (computing
-   the block's coordinates again is cheaper than reading them back from memory).
+2. the sums: a serial scatter-add (`_add_in_order`) adds one point at a time in point order
+   into each voxel's running sum, exactly open3d's sequential accumulation, continued block
+   after block (computing the block's coordinates again is cheaper than reading them back
+   from memory). Coordinates and colours are separate sums, so a helper thread can add the
+   coordinates while the caller adds the colours: the same sums, at any thread count.
 """
 
 from __future__ import annotations
 
+from concurrent.futures import Executor
 from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
+import torch
 
 from .stl_hash_order import hash_eigen3, unordered_map_order
 
@@ -126,12 +130,16 @@ class PointBlocks(Protocol):
         """float64 [6, b]: the block's coordinates and colours (r, g, b)."""
         ...
 
+    def colors(self, block: int) -> np.ndarray:
+        """float64 [3, b]: the block's colours (r, g, b)."""
+        ...
+
 
 class ArrayBlocks:
     """PointBlocks over float64 [3, N] points and colours held in memory."""
 
     def __init__(self, points: np.ndarray, colors: np.ndarray, block: int = BLOCK_POINTS):
-        self.points, self.colors = points, colors
+        self.points, self.rgb = points, colors
         self.starts = range(0, points.shape[1], block)
         self.block = block
 
@@ -143,17 +151,22 @@ class ArrayBlocks:
 
     def values(self, block: int) -> np.ndarray:
         part = self._slice(block)
-        return np.concatenate([self.points[:, part], self.colors[:, part]])
+        return np.concatenate([self.points[:, part], self.rgb[:, part]])
+
+    def colors(self, block: int) -> np.ndarray:
+        return self.rgb[:, self._slice(block)]
 
     def _slice(self, block: int) -> slice:
         return slice(self.starts[block], self.starts[block] + self.block)
 
 
-def voxel_down_sample(points: np.ndarray, colors: np.ndarray, voxel_size: float) -> VoxelMeans:
+def voxel_down_sample(
+    points: np.ndarray, colors: np.ndarray, voxel_size: float, helper: Executor | None = None
+) -> VoxelMeans:
     """points, colors: float64 [3, N] (one contiguous row per axis / channel), in point order."""
     if points.shape[1] == 0:
         return VoxelMeans(points=np.zeros((0, 3)), colors=np.zeros((0, 3)))
-    return voxel_means(ArrayBlocks(points, colors), Grid.around(points, voxel_size))
+    return voxel_means(ArrayBlocks(points, colors), Grid.around(points, voxel_size), helper)
 
 
 def point_rows(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -165,9 +178,13 @@ def point_rows(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     )
 
 
-def voxel_means(blocks: PointBlocks, grid: Grid) -> VoxelMeans:
-    """Per-voxel means of a cloud (at least one point) in open3d's row order."""
-    means, keys = _first_seen_means(blocks, grid)
+def voxel_means(blocks: PointBlocks, grid: Grid, helper: Executor | None = None) -> VoxelMeans:
+    """Per-voxel means of a cloud (at least one point) in open3d's row order.
+
+    helper: a thread that sums the coordinates while this one sums the colours (the same
+    sums, each still in point order); None sums both here.
+    """
+    means, keys = _first_seen_means(blocks, grid, helper)
     return _rows(means[:, unordered_map_order(hash_eigen3(*grid.decode(keys)))])
 
 
@@ -180,7 +197,7 @@ def _rows(means: np.ndarray) -> VoxelMeans:
     return VoxelMeans(points=means[:3].T.copy(), colors=means[3:].T.copy())
 
 
-def _first_seen_means(blocks: PointBlocks, grid: Grid) -> tuple[np.ndarray, np.ndarray]:
+def _first_seen_means(blocks: PointBlocks, grid: Grid, helper: Executor | None = None) -> tuple[np.ndarray, np.ndarray]:
     """float64 [6, M] voxel means and int64 [M] voxel keys, voxels in order of first occurrence."""
     # Pass 1: run-length encoded voxel keys, block by block (runs never span blocks).
     starts, keys, offset = [], [], 0
@@ -194,26 +211,49 @@ def _first_seen_means(blocks: PointBlocks, grid: Grid) -> tuple[np.ndarray, np.n
     run_lengths = np.diff(np.append(run_starts, offset))
     run_voxel, first_runs = _first_occurrence(run_keys)
 
-    # Pass 2: sums in point order, continued block by block.
+    # Pass 2: sums in point order, continued block by block. Coordinates and colours are
+    # separate sums, so a helper thread can take the coordinates.
     n_voxels = len(first_runs)
     sums, counts = np.zeros((6, n_voxels)), np.zeros(n_voxels)
     block_runs = np.cumsum([0, *(len(s) for s in starts)])  # each block's first run
-    for block in range(len(blocks)):
+
+    def point_voxels(block: int) -> tuple[np.ndarray, slice]:
         runs = slice(block_runs[block], block_runs[block + 1])
-        _accumulate(sums, counts, run_voxel[runs], run_lengths[runs], blocks.values(block))
+        return np.repeat(run_voxel[runs], run_lengths[runs]), runs
+
+    def add_coordinates() -> None:
+        for block in range(len(blocks)):
+            _add_rows(sums[:3], point_voxels(block)[0], blocks.xyz(block))
+
+    def add_colours() -> None:
+        for block in range(len(blocks)):
+            voxel, runs = point_voxels(block)
+            _add_rows(sums[3:], voxel, blocks.colors(block))
+            _add_in_order(counts, run_voxel[runs], run_lengths[runs].astype(np.float64))  # integers: exact
+
+    coordinates = helper.submit(add_coordinates) if helper is not None else None
+    add_colours()
+    if coordinates is None:
+        add_coordinates()
+    else:
+        coordinates.result()
     sums /= counts
     return sums, run_keys[first_runs]
 
 
-def _accumulate(sums: np.ndarray, counts: np.ndarray, voxel: np.ndarray, lengths: np.ndarray, values: np.ndarray):
-    """Add one block's points (values [6, b], in runs of `voxel` ids) to the running sums.
+def _add_rows(sums: np.ndarray, point_voxel: np.ndarray, values: np.ndarray) -> None:
+    """Add one block's points (values [R, b], in point order) into the running sums [R, M]."""
+    for row in range(len(sums)):
+        _add_in_order(sums[row], point_voxel, values[row])
 
-    `np.add.at` adds one element at a time in index order: open3d's `sum += p` loop.
+
+def _add_in_order(target: np.ndarray, index: np.ndarray, values: np.ndarray) -> None:
+    """target[index[i]] += values[i] for i = 0, 1, ...: one element at a time, open3d's `sum += p`.
+
+    torch's CPU `index_add_` of a 1-D tensor is that serial loop, as `np.add.at` is, but it
+    lets go of the GIL, so a helper thread's sums run beside this thread's.
     """
-    point_voxel = np.repeat(voxel, lengths)
-    for row in range(6):
-        np.add.at(sums[row], point_voxel, values[row])
-    np.add.at(counts, voxel, lengths)  # integers: exact in any order
+    torch.from_numpy(target).index_add_(0, torch.from_numpy(index), torch.from_numpy(values))
 
 
 def _run_starts(key: np.ndarray) -> np.ndarray:

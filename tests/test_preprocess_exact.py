@@ -6,6 +6,9 @@ and the final cloud are compared with `np.array_equal`, i.e. every bit and the o
 
 from __future__ import annotations
 
+import threading
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 import pytest
 
@@ -129,3 +132,34 @@ def test_grids_too_large_to_pack_are_refused_with_the_alternative():
     with pytest.raises(ValueError, match="--preprocess open3d"):
         Grid(np.zeros(3), np.full(3, 2e3), 0.005)  # 400 001^3 cells
     assert Grid(np.zeros(3), np.full(3, 100.0), 0.005).nz == 20_001
+
+
+@pytest.mark.parametrize("index", (0, 29))
+def test_a_helper_thread_gives_the_same_cloud(frames, index):
+    # threads=2: a helper thread sums the coordinates while the caller sums the colours; every
+    # sum still runs point by point, so rows and order stay open3d's
+    frame = frames.frame(index)
+    two = make_preprocessor("exact", threads=2)
+    ours, theirs = two.frame(frame, CONFIG), make_preprocessor("open3d").frame(frame, CONFIG)
+    assert any(t.name.startswith("rise-exact") for t in threading.enumerate()), "the helper thread never ran"
+    assert len(ours) > 5000
+    assert np.array_equal(ours.feats, theirs.feats) and np.array_equal(ours.coords, theirs.coords)
+
+
+def test_a_helper_thread_gives_the_same_voxels_for_point_arrays():
+    cloud = synthetic_cloud(11, 400_000, 0.25, 0.1)
+    reference = o3d_path.down_sample(o3d_path.array_to_points(cloud), CONFIG)
+    xyz = np.ascontiguousarray(cloud[:, :3].T, dtype=np.float64)
+    rgb = np.ascontiguousarray(cloud[:, 3:].T, dtype=np.float64)
+    with ThreadPoolExecutor(max_workers=1) as helper:
+        down = voxel_down_sample(xyz, rgb, CONFIG.voxel_size, helper)
+    assert len(down) > 300_000
+    assert np.array_equal(rows(down.points, down.colors), rows(*reference))
+    ours = make_preprocessor("exact", threads=2).points(cloud, CONFIG)
+    theirs = make_preprocessor("open3d").points(cloud, CONFIG)
+    assert np.array_equal(ours.feats, theirs.feats) and np.array_equal(ours.coords, theirs.coords)
+
+
+def test_thread_count_must_be_positive():
+    with pytest.raises(ValueError, match="threads"):
+        make_preprocessor("exact", threads=0)
