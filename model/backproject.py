@@ -25,8 +25,6 @@ from .voxel_grid import BLOCK_POINTS
 
 __all__ = ["FrameBlocks", "backproject", "float32_below", "valid_depth_units"]
 
-_PIXEL = np.dtype((np.void, 3))  # one RGB pixel as a single item, so a mask picks whole pixels
-
 
 def float32_below(depth: np.ndarray, limit: float) -> np.ndarray:
     """`depth < limit` for a float32 array, with the comparison done in float64.
@@ -56,7 +54,7 @@ class FrameBlocks:
         self.count = int(self.per_row.sum())
         self.column = np.arange(frame.width) - self.k.cx  # u - cx, float64
         self.row = np.arange(frame.height) - self.k.cy
-        self.pixels = np.ascontiguousarray(frame.color).reshape(frame.height, -1).view(_PIXEL)
+        self.planes = np.ascontiguousarray(np.moveaxis(frame.color, 2, 0))  # [3, H, W]: a mask per channel is fast
         self.band = max(1, block_points // frame.width)
         self.bands = [r for r in range(0, frame.height, self.band) if self.per_row[r : r + self.band].any()]
 
@@ -86,10 +84,12 @@ class FrameBlocks:
 
     def _colors(self, block: int, out: np.ndarray | None) -> np.ndarray:
         rows = self._rows(block)
-        rgb = self.pixels[rows][self.valid[rows]].view(np.uint8).reshape(-1, 3)
+        mask = self.valid[rows]
         if out is None:
-            out = np.empty((3, len(rgb)))
-        return np.divide(rgb.T, 255.0, out=out)
+            out = np.empty((3, int(self.per_row[rows].sum())))
+        for channel, plane in zip(out, self.planes, strict=True):
+            np.divide(plane[rows][mask], 255.0, out=channel)
+        return out
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Per-axis (min, max) of all the points, from each column's and row's depth extremes.

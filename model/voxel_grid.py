@@ -270,12 +270,13 @@ def _first_occurrence(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     Returns (each entry's number, each number's first entry).
     """
     n = len(keys)
+    low, high = int(keys.min()), int(keys.max())
+    if high - low < max(_TABLE_KEYS_PER_ENTRY * n, _TABLE_MIN_CELLS):
+        return _first_occurrence_by_table(keys - low, n)
     entry = np.arange(n, dtype=np.int64)
-    if int(keys.max()) < np.iinfo(np.int64).max // n:
-        # key * n + entry is unique, so the fast unstable sort keeps equal keys in entry order
-        by_key = np.argsort(keys * n + entry)
-    else:
-        by_key = np.argsort(keys, kind="stable")
+    # key * n + entry is unique, so the fast unstable sort keeps equal keys in entry order
+    fits = high < np.iinfo(np.int64).max // n
+    by_key = np.argsort(keys * n + entry) if fits else np.argsort(keys, kind="stable")
     sorted_keys = keys[by_key]
     starts_group = np.concatenate([[True], sorted_keys[1:] != sorted_keys[:-1]])
     group = np.cumsum(starts_group) - 1
@@ -288,3 +289,20 @@ def _first_occurrence(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     first_entries = np.empty(len(firsts), dtype=np.int64)
     first_entries[number] = firsts
     return numbers, first_entries
+
+
+# A frame's run keys span a few hundred thousand grid cells (the scene's bounding box, packed):
+# a table over that span numbers them without a sort (1.7 vs 6.6-9.0 ms for frame 0's 137 k runs).
+_TABLE_KEYS_PER_ENTRY = 8
+_TABLE_MIN_CELLS = 1 << 21  # 16 MiB of int64 at most when the entries are few
+
+
+def _first_occurrence_by_table(cells: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """`_first_occurrence` for keys already shifted to 0 .. span-1, through a table over the span."""
+    entry = np.arange(n, dtype=np.int64)
+    first = np.full(int(cells.max()) + 1, n, dtype=np.int64)
+    np.minimum.at(first, cells, entry)  # each cell's first entry
+    first_of_entry = first[cells]
+    is_first = first_of_entry == entry
+    number = np.cumsum(is_first) - 1  # an entry that opens its cell gets the next number
+    return number[first_of_entry], np.flatnonzero(is_first)

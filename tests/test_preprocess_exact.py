@@ -16,7 +16,7 @@ from rise_serve.model import preprocess_open3d as o3d_path
 from rise_serve.model.backproject import FrameBlocks, backproject
 from rise_serve.model.config import ProcessingConfig
 from rise_serve.model.preprocess import make_preprocessor
-from rise_serve.model.voxel_grid import Grid, voxel_down_sample
+from rise_serve.model.voxel_grid import Grid, _first_occurrence, voxel_down_sample
 from rise_serve.protocol.frames import RGBD
 from rise_serve.protocol.recordings.reader import RecordedFrames
 
@@ -163,3 +163,15 @@ def test_a_helper_thread_gives_the_same_voxels_for_point_arrays():
 def test_thread_count_must_be_positive():
     with pytest.raises(ValueError, match="threads"):
         make_preprocessor("exact", threads=0)
+
+
+@pytest.mark.parametrize("span", [50, 10**12])  # a table over the span, and a sort when it is too wide
+def test_voxels_are_numbered_in_order_of_first_occurrence(span):
+    rng = np.random.default_rng(span % 97)
+    keys = rng.integers(0, span, size=5_000, dtype=np.int64) + 3
+    expected: dict[int, int] = {}
+    for key in keys.tolist():  # plain Python: a number for each new key, in order
+        expected.setdefault(key, len(expected))
+    numbers, firsts = _first_occurrence(keys)
+    assert numbers.tolist() == [expected[k] for k in keys.tolist()]
+    assert keys[firsts].tolist() == list(expected)
