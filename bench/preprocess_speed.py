@@ -1,6 +1,7 @@
 """RGB-D preprocessing strategies side by side: open3d, exact (numpy replay), fast (torch).
 
     python bench/preprocess_speed.py [--runs 3] [--rounds 3] [--every 1] [--threads 1] [--no-actions]
+    python bench/preprocess_speed.py --threads 2 --baseline-ref 3980dfa --no-actions   # exact then and now
 
 Timing runs each strategy in its own process (open3d's OpenMP workers, which keep spinning
 after a call, would otherwise slow whatever runs next), the processes alternating for
@@ -8,25 +9,31 @@ after a call, would otherwise slow whatever runs next), the processes alternatin
 load, per-frame medians and their ratios, bit-identity of exact against open3d on every
 frame (voxel rows and final cloud), synthetic [N, 6] clouds, and fast mode's deviation from
 exact in normalised actions through the eager model with the golden weights and the same noise.
+--baseline-ref adds the exact replay as of a git commit (its model/backproject.py, voxel_grid.py
+and stl_hash_order.py, loaded from git) as one more alternating process, checked bit for bit
+against today's.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from common import cpu_flags, default_frames, golden_checkpoint, median
+from common import REPO, cpu_flags, default_frames, golden_checkpoint, median
 from rise_serve.model import preprocess_open3d
 from rise_serve.model.allocator import retain_freed_memory
 from rise_serve.model.backproject import backproject
 from rise_serve.model.checkpoint import load_policy
+from rise_serve.model.cloud import finish_cloud
 from rise_serve.model.config import ProcessingConfig
 from rise_serve.model.inference import EagerPipeline, noise_from_seed
 from rise_serve.model.preprocess import make_preprocessor
@@ -43,12 +50,44 @@ def timed(fn, *args) -> tuple[float, object]:
     return (time.perf_counter() - start) * 1e3, out
 
 
+def baseline_exact(ref: str):
+    """The exact replay of git commit `ref` (single-threaded then), as an object with `.frame`."""
+    folder = Path(tempfile.mkdtemp(prefix="baseline-exact-")) / "baseline_exact"
+    folder.mkdir()
+    for name in ("backproject", "voxel_grid", "stl_hash_order"):
+        source = subprocess.run(
+            ["git", "-C", str(REPO), "show", f"{ref}:model/{name}.py"], capture_output=True, text=True, check=True
+        ).stdout
+        (folder / f"{name}.py").write_text(source.replace("from ..protocol.", "from rise_serve.protocol."))
+    (folder / "__init__.py").write_text("")
+    sys.path.insert(0, str(folder.parent))
+    backproject_then = importlib.import_module("baseline_exact.backproject")
+    voxel_grid_then = importlib.import_module("baseline_exact.voxel_grid")
+
+    class Then:
+        def frame(self, frame, config: ProcessingConfig):
+            blocks = backproject_then.FrameBlocks(frame, config.depth_trunc)
+            grid = voxel_grid_then.Grid(*blocks.bounds(), config.voxel_size)
+            means = voxel_grid_then.voxel_means(blocks, grid)
+            return finish_cloud(means.points, means.colors, config)
+
+    return Then()
+
+
 def time_child(strategy: str, folder: Path, indices: list[int], runs: int, threads: int) -> None:
     """One process, one strategy: ms per run of every frame (after a warm-up), as JSON."""
     torch.set_num_threads(threads)
     retain_freed_memory()  # as rise-serve runs it, for every strategy
     frames = RecordedFrames(folder)
-    prep = make_preprocessor(strategy, threads=threads)
+    if strategy.startswith("exact@"):
+        prep = baseline_exact(strategy.split("@", 1)[1])
+        now = make_preprocessor("exact", threads=threads)
+        first = frames.frame(indices[0])
+        a, b = prep.frame(first, CONFIG), now.frame(first, CONFIG)
+        if not (np.array_equal(a.feats, b.feats) and np.array_equal(a.coords, b.coords)):
+            raise SystemExit(f"{strategy} and today's exact disagree on frame {indices[0]}")
+    else:
+        prep = make_preprocessor(strategy, threads=threads)
     out = {}
     for index in indices:
         frame = frames.frame(index)
@@ -57,17 +96,19 @@ def time_child(strategy: str, folder: Path, indices: list[int], runs: int, threa
     print(json.dumps(out))
 
 
-def frame_timings(folder: Path, indices: list[int], runs: int, rounds: int, threads: int) -> dict[str, list[float]]:
+def frame_timings(
+    folder: Path, indices: list[int], runs: int, rounds: int, threads: int, strategies: tuple[str, ...]
+) -> dict[str, list[float]]:
     """Median ms per frame and strategy over `rounds` alternating processes of `runs` runs each."""
-    samples: dict[str, dict[int, list[float]]] = {name: {i: [] for i in indices} for name in STRATEGIES}
+    samples: dict[str, dict[int, list[float]]] = {name: {i: [] for i in indices} for name in strategies}
     for _ in range(rounds):
-        for name in STRATEGIES:
+        for name in strategies:
             args = ["--time-child", name, "--frames", str(folder), "--runs", str(runs), "--threads", str(threads)]
             args += ["--indices", ",".join(map(str, indices))]
             out = subprocess.run([sys.executable, __file__, *args], capture_output=True, text=True, check=True)
             for index, values in json.loads(out.stdout.strip().splitlines()[-1]).items():
                 samples[name][int(index)].extend(values)
-    return {name: [median(samples[name][i]) for i in indices] for name in STRATEGIES}
+    return {name: [median(samples[name][i]) for i in indices] for name in strategies}
 
 
 def bit_identity(frames: RecordedFrames, indices: list[int]) -> tuple[int, int]:
@@ -127,6 +168,7 @@ def main() -> None:
     p.add_argument("--frames", type=Path, default=None, help="recorded-frame folder (default: the shared set)")
     p.add_argument("--ckpt", type=Path, default=Path("/tmp/rise-bench/golden.ckpt"))
     p.add_argument("--no-actions", action="store_true", help="skip fast mode's action deviation")
+    p.add_argument("--baseline-ref", help="also time the exact replay of this git commit (e.g. 3980dfa)")
     p.add_argument("--time-child", help=argparse.SUPPRESS)
     p.add_argument("--indices", help=argparse.SUPPRESS)
     args = p.parse_args()
@@ -140,7 +182,9 @@ def main() -> None:
     print(f"CPU: {cpu_flags()}; torch threads and exact's frame threads {args.threads}")
     print(f"load average at start (1/5/15 min): {load_average()}")
 
-    per_frame = frame_timings(folder, indices, args.runs, args.rounds, args.threads)
+    baseline = f"exact@{args.baseline_ref}" if args.baseline_ref else None
+    strategies = STRATEGIES + ((baseline,) if baseline else ())
+    per_frame = frame_timings(folder, indices, args.runs, args.rounds, args.threads, strategies)
     total_runs = args.runs * args.rounds
     print(f"\n### RGB-D frames ({len(indices)} frames, 1280x720): per-frame medians of {total_runs} runs, ms\n")
     print("Each column on its own: median, min and max over the frames of the per-frame value.\n")
@@ -154,6 +198,13 @@ def main() -> None:
     print(
         "\nopen3d / exact per frame: " + ", ".join(f"{i}: {r:.2f}" for i, r in zip(indices, ratios_exact, strict=True))
     )
+    if baseline:
+        then = [b / e for b, e in zip(per_frame[baseline], per_frame["exact"], strict=True)]
+        print(
+            f"\n{baseline} (same rows, checked): median {median(per_frame[baseline]):.1f} ms per frame against "
+            f"{median(per_frame['exact']):.1f} ms today; {baseline} / exact per frame: median {median(then):.2f}x, "
+            f"min {min(then):.2f}x, max {max(then):.2f}x"
+        )
 
     rows_equal, clouds_equal = bit_identity(frames, indices)
     print(f"\nexact vs open3d, bit for bit and in order: voxel rows {rows_equal}/{len(indices)} frames, ", end="")

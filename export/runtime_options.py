@@ -52,8 +52,8 @@ class RuntimeOptions:
     )
     retain_memory: bool = option(
         "keep memory a request frees mapped for the next one (glibc malloc) instead of returning it to the "
-        "kernel: the encoder's 5-70 MB per-batch buffers are then not faulted in again at every request "
-        "(a batch of 8 ran its encoder ~1.5x faster); resident memory stays at its peak",
+        "kernel: the encoder's 5-70 MB per-batch buffers are then not faulted in again at every batch "
+        "(its batch-8 gain over batch 1 went from ~1.07x to ~1.68x); resident memory stays at its peak",
         True,
     )
 

@@ -4,10 +4,10 @@ glibc's malloc serves a large allocation with a fresh `mmap` (above its mmap thr
 raised as such blocks are freed, never above 32 MiB) and unmaps it on `free`, and it returns
 the top of the heap to the kernel once more than 128 KiB there are free. Every request then
 faults in its big buffers page by page again, each page zeroed by the kernel first. The sparse
-encoder and the preprocessing allocate buffers of 5-70 MB per batch (neighbour tables, gathered
-rows, products), so a batch of 8 spent about as much time in page faults as in arithmetic
-(docs/benchmarks.md, "Allocator"). Raising both thresholds keeps those pages mapped: the process's
-resident size stays at its peak instead of breathing with every request.
+encoder allocates buffers of 5-70 MB per batch (neighbour tables, gathered rows, products), so
+a batch of 8 gained almost nothing over batch 1 there (1.05-1.08x; 1.62-1.73x with this,
+docs/benchmarks.md, "The allocator A/B"). Raising both thresholds keeps those pages mapped: the
+process's resident size stays at its peak instead of breathing with every request.
 
 Process-wide and irreversible (glibc offers no way back to its dynamic threshold), so only
 process entry points call it: the server's pipeline factory, rise-infer, the benchmarks.
