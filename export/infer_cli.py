@@ -136,6 +136,7 @@ def check_noise_shape(noise: np.ndarray, path: Path | None, horizon: int, action
 def build_pipeline(config: InferConfig) -> Pipeline:
     import torch
 
+    from ..model.allocator import retain_freed_memory
     from ..model.checkpoint import checkpoint_processing, load_policy
     from ..model.inference import EagerPipeline
     from .backends import create_pipeline
@@ -151,7 +152,15 @@ def build_pipeline(config: InferConfig) -> Pipeline:
         policy = load_policy(config.ckpt, **settings.model_overrides())
         device = str(require_device(runtime.device))
         processing = checkpoint_processing(config.ckpt, settings.processing)
-        return EagerPipeline(policy, processing, device=device, preprocess=runtime.preprocess)
+        if runtime.retain_memory:
+            retain_freed_memory()
+        return EagerPipeline(
+            policy,
+            processing,
+            device=device,
+            preprocess=runtime.preprocess,
+            frame_threads=runtime.resolved_frame_threads(),
+        )
     runtime = replace(runtime, backend=config.engine)
     require_device(runtime.device)  # before a first-use export, which takes a while
     bundle = resolve_bundle(config.ckpt, settings, progress=True)  # a bar on a terminal, lines in a log
