@@ -12,8 +12,8 @@ What open3d computes (cpp/open3d/geometry/PointCloud.cpp, VoxelDownSample):
 The cloud is walked in blocks of ~40 k points, small enough to stay in cache, twice:
 
 1. voxel keys, run-length encoded (neighbouring pixels mostly share a voxel: frame 0's
-   919 k points are 137 k runs); one sort over the runs then numbers the voxels by first
-   occurrence;
+   919 k points are 137 k runs); a table over the runs' key span (a sort where the span is
+   too wide for one) then numbers the voxels by first occurrence;
 2. the sums: a serial scatter-add (`_add_in_order`) adds one point at a time in point order
    into each voxel's running sum, exactly open3d's sequential accumulation, continued block
    after block (computing the block's coordinates again is cheaper than reading them back
