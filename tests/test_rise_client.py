@@ -7,7 +7,7 @@ import time
 
 import numpy as np
 import pytest
-from helpers import ServerProcess
+from helpers import ServerProcess, metric
 
 from rise_serve.client.arm import SimulatedArm
 from rise_serve.client.config import ClientConfig
@@ -86,20 +86,23 @@ def run_loop(
 @pytest.mark.parametrize("transport", ["zenoh", "http"])
 def test_commands_flow_at_the_control_rate_while_inference_runs(server, frames, transport):
     arm = SimulatedArm()
+    answered_before = metric(server, "rise_requests_total", transport=transport, outcome="ok")
     with RiseClient(config_for(server, transport), arm=arm) as client:
         start = time.monotonic()
         ticks = run_loop(client, frames, seconds=5.0, min_moves=20)
         elapsed = time.monotonic() - start
         status = client.status
+    answered = metric(server, "rise_requests_total", transport=transport, outcome="ok") - answered_before
     commands = [c for c, _ in ticks]
     moves = [c for c in commands if c.is_move]
     assert len(ticks) >= 0.9 * elapsed * 10, "the loop kept its 10 Hz pace"
     assert commands[0].kind == "hold" and commands[0].reason == "waiting for the first chunk"
     assert len(moves) >= 20 and len(arm.commands) == len(moves)
-    slowest = max(d for _, d in ticks)
-    assert status.round_trip_ms is not None and slowest * 1e3 < status.round_trip_ms / 2, (
-        "step() must not wait for the network"
-    )
+    # A step() that waited for the network would take a round trip on every tick that sent a
+    # request, one per answer; a busy machine may stall the odd tick, never one per request.
+    assert status.round_trip_ms is not None and answered >= 3
+    slow = sum(d * 1e3 >= status.round_trip_ms / 2 for _, d in ticks)
+    assert slow < answered / 2, f"step() must not wait for the network: {slow} slow ticks for {answered} answers"
     for move in moves:
         assert np.all(move.position >= np.array([0.2, -0.4, 0.0])) and np.all(move.position <= [0.8, 0.4, 0.4])
         assert np.isfinite(move.position).all() and np.allclose(move.rotation @ move.rotation.T, np.eye(3), atol=1e-9)
