@@ -1,6 +1,7 @@
 """The exported bundle against the eager PyTorch pipeline, and every model stage against its floor.
 
     python bench/pipeline_speed.py [--runs 9] [--threads 1 2] [--batch 8] [--system-malloc] [--no-as-filed]
+    python bench/pipeline_speed.py --processes 5 --runs 5        # table 1 only, in 5 processes: median share
 
 Everything is measured in one process, configurations interleaved run by run, medians
 reported, so the ratios are fair on a shared, noisy machine. Prints the CPU and four tables:
@@ -90,7 +91,8 @@ def interleaved(engines: list[Engine], runs: int, frames, noise) -> dict[str, di
     return {name: medians(r) for name, r in rows.items()}
 
 
-def end_to_end_table(engines: list[Engine], runs: int, frames, noise) -> dict[str, Engine]:
+def end_to_end_table(engines: list[Engine], runs: int, frames, noise) -> tuple[dict[str, Engine], dict[str, float]]:
+    """Table 1; returns the best engine of each kind and the bundle's share (%) of each eager one."""
     stats = interleaved(engines, runs, frames[:1], noise[:1])
     best = {}
     for kind in KINDS:
@@ -109,13 +111,35 @@ def end_to_end_table(engines: list[Engine], runs: int, frames, noise) -> dict[st
         share = " | ".join(f"{100 * s['total'] / stats[best[kind].name]['total']:.0f} %" for kind in bases)
         print(f"| {e.name}{mark} | {e.threads} | {cells} | {s['total']:.1f} | {share} |")
     b = stats[best["bundle"].name]["total"]
+    shares = {}
     for kind in bases:
         base = stats[best[kind].name]["total"]
+        shares[kind] = 100 * b / base
         print(
-            f"\nBest of each: bundle {b:.1f} ms = {100 * b / base:.1f} % of {kind} {base:.1f} ms "
+            f"\nBest of each: bundle {b:.1f} ms = {shares[kind]:.1f} % of {kind} {base:.1f} ms "
             f"({base / b:.2f}x); target <= 30 %."
         )
-    return best
+    return best, shares
+
+
+def across_processes(args: argparse.Namespace) -> None:
+    """Table 1 in --processes separate processes: the eager baseline's time moves more between
+    processes than within one (505-809 ms on the 2-vCPU EPYC), so report each process's share
+    and their median."""
+    child = [sys.executable, __file__, "--end-to-end-only", "--runs", str(args.runs), "--threads"]
+    child += [str(t) for t in args.threads]
+    child += (["--system-malloc"] if args.system_malloc else []) + (["--no-as-filed"] if args.no_as_filed else [])
+    per_process: list[dict[str, float]] = []
+    for index in range(args.processes):
+        out = subprocess.run(child, capture_output=True, text=True, check=True).stdout.strip().splitlines()
+        per_process.append(json.loads(out[-1])["shares"])
+        print(f"process {index + 1}: " + ", ".join(f"{k} {v:.1f} %" for k, v in per_process[-1].items()), flush=True)
+    print(f"\n### 1b. The bundle's share across {args.processes} processes ({args.runs} interleaved runs each)\n")
+    print("| baseline | median share | min | max |")
+    print("|---|---|---|---|")
+    for kind in per_process[0]:
+        values = [shares[kind] for shares in per_process]
+        print(f"| {kind} | {median(values):.1f} % | {min(values):.1f} % | {max(values):.1f} % |")
 
 
 def stage_gemms(engine: Engine, policy, clouds, noise) -> tuple[dict[str, list[Gemm]], float]:
@@ -256,6 +280,13 @@ def main() -> None:
     p.add_argument(
         "--no-as-filed", action="store_true", help=f"skip {AS_FILED} (open3d preprocessing, dense-gather encoder)"
     )
+    p.add_argument(
+        "--processes",
+        type=int,
+        default=1,
+        help="run only table 1, in this many separate processes one after another, and report the median share",
+    )
+    p.add_argument("--end-to-end-only", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--memory-child", help=argparse.SUPPRESS)
     args = p.parse_args()
     allocator = "glibc defaults" if args.system_malloc or not retain_freed_memory() else "freed memory kept mapped"
@@ -264,6 +295,10 @@ def main() -> None:
     bundle = resolve_bundle(ckpt, cache=WORK / "bundles", progress=True)
     if args.memory_child:
         memory_child(args.memory_child, ckpt, bundle, args.threads[0])
+        return
+    if args.processes > 1:
+        print(f"CPU: {cpu_flags()}\nmalloc: {allocator}", flush=True)
+        across_processes(args)
         return
 
     print(f"CPU: {cpu_flags()}")
@@ -282,7 +317,10 @@ def main() -> None:
     recorded = RecordedFrames(default_frames())
     frames = [recorded.frame(i) for i in recorded.indices[: args.batch]]
     noise = np.stack([noise_from_seed(i, 20, 10) for i in range(args.batch)])
-    best = end_to_end_table(engines, args.runs, frames, noise)
+    best, shares = end_to_end_table(engines, args.runs, frames, noise)
+    if args.end_to_end_only:
+        print(json.dumps({"shares": shares}))
+        return
 
     policy = best["eager"].pipeline.policy
     bundle_engine = best["bundle"]
