@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import statistics
 import subprocess
+import sys
+import tempfile
 from pathlib import Path
+from types import ModuleType
 
 from rise_serve.client.sim.server_process import ServeProcess
 from rise_serve.model import reference_data
@@ -40,6 +44,27 @@ def golden_checkpoint(path: Path) -> Path:
         path.parent.mkdir(parents=True, exist_ok=True)
         torch.save(state_dict, path)
     return path
+
+
+def package_at(ref: str, paths: list[str], name: str) -> ModuleType:
+    """Files `paths` (repository-relative) of git commit `ref`, imported as a fresh package `name`.
+
+    Imports between those files resolve inside the package; `from ..protocol.` imports point at
+    today's rise_serve.protocol. Raises CalledProcessError when git cannot give a file.
+    """
+    folder = Path(tempfile.mkdtemp(prefix=f"{name}-")) / name
+    folder.mkdir()
+    for path in paths:
+        source = subprocess.run(["git", "-C", str(REPO), "show", f"{ref}:{path}"], capture_output=True, check=True)
+        text = source.stdout.decode().replace("from ..protocol.", "from rise_serve.protocol.")
+        (folder / Path(path).name).write_text(text)
+    if not (folder / "__init__.py").exists():
+        (folder / "__init__.py").write_text("")
+    spec = importlib.util.spec_from_file_location(name, folder / "__init__.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
 
 
 def baseline_tree(ref: str, into: Path) -> Path:

@@ -24,10 +24,7 @@ from __future__ import annotations
 
 import argparse
 import copy
-import importlib.util
 import subprocess
-import sys
-import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -35,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from common import REPO, cpu_flags, golden_checkpoint, median, shared_dir
+from common import REPO, cpu_flags, golden_checkpoint, median, package_at, shared_dir
 from rise_serve.model.allocator import retain_freed_memory
 from rise_serve.model.batching import collate
 from rise_serve.model.checkpoint import load_policy
@@ -58,18 +55,9 @@ def load_baseline(ref: str):
             text=True,
             check=True,
         ).stdout.split()
+        return package_at(ref, names, "baseline_sparse")
     except (subprocess.CalledProcessError, FileNotFoundError):
         return None
-    folder = Path(tempfile.mkdtemp(prefix="baseline-sparse-")) / "baseline_sparse"
-    folder.mkdir()
-    for name in names:
-        source = subprocess.run(["git", "-C", str(REPO), "show", f"{ref}:{name}"], capture_output=True, check=True)
-        (folder / Path(name).name).write_bytes(source.stdout)
-    spec = importlib.util.spec_from_file_location("baseline_sparse", folder / "__init__.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["baseline_sparse"] = module
-    spec.loader.exec_module(module)
-    return module
 
 
 def baseline_encoder(encoder: Sparse3DEncoder, old) -> Sparse3DEncoder:

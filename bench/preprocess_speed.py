@@ -21,14 +21,13 @@ import importlib
 import json
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from common import REPO, cpu_flags, default_frames, golden_checkpoint, median
+from common import cpu_flags, default_frames, golden_checkpoint, median, package_at
 from rise_serve.model import preprocess_open3d
 from rise_serve.model.allocator import retain_freed_memory
 from rise_serve.model.backproject import backproject
@@ -52,15 +51,7 @@ def timed(fn, *args) -> tuple[float, object]:
 
 def baseline_exact(ref: str):
     """The exact replay of git commit `ref` (single-threaded then), as an object with `.frame`."""
-    folder = Path(tempfile.mkdtemp(prefix="baseline-exact-")) / "baseline_exact"
-    folder.mkdir()
-    for name in ("backproject", "voxel_grid", "stl_hash_order"):
-        source = subprocess.run(
-            ["git", "-C", str(REPO), "show", f"{ref}:model/{name}.py"], capture_output=True, text=True, check=True
-        ).stdout
-        (folder / f"{name}.py").write_text(source.replace("from ..protocol.", "from rise_serve.protocol."))
-    (folder / "__init__.py").write_text("")
-    sys.path.insert(0, str(folder.parent))
+    package_at(ref, [f"model/{name}.py" for name in ("backproject", "voxel_grid", "stl_hash_order")], "baseline_exact")
     backproject_then = importlib.import_module("baseline_exact.backproject")
     voxel_grid_then = importlib.import_module("baseline_exact.voxel_grid")
 

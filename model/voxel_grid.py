@@ -23,6 +23,7 @@ The cloud is walked in blocks of ~40 k points, small enough to stay in cache, tw
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from concurrent.futures import Executor
 from dataclasses import dataclass
 from typing import Protocol
@@ -200,41 +201,32 @@ def _rows(means: np.ndarray) -> VoxelMeans:
 def _first_seen_means(blocks: PointBlocks, grid: Grid, helper: Executor | None = None) -> tuple[np.ndarray, np.ndarray]:
     """float64 [6, M] voxel means and int64 [M] voxel keys, voxels in order of first occurrence."""
     # Pass 1: run-length encoded voxel keys, block by block (runs never span blocks).
-    starts, keys, offset = [], [], 0
+    starts, keys, block_points = [], [], [0]  # block_points: each block's first point, then the total
     for block in range(len(blocks)):
         key = grid.keys(blocks.xyz(block))
         first = _run_starts(key)
-        starts.append(first + offset)
+        starts.append(first + block_points[-1])
         keys.append(key[first].astype(np.int64))
-        offset += len(key)
+        block_points.append(block_points[-1] + len(key))
     run_starts, run_keys = np.concatenate(starts), np.concatenate(keys)
-    run_lengths = np.diff(np.append(run_starts, offset))
+    run_lengths = np.diff(np.append(run_starts, block_points[-1]))
     run_voxel, first_runs = _first_occurrence(run_keys)
 
     # Pass 2: sums in point order, continued block by block. Coordinates and colours are
     # separate sums, so a helper thread can take the coordinates.
     n_voxels = len(first_runs)
-    sums, counts = np.zeros((6, n_voxels)), np.zeros(n_voxels)
-    block_runs = np.cumsum([0, *(len(s) for s in starts)])  # each block's first run
+    point_voxel = np.repeat(run_voxel, run_lengths)  # each point's voxel, in point order
+    counts = np.bincount(run_voxel, weights=run_lengths, minlength=n_voxels)  # integers: exact in any order
+    sums = np.zeros((6, n_voxels))
 
-    def point_voxels(block: int) -> tuple[np.ndarray, slice]:
-        runs = slice(block_runs[block], block_runs[block + 1])
-        return np.repeat(run_voxel[runs], run_lengths[runs]), runs
-
-    def add_coordinates() -> None:
+    def add(rows: slice, values_of: Callable[[int], np.ndarray]) -> None:
         for block in range(len(blocks)):
-            _add_rows(sums[:3], point_voxels(block)[0], blocks.xyz(block))
+            _add_rows(sums[rows], point_voxel[block_points[block] : block_points[block + 1]], values_of(block))
 
-    def add_colours() -> None:
-        for block in range(len(blocks)):
-            voxel, runs = point_voxels(block)
-            _add_rows(sums[3:], voxel, blocks.colors(block))
-            _add_in_order(counts, run_voxel[runs], run_lengths[runs].astype(np.float64))  # integers: exact
-
-    coordinates = helper.submit(add_coordinates) if helper is not None else None
-    add_colours()
+    coordinates = helper.submit(add, slice(0, 3), blocks.xyz) if helper is not None else None
+    add(slice(3, 6), blocks.colors)
     if coordinates is None:
-        add_coordinates()
+        add(slice(0, 3), blocks.xyz)
     else:
         coordinates.result()
     sums /= counts
@@ -272,7 +264,7 @@ def _first_occurrence(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     n = len(keys)
     low, high = int(keys.min()), int(keys.max())
     if high - low < max(_TABLE_KEYS_PER_ENTRY * n, _TABLE_MIN_CELLS):
-        return _first_occurrence_by_table(keys - low, n)
+        return _first_occurrence_by_table(keys - low, high - low + 1)
     entry = np.arange(n, dtype=np.int64)
     # key * n + entry is unique, so the fast unstable sort keeps equal keys in entry order
     fits = high < np.iinfo(np.int64).max // n
@@ -292,15 +284,17 @@ def _first_occurrence(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 # A frame's run keys span a few hundred thousand grid cells (the scene's bounding box, packed):
-# a table over that span numbers them without a sort (1.7 vs 6.6-9.0 ms for frame 0's 137 k runs).
+# a table over that span numbers them without a sort (frame 0's 137 k runs: 1.7 ms against 6.6 ms
+# for the sort, timed side by side in one scratch run).
 _TABLE_KEYS_PER_ENTRY = 8
 _TABLE_MIN_CELLS = 1 << 21  # 16 MiB of int64 at most when the entries are few
 
 
-def _first_occurrence_by_table(cells: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+def _first_occurrence_by_table(cells: np.ndarray, span: int) -> tuple[np.ndarray, np.ndarray]:
     """`_first_occurrence` for keys already shifted to 0 .. span-1, through a table over the span."""
+    n = len(cells)
     entry = np.arange(n, dtype=np.int64)
-    first = np.full(int(cells.max()) + 1, n, dtype=np.int64)
+    first = np.full(span, n, dtype=np.int64)
     np.minimum.at(first, cells, entry)  # each cell's first entry
     first_of_entry = first[cells]
     is_first = first_of_entry == entry
