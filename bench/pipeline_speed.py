@@ -91,8 +91,11 @@ def interleaved(engines: list[Engine], runs: int, frames, noise) -> dict[str, di
     return {name: medians(r) for name, r in rows.items()}
 
 
-def end_to_end_table(engines: list[Engine], runs: int, frames, noise) -> tuple[dict[str, Engine], dict[str, float]]:
-    """Table 1; returns the best engine of each kind and the bundle's share (%) of each eager one."""
+def end_to_end_table(
+    engines: list[Engine], runs: int, frames, noise
+) -> tuple[dict[str, Engine], dict[str, float], dict[str, dict[str, float]]]:
+    """Table 1; returns the best engine of each kind, the bundle's share (%) of each eager one and
+    the best engines' stage medians (ms, with "total" and "threads")."""
     stats = interleaved(engines, runs, frames[:1], noise[:1])
     best = {}
     for kind in KINDS:
@@ -119,7 +122,7 @@ def end_to_end_table(engines: list[Engine], runs: int, frames, noise) -> tuple[d
             f"\nBest of each: bundle {b:.1f} ms = {shares[kind]:.1f} % of {kind} {base:.1f} ms "
             f"({base / b:.2f}x); target <= 30 %."
         )
-    return best, shares
+    return best, shares, {kind: {**stats[e.name], "threads": e.threads} for kind, e in best.items()}
 
 
 def across_processes(args: argparse.Namespace) -> None:
@@ -130,9 +133,11 @@ def across_processes(args: argparse.Namespace) -> None:
     child += [str(t) for t in args.threads]
     child += (["--system-malloc"] if args.system_malloc else []) + (["--no-as-filed"] if args.no_as_filed else [])
     per_process: list[dict[str, float]] = []
+    stages: list[dict[str, dict[str, float]]] = []
     for index in range(args.processes):
-        out = subprocess.run(child, capture_output=True, text=True, check=True).stdout.strip().splitlines()
-        per_process.append(json.loads(out[-1])["shares"])
+        out = json.loads(subprocess.run(child, capture_output=True, text=True, check=True).stdout.splitlines()[-1])
+        per_process.append(out["shares"])
+        stages.append(out["best"])
         print(f"process {index + 1}: " + ", ".join(f"{k} {v:.1f} %" for k, v in per_process[-1].items()), flush=True)
     print(f"\n### 1b. The bundle's share across {args.processes} processes ({args.runs} interleaved runs each)\n")
     print("| baseline | median share | min | max |")
@@ -140,6 +145,13 @@ def across_processes(args: argparse.Namespace) -> None:
     for kind in per_process[0]:
         values = [shares[kind] for shares in per_process]
         print(f"| {kind} | {median(values):.1f} % | {min(values):.1f} % | {max(values):.1f} % |")
+    print("\nEach engine's best configuration by stage: median over the processes of their medians (ms)\n")
+    print("| engine | threads (per process) | " + " | ".join(STAGES) + " | total |")
+    print("|---|---|" + "---|" * (len(STAGES) + 1))
+    for kind in stages[0]:
+        threads = ",".join(str(int(run[kind]["threads"])) for run in stages)
+        cells = " | ".join(f"{median([run[kind][k] for run in stages]):.1f}" for k in (*STAGES, "total"))
+        print(f"| {kind} | {threads} | {cells} |")
 
 
 def stage_gemms(engine: Engine, policy, clouds, noise) -> tuple[dict[str, list[Gemm]], float]:
@@ -317,9 +329,9 @@ def main() -> None:
     recorded = RecordedFrames(default_frames())
     frames = [recorded.frame(i) for i in recorded.indices[: args.batch]]
     noise = np.stack([noise_from_seed(i, 20, 10) for i in range(args.batch)])
-    best, shares = end_to_end_table(engines, args.runs, frames, noise)
+    best, shares, best_stages = end_to_end_table(engines, args.runs, frames, noise)
     if args.end_to_end_only:
-        print(json.dumps({"shares": shares}))
+        print(json.dumps({"shares": shares, "best": best_stages}))
         return
 
     policy = best["eager"].pipeline.policy

@@ -18,10 +18,12 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import inspect
 import json
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -49,17 +51,21 @@ def timed(fn, *args) -> tuple[float, object]:
     return (time.perf_counter() - start) * 1e3, out
 
 
-def baseline_exact(ref: str):
-    """The exact replay of git commit `ref` (single-threaded then), as an object with `.frame`."""
+def baseline_exact(ref: str, threads: int):
+    """The exact replay of git commit `ref`, as an object with `.frame`; with the helper thread
+    today's exact uses at threads > 1 when that commit's voxel_means takes one."""
     package_at(ref, [f"model/{name}.py" for name in ("backproject", "voxel_grid", "stl_hash_order")], "baseline_exact")
     backproject_then = importlib.import_module("baseline_exact.backproject")
     voxel_grid_then = importlib.import_module("baseline_exact.voxel_grid")
+    takes_helper = "helper" in inspect.signature(voxel_grid_then.voxel_means).parameters
+    helper = ThreadPoolExecutor(max_workers=1) if takes_helper and threads > 1 else None
 
     class Then:
         def frame(self, frame, config: ProcessingConfig):
             blocks = backproject_then.FrameBlocks(frame, config.depth_trunc)
             grid = voxel_grid_then.Grid(*blocks.bounds(), config.voxel_size)
-            means = voxel_grid_then.voxel_means(blocks, grid)
+            extra = (helper,) if helper else ()
+            means = voxel_grid_then.voxel_means(blocks, grid, *extra)
             return finish_cloud(means.points, means.colors, config)
 
     return Then()
@@ -71,7 +77,7 @@ def time_child(strategy: str, folder: Path, indices: list[int], runs: int, threa
     retain_freed_memory()  # as rise-serve runs it, for every strategy
     frames = RecordedFrames(folder)
     if strategy.startswith("exact@"):
-        prep = baseline_exact(strategy.split("@", 1)[1])
+        prep = baseline_exact(strategy.split("@", 1)[1], threads)
         now = make_preprocessor("exact", threads=threads)
         first = frames.frame(indices[0])
         a, b = prep.frame(first, CONFIG), now.frame(first, CONFIG)

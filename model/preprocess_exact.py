@@ -2,8 +2,9 @@
 
 Back-projection (`backproject`) and voxel averaging (`voxel_grid`) give bit-identical
 float64 rows in open3d's order, so the cloud equals the official one bit for bit. With
-threads > 1 a helper thread sums the voxels' coordinates while the caller sums their
-colours: every sum still runs point by point, so the cloud is the same at any thread count.
+threads > 1 a helper thread finds half the points' voxels and sums the voxels' coordinates
+while the caller finds the other half and sums their colours: every sum still runs point by
+point, so the cloud is the same at any thread count.
 """
 
 from __future__ import annotations

@@ -12,13 +12,15 @@ What open3d computes (cpp/open3d/geometry/PointCloud.cpp, VoxelDownSample):
 The cloud is walked in blocks of ~40 k points, small enough to stay in cache, twice:
 
 1. voxel keys, run-length encoded (neighbouring pixels mostly share a voxel: frame 0's
-   919 k points are 137 k runs); a table over the runs' key span (a sort where the span is
-   too wide for one) then numbers the voxels by first occurrence;
+   919 k points are 137 k runs), with a helper thread the later half of the blocks there; a
+   table over the runs' key span (a sort where the span is too wide for one) then numbers
+   the voxels by first occurrence;
 2. the sums: a serial scatter-add (`_add_in_order`) adds one point at a time in point order
    into each voxel's running sum, exactly open3d's sequential accumulation, continued block
    after block (computing the block's coordinates again is cheaper than reading them back
    from memory). Coordinates and colours are separate sums, so a helper thread can add the
-   coordinates while the caller adds the colours: the same sums, at any thread count.
+   coordinates while the caller adds the colours and then works out open3d's row order: the
+   same sums, at any thread count.
 """
 
 from __future__ import annotations
@@ -185,30 +187,38 @@ def voxel_means(blocks: PointBlocks, grid: Grid, helper: Executor | None = None)
     helper: a thread that sums the coordinates while this one sums the colours (the same
     sums, each still in point order); None sums both here.
     """
-    means, keys = _first_seen_means(blocks, grid, helper)
-    return _rows(means[:, unordered_map_order(hash_eigen3(*grid.decode(keys)))])
+    return _rows(
+        _first_seen_means(blocks, grid, helper, lambda keys: unordered_map_order(hash_eigen3(*grid.decode(keys))))
+    )
 
 
 def voxel_means_first_seen(blocks: PointBlocks, grid: Grid) -> VoxelMeans:
     """The same means as `voxel_means`, in order of each voxel's first point instead of open3d's."""
-    return _rows(_first_seen_means(blocks, grid)[0])
+    return _rows(_first_seen_means(blocks, grid))
 
 
 def _rows(means: np.ndarray) -> VoxelMeans:
     return VoxelMeans(points=means[:3].T.copy(), colors=means[3:].T.copy())
 
 
-def _first_seen_means(blocks: PointBlocks, grid: Grid, helper: Executor | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """float64 [6, M] voxel means and int64 [M] voxel keys, voxels in order of first occurrence."""
-    # Pass 1: run-length encoded voxel keys, block by block (runs never span blocks).
-    starts, keys, block_points = [], [], [0]  # block_points: each block's first point, then the total
-    for block in range(len(blocks)):
-        key = grid.keys(blocks.xyz(block))
-        first = _run_starts(key)
-        starts.append(first + block_points[-1])
-        keys.append(key[first].astype(np.int64))
-        block_points.append(block_points[-1] + len(key))
-    run_starts, run_keys = np.concatenate(starts), np.concatenate(keys)
+def _first_seen_means(
+    blocks: PointBlocks,
+    grid: Grid,
+    helper: Executor | None = None,
+    order_of: Callable[[np.ndarray], np.ndarray] | None = None,
+) -> np.ndarray:
+    """float64 [6, M] voxel means, voxels in order of first occurrence, or in the order that
+    `order_of` gives for their int64 [M] voxel keys (computed here while the helper sums)."""
+    # Pass 1: run-length encoded voxel keys, block by block (runs never span blocks), the later
+    # blocks on the helper thread: each block's runs depend on that block alone.
+    split = len(blocks) // 2 if helper is not None else len(blocks)
+    later = helper.submit(_block_runs, blocks, grid, range(split, len(blocks))) if helper is not None else None
+    runs = _block_runs(blocks, grid, range(split))
+    if later is not None:
+        runs = [*runs, *later.result()]
+    block_points = np.cumsum([0] + [size for _, _, size in runs])  # each block's first point, then the total
+    run_starts = np.concatenate([first + offset for (first, _, _), offset in zip(runs, block_points, strict=False)])
+    run_keys = np.concatenate([keys for _, keys, _ in runs])
     run_lengths = np.diff(np.append(run_starts, block_points[-1]))
     run_voxel, first_runs = _first_occurrence(run_keys)
 
@@ -225,12 +235,23 @@ def _first_seen_means(blocks: PointBlocks, grid: Grid, helper: Executor | None =
 
     coordinates = helper.submit(add, slice(0, 3), blocks.xyz) if helper is not None else None
     add(slice(3, 6), blocks.colors)
+    order = order_of(run_keys[first_runs]) if order_of is not None else None
     if coordinates is None:
         add(slice(0, 3), blocks.xyz)
     else:
         coordinates.result()
     sums /= counts
-    return sums, run_keys[first_runs]
+    return sums if order is None else sums[:, order]
+
+
+def _block_runs(blocks: PointBlocks, grid: Grid, block_range: range) -> list[tuple[np.ndarray, np.ndarray, int]]:
+    """Per block: where its runs of equal voxel keys start (within the block), their keys, its size."""
+    runs = []
+    for block in block_range:
+        key = grid.keys(blocks.xyz(block))
+        first = _run_starts(key)
+        runs.append((first, key[first].astype(np.int64), len(key)))
+    return runs
 
 
 def _add_rows(sums: np.ndarray, point_voxel: np.ndarray, values: np.ndarray) -> None:

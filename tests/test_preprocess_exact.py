@@ -136,8 +136,9 @@ def test_grids_too_large_to_pack_are_refused_with_the_alternative():
 
 @pytest.mark.parametrize("index", (0, 29))
 def test_a_helper_thread_gives_the_same_cloud(frames, index):
-    # threads=2: a helper thread sums the coordinates while the caller sums the colours; every
-    # sum still runs point by point, so rows and order stay open3d's
+    # threads=2: a helper thread finds the later half of the points' voxels and sums the
+    # coordinates while the caller sums the colours; every sum still runs point by point, so
+    # rows and order stay open3d's
     frame = frames.frame(index)
     two = make_preprocessor("exact", threads=2)
     ours, theirs = two.frame(frame, CONFIG), make_preprocessor("open3d").frame(frame, CONFIG)
@@ -146,14 +147,15 @@ def test_a_helper_thread_gives_the_same_cloud(frames, index):
     assert np.array_equal(ours.feats, theirs.feats) and np.array_equal(ours.coords, theirs.coords)
 
 
-def test_a_helper_thread_gives_the_same_voxels_for_point_arrays():
-    cloud = synthetic_cloud(11, 400_000, 0.25, 0.1)
+@pytest.mark.parametrize("points", (10_000, 400_000))  # one block (all on the helper), ten blocks
+def test_a_helper_thread_gives_the_same_voxels_for_point_arrays(points):
+    cloud = synthetic_cloud(11, points, 0.25, 0.1)
     reference = o3d_path.down_sample(o3d_path.array_to_points(cloud), CONFIG)
     xyz = np.ascontiguousarray(cloud[:, :3].T, dtype=np.float64)
     rgb = np.ascontiguousarray(cloud[:, 3:].T, dtype=np.float64)
     with ThreadPoolExecutor(max_workers=1) as helper:
         down = voxel_down_sample(xyz, rgb, CONFIG.voxel_size, helper)
-    assert len(down) > 300_000
+    assert len(down) > 0.75 * points
     assert np.array_equal(rows(down.points, down.colors), rows(*reference))
     ours = make_preprocessor("exact", threads=2).points(cloud, CONFIG)
     theirs = make_preprocessor("open3d").points(cloud, CONFIG)
