@@ -11,7 +11,8 @@ PointCloudFactory.cpp) for a float32 depth image, depth_scale 1 and the identity
 * colour = uint8 RGB / 255.0.
 
 `FrameBlocks` computes the points a band of rows at a time for `voxel_grid`, which walks
-them twice, so nothing the size of the frame is materialised in float64.
+them twice (keeping the coordinates, ~22 MB for a 1280x720 frame, and computing the colours
+again in the second pass).
 """
 
 from __future__ import annotations

@@ -17,8 +17,9 @@ The cloud is walked in blocks of ~40 k points, small enough to stay in cache, tw
    the voxels by first occurrence;
 2. the sums: a serial scatter-add (`_add_in_order`) adds one point at a time in point order
    into each voxel's running sum, exactly open3d's sequential accumulation, continued block
-   after block (computing the block's coordinates again is cheaper than reading them back
-   from memory). Coordinates and colours are separate sums, so a helper thread can add the
+   after block (pass 1 keeps each block's coordinates: reading them back beat computing them
+   again, 31 against 36 ms per frame at 2 threads, 39 against 43 at 1, interleaved on the
+   EPYC). Coordinates and colours are separate sums, so a helper thread can add the
    coordinates while the caller adds the colours and then works out open3d's row order: the
    same sums, at any thread count.
 """
@@ -28,7 +29,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from concurrent.futures import Executor
 from dataclasses import dataclass
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 import numpy as np
 import torch
@@ -216,9 +217,9 @@ def _first_seen_means(
     runs = _block_runs(blocks, grid, range(split))
     if later is not None:
         runs = [*runs, *later.result()]
-    block_points = np.cumsum([0] + [size for _, _, size in runs])  # each block's first point, then the total
-    run_starts = np.concatenate([first + offset for (first, _, _), offset in zip(runs, block_points, strict=False)])
-    run_keys = np.concatenate([keys for _, keys, _ in runs])
+    block_points = np.cumsum([0] + [r.xyz.shape[1] for r in runs])  # each block's first point, then the total
+    run_starts = np.concatenate([r.starts + offset for r, offset in zip(runs, block_points, strict=False)])
+    run_keys = np.concatenate([r.keys for r in runs])
     run_lengths = np.diff(np.append(run_starts, block_points[-1]))
     run_voxel, first_runs = _first_occurrence(run_keys)
 
@@ -233,24 +234,35 @@ def _first_seen_means(
         for block in range(len(blocks)):
             _add_rows(sums[rows], point_voxel[block_points[block] : block_points[block + 1]], values_of(block))
 
-    coordinates = helper.submit(add, slice(0, 3), blocks.xyz) if helper is not None else None
+    def xyz(block: int) -> np.ndarray:
+        return runs[block].xyz
+
+    coordinates = helper.submit(add, slice(0, 3), xyz) if helper is not None else None
     add(slice(3, 6), blocks.colors)
     order = order_of(run_keys[first_runs]) if order_of is not None else None
     if coordinates is None:
-        add(slice(0, 3), blocks.xyz)
+        add(slice(0, 3), xyz)
     else:
         coordinates.result()
     sums /= counts
     return sums if order is None else sums[:, order]
 
 
-def _block_runs(blocks: PointBlocks, grid: Grid, block_range: range) -> list[tuple[np.ndarray, np.ndarray, int]]:
-    """Per block: where its runs of equal voxel keys start (within the block), their keys, its size."""
+class _BlockRuns(NamedTuple):
+    """One block after pass 1: where its runs of equal voxel keys start, their keys, its points."""
+
+    starts: np.ndarray  # int64, within the block
+    keys: np.ndarray  # int64
+    xyz: np.ndarray  # float64 [3, b], kept for the coordinate sums
+
+
+def _block_runs(blocks: PointBlocks, grid: Grid, block_range: range) -> list[_BlockRuns]:
     runs = []
     for block in block_range:
-        key = grid.keys(blocks.xyz(block))
+        xyz = blocks.xyz(block)
+        key = grid.keys(xyz)
         first = _run_starts(key)
-        runs.append((first, key[first].astype(np.int64), len(key)))
+        runs.append(_BlockRuns(first, key[first].astype(np.int64), xyz))
     return runs
 
 
