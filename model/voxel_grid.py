@@ -20,7 +20,7 @@ The cloud is walked in blocks of ~40 k points, small enough to stay in cache, tw
    after block (pass 1 keeps each block's coordinates: reading them back beat computing them
    again, 31 against 36 ms per frame at 2 threads, 39 against 43 at 1, interleaved on the
    EPYC). Coordinates and colours are separate sums, so a helper thread can add the
-   coordinates while the caller adds the colours and then works out open3d's row order: the
+   coordinates and then works out open3d's row order while the caller adds the colours: the
    same sums, at any thread count.
 """
 
@@ -209,7 +209,7 @@ def _first_seen_means(
     order_of: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> np.ndarray:
     """float64 [6, M] voxel means, voxels in order of first occurrence, or in the order that
-    `order_of` gives for their int64 [M] voxel keys (computed here while the helper sums)."""
+    `order_of` gives for their int64 [M] voxel keys (computed beside the colour sums)."""
     # Pass 1: run-length encoded voxel keys, block by block (runs never span blocks), the later
     # blocks on the helper thread: each block's runs depend on that block alone.
     split = len(blocks) // 2 if helper is not None else len(blocks)
@@ -237,13 +237,14 @@ def _first_seen_means(
     def xyz(block: int) -> np.ndarray:
         return runs[block].xyz
 
-    coordinates = helper.submit(add, slice(0, 3), xyz) if helper is not None else None
-    add(slice(3, 6), blocks.colors)
-    order = order_of(run_keys[first_runs]) if order_of is not None else None
-    if coordinates is None:
+    def coordinates_then_order() -> np.ndarray | None:
         add(slice(0, 3), xyz)
-    else:
-        coordinates.result()
+        return order_of(run_keys[first_runs]) if order_of is not None else None
+
+    # the colours' side computes its values as it goes, so the order goes to the other side
+    other = helper.submit(coordinates_then_order) if helper is not None else None
+    add(slice(3, 6), blocks.colors)
+    order = other.result() if other is not None else coordinates_then_order()
     sums /= counts
     return sums if order is None else sums[:, order]
 
