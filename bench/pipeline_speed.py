@@ -1,17 +1,21 @@
 """The exported bundle against the eager PyTorch pipeline, and every model stage against its floor.
 
-    python bench/pipeline_speed.py [--runs 9] [--threads 1 2] [--batch 8] [--system-malloc] [--no-as-filed]
+    python bench/pipeline_speed.py [--runs 9] [--threads 1 2] [--batch 8] [--system-malloc] [--no-as-filed] [--no-spin]
     python bench/pipeline_speed.py --processes 5 --runs 5        # table 1 only, in 5 processes: median share
 
 Everything is measured in one process, configurations interleaved run by run, medians
 reported, so the ratios are fair on a shared, noisy machine. Prints the CPU and four tables:
 
 1. End to end at batch 1 (real 1280x720 frame 0, RGB-D in -> chunk out, exact preprocessing):
-   eager, eager-as-filed and bundle at every thread count, per stage; the best thread count of
-   each and the bundle's total as a share of each eager one's. `eager` is today's eager model,
-   which shares the bundle's preprocessing and encoder; `eager-as-filed` is the eager pipeline
-   issue 10 measured at the official pipeline's speed (open3d preprocessing, every sparse
-   convolution a dense gather), the stand-in for the official eval script.
+   eager, eager-as-filed, bundle and bundle-spin at every thread count, per stage; the best
+   thread count of each and each bundle's total as a share of each eager one's. bundle-spin is
+   the bundle with --spin (ONNX Runtime's workers busy-wait while a model runs and stop when it
+   returns): the lone-request latency setting, off in rise-serve, whose spinning worker would
+   take a core from the next frame's preprocessing in a busy server (--no-spin skips it).
+   `eager` is today's eager model, which shares the bundle's preprocessing and encoder;
+   `eager-as-filed` is the eager pipeline issue 10 measured at the official pipeline's speed
+   (open3d preprocessing, every sparse convolution a dense gather), the stand-in for the
+   official eval script.
 2. Floors: each model stage's arithmetic, the sgemm rate this machine reaches on exactly those
    products, the floor that gives and the bundle's measured / floor (floors.py says what is
    counted). The products run alone interleaved with the stages, so both see the same load.
@@ -52,7 +56,9 @@ from rise_serve.protocol.recordings.reader import RecordedFrames
 
 WORK = Path("/tmp/rise-bench")
 AS_FILED = "eager-as-filed"  # open3d preprocessing + dense-gather encoder: the issue's eager pipeline
-KINDS = ("eager", AS_FILED, "bundle")
+SPIN = "bundle-spin"  # --spin: ONNX Runtime's workers busy-wait while a model runs (off in rise-serve)
+KINDS = ("eager", AS_FILED, "bundle", SPIN)
+BUNDLES = ("bundle", SPIN)
 STAGES = ("preprocess", "encoder", "transformer", "diffusion")
 TARGETS = {"encoder": 3.0, "transformer": 2.0, "diffusion": 1.5}
 
@@ -113,15 +119,16 @@ def end_to_end_table(
         cells = " | ".join(f"{s[k]:.1f}" for k in STAGES)
         share = " | ".join(f"{100 * s['total'] / stats[best[kind].name]['total']:.0f} %" for kind in bases)
         print(f"| {e.name}{mark} | {e.threads} | {cells} | {s['total']:.1f} | {share} |")
-    b = stats[best["bundle"].name]["total"]
     shares = {}
-    for kind in bases:
-        base = stats[best[kind].name]["total"]
-        shares[kind] = 100 * b / base
-        print(
-            f"\nBest of each: bundle {b:.1f} ms = {shares[kind]:.1f} % of {kind} {base:.1f} ms "
-            f"({base / b:.2f}x); target <= 30 %."
-        )
+    for bundle in (kind for kind in BUNDLES if kind in best):
+        b = stats[best[bundle].name]["total"]
+        for kind in bases:
+            base = stats[best[kind].name]["total"]
+            shares[f"{bundle} / {kind}"] = 100 * b / base
+            print(
+                f"\nBest of each: {bundle} {b:.1f} ms = {100 * b / base:.1f} % of {kind} {base:.1f} ms "
+                f"({base / b:.2f}x); target <= 30 %."
+            )
     return best, shares, {kind: {**stats[e.name], "threads": e.threads} for kind, e in best.items()}
 
 
@@ -132,6 +139,7 @@ def across_processes(args: argparse.Namespace) -> None:
     child = [sys.executable, __file__, "--end-to-end-only", "--runs", str(args.runs), "--threads"]
     child += [str(t) for t in args.threads]
     child += (["--system-malloc"] if args.system_malloc else []) + (["--no-as-filed"] if args.no_as_filed else [])
+    child += ["--no-spin"] if args.no_spin else []
     per_process: list[dict[str, float]] = []
     stages: list[dict[str, dict[str, float]]] = []
     for index in range(args.processes):
@@ -140,7 +148,7 @@ def across_processes(args: argparse.Namespace) -> None:
         stages.append(out["best"])
         print(f"process {index + 1}: " + ", ".join(f"{k} {v:.1f} %" for k, v in per_process[-1].items()), flush=True)
     print(f"\n### 1b. The bundle's share across {args.processes} processes ({args.runs} interleaved runs each)\n")
-    print("| baseline | median share | min | max |")
+    print("| bundle / baseline | median share | min | max |")
     print("|---|---|---|---|")
     for kind in per_process[0]:
         values = [shares[kind] for shares in per_process]
@@ -272,7 +280,7 @@ def make_engines(kinds: list[str], ckpt: Path, bundle: Bundle, threads: list[int
             elif kind == AS_FILED:
                 pipeline = EagerPipeline(as_filed(policy), ProcessingConfig(), preprocess="open3d")
             else:
-                pipeline = OnnxPipeline(bundle, RuntimeOptions(threads=t, encoder_threads=t))
+                pipeline = OnnxPipeline(bundle, RuntimeOptions(threads=t, encoder_threads=t, spin=kind == SPIN))
             engines.append(Engine(f"{kind}-{t}t", pipeline, t))
     return engines
 
@@ -292,6 +300,7 @@ def main() -> None:
     p.add_argument(
         "--no-as-filed", action="store_true", help=f"skip {AS_FILED} (open3d preprocessing, dense-gather encoder)"
     )
+    p.add_argument("--no-spin", action="store_true", help=f"skip {SPIN} (the bundle with --spin)")
     p.add_argument(
         "--processes",
         type=int,
@@ -324,7 +333,7 @@ def main() -> None:
     OnnxPipeline(bundle, RuntimeOptions(threads=args.threads[-1], encoder_threads=args.threads[-1]))
     load_ms = (time.perf_counter() - start) * 1e3
 
-    kinds = [k for k in KINDS if not (args.no_as_filed and k == AS_FILED)]
+    kinds = [k for k in KINDS if not (args.no_as_filed and k == AS_FILED) and not (args.no_spin and k == SPIN)]
     engines = make_engines(kinds, ckpt, bundle, args.threads)
     recorded = RecordedFrames(default_frames())
     frames = [recorded.frame(i) for i in recorded.indices[: args.batch]]

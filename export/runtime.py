@@ -34,8 +34,10 @@ def _session(path, options: RuntimeOptions):
     so.inter_op_num_threads = 1
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    # Two sessions and torch's pool share the cores; a spinning pool steals them from the next stage.
+    # Two sessions and torch's pool share the cores: a pool that kept spinning after its run would
+    # steal them from the next stage, so a spinning pool stops when its run returns.
     so.add_session_config_entry("session.intra_op.allow_spinning", "1" if options.spin else "0")
+    so.add_session_config_entry("session.force_spinning_stop", "1")
     # a restart loads the graph ONNX Runtime optimised the first time (the same graph, much faster)
     return ort_cache.session(Path(path), so, options.ort_providers(), cache_root() / "ort-optimised")
 

@@ -46,8 +46,9 @@ class RuntimeOptions:
         metavar="N",
     )
     spin: bool = option(
-        "let ONNX Runtime's worker threads busy-wait between operators: slightly lower latency on cores nothing "
-        "else uses, several times higher when other processes or the encoder's threads share them",
+        "let ONNX Runtime's worker threads busy-wait between operators while a model runs (they stop when "
+        "the run returns): a little lower latency for one request at a time, but the spinning worker takes "
+        "a core from whatever runs beside it, such as the next frame's preprocessing in a busy server",
         False,
     )
     retain_memory: bool = option(
