@@ -15,9 +15,14 @@ from .torch_pipeline import TorchPipeline
 PIPELINES: dict[str, Callable[[Bundle, RuntimeOptions], Pipeline]] = {"onnx": OnnxPipeline, "torch": TorchPipeline}
 
 
+def configure_process(options: RuntimeOptions) -> None:
+    """The process-wide settings `options` asks for; called where a process makes its pipeline."""
+    if options.retain_memory:
+        retain_freed_memory()
+
+
 def create_pipeline(bundle: Bundle, options: RuntimeOptions) -> Pipeline:
     """The pipeline `options.backend` names ('auto' resolved for `options.device`); DeviceError if unusable."""
     require_device(options.device)
-    if options.retain_memory:
-        retain_freed_memory()  # process-wide: this factory is where a serving process makes its pipeline
+    configure_process(options)
     return PIPELINES[options.resolved_backend()](bundle, options)

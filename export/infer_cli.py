@@ -136,10 +136,9 @@ def check_noise_shape(noise: np.ndarray, path: Path | None, horizon: int, action
 def build_pipeline(config: InferConfig) -> Pipeline:
     import torch
 
-    from ..model.allocator import retain_freed_memory
     from ..model.checkpoint import checkpoint_processing, load_policy
     from ..model.inference import EagerPipeline
-    from .backends import create_pipeline
+    from .backends import configure_process, create_pipeline
     from .cache import resolve_bundle
     from .devices import require_device
 
@@ -152,8 +151,7 @@ def build_pipeline(config: InferConfig) -> Pipeline:
         policy = load_policy(config.ckpt, **settings.model_overrides())
         device = str(require_device(runtime.device))
         processing = checkpoint_processing(config.ckpt, settings.processing)
-        if runtime.retain_memory:
-            retain_freed_memory()
+        configure_process(runtime)
         return EagerPipeline(
             policy,
             processing,

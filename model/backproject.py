@@ -77,13 +77,11 @@ class FrameBlocks:
         xyz = self.xyz(block)
         values = np.empty((6, xyz.shape[1]))
         values[:3] = xyz
-        self._colors(block, out=values[3:])
+        self.colors(block, out=values[3:])
         return values
 
-    def colors(self, block: int) -> np.ndarray:
-        return self._colors(block, out=None)
-
-    def _colors(self, block: int, out: np.ndarray | None) -> np.ndarray:
+    def colors(self, block: int, out: np.ndarray | None = None) -> np.ndarray:
+        """float64 [3, b]: the block's colours, into `out` when given."""
         rows = self._rows(block)
         mask = self.valid[rows]
         if out is None:

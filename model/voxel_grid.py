@@ -185,8 +185,9 @@ def point_rows(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def voxel_means(blocks: PointBlocks, grid: Grid, helper: Executor | None = None) -> VoxelMeans:
     """Per-voxel means of a cloud (at least one point) in open3d's row order.
 
-    helper: a thread that sums the coordinates while this one sums the colours (the same
-    sums, each still in point order); None sums both here.
+    helper: a thread that finds the voxels of the later half of the blocks, then sums the
+    coordinates and works out the row order while this one sums the colours (the same sums,
+    each still in point order); None does all of it here.
     """
     return _rows(
         _first_seen_means(blocks, grid, helper, lambda keys: unordered_map_order(hash_eigen3(*grid.decode(keys))))
@@ -212,13 +213,14 @@ def _first_seen_means(
     `order_of` gives for their int64 [M] voxel keys (computed beside the colour sums)."""
     # Pass 1: run-length encoded voxel keys, block by block (runs never span blocks), the later
     # blocks on the helper thread: each block's runs depend on that block alone.
-    split = len(blocks) // 2 if helper is not None else len(blocks)
-    later = helper.submit(_block_runs, blocks, grid, range(split, len(blocks))) if helper is not None else None
-    runs = _block_runs(blocks, grid, range(split))
-    if later is not None:
-        runs = [*runs, *later.result()]
+    if helper is None:
+        runs = _block_runs(blocks, grid, range(len(blocks)))
+    else:
+        split = len(blocks) // 2
+        later = helper.submit(_block_runs, blocks, grid, range(split, len(blocks)))
+        runs = _block_runs(blocks, grid, range(split)) + later.result()
     block_points = np.cumsum([0] + [r.xyz.shape[1] for r in runs])  # each block's first point, then the total
-    run_starts = np.concatenate([r.starts + offset for r, offset in zip(runs, block_points, strict=False)])
+    run_starts = np.concatenate([r.starts + offset for r, offset in zip(runs, block_points[:-1], strict=True)])
     run_keys = np.concatenate([r.keys for r in runs])
     run_lengths = np.diff(np.append(run_starts, block_points[-1]))
     run_voxel, first_runs = _first_occurrence(run_keys)
