@@ -39,7 +39,7 @@ from rise_serve.client.config import ClientConfig
 from rise_serve.client.rise_client import RiseClient, make_transport
 from rise_serve.client.safety import SafetyConfig
 from rise_serve.protocol.calibration import Calibration
-from rise_serve.protocol.transport import Transport
+from rise_serve.protocol.transport import RequestHints, Transport
 
 # a camera 0.9 m above the table looking straight down (as in tests/test_rise_client.py)
 LOOKING_DOWN = np.array([[1.0, 0, 0, 0.5], [0, -1, 0, 0], [0, 0, -1, 0.9], [0, 0, 0, 1]])
@@ -59,9 +59,9 @@ class DelayedTransport:
             jitter = self._random.expovariate(1.0 / (0.0025 + 0.025 * self.delay_s))
         return self.delay_s / 2 + jitter
 
-    def infer(self, payload: bytes, timeout: float) -> bytes:
+    def infer(self, payload: bytes, timeout: float, hints: RequestHints | None = None) -> bytes:
         time.sleep(self._one_way())
-        reply = self.inner.infer(payload, timeout)
+        reply = self.inner.infer(payload, timeout, hints)
         time.sleep(self._one_way())
         return reply
 

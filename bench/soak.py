@@ -29,7 +29,7 @@ from rise_serve.client.arm import SimulatedArm
 from rise_serve.client.config import ClientConfig
 from rise_serve.client.rise_client import RiseClient, make_transport
 from rise_serve.protocol.recordings.reader import RecordedFrames
-from rise_serve.protocol.transport import Transport, TransportError
+from rise_serve.protocol.transport import RequestHints, Transport, TransportError
 from rise_serve.protocol.wire import ErrorReply, decode_reply
 
 PREFIX = "rise/golden"
@@ -41,10 +41,10 @@ class Counting:
     def __init__(self, inner: Transport, log: list[tuple[float, float, str]], lock: threading.Lock):
         self.inner, self.log, self.lock = inner, log, lock
 
-    def infer(self, payload: bytes, timeout: float) -> bytes:
+    def infer(self, payload: bytes, timeout: float, hints: RequestHints | None = None) -> bytes:
         start = time.monotonic()
         try:
-            body = self.inner.infer(payload, timeout)
+            body = self.inner.infer(payload, timeout, hints)
         except TransportError:
             self._record(start, "lost")
             raise

@@ -27,7 +27,7 @@ import zenoh
 
 from ..protocol.defaults import LOCAL_ZENOH_ENDPOINT
 from ..protocol.keys import replica_prefix
-from ..protocol.transport import TransportError, ZenohTransport
+from ..protocol.transport import RequestHints, TransportError, ZenohTransport
 from ..protocol.wire import ErrorCode, ErrorReply, ProtocolError, decode_reply
 from ..protocol.zenoh_config import zenoh_config, zenoh_error_text
 from .fleet_config import FleetConfig
@@ -83,8 +83,8 @@ class FleetZenohTransport:
         self._failovers = 0
 
     # ------------------------------------------------------------ Transport protocol
-    def infer(self, payload: bytes, timeout: float) -> bytes:
-        return self._call("infer", payload, timeout)
+    def infer(self, payload: bytes, timeout: float, hints: RequestHints | None = None) -> bytes:
+        return self._call("infer", payload, timeout)  # over Zenoh the hints are not needed
 
     def metadata(self, timeout: float) -> bytes:
         return self._call("metadata", b"", timeout)

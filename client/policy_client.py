@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..protocol.frames import RGBD
-from ..protocol.transport import Transport
+from ..protocol.transport import RequestHints, Transport
 from ..protocol.wire import (
     ErrorReply,
     InferReply,
@@ -63,7 +63,8 @@ class PolicyClient:
         )
         start = time.perf_counter()
         payload = encode_request(request, self.color_encoding, self.depth_encoding)
-        reply = decode_reply(self.transport.infer(payload, self.timeout))
+        hints = RequestHints(request.request_id, request.robot_id, deadline_ms)
+        reply = decode_reply(self.transport.infer(payload, self.timeout, hints))
         return Result(reply=reply, round_trip_ms=(time.perf_counter() - start) * 1e3, request_id=request.request_id)
 
     def metadata(self) -> ModelMetadata:

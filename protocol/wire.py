@@ -41,6 +41,11 @@ from .scene import WANTS, Scene
 
 PROTOCOL_VERSION = 1
 CONTENT_TYPE = "application/msgpack"
+# HTTP headers that repeat an infer request's fields ahead of its body (transport.RequestHints):
+# with the deadline known from the headers, an overloaded server refuses before reading the body.
+REQUEST_ID_HEADER = "rise-request-id"
+ROBOT_ID_HEADER = "rise-robot-id"
+DEADLINE_HEADER = "rise-deadline-ms"
 MAX_NOISE = 100.0  # |initial noise|: N(0, 1) draws never come near; 3e38 would overflow the sampler
 # The access token is transport metadata, not part of a message: HTTP sends it as
 # "Authorization: Bearer <token>", Zenoh as the query's attachment. It is checked before

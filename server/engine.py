@@ -20,6 +20,7 @@ from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from enum import Enum
+from typing import NoReturn
 
 import numpy as np
 
@@ -60,6 +61,17 @@ class EngineResult:
     diagnostics: Diagnostics | None = None
     frame: RGBD | None = None  # the decoded frame, for the /debug page's views
     scene: Scene | None = None  # what the encoder got, only for a request that asked (want: ["scene"])
+
+
+@dataclass(frozen=True)
+class _Arrival:
+    """What admission looks at: a request's receipt and due time."""
+
+    request_id: str | None
+    received: float  # clock() at receipt
+    due: float
+    has_deadline: bool  # its own deadline_ms, rather than the server's --max-wait-ms
+    started: float | None = None  # not being prepared yet
 
 
 @dataclass
@@ -200,8 +212,9 @@ class Engine:
         self._check(envelope)
         budget_ms = envelope.deadline_ms if envelope.deadline_ms is not None else self.config.max_wait_ms
         job = _Job(envelope=envelope, received=received, due=received + budget_ms / 1e3, future=Future())
+        arrival = _Arrival(job.request_id, received, job.due, envelope.deadline_ms is not None)
         with self._cond:
-            self._admit(job)
+            job.predicted = self._admit(arrival)
             job.admitted = self.clock()
             self._pending += 1
             self._waiting.append(job)
@@ -209,6 +222,21 @@ class Engine:
         job.future.add_done_callback(self._release)
         self._prep.submit(self._prepare, job)
         return job.future
+
+    def refusal(self, deadline_ms: float | None, received: float, request_id: str | None) -> ProtocolError | None:
+        """The `overloaded` refusal a request with this budget would get on arrival now, or None.
+
+        For a transport that learns the budget before the body (HTTP's hint headers): a body that
+        would be refused is then neither read nor parsed. `submit` still admits the request itself.
+        """
+        budget_ms = deadline_ms if deadline_ms is not None else self.config.max_wait_ms
+        arrival = _Arrival(request_id, received, received + budget_ms / 1e3, deadline_ms is not None)
+        with self._cond:
+            try:
+                self._admit(arrival)
+            except ProtocolError as refused:
+                return refused
+        return None
 
     def _check(self, envelope: RequestEnvelope) -> None:
         config = self.pipeline.config
@@ -222,8 +250,8 @@ class Engine:
             )
         check_projection(envelope.width, envelope.height, envelope.intrinsics, self.pipeline.processing)
 
-    def _admit(self, job: _Job) -> None:
-        """Raise ProtocolError(overloaded) unless `job` can be answered by its due time. Holds the lock."""
+    def _admit(self, job: _Arrival) -> float:
+        """When `job` would be answered; ProtocolError(overloaded) unless by its due time. Holds the lock."""
         if self._state is not State.READY:
             reason = "starting: the model is loading" if self._state is State.STARTING else "shutting down"
             self._refuse(job, self._state.value, f"the server is {reason}; retry shortly or elsewhere",
@@ -236,17 +264,17 @@ class Engine:
                 f"{self._pending} requests are admitted (limit {self.config.queue_size}); retry later or add replicas",
                 retry_after_ms(retry),
             )
-        job.predicted = self._predict(job)
-        wait, budget = job.predicted - job.received, job.due - job.received
+        predicted = self._predict(job)
+        wait, budget = predicted - job.received, job.due - job.received
         if wait * (1 + WAIT_HEADROOM) <= budget:
-            return
+            return predicted
         if self._pending == 0 and self.times.fastest_answer() <= budget:
             # An idle server admits what it could still answer in time on a good run: refusing would only
             # leave it idle, and estimates learnt in a slow spell (or from the warm-up) would then never be
             # re-measured, so that the server refused everything for good.
             self.metrics.idle_admissions.inc()
-            return
-        whose = "its deadline_ms" if job.envelope.deadline_ms is not None else "the server's --max-wait-ms"
+            return predicted
+        whose = "its deadline_ms" if job.has_deadline else "the server's --max-wait-ms"
         self._refuse(
             job,
             "predicted_wait",
@@ -255,19 +283,19 @@ class Engine:
             retry_after_ms(wait - budget / (1 + WAIT_HEADROOM)),  # when the queue will have drained enough
         )
 
-    def _refuse(self, job: _Job, reason: str, message: str, retry_after_ms: int) -> None:
+    def _refuse(self, job: _Arrival, reason: str, message: str, retry_after_ms: int) -> NoReturn:
         self.metrics.refusals.labels(reason).inc()
         raise ProtocolError(ErrorCode.OVERLOADED, message, job.request_id, retry_after_ms)
 
-    def _predict(self, job: _Job) -> float:
+    def _predict(self, job: _Arrival) -> float:
         """When `job` would be answered, were it admitted now. Holds the lock."""
         now = self.clock()
-        preparing = [j for j in self._waiting if j.ready_at is None]
+        preparing: list[_Job | _Arrival] = [j for j in self._waiting if j.ready_at is None]
+        preparing.append(job)
         expected = iter(
-            ready_times(now, [j.started for j in [*preparing, job]], self.config.preprocess_threads,
-                        self.times.prepare())
-        )  # fmt: skip
-        ready = {id(j): next(expected) for j in [*preparing, job]}
+            ready_times(now, [j.started for j in preparing], self.config.preprocess_threads, self.times.prepare())
+        )
+        ready = {id(j): next(expected) for j in preparing}
         planned = [Planned(j.ready_at if j.ready_at is not None else ready[id(j)], j.due) for j in self._waiting]
         planned.append(Planned(ready[id(job)], job.due))
         batch_s = self.times.table(self.config.max_batch)

@@ -3,8 +3,10 @@
 The event loop only moves bytes: a request body is received there (with a pause limit, so a
 body shorter than its Content-Length cannot hold a connection), then parsed, admitted and
 decoded on threads, so /healthz, /readyz and /metrics answer at once however busy the
-server is. Under --token, /docs and /openapi.json are not served and /readyz names the model
-only to a caller with the token (docs/protocol.md, "What is public").
+server is. A request whose headers declare its deadline (rise-deadline-ms) is judged from its
+headers first: when it would be refused, its body is never buffered or parsed. Under --token,
+/docs and /openapi.json are not served and /readyz names the model only to a caller with the
+token (docs/protocol.md, "What is public").
 """
 
 from __future__ import annotations
@@ -18,7 +20,8 @@ from fastapi import APIRouter, FastAPI, Request
 from fastapi.responses import JSONResponse, Response
 from starlette.requests import ClientDisconnect
 
-from ..protocol.wire import CONTENT_TYPE, ErrorCode
+from ..protocol.fields import short_str
+from ..protocol.wire import CONTENT_TYPE, DEADLINE_HEADER, REQUEST_ID_HEADER, ROBOT_ID_HEADER, ErrorCode
 from .service import InferenceService, Outcome
 
 _MSGPACK_BODY = {"content": {CONTENT_TYPE: {"schema": {"type": "string", "format": "binary"}}}}
@@ -51,6 +54,30 @@ def _response(outcome: Outcome, status: int | None = None, close: bool = False) 
     if status is None:
         status = 200 if outcome.error is None else outcome.error.http_status
     return Response(content=outcome.body, media_type=CONTENT_TYPE, status_code=status, headers=headers)
+
+
+def refused_from_headers(request: Request, service: InferenceService) -> Response | None:
+    """`overloaded` from the hint headers alone, before any of the body is read; None: read it.
+
+    Only a request that declares its budget (rise-deadline-ms, the body's deadline_ms) is judged
+    here. The reply keeps the connection: uvicorn's parser skips the unread rest of the body.
+    """
+    declared = request.headers.get(DEADLINE_HEADER)
+    if declared is None:
+        return None
+    request_id = short_str(request.headers.get(REQUEST_ID_HEADER))
+    try:
+        deadline_ms = float(declared)
+    except ValueError:
+        deadline_ms = math.nan
+    if not (math.isfinite(deadline_ms) and deadline_ms > 0):
+        message = (
+            f"the {DEADLINE_HEADER} header must be the body's deadline_ms, a positive number of milliseconds; "
+            f'got "{declared[:40]}"'
+        )
+        return _response(service.error(ErrorCode.BAD_REQUEST, message, request_id, "http"), close=True)
+    outcome = service.refuse_early(deadline_ms, request_id, short_str(request.headers.get(ROBOT_ID_HEADER)), "http")
+    return None if outcome is None else _response(outcome)
 
 
 class BodyTooLarge(Exception):
@@ -151,6 +178,9 @@ def create_app(
         if not service.authorized(token):  # before reading a body nobody may send
             reason = service.unauthorized_reason(token)
             return _response(service.error(ErrorCode.UNAUTHORIZED, reason, None, "http"), close=True)
+        refused = refused_from_headers(request, service)
+        if refused is not None:
+            return refused
         try:
             body = await read_body(request, service.max_payload_bytes, body_pause_s)
         except BodyTooLarge:  # refused without buffering the rest

@@ -149,6 +149,18 @@ class InferenceService:
         )
         return done
 
+    def refuse_early(
+        self, deadline_ms: float | None, request_id: str | None, robot_id: str | None, transport: str
+    ) -> Outcome | None:
+        """The `overloaded` reply for a request known only by its hints (HTTP headers, before the
+        body), when admission would refuse it now; None: read the body and admit it as usual."""
+        if self.engine is None:
+            return self._starting(request_id, transport)
+        refused = self.engine.refusal(deadline_ms, time.monotonic(), request_id)
+        if refused is None:
+            return None
+        return self.error(refused.code, refused.message, request_id, transport, robot_id, refused.retry_after_ms)
+
     def _check_size(self, envelope: RequestEnvelope) -> None:
         pixels = envelope.color.pixels
         if pixels > self.max_frame_pixels:

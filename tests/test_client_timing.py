@@ -83,7 +83,7 @@ class FakeServer:
         self.concurrent = self.most_concurrent = 0
         self._lock = threading.Lock()
 
-    def infer(self, payload: bytes, timeout: float) -> bytes:
+    def infer(self, payload: bytes, timeout: float, hints: object = None) -> bytes:
         request = decode_request(payload)
         with self._lock:
             index = len(self.sent_at)

@@ -46,7 +46,7 @@ def test_a_registered_transport_is_picked_by_name(monkeypatch):
         def __init__(self, config: ClientConfig):
             self.config = config
 
-        def infer(self, payload: bytes, timeout: float) -> bytes:
+        def infer(self, payload: bytes, timeout: float, hints: object = None) -> bytes:
             return payload
 
         def metadata(self, timeout: float) -> bytes:

@@ -113,6 +113,28 @@ def test_predicted_wait_beyond_max_wait_is_refused_at_arrival_before_decoding(pi
     assert error.code is ErrorCode.BAD_REQUEST and error.message.startswith("depth: ")
 
 
+def test_a_budget_known_before_the_body_is_judged_as_submit_would_judge_it(pipeline, engines):
+    """`refusal` (HTTP's hint headers) gives the refusal `submit` would give, admits nothing."""
+    engines.append(engine := make_engine(pipeline, max_wait_ms=1500))
+    engine.times = times(b1=1.0)
+    impossible = engine.refusal(100, time.monotonic(), "h-0")  # shorter than any answer, even idle
+    assert impossible is not None and impossible.code is ErrorCode.OVERLOADED
+    assert engine.refusal(1200, time.monotonic(), "h-0") is None, "an idle engine answers in 1.0 s"
+    pipeline.run_gate.close()
+    first = engine.submit(envelope(1), time.monotonic())
+    running(pipeline)
+    hurried = engine.refusal(1200, time.monotonic(), "h-1")  # behind the running batch: 2.0 s
+    assert hurried is not None and hurried.code is ErrorCode.OVERLOADED and "deadline_ms" in hurried.message
+    assert hurried.request_id == "h-1" and hurried.retry_after_ms and hurried.retry_after_ms >= 1
+    no_deadline = engine.refusal(None, time.monotonic(), "h-2")  # the 1.5 s --max-wait-ms is its budget
+    assert no_deadline is not None and "--max-wait-ms" in no_deadline.message
+    assert engine.refusal(10_000, time.monotonic(), "h-3") is None, "a patient budget fits behind the batch"
+    assert engine.pending == 1, "judging admits nothing"
+    pipeline.run_gate.open()
+    assert isinstance(first.result(10), EngineResult)
+    assert engine.metrics.refusals.labels("predicted_wait")._value.get() == 3
+
+
 def test_an_idle_engine_admits_despite_stale_estimates_and_relearns_them(pipeline, engines):
     engines.append(engine := make_engine(pipeline, max_wait_ms=1500))
     engine.times = times(b1=0.5)  # as warmed up

@@ -67,7 +67,7 @@ class BlockingTransport:
         self.release, self.body, self.calls = release, body, 0
         self._lock = threading.Lock()
 
-    def infer(self, payload: bytes, timeout: float) -> bytes:
+    def infer(self, payload: bytes, timeout: float, hints: object = None) -> bytes:
         with self._lock:
             self.calls += 1
         self.release.wait(timeout)
@@ -115,7 +115,7 @@ class ScriptedTransport:
     def __init__(self, bodies: list[bytes]):
         self.bodies, self.calls = list(bodies), 0
 
-    def infer(self, payload: bytes, timeout: float) -> bytes:
+    def infer(self, payload: bytes, timeout: float, hints: object = None) -> bytes:
         self.calls += 1
         return self.bodies.pop(0)
 

@@ -28,6 +28,7 @@ class PayloadTemplate:
     def __init__(
         self, frame: RGBD, color_encoding: str = "raw", depth_encoding: str = "raw", deadline_ms: float | None = None
     ):
+        self.deadline_ms = deadline_ms
         encoded = encode_request(
             InferRequest(request_id="-", robot_id="-", frame=frame, deadline_ms=deadline_ms),
             color_encoding,

@@ -18,7 +18,7 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
-from ...protocol.transport import Transport, TransportError
+from ...protocol.transport import RequestHints, Transport, TransportError
 from ...protocol.wire import ErrorCode, ErrorReply, InferReply, ProtocolError, decode_reply
 from .payloads import PayloadTemplate
 from .samples import BAD_REPLY, OK, TIMEOUT, TRANSPORT, Sample
@@ -161,11 +161,13 @@ class LoadRun:
     def _send(self, due: Due) -> None:
         robot = due.robot
         template = self.templates[(self._offsets[robot] + due.seq) % len(self.templates)]
-        payload = template.payload(f"{self.run_id}-r{robot}-{due.seq}", f"load-robot-{robot:03d}")
+        request_id, robot_id = f"{self.run_id}-r{robot}-{due.seq}", f"load-robot-{robot:03d}"
+        payload = template.payload(request_id, robot_id)
+        hints = RequestHints(request_id, robot_id, template.deadline_ms)
         sent = self.clock() - self._start
         timings, server_ms, retry_after_ms = None, None, None
         try:
-            reply = decode_reply(self.transports[robot].infer(payload, self.plan.timeout_s))
+            reply = decode_reply(self.transports[robot].infer(payload, self.plan.timeout_s, hints))
             if isinstance(reply, InferReply):
                 outcome, timings = OK, reply.timings
                 server_ms = (reply.server_send_time - reply.server_receive_time) * 1e3

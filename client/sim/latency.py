@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 
-from ...protocol.transport import Transport
+from ...protocol.transport import RequestHints, Transport
 
 
 class DelayedTransport:
@@ -15,9 +15,9 @@ class DelayedTransport:
             raise ValueError(f"latency must be non-negative, got {one_way_s}")
         self.inner, self.one_way_s = inner, one_way_s
 
-    def infer(self, payload: bytes, timeout: float) -> bytes:
+    def infer(self, payload: bytes, timeout: float, hints: RequestHints | None = None) -> bytes:
         time.sleep(self.one_way_s)
-        reply = self.inner.infer(payload, timeout)
+        reply = self.inner.infer(payload, timeout, hints)
         time.sleep(self.one_way_s)
         return reply
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Protocol
 
 
@@ -12,8 +13,22 @@ class TransportError(ConnectionError):
     """
 
 
+@dataclass(frozen=True)
+class RequestHints:
+    """Fields of an infer payload repeated beside it, for a server to read before the payload.
+
+    HTTP sends them as headers, so that an overloaded server refuses a 4 MB body before
+    buffering, parsing or decoding it (docs/protocol.md, "Admission"); each must equal the
+    payload's own field.
+    """
+
+    request_id: str
+    robot_id: str
+    deadline_ms: float | None = None
+
+
 class Transport(Protocol):
-    def infer(self, payload: bytes, timeout: float) -> bytes: ...
+    def infer(self, payload: bytes, timeout: float, hints: RequestHints | None = None) -> bytes: ...
 
     def metadata(self, timeout: float) -> bytes: ...
 

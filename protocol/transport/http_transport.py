@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from ..wire import CONTENT_TYPE
-from .base import TransportError
+from ..wire import CONTENT_TYPE, DEADLINE_HEADER, REQUEST_ID_HEADER, ROBOT_ID_HEADER
+from .base import RequestHints, TransportError
 
 if TYPE_CHECKING:
     import httpx
@@ -23,17 +23,19 @@ class HttpTransport:
         self.url = url.rstrip("/")
         self._client: httpx.Client = httpx.Client(base_url=self.url, headers=headers)
 
-    def infer(self, payload: bytes, timeout: float) -> bytes:
-        return self._call("POST", "/v1/infer", payload, timeout)
+    def infer(self, payload: bytes, timeout: float, hints: RequestHints | None = None) -> bytes:
+        return self._call("POST", "/v1/infer", payload, timeout, _hint_headers(hints))
 
     def metadata(self, timeout: float) -> bytes:
         return self._call("GET", "/v1/metadata", None, timeout)
 
-    def _call(self, method: str, path: str, payload: bytes | None, timeout: float) -> bytes:
+    def _call(
+        self, method: str, path: str, payload: bytes | None, timeout: float, headers: dict[str, str] | None = None
+    ) -> bytes:
         import httpx
 
         try:
-            response = self._client.request(method, path, content=payload, timeout=timeout)
+            response = self._client.request(method, path, content=payload, headers=headers, timeout=timeout)
         except httpx.HTTPError as exc:
             raise TransportError(f"{self.url}{path}: {type(exc).__name__}: {exc}") from exc
         if response.headers.get("content-type", "").split(";")[0] != CONTENT_TYPE:
@@ -42,3 +44,12 @@ class HttpTransport:
 
     def close(self) -> None:
         self._client.close()
+
+
+def _hint_headers(hints: RequestHints | None) -> dict[str, str] | None:
+    if hints is None:
+        return None
+    headers = {REQUEST_ID_HEADER: hints.request_id, ROBOT_ID_HEADER: hints.robot_id}
+    if hints.deadline_ms is not None:
+        headers[DEADLINE_HEADER] = repr(float(hints.deadline_ms))  # repr: the shortest exact decimal
+    return headers

@@ -6,7 +6,7 @@ from typing import TYPE_CHECKING
 
 from ..defaults import LOCAL_ZENOH_ENDPOINT
 from ..keys import infer_key, metadata_key
-from .base import TransportError
+from .base import RequestHints, TransportError
 from .discovery import discover, wrong_prefix_hint
 
 if TYPE_CHECKING:
@@ -43,7 +43,8 @@ class ZenohTransport:
         self._token = token.encode() if token else None
         self._no_answer_hint: str | None = None  # found once per run of unanswered queries
 
-    def infer(self, payload: bytes, timeout: float) -> bytes:
+    def infer(self, payload: bytes, timeout: float, hints: RequestHints | None = None) -> bytes:
+        # hints stay unused: a Zenoh server gets the whole query at once and parses it in place
         return self._query(infer_key(self.prefix), payload, timeout)
 
     def metadata(self, timeout: float) -> bytes:
