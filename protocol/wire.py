@@ -45,7 +45,8 @@ CONTENT_TYPE = "application/msgpack"
 # with the deadline known from the headers, an overloaded server refuses before reading the body.
 REQUEST_ID_HEADER = "rise-request-id"
 ROBOT_ID_HEADER = "rise-robot-id"
-DEADLINE_HEADER = "rise-deadline-ms"
+DEADLINE_HEADER = "rise-deadline-ms"  # the body's deadline_ms, or NO_DEADLINE
+NO_DEADLINE = "none"  # the body has no deadline_ms: the server's --max-wait-ms is the budget
 MAX_NOISE = 100.0  # |initial noise|: N(0, 1) draws never come near; 3e38 would overflow the sampler
 # The access token is transport metadata, not part of a message: HTTP sends it as
 # "Authorization: Bearer <token>", Zenoh as the query's attachment. It is checked before

@@ -21,7 +21,14 @@ from fastapi.responses import JSONResponse, Response
 from starlette.requests import ClientDisconnect
 
 from ..protocol.fields import short_str
-from ..protocol.wire import CONTENT_TYPE, DEADLINE_HEADER, REQUEST_ID_HEADER, ROBOT_ID_HEADER, ErrorCode
+from ..protocol.wire import (
+    CONTENT_TYPE,
+    DEADLINE_HEADER,
+    NO_DEADLINE,
+    REQUEST_ID_HEADER,
+    ROBOT_ID_HEADER,
+    ErrorCode,
+)
 from .service import InferenceService, Outcome
 
 _MSGPACK_BODY = {"content": {CONTENT_TYPE: {"schema": {"type": "string", "format": "binary"}}}}
@@ -59,25 +66,30 @@ def _response(outcome: Outcome, status: int | None = None, close: bool = False) 
 def refused_from_headers(request: Request, service: InferenceService) -> Response | None:
     """`overloaded` from the hint headers alone, before any of the body is read; None: read it.
 
-    Only a request that declares its budget (rise-deadline-ms, the body's deadline_ms) is judged
-    here. The reply keeps the connection: uvicorn's parser skips the unread rest of the body.
+    Only a request that declares its budget (rise-deadline-ms: the body's deadline_ms, or "none"
+    for --max-wait-ms) is judged here. The reply keeps the connection: uvicorn's parser skips the
+    unread rest of the body.
     """
     declared = request.headers.get(DEADLINE_HEADER)
     if declared is None:
         return None
     request_id = short_str(request.headers.get(REQUEST_ID_HEADER))
-    try:
-        deadline_ms = float(declared)
-    except ValueError:
-        deadline_ms = math.nan
-    if not (math.isfinite(deadline_ms) and deadline_ms > 0):
+    deadline_ms = None if declared == NO_DEADLINE else _milliseconds(declared)
+    if deadline_ms is not None and not (math.isfinite(deadline_ms) and deadline_ms > 0):
         message = (
-            f"the {DEADLINE_HEADER} header must be the body's deadline_ms, a positive number of milliseconds; "
-            f'got "{declared[:40]}"'
+            f"the {DEADLINE_HEADER} header must be the body's deadline_ms, a positive number of milliseconds, "
+            f'or "{NO_DEADLINE}" when the body has none; got "{declared[:40]}"'
         )
         return _response(service.error(ErrorCode.BAD_REQUEST, message, request_id, "http"), close=True)
     outcome = service.refuse_early(deadline_ms, request_id, short_str(request.headers.get(ROBOT_ID_HEADER)), "http")
     return None if outcome is None else _response(outcome)
+
+
+def _milliseconds(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        return math.nan
 
 
 class BodyTooLarge(Exception):

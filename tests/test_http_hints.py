@@ -98,7 +98,7 @@ def test_a_hinted_refusal_comes_before_the_body_and_keeps_the_connection(golden_
         raw.close()
 
 
-@pytest.mark.parametrize("declared", ["soon", "-5", "0", "nan", "inf"])
+@pytest.mark.parametrize("declared", ["soon", "-5", "0", "nan", "inf", "None", ""])
 def test_a_malformed_deadline_header_is_a_bad_request(golden_server, declared):
     raw = RawHttp(golden_server.url)
     try:
@@ -126,8 +126,9 @@ def test_the_http_transport_sends_its_hints(golden_server):
     assert isinstance(hinted, ErrorReply) and hinted.code is ErrorCode.OVERLOADED, hinted
     assert hinted.request_id == "hinted-1"
     assert isinstance(plain, ErrorReply) and plain.code is ErrorCode.BAD_REQUEST, plain
-    # hints without a deadline leave admission to the body (the server's --max-wait-ms may apply)
+    # hints without a deadline say "none": judged against --max-wait-ms (an idle server admits), then parsed
     assert isinstance(no_deadline, ErrorReply) and no_deadline.code is ErrorCode.BAD_REQUEST, no_deadline
+    assert DEADLINE_HEADER not in no_deadline.message, "the header was valid; the body is what failed"
 
 
 def test_a_request_its_hints_admit_is_read_and_served(golden_server, frames_dir):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from ..wire import CONTENT_TYPE, DEADLINE_HEADER, REQUEST_ID_HEADER, ROBOT_ID_HEADER
+from ..wire import CONTENT_TYPE, DEADLINE_HEADER, NO_DEADLINE, REQUEST_ID_HEADER, ROBOT_ID_HEADER
 from .base import RequestHints, TransportError
 
 if TYPE_CHECKING:
@@ -49,7 +49,6 @@ class HttpTransport:
 def _hint_headers(hints: RequestHints | None) -> dict[str, str] | None:
     if hints is None:
         return None
-    headers = {REQUEST_ID_HEADER: hints.request_id, ROBOT_ID_HEADER: hints.robot_id}
-    if hints.deadline_ms is not None:
-        headers[DEADLINE_HEADER] = repr(float(hints.deadline_ms))  # repr: the shortest exact decimal
-    return headers
+    # repr: the shortest decimal that reads back as the same float; "none": the body has no deadline_ms
+    deadline = NO_DEADLINE if hints.deadline_ms is None else repr(float(hints.deadline_ms))
+    return {REQUEST_ID_HEADER: hints.request_id, ROBOT_ID_HEADER: hints.robot_id, DEADLINE_HEADER: deadline}
