@@ -101,14 +101,18 @@ class BodyStalled(Exception):
         self.received = received
 
 
+def declares_too_much(request: Request, limit: int) -> bool:
+    declared = request.headers.get("content-length")
+    return declared is not None and declared.isdigit() and int(declared) > limit
+
+
 async def read_body(request: Request, limit: int, pause_s: float) -> bytes:
     """The body; BodyTooLarge past `limit` (checked before and while reading), BodyStalled when no
     part of it arrives for `pause_s` (a client that declared more than it sends).
 
     One watchdog timer per request, not a timeout per part: a 4.4 MB body arrives in dozens.
     """
-    declared = request.headers.get("content-length")
-    if declared is not None and declared.isdigit() and int(declared) > limit:
+    if declares_too_much(request, limit):
         raise BodyTooLarge
     loop = asyncio.get_running_loop()
     reader = asyncio.current_task()
@@ -190,6 +194,8 @@ def create_app(
         if not service.authorized(token):  # before reading a body nobody may send
             reason = service.unauthorized_reason(token)
             return _response(service.error(ErrorCode.UNAUTHORIZED, reason, None, "http"), close=True)
+        if declares_too_much(request, service.max_payload_bytes):  # a retry would not help it
+            return _response(service.too_large("http"), close=True)
         refused = refused_from_headers(request, service)
         if refused is not None:
             return refused

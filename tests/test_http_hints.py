@@ -75,9 +75,9 @@ def infer_head(extra: dict[str, str], length: int = BODY_BYTES) -> bytes:
 
 
 def test_a_hinted_refusal_comes_before_the_body_and_keeps_the_connection(golden_server):
-    """Headers only, no body byte sent: reading the body would end in 408 after the 5 s body pause,
-    so an `overloaded` reply here was made from the headers. The rest of the body is then skipped
-    and the same connection serves the next request."""
+    """Headers only, no body byte sent: reading the body would end in 408 after the server's body
+    timeout (--body-timeout-s), so an `overloaded` reply here was made from the headers. The rest
+    of the body is then skipped and the same connection serves the next request."""
     raw = RawHttp(golden_server.url)
     try:
         hints = {REQUEST_ID_HEADER: "early-1", ROBOT_ID_HEADER: "robot-early", DEADLINE_HEADER: str(IMPOSSIBLE_MS)}
@@ -110,6 +110,20 @@ def test_a_malformed_deadline_header_is_a_bad_request(golden_server, declared):
     reply = decode_reply(body)
     assert isinstance(reply, ErrorReply) and reply.code is ErrorCode.BAD_REQUEST
     assert DEADLINE_HEADER in reply.message and reply.request_id == "bad-hint"
+
+
+def test_a_body_declared_too_large_is_refused_as_such_before_any_overload(golden_server):
+    """A retry would never help a body over --max-payload-mb (6 MB here): payload_too_large, even
+    with a deadline no server meets."""
+    raw = RawHttp(golden_server.url)
+    try:
+        raw.send(infer_head({REQUEST_ID_HEADER: "big", DEADLINE_HEADER: str(IMPOSSIBLE_MS)}, length=7 << 20))
+        status, headers, body = raw.response()
+    finally:
+        raw.close()
+    reply = decode_reply(body)
+    assert status == 413 and isinstance(reply, ErrorReply) and reply.code is ErrorCode.PAYLOAD_TOO_LARGE, reply
+    assert headers.get("connection") == "close"
 
 
 def test_the_http_transport_sends_its_hints(golden_server):
