@@ -184,13 +184,13 @@ def main() -> int:
         server.stop()
     print(
         "\n| transport | offered | request budget | goodput /s | goodput / C | goodput / C_sat | answered p50 ms "
-        "| answered p99 ms | p99 / 2 S1 | late (server) | refused | refusal p99 ms | other errors "
+        "| answered p99 ms | p99 / 2 S1 | late (server) | refused | refusal p50 / p99 ms | other errors "
         "| health p99 ms (healthz / readyz / metrics) |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for transport, s1, c, saturated, factor, budget, r, health in rows:
         lat = r["latency_ms"] or {"p50": float("nan"), "p99": float("nan")}
-        refusal = f"{r['refusal_ms']['p99']:.1f}" if r["refusal_ms"] else "-"
+        refusal = f"{r['refusal_ms']['p50']:.1f} / {r['refusal_ms']['p99']:.1f}" if r["refusal_ms"] else "-"
         others = ", ".join(f"{k} {v}" for k, v in r["errors"].items() if k != "overloaded") or "0"
         probes = " / ".join(f"{percentile(v, 99):.1f}" if v else "-" for v in health.values())
         budget_text = f"deadline_ms {budget:.0f}" if budget else f"--max-wait-ms {MAX_WAIT_MS:.0f}"
