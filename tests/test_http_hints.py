@@ -98,6 +98,20 @@ def test_a_hinted_refusal_comes_before_the_body_and_keeps_the_connection(golden_
         raw.close()
 
 
+def test_a_client_that_expects_100_continue_gets_the_refusal_instead(golden_server):
+    """`Expect: 100-continue` (curl's way with large bodies): the refusal is the first answer, so
+    such a client never sends the body of a refused request."""
+    raw = RawHttp(golden_server.url)
+    try:
+        raw.send(infer_head({"expect": "100-continue", REQUEST_ID_HEADER: "early-2", DEADLINE_HEADER: "0.001"}))
+        status, _, body = raw.response()
+    finally:
+        raw.close()
+    reply = decode_reply(body)
+    assert status == 503 and isinstance(reply, ErrorReply) and reply.code is ErrorCode.OVERLOADED, (status, reply)
+    assert reply.request_id == "early-2"
+
+
 @pytest.mark.parametrize("declared", ["soon", "-5", "0", "nan", "inf", "None", ""])
 def test_a_malformed_deadline_header_is_a_bad_request(golden_server, declared):
     raw = RawHttp(golden_server.url)
