@@ -124,9 +124,9 @@ def end_to_end_table(
         b = stats[best[bundle].name]["total"]
         for kind in bases:
             base = stats[best[kind].name]["total"]
-            shares[f"{bundle} / {kind}"] = 100 * b / base
+            share = shares[f"{bundle} / {kind}"] = 100 * b / base
             print(
-                f"\nBest of each: {bundle} {b:.1f} ms = {100 * b / base:.1f} % of {kind} {base:.1f} ms "
+                f"\nBest of each: {bundle} {b:.1f} ms = {share:.1f} % of {kind} {base:.1f} ms "
                 f"({base / b:.2f}x); target <= 30 %."
             )
     return best, shares, {kind: {**stats[e.name], "threads": e.threads} for kind, e in best.items()}

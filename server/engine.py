@@ -71,7 +71,6 @@ class _Arrival:
     received: float  # clock() at receipt
     due: float
     has_deadline: bool  # its own deadline_ms, rather than the server's --max-wait-ms
-    started: float | None = None  # not being prepared yet
 
 
 @dataclass
@@ -210,9 +209,8 @@ class Engine:
         empty_workspace, deadline_exceeded, internal).
         """
         self._check(envelope)
-        budget_ms = envelope.deadline_ms if envelope.deadline_ms is not None else self.config.max_wait_ms
-        job = _Job(envelope=envelope, received=received, due=received + budget_ms / 1e3, future=Future())
-        arrival = _Arrival(job.request_id, received, job.due, envelope.deadline_ms is not None)
+        arrival = self._arrival(envelope.request_id, received, envelope.deadline_ms)
+        job = _Job(envelope=envelope, received=received, due=arrival.due, future=Future())
         with self._cond:
             job.predicted = self._admit(arrival)
             job.admitted = self.clock()
@@ -229,14 +227,18 @@ class Engine:
         For a transport that learns the budget before the body (HTTP's hint headers): a body that
         would be refused is then neither read nor parsed. `submit` still admits the request itself.
         """
-        budget_ms = deadline_ms if deadline_ms is not None else self.config.max_wait_ms
-        arrival = _Arrival(request_id, received, received + budget_ms / 1e3, deadline_ms is not None)
+        arrival = self._arrival(request_id, received, deadline_ms)
         with self._cond:
             try:
                 self._admit(arrival)
             except ProtocolError as refused:
                 return refused
         return None
+
+    def _arrival(self, request_id: str | None, received: float, deadline_ms: float | None) -> _Arrival:
+        """Its own deadline_ms is a request's budget, the server's --max-wait-ms when it has none."""
+        budget_ms = deadline_ms if deadline_ms is not None else self.config.max_wait_ms
+        return _Arrival(request_id, received, received + budget_ms / 1e3, deadline_ms is not None)
 
     def _check(self, envelope: RequestEnvelope) -> None:
         config = self.pipeline.config
@@ -290,14 +292,13 @@ class Engine:
     def _predict(self, job: _Arrival) -> float:
         """When `job` would be answered, were it admitted now. Holds the lock."""
         now = self.clock()
-        preparing: list[_Job | _Arrival] = [j for j in self._waiting if j.ready_at is None]
-        preparing.append(job)
-        expected = iter(
-            ready_times(now, [j.started for j in preparing], self.config.preprocess_threads, self.times.prepare())
-        )
-        ready = {id(j): next(expected) for j in preparing}
+        preparing = [j for j in self._waiting if j.ready_at is None]
+        # the arrival is last in line for a preparation thread (started None: not begun)
+        started = [*(j.started for j in preparing), None]
+        *expected, arrival_ready = ready_times(now, started, self.config.preprocess_threads, self.times.prepare())
+        ready = {id(j): at for j, at in zip(preparing, expected, strict=True)}
         planned = [Planned(j.ready_at if j.ready_at is not None else ready[id(j)], j.due) for j in self._waiting]
-        planned.append(Planned(ready[id(job)], job.due))
+        planned.append(Planned(arrival_ready, job.due))
         batch_s = self.times.table(self.config.max_batch)
         free = self._worker_free
         if self._running and free < now:  # the running batch overran its plan: it is slow, not over

@@ -107,13 +107,12 @@ def declares_too_much(request: Request, limit: int) -> bool:
 
 
 async def read_body(request: Request, limit: int, pause_s: float) -> bytes:
-    """The body; BodyTooLarge past `limit` (checked before and while reading), BodyStalled when no
-    part of it arrives for `pause_s` (a client that declared more than it sends).
+    """The body; BodyTooLarge once more than `limit` arrived (the route refuses a declared length
+    over it first), BodyStalled when no part of it arrives for `pause_s` (a client that declared
+    more than it sends).
 
     One watchdog timer per request, not a timeout per part: a 4.4 MB body arrives in dozens.
     """
-    if declares_too_much(request, limit):
-        raise BodyTooLarge
     loop = asyncio.get_running_loop()
     reader = asyncio.current_task()
     assert reader is not None
@@ -201,7 +200,7 @@ def create_app(
             return refused
         try:
             body = await read_body(request, service.max_payload_bytes, body_pause_s)
-        except BodyTooLarge:  # refused without buffering the rest
+        except BodyTooLarge:  # a body longer than declared (or without a length): refused without buffering the rest
             return _response(service.too_large("http"), close=True)
         except BodyStalled as stalled:
             message = (

@@ -126,13 +126,16 @@ def test_a_budget_known_before_the_body_is_judged_as_submit_would_judge_it(pipel
     hurried = engine.refusal(1200, time.monotonic(), "h-1")  # behind the running batch: 2.0 s
     assert hurried is not None and hurried.code is ErrorCode.OVERLOADED and "deadline_ms" in hurried.message
     assert hurried.request_id == "h-1" and hurried.retry_after_ms and hurried.retry_after_ms >= 1
+    submitted = refusal(lambda: engine.submit(envelope(2, deadline_ms=1200), time.monotonic()))
+    assert submitted.code is ErrorCode.OVERLOADED and "deadline_ms (1200 ms)" in submitted.message
+    assert "deadline_ms (1200 ms)" in hurried.message, "the same budget, judged the same way"
     no_deadline = engine.refusal(None, time.monotonic(), "h-2")  # the 1.5 s --max-wait-ms is its budget
     assert no_deadline is not None and "--max-wait-ms" in no_deadline.message
     assert engine.refusal(10_000, time.monotonic(), "h-3") is None, "a patient budget fits behind the batch"
     assert engine.pending == 1, "judging admits nothing"
     pipeline.run_gate.open()
     assert isinstance(first.result(10), EngineResult)
-    assert engine.metrics.refusals.labels("predicted_wait")._value.get() == 3
+    assert engine.metrics.refusals.labels("predicted_wait")._value.get() == 4
 
 
 def test_an_idle_engine_admits_despite_stale_estimates_and_relearns_them(pipeline, engines):

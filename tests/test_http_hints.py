@@ -103,7 +103,8 @@ def test_a_client_that_expects_100_continue_gets_the_refusal_instead(golden_serv
     such a client never sends the body of a refused request."""
     raw = RawHttp(golden_server.url)
     try:
-        raw.send(infer_head({"expect": "100-continue", REQUEST_ID_HEADER: "early-2", DEADLINE_HEADER: "0.001"}))
+        hints = {REQUEST_ID_HEADER: "early-2", DEADLINE_HEADER: str(IMPOSSIBLE_MS)}
+        raw.send(infer_head({"expect": "100-continue", **hints}))
         status, _, body = raw.response()
     finally:
         raw.close()
