@@ -17,6 +17,10 @@ x-replica: &replica
     - "/models/${RISE_MODEL:-policy_last.ckpt}"
     - "--zenoh-connect"
     - "tcp/router:7447"
+    # the container is the server's own cgroup: the model runs only when no request, refusal or
+    # health check wants a core (docs/protocol.md, "Admission")
+    - "--compute-priority"
+    - "idle"
   env_file:
     - path: ./rise-serve.env
       required: false

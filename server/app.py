@@ -123,7 +123,8 @@ class RiseServer:
                 "pass --ckpt for your own policy"
             )
         resolved = time.monotonic()
-        lower_this_thread(c.engine.compute_nice)  # the runtimes' worker pools start from this thread
+        # the runtimes' worker pools start from this thread, and inherit its priority
+        lower_this_thread(c.engine.compute_priority, c.engine.compute_nice)
         pipeline = create_pipeline(bundle, c.runtime)
         loaded = time.monotonic()
         engine = Engine(pipeline, c.engine, self.metrics, few_tokens=few_tokens_below(bundle.training))

@@ -13,6 +13,7 @@ from ..protocol.defaults import DEMO_MODEL_NAME, LOCAL_HTTP_ADDRESS, LOCAL_ZENOH
 from ..protocol.fields import MAX_IMAGE_SIDE
 from ..protocol.keys import default_prefix
 from ..protocol.options import option, section
+from .priority import COMPUTE_PRIORITIES, NICE
 
 TRANSPORTS = "transports"
 
@@ -44,9 +45,18 @@ class EngineConfig:
         flag="--queue",
     )
     preprocess_threads: int = option("threads that decode images and preprocess frames to point clouds", 1)
+    compute_priority: str = option(
+        "how the threads that decode, preprocess and run the model yield a busy CPU to the threads that "
+        "receive requests and answer refusals, health checks and metrics: 'nice' runs them --compute-nice "
+        "levels lower; 'idle' (Linux SCHED_IDLE) runs them only when no other thread of the server's cgroup "
+        "wants a core, and a waking I/O thread takes a core from them at once; use it where the server has "
+        "its cgroup to itself (a container, a systemd service), since other busy processes in its cgroup "
+        "would starve the model",
+        NICE,
+        choices=COMPUTE_PRIORITIES,
+    )
     compute_nice: int = option(
-        "nice value added to the threads that decode, preprocess and run the model (0-19), so that the "
-        "threads answering refusals, health checks and metrics get a busy CPU first; 0 = same priority",
+        "with --compute-priority nice: nice value added to the compute threads (0-19); 0 = same priority",
         5,
         metavar="N",
     )
@@ -54,6 +64,8 @@ class EngineConfig:
     def __post_init__(self) -> None:
         if self.max_batch < 1 or self.queue_size < 1 or self.preprocess_threads < 1:
             raise ValueError("max_batch, queue_size and preprocess_threads must be at least 1")
+        if self.compute_priority not in COMPUTE_PRIORITIES:
+            raise ValueError(f"compute_priority must be one of {', '.join(COMPUTE_PRIORITIES)}")
         if not 0 <= self.compute_nice <= 19:
             raise ValueError("compute_nice must be between 0 and 19")
         if not 0 <= self.max_delay_ms <= 10_000:

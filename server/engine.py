@@ -135,8 +135,9 @@ class Engine:
         self._stopping = False
         self._worker_free = 0.0  # when the running batch is planned to end
         self._running = 0  # size of the batch running now (0: none)
+        lowered = (config.compute_priority, config.compute_nice)
         self._prep = ThreadPoolExecutor(config.preprocess_threads, thread_name_prefix="rise-preprocess",
-                                        initializer=lower_this_thread, initargs=(config.compute_nice,))  # fmt: skip
+                                        initializer=lower_this_thread, initargs=lowered)  # fmt: skip
         self._worker = threading.Thread(target=self._run_batches, name="rise-inference", daemon=True)
 
     # ------------------------------------------------------------ lifecycle
@@ -351,7 +352,7 @@ class Engine:
 
     # ------------------------------------------------------------ batching
     def _run_batches(self) -> None:
-        lower_this_thread(self.config.compute_nice)
+        lower_this_thread(self.config.compute_priority, self.config.compute_nice)
         while True:
             batch, expired = self._next_batch()
             for job in expired:  # answered outside the lock: replies go out from future callbacks

@@ -250,7 +250,13 @@ def test_usage_error_exits_2(frames_dir, capsys):
 def test_unreachable_server_exits_2_and_says_what_to_check(frames_dir, capsys):
     url = f"http://127.0.0.1:{free_port()}"
     args = ["--frames", str(frames_dir), "--max-frames", "1", "--transport", "http", "--server", url, "--quiet"]
-    assert rise_load(args) == 2
+    interval = sys.getswitchinterval()
+    try:
+        assert rise_load(args) == 2
+        # a robot thread waits at most 1 ms for the GIL, not Python's 5, so the generator's waits stay out
+        assert sys.getswitchinterval() == pytest.approx(0.001)
+    finally:
+        sys.setswitchinterval(interval)
     err = capsys.readouterr().err
     assert url in err and "running" in err
 

@@ -19,6 +19,11 @@ from .samples import Sample
 from .sweep import SETTLE_TIMEOUT_S, run_one
 from .table import results_table, stages_table
 
+# A robot thread waiting for the GIL gets it within this, not Python's default 5 ms, so that the load
+# generator's own waits do not inflate the latencies it measures (refusal p99 at 4 C_sat ~3.5 ms lower,
+# docs/benchmarks.md "Compute threads as SCHED_IDLE").
+GIL_SWITCH_S = 0.001
+
 DESCRIPTION = """\
 Load-test a rise-serve server: N simulated robots each send recorded RGB-D frames at a fixed
 rate, and what an overloaded server is judged by is reported separately: goodput (ok replies
@@ -86,6 +91,7 @@ def main(argv: list[str] | None = None) -> int:
         objectives = build_config(Objectives, args)
     except ValueError as exc:
         parser.error(str(exc))  # exits with status 2 and the usage line
+    sys.setswitchinterval(GIL_SWITCH_S)
     for path in (args.report, args.plot):
         if path is not None and not path.parent.is_dir():
             return _fail(f"{path.parent} does not exist: create it, so the results of the run can be written")

@@ -58,6 +58,10 @@ spec:
             # Service's endpoints catch up, before the listener closes
             - "--drain-grace-s"
             - "5"
+            # the container is the server's own cgroup: the model runs only when no request,
+            # refusal or health check wants a core (docs/protocol.md, "Admission")
+            - "--compute-priority"
+            - "idle"
             - "--queue"
             - "64"
           env:
