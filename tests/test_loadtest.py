@@ -109,6 +109,24 @@ def test_open_loop_sends_on_schedule_while_no_reply_has_come(small_frame):
         assert s.sent >= s.intended and s.latency_ms >= s.service_ms
 
 
+def test_a_send_handed_over_before_its_time_waits_for_it_and_a_stop_meanwhile_cancels_it(small_frame):
+    # The run's clock stands still: every send is handed to its thread SEND_LEAD_S early (real
+    # time) and then waits for an intended time that never comes, until the run is stopped.
+    release = threading.Event()
+    release.set()
+    plan = RunPlan(robots=2, hz=50, duration_s=1.0, timeout_s=5)
+    transports = [BlockingTransport(release, chunk_reply()) for _ in range(2)]
+    run = LoadRun(plan, [PayloadTemplate(small_frame)], transports, clock=lambda: 100.0)
+    run.start()
+    deadline = time.monotonic() + 30  # a sanity bound, not a timing requirement
+    while run.snapshot().sent < 2 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert run.snapshot().sent >= 2, "sends are handed over before they are due"
+    run.stop()
+    assert run.wait() == [] and sum(t.calls for t in transports) == 0, "nothing left before its time"
+    assert run.snapshot().sent == 0 and run.snapshot().in_flight == 0, "and the cancelled sends are not counted"
+
+
 class ScriptedTransport:
     """Answers with the given bodies in turn."""
 

@@ -12,6 +12,7 @@ import pytest
 from engine_fakes import FakePipeline, envelope, make_engine
 
 from rise_serve.export.runtime_options import RuntimeOptions
+from rise_serve.server import priority
 from rise_serve.server.config import EngineConfig
 from rise_serve.server.priority import IDLE, NICE, lower_this_thread
 
@@ -79,6 +80,27 @@ def test_idle_makes_one_thread_sched_idle_and_the_threads_it_starts_but_no_other
     assert before == os.SCHED_OTHER
     assert seen == {"after": os.SCHED_IDLE, "child": os.SCHED_IDLE, "again": os.SCHED_IDLE}
     assert _policy(threading.get_native_id()) == os.SCHED_OTHER, "the calling thread only"
+
+
+def test_where_sched_idle_is_refused_the_thread_is_niced_instead_and_a_warning_says_so(monkeypatch, caplog):
+    def refused(*_args: object) -> None:
+        raise PermissionError(1, "Operation not permitted")  # as under a seccomp profile that answers EPERM
+
+    monkeypatch.setattr(os, "sched_setscheduler", refused)
+    priority._warn_idle_refused.cache_clear()  # warned once per process: this test must see it
+    seen: dict[str, tuple[int, int]] = {}
+
+    def compute() -> None:
+        seen["before"] = _here()
+        lower_this_thread(IDLE, 4)
+        seen["after"] = _here()
+
+    with caplog.at_level("WARNING", logger="rise_serve.server.priority"):
+        thread = threading.Thread(target=compute)
+        thread.start()
+        thread.join()
+    assert seen["after"] == (os.SCHED_OTHER, min(19, seen["before"][1] + 4))
+    assert "SCHED_IDLE is not allowed" in caplog.text
 
 
 class _RecordingPipeline(FakePipeline):

@@ -1,10 +1,13 @@
 """Run one robot count: send on the open-loop schedules, record a Sample per request.
 
-One dispatcher thread walks every robot's schedule in time order and, at each intended
-time, hands the send to a thread pool, so a robot's next request goes out on time even while
-earlier ones wait for the server (open loop). The pool is sized for every request that can be
-outstanding until --timeout; if it is ever exhausted a send leaves late, which the latency
-(measured from the intended time) and the send-lag statistics both show.
+One dispatcher thread walks every robot's schedule in time order and, SEND_LEAD_S before each
+intended time, hands the send to a thread pool, so a robot's next request goes out on time even
+while earlier ones wait for the server (open loop). The pool thread assembles the payload and
+waits for the intended time itself: on a busy machine the hand-over between two threads is
+what made sends late, and it now happens before the send's time, not after it. The pool is
+sized for every request that can be outstanding until --timeout; if it is ever exhausted a
+send leaves late, which the latency (measured from the intended time) and the send-lag
+statistics both show.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ from .stats import percentile
 
 MAX_THREADS = 512
 START_LEAD_S = 0.05  # the first request may be due at once; leave time to start the threads
+SEND_LEAD_S = 0.02  # a send reaches its pool thread this long before its intended time
 
 
 @dataclass(frozen=True)
@@ -151,7 +155,7 @@ class LoadRun:
     # ------------------------------------------------------------ threads
     def _dispatch(self) -> None:
         for due in merged(self.schedules, self.plan.total_s):
-            delay = self._start + due.time - self.clock()
+            delay = self._start + due.time - SEND_LEAD_S - self.clock()
             if (delay > 0 and self._stop.wait(delay)) or self._stop.is_set():
                 return
             with self._lock:
@@ -164,6 +168,12 @@ class LoadRun:
         request_id, robot_id = f"{self.run_id}-r{robot}-{due.seq}", f"load-robot-{robot:03d}"
         payload = template.payload(request_id, robot_id)
         hints = RequestHints(request_id, robot_id, template.deadline_ms)
+        while (early := self._start + due.time - self.clock()) > 0 and not self._stop.wait(early):
+            pass
+        if self._stop.is_set():  # stopped while this send waited for its time: it never left
+            with self._lock:
+                self._sent -= 1
+            return
         sent = self.clock() - self._start
         timings, server_ms, retry_after_ms = None, None, None
         try:
