@@ -2,6 +2,7 @@
 and health endpoints while saturated. One server, one run, numbers against their own baselines.
 
     python bench/overload.py [--transports zenoh http] [--seconds 20] [--out out/overload]
+                             [--serve-args "--compute-priority idle"]   # as deploy/ runs rise-serve
 
 Per transport:
 1. batch-1 service time S1: lone requests one after the other (median round trip).
