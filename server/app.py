@@ -29,7 +29,7 @@ from .config import ServeConfig
 from .frontends import FrontEnd, close_frontends
 from .metadata import build_metadata
 from .metrics import ServerMetrics
-from .priority import lower_this_thread
+from .priority import describe_this_thread, lower_this_thread
 from .robot_log import RobotLog
 from .service import InferenceService
 
@@ -125,6 +125,7 @@ class RiseServer:
         resolved = time.monotonic()
         # the runtimes' worker pools start from this thread, and inherit its priority
         lower_this_thread(c.engine.compute_priority, c.engine.compute_nice)
+        log.info("compute threads run at %s (--compute-priority %s)", describe_this_thread(), c.engine.compute_priority)
         pipeline = create_pipeline(bundle, c.runtime)
         loaded = time.monotonic()
         engine = Engine(pipeline, c.engine, self.metrics, few_tokens=few_tokens_below(bundle.training))

@@ -48,6 +48,16 @@ def lower_this_thread(policy: str, niceness: int) -> None:
     _lower_nice(thread, niceness)
 
 
+def describe_this_thread() -> str:
+    """How the calling thread is scheduled, for the start-up log: "SCHED_IDLE" or "nice N"."""
+    if not sys.platform.startswith("linux"):
+        return "the platform's default priority"
+    thread = threading.get_native_id()
+    if os.sched_getscheduler(thread) == os.SCHED_IDLE:
+        return "SCHED_IDLE"
+    return f"nice {os.getpriority(os.PRIO_PROCESS, thread)}"
+
+
 def _lower_nice(thread: int, niceness: int) -> None:
     if niceness <= 0:
         return

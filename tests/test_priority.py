@@ -14,7 +14,7 @@ from engine_fakes import FakePipeline, envelope, make_engine
 from rise_serve.export.runtime_options import RuntimeOptions
 from rise_serve.server import priority
 from rise_serve.server.config import EngineConfig
-from rise_serve.server.priority import IDLE, NICE, lower_this_thread
+from rise_serve.server.priority import IDLE, NICE, describe_this_thread, lower_this_thread
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread nice values are Linux's")
 
@@ -59,7 +59,7 @@ def test_lowering_one_thread_leaves_the_others_and_is_inherited_by_the_threads_i
 
 
 def test_idle_makes_one_thread_sched_idle_and_the_threads_it_starts_but_no_other():
-    seen: dict[str, int] = {}
+    seen: dict[str, int | str] = {}
     before = _policy(threading.get_native_id())
 
     def child() -> None:
@@ -68,6 +68,7 @@ def test_idle_makes_one_thread_sched_idle_and_the_threads_it_starts_but_no_other
     def compute() -> None:
         lower_this_thread(IDLE, 5)
         seen["after"] = _policy(threading.get_native_id())
+        seen["described"] = describe_this_thread()
         started = threading.Thread(target=child)
         started.start()
         started.join()
@@ -78,7 +79,8 @@ def test_idle_makes_one_thread_sched_idle_and_the_threads_it_starts_but_no_other
     thread.start()
     thread.join()
     assert before == os.SCHED_OTHER
-    assert seen == {"after": os.SCHED_IDLE, "child": os.SCHED_IDLE, "again": os.SCHED_IDLE}
+    assert seen == {"after": os.SCHED_IDLE, "child": os.SCHED_IDLE, "again": os.SCHED_IDLE, "described": "SCHED_IDLE"}
+    assert describe_this_thread() == f"nice {_nice(threading.get_native_id())}", "what the start-up log says"
     assert _policy(threading.get_native_id()) == os.SCHED_OTHER, "the calling thread only"
 
 
