@@ -253,22 +253,22 @@ class Engine:
             )
         check_projection(envelope.width, envelope.height, envelope.intrinsics, self.pipeline.processing)
 
-    def _admit(self, job: _Arrival) -> float:
-        """When `job` would be answered; ProtocolError(overloaded) unless by its due time. Holds the lock."""
+    def _admit(self, arrival: _Arrival) -> float:
+        """When `arrival` would be answered; ProtocolError(overloaded) unless by its due time. Holds the lock."""
         if self._state is not State.READY:
             reason = "starting: the model is loading" if self._state is State.STARTING else "shutting down"
-            self._refuse(job, self._state.value, f"the server is {reason}; retry shortly or elsewhere",
+            self._refuse(arrival, self._state.value, f"the server is {reason}; retry shortly or elsewhere",
                          STARTING_RETRY_MS)  # fmt: skip
         if self._pending >= self.config.queue_size:
             retry = self._worker_free - self.clock()
             self._refuse(
-                job,
+                arrival,
                 "queue_full",
                 f"{self._pending} requests are admitted (limit {self.config.queue_size}); retry later or add replicas",
                 retry_after_ms(retry),
             )
-        predicted = self._predict(job)
-        wait, budget = predicted - job.received, job.due - job.received
+        predicted = self._predict(arrival)
+        wait, budget = predicted - arrival.received, arrival.due - arrival.received
         if wait * (1 + WAIT_HEADROOM) <= budget:
             return predicted
         if self._pending == 0 and self.times.fastest_answer() <= budget:
@@ -277,21 +277,21 @@ class Engine:
             # re-measured, so that the server refused everything for good.
             self.metrics.idle_admissions.inc()
             return predicted
-        whose = "its deadline_ms" if job.has_deadline else "the server's --max-wait-ms"
+        whose = "its deadline_ms" if arrival.has_deadline else "the server's --max-wait-ms"
         self._refuse(
-            job,
+            arrival,
             "predicted_wait",
             f"the server would answer in about {wait * 1e3:.0f} ms, too close to or past {whose} "
             f"({budget * 1e3:.0f} ms); retry after the hinted delay or send to another replica",
             retry_after_ms(wait - budget / (1 + WAIT_HEADROOM)),  # when the queue will have drained enough
         )
 
-    def _refuse(self, job: _Arrival, reason: str, message: str, retry_after_ms: int) -> NoReturn:
+    def _refuse(self, arrival: _Arrival, reason: str, message: str, retry_after_ms: int) -> NoReturn:
         self.metrics.refusals.labels(reason).inc()
-        raise ProtocolError(ErrorCode.OVERLOADED, message, job.request_id, retry_after_ms)
+        raise ProtocolError(ErrorCode.OVERLOADED, message, arrival.request_id, retry_after_ms)
 
-    def _predict(self, job: _Arrival) -> float:
-        """When `job` would be answered, were it admitted now. Holds the lock."""
+    def _predict(self, arrival: _Arrival) -> float:
+        """When `arrival` would be answered, were it admitted now. Holds the lock."""
         now = self.clock()
         preparing = [j for j in self._waiting if j.ready_at is None]
         # the arrival is last in line for a preparation thread (started None: not begun)
@@ -299,7 +299,7 @@ class Engine:
         *expected, arrival_ready = ready_times(now, started, self.config.preprocess_threads, self.times.prepare())
         ready = {id(j): at for j, at in zip(preparing, expected, strict=True)}
         planned = [Planned(j.ready_at if j.ready_at is not None else ready[id(j)], j.due) for j in self._waiting]
-        planned.append(Planned(arrival_ready, job.due))
+        planned.append(Planned(arrival_ready, arrival.due))
         batch_s = self.times.table(self.config.max_batch)
         free = self._worker_free
         if self._running and free < now:  # the running batch overran its plan: it is slow, not over
