@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from typing import TYPE_CHECKING
 
 from ..wire import CONTENT_TYPE, DEADLINE_HEADER, NO_DEADLINE, REQUEST_ID_HEADER, ROBOT_ID_HEADER
@@ -34,8 +35,17 @@ class HttpTransport:
     ) -> bytes:
         import httpx
 
+        content: Iterator[bytes] | None = None
+        if payload is not None:
+            # httpx's response and its stream refer to each other, so a response, and the request
+            # body it keeps, lives until the next garbage collection: one 4.4 MB frame per request,
+            # and each next one faulted into fresh pages (1.2 ms of the robot's time per request,
+            # docs/benchmarks.md). A one-item iterator lets the body go once it is sent; the
+            # declared length keeps it one plainly framed body rather than a chunked one.
+            content = iter((payload,))
+            headers = {**(headers or {}), "content-length": str(len(payload))}
         try:
-            response = self._client.request(method, path, content=payload, headers=headers, timeout=timeout)
+            response = self._client.request(method, path, content=content, headers=headers, timeout=timeout)
         except httpx.HTTPError as exc:
             raise TransportError(f"{self.url}{path}: {type(exc).__name__}: {exc}") from exc
         if response.headers.get("content-type", "").split(";")[0] != CONTENT_TYPE:
