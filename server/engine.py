@@ -422,6 +422,7 @@ class Engine:
         end = self.clock()
         self.times.observe_batch(len(batch), end - start)
         t = out.times
+        model_ms = t.encoder + t.transformer + t.diffusion
         for job, chunk in zip(batch, out.chunks, strict=True):
             if end > job.due:
                 self.metrics.late_answers.inc()
@@ -437,6 +438,10 @@ class Engine:
                 encoder=t.encoder,
                 transformer=t.transformer,
                 diffusion=t.diffusion,
+                # The batch's own work around the model stages (noise, the pipeline's output
+                # conversion, these checks) and, for a later request of a batch, the earlier
+                # replies' encoding: server time, not the protocol's; the service adds its own.
+                encode=max(0.0, (self.clock() - start) * 1e3 - model_ms),
                 batch_size=len(batch),
             )
             voxels = len(_cloud(job))

@@ -217,7 +217,8 @@ class InferenceService:
             num_tokens=outcome.chunk.num_tokens,
         )
         fields = chunk_fields(chunk)  # the reply's payload; packing the small envelope below is not timed
-        timings = replace(outcome.timings, encode=(time.monotonic() - encode_start) * 1e3)
+        encoded_ms = (time.monotonic() - encode_start) * 1e3
+        timings = replace(outcome.timings, encode=outcome.timings.encode + encoded_ms)
         body = encode_reply(
             InferReply(
                 chunk=chunk,

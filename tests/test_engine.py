@@ -79,6 +79,30 @@ def test_a_lone_request_is_not_held_back_by_the_batch_window(pipeline, engines):
     assert pipeline.batches == [[1]]
 
 
+class _SlowAroundItsStages(FakePipeline):
+    """Reports 1 ms per model stage but spends at least OUTSIDE_S more in the run (output
+    conversion, bookkeeping): work that no model stage counts."""
+
+    OUTSIDE_S = 0.05
+
+    def run(self, clouds, noise):
+        out = super().run(clouds, noise)
+        time.sleep(self.OUTSIDE_S)
+        return replace(out, times=replace(out.times, encoder=1.0, transformer=1.0, diffusion=1.0))
+
+
+def test_the_batchs_work_outside_the_model_stages_is_counted_in_encode(engines):
+    """The stages add up to the server's time: what the run spends besides its model stages is
+    server work (reported in `encode`), not time a client would blame on the protocol."""
+    engines.append(engine := make_engine(_SlowAroundItsStages()))
+    start = time.monotonic()
+    timings = engine.submit(envelope(1), start).result(5).timings
+    elapsed_ms = (time.monotonic() - start) * 1e3
+    model_ms = timings.encoder + timings.transformer + timings.diffusion  # the 3 ms the run reported
+    assert timings.encode >= _SlowAroundItsStages.OUTSIDE_S * 1e3 - model_ms
+    assert timings.encode + model_ms <= elapsed_ms
+
+
 def test_the_window_waits_for_a_request_about_to_be_ready(pipeline, engines):
     engines.append(engine := make_engine(pipeline, max_delay_ms=10_000, preprocess_threads=2))
     pipeline.prepare_gate.close()
