@@ -440,7 +440,8 @@ class Engine:
                 diffusion=t.diffusion,
                 # The batch's own work around the model stages (noise, the pipeline's output
                 # conversion, these checks) and, for a later request of a batch, the earlier
-                # replies' encoding: server time, not the protocol's; the service adds its own.
+                # replies (encoded and handed to their transport first): server time, not the
+                # protocol's. The service adds the packing of this reply's actions.
                 encode=max(0.0, (self.clock() - start) * 1e3 - model_ms),
                 batch_size=len(batch),
             )
