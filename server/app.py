@@ -15,6 +15,7 @@ the front-ends close and the process exits. A second signal stops at once.
 
 from __future__ import annotations
 
+import gc
 import logging
 import signal
 import sys
@@ -136,6 +137,7 @@ class RiseServer:
         engine.warm_up([synthetic_scene(seed) for seed in range(min(2, c.engine.max_batch))])
         warmed = time.monotonic()
         self.service.attach(engine, build_metadata(bundle, c.model_name, untrained, c.max_payload_bytes))
+        frozen = _freeze_loaded_objects()
         with self._readiness:
             if self.stopping.is_set():
                 return
@@ -145,7 +147,7 @@ class RiseServer:
                 frontend.set_ready(True)
         log.info(
             "ready: model %s (%s), max batch %d; bundle and imports %.1f s, pipeline %.1f s, warm-up %.1f s "
-            "(batch 1: %.0f ms)",
+            "(batch 1: %.0f ms); %d loaded objects kept out of garbage collection",
             c.model_name,
             bundle.model_id[:12],
             c.engine.max_batch,
@@ -153,6 +155,7 @@ class RiseServer:
             loaded - resolved,
             warmed - loaded,
             engine.times.batch(1) * 1e3,
+            frozen,
         )
 
     def begin_drain(self) -> None:
@@ -206,6 +209,21 @@ class RiseServer:
 
     def _on_signal(self, *_: object) -> None:
         (self._hurry if self._stop.is_set() else self._stop).set()
+
+
+def _freeze_loaded_objects() -> int:
+    """Move every object alive now into the collector's permanent generation; returns how many.
+
+    What loading made (torch, onnxruntime, open3d, the model: ~240 k tracked objects) lives as
+    long as the server. A full collection walked all of it, stopping every thread while it did:
+    70-80 ms, twice a minute under load on the development machine (docs/benchmarks.md), which
+    is a refusal or a health check answered that much later. Frozen, it is never walked again;
+    objects freed by their reference count still go at once. Loading's cyclic garbage is
+    collected first, so that it is not kept for good.
+    """
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()
 
 
 def _import_pipeline() -> None:

@@ -108,7 +108,7 @@ def test_actions_equal_rise_infer(server, both, frames, golden_ckpt, tmp_path, t
     np.testing.assert_allclose(chunk.actions, np.load(out)["actions"], atol=1e-6, rtol=0)
     t = result.reply.timings
     assert t.preprocess > 0 and t.encoder > 0 and t.diffusion > 0 and t.batch_size >= 1
-    assert result.round_trip_ms >= t.encoder + t.transformer + t.diffusion
+    assert result.round_trip_ms >= t.queue_wait + t.compute_ms, "the stages fit inside the round trip"
     assert result.request_id in server.log(), "logs carry request ids"
 
 
@@ -139,6 +139,15 @@ def test_health_readiness_and_liveliness(server, golden_bundle):
     finally:
         session.close()
     assert len(alive) == 1 and alive[0].startswith(f"{PREFIX}/alive/")
+
+
+def test_what_loading_made_is_kept_out_of_garbage_collection(server):
+    """A full collection over torch's, onnxruntime's and the model's objects stopped every thread
+    for 70-80 ms under load; the server freezes them once it is warmed up (server/app.py)."""
+    ready = [line for line in server.log().splitlines() if "ready: model" in line]
+    assert len(ready) == 1, server.log()
+    frozen = int(ready[0].split("; ")[-1].split()[0])
+    assert frozen > 50_000, ready[0]  # torch alone tracks tens of thousands of objects once imported
 
 
 def test_under_a_token_only_health_and_counters_are_public(server, golden_bundle):
