@@ -13,7 +13,7 @@ from ..protocol.defaults import DEMO_MODEL_NAME, LOCAL_HTTP_ADDRESS, LOCAL_ZENOH
 from ..protocol.fields import MAX_IMAGE_SIDE
 from ..protocol.keys import default_prefix
 from ..protocol.options import option, section
-from .priority import COMPUTE_PRIORITIES, NICE
+from .priority import COMPUTE_PRIORITIES, NICE, check_compute_priority
 
 TRANSPORTS = "transports"
 
@@ -64,8 +64,7 @@ class EngineConfig:
     def __post_init__(self) -> None:
         if self.max_batch < 1 or self.queue_size < 1 or self.preprocess_threads < 1:
             raise ValueError("max_batch, queue_size and preprocess_threads must be at least 1")
-        if self.compute_priority not in COMPUTE_PRIORITIES:
-            raise ValueError(f"compute_priority must be one of {', '.join(COMPUTE_PRIORITIES)}")
+        check_compute_priority(self.compute_priority)
         if not 0 <= self.compute_nice <= 19:
             raise ValueError("compute_nice must be between 0 and 19")
         if not 0 <= self.max_delay_ms <= 10_000:

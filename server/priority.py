@@ -28,17 +28,24 @@ NICE, IDLE = "nice", "idle"
 COMPUTE_PRIORITIES = (NICE, IDLE)
 
 
+def check_compute_priority(policy: str) -> None:
+    """ValueError unless `policy` is one of COMPUTE_PRIORITIES (the config and the call share it)."""
+    if policy not in COMPUTE_PRIORITIES:
+        raise ValueError(
+            f"unknown compute priority {policy!r}: compute_priority must be one of {', '.join(COMPUTE_PRIORITIES)}"
+        )
+
+
 def lower_this_thread(policy: str, niceness: int) -> None:
     """Run the calling thread below the process's main thread, by `policy` (COMPUTE_PRIORITIES);
     `niceness` (0..19) is the `nice` strategy's step. Nothing elsewhere than Linux. Idempotent: a
     thread that inherited the lower priority keeps it, not twice lowered."""
-    if policy not in COMPUTE_PRIORITIES:
-        raise ValueError(f"unknown compute priority {policy!r}: one of {', '.join(COMPUTE_PRIORITIES)}")
+    check_compute_priority(policy)
     if not sys.platform.startswith("linux"):
         return
     thread = threading.get_native_id()
     if policy == IDLE:
-        if os.sched_getscheduler(thread) == os.SCHED_IDLE:
+        if _is_idle(thread):
             return
         try:
             os.sched_setscheduler(thread, os.SCHED_IDLE, os.sched_param(0))
@@ -53,9 +60,11 @@ def describe_this_thread() -> str:
     if not sys.platform.startswith("linux"):
         return "the platform's default priority"
     thread = threading.get_native_id()
-    if os.sched_getscheduler(thread) == os.SCHED_IDLE:
-        return "SCHED_IDLE"
-    return f"nice {os.getpriority(os.PRIO_PROCESS, thread)}"
+    return "SCHED_IDLE" if _is_idle(thread) else f"nice {os.getpriority(os.PRIO_PROCESS, thread)}"
+
+
+def _is_idle(thread: int) -> bool:
+    return os.sched_getscheduler(thread) == os.SCHED_IDLE
 
 
 def _lower_nice(thread: int, niceness: int) -> None:

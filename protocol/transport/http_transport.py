@@ -39,7 +39,7 @@ class HttpTransport:
         if payload is not None:
             # httpx's response and its stream refer to each other, so a response, and the request
             # body it keeps, lives until the next garbage collection: one 4.4 MB frame per request,
-            # and each next one faulted into fresh pages (1.2 ms of the robot's time per request,
+            # and each next one faulted into fresh pages (553 page faults per request against 48,
             # docs/benchmarks.md). A one-item iterator lets the body go once it is sent; the
             # declared length keeps it one plainly framed body rather than a chunked one.
             content = iter((payload,))
