@@ -216,7 +216,7 @@ def _freeze_loaded_objects() -> int:
 
     What loading made (torch, onnxruntime, open3d, the model: ~240 k tracked objects) lives as
     long as the server. A full collection walked all of it, stopping every thread while it did:
-    70-80 ms, twice a minute under load on the development machine (docs/benchmarks.md), which
+    80-110 ms, twice a minute under load on the development machine (docs/benchmarks.md), which
     is a refusal or a health check answered that much later. Frozen, it is never walked again;
     objects freed by their reference count still go at once. Loading's cyclic garbage is
     collected first, so that it is not kept for good.

@@ -143,7 +143,7 @@ def test_health_readiness_and_liveliness(server, golden_bundle):
 
 def test_what_loading_made_is_kept_out_of_garbage_collection(server):
     """A full collection over torch's, onnxruntime's and the model's objects stopped every thread
-    for 70-80 ms under load; the server freezes them once it is warmed up (server/app.py)."""
+    for 80-110 ms under load; the server freezes them once it is warmed up (server/app.py)."""
     ready = [line for line in server.log().splitlines() if "ready: model" in line]
     assert len(ready) == 1, server.log()
     frozen = int(ready[0].split("; ")[-1].split()[0])
