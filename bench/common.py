@@ -102,14 +102,15 @@ def cpu_flags() -> str:
     return f"{model}, {os.cpu_count()} cpus: {' '.join(wanted)}"
 
 
-def end_to_end(pipeline, frames: list, noise) -> dict[str, float]:
-    """One batch, RGB-D in -> chunks out: ms per stage and in total (preprocessing timed here)."""
+def end_to_end(pipeline, frames: list, noise, exclusive: bool = False) -> dict[str, float]:
+    """One batch, RGB-D in -> chunks out: ms per stage and in total (preprocessing timed here).
+    exclusive: run it as rise-serve runs a batch that nothing else waits behind."""
     import time
 
     start = time.perf_counter()
     clouds = [pipeline.prepare(f) for f in frames]
     prep = (time.perf_counter() - start) * 1e3
-    t = pipeline.run(clouds, noise).times
+    t = pipeline.run(clouds, noise, exclusive=exclusive).times
     total = (time.perf_counter() - start) * 1e3
     return {
         "preprocess": prep,

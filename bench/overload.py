@@ -147,6 +147,12 @@ def main() -> int:
     p.add_argument("--out", type=Path, default=REPO / "out" / "overload")
     p.add_argument("--levels", nargs="+", choices=LEVELS, default=list(LEVELS), help="load levels to run")
     p.add_argument("--serve-args", default="", help="extra rise-serve options, e.g. '--threads 1'")
+    p.add_argument(
+        "--deadline-ms",
+        type=float,
+        help="every request's deadline_ms instead of BUDGET x S1: to compare two servers at the same promise "
+        "(a faster S1 otherwise tightens the deadline and with it C)",
+    )
     args = p.parse_args()
     args.frames = args.frames or default_frames()
     args.out.mkdir(parents=True, exist_ok=True)
@@ -160,7 +166,7 @@ def main() -> int:
     try:
         for transport in args.transports:
             s1 = batch1_ms(server, transport, frames)
-            deadline = BUDGET * s1
+            deadline = args.deadline_ms or BUDGET * s1
             saturated = capacity(server, transport, frames, SATURATION_DEADLINE_MS, args.seconds)
             c = capacity(server, transport, frames, deadline, args.seconds)
             print(f"{transport}: S1 {s1:.0f} ms, deadline_ms {deadline:.0f}, C_sat {saturated:.2f} frames/s, "

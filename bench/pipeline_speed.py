@@ -1,27 +1,28 @@
 """The exported bundle against the eager PyTorch pipeline, and every model stage against its floor.
 
-    python bench/pipeline_speed.py [--runs 9] [--threads 1 2] [--batch 8] [--system-malloc] [--no-as-filed] [--no-spin]
+    python bench/pipeline_speed.py [--runs 9] [--threads 1 2] [--batch 8] [--system-malloc] [--no-as-filed]
+                                   [--no-alone]
     python bench/pipeline_speed.py --processes 5 --runs 5        # table 1 only, in 5 processes: median share
 
-Everything is measured in one process, configurations interleaved run by run, medians
-reported, so the ratios are fair on a shared, noisy machine. Prints the CPU and four tables:
+Everything is measured in one process, configurations interleaved run by run (table 1's runs
+--pause-s apart), medians reported, so the ratios are fair on a shared, noisy machine. Prints the CPU and four tables:
 
 1. End to end at batch 1 (real 1280x720 frame 0, RGB-D in -> chunk out, exact preprocessing):
-   eager, eager-as-filed, bundle and bundle-spin at every thread count, per stage; the best
-   thread count of each and each bundle's total as a share of each eager one's. bundle-spin is
-   the bundle with --spin (ONNX Runtime's workers busy-wait while a model runs and stop when it
-   returns): the lone-request latency setting, off in rise-serve, whose spinning worker would
-   take a core from the next frame's preprocessing in a busy server (--no-spin skips it).
+   eager, eager-as-filed, bundle and bundle-alone at every thread count, per stage; the best
+   thread count of each and each bundle's total as a share of each eager one's. Both bundles run
+   a lone request as rise-serve does (an exclusive batch): `bundle` with its defaults (workers
+   sleep between operators), `bundle-alone` with --spin alone (the diffusion head's workers
+   busy-wait through an exclusive batch; --no-alone skips it).
    `eager` is today's eager model, which shares the bundle's preprocessing and encoder;
    `eager-as-filed` is the eager pipeline issue 10 measured at the official pipeline's speed
    (open3d preprocessing, every sparse convolution a dense gather), the stand-in for the
    official eval script.
 2. Floors: each model stage's arithmetic, the sgemm rate this machine reaches on exactly those
-   products, the floor that gives and the bundle's measured / floor (floors.py says what is
-   counted). The products run alone interleaved with the stages, so both see the same load.
+   products, the floor that gives and the bundle's measured / floor (as it runs a lone request;
+   floors.py says what is counted). The products run alone interleaved with the stages, so both see the same load.
 3. Batching: bundle frames/s at batch 1 and --batch, for the model stages (what a server batch
-   runs; preprocessing happens per request as frames arrive) and end to end, against the
-   ceiling that the same products give sgemm (also interleaved).
+   runs, here as batches that others wait behind; preprocessing happens per request as frames
+   arrive) and end to end, against the ceiling that the same products give sgemm (also interleaved).
 4. Bundle load time and peak memory (one subprocess per engine).
 
 The process keeps freed memory mapped, as rise-serve does (`model/allocator.py`); run it again
@@ -56,9 +57,9 @@ from rise_serve.protocol.recordings.reader import RecordedFrames
 
 WORK = Path("/tmp/rise-bench")
 AS_FILED = "eager-as-filed"  # open3d preprocessing + dense-gather encoder: the issue's eager pipeline
-SPIN = "bundle-spin"  # --spin: ONNX Runtime's workers busy-wait while a model runs (off in rise-serve)
-KINDS = ("eager", AS_FILED, "bundle", SPIN)
-BUNDLES = ("bundle", SPIN)
+ALONE = "bundle-alone"  # --spin alone: the diffusion head spins through an exclusive batch
+KINDS = ("eager", AS_FILED, "bundle", ALONE)
+BUNDLES = ("bundle", ALONE)
 STAGES = ("preprocess", "encoder", "transformer", "diffusion")
 TARGETS = {"encoder": 3.0, "transformer": 2.0, "diffusion": 1.5}
 
@@ -68,17 +69,18 @@ class Engine:
     name: str
     pipeline: Pipeline
     threads: int
+    exclusive: bool = False  # run as a batch that nothing else waits behind (a lone request)
 
-    def end_to_end(self, frames: list, noise: np.ndarray) -> dict[str, float]:
-        """RGB-D in, chunks out: ms per stage and in total."""
+    def end_to_end(self, frames: list, noise: np.ndarray, exclusive: bool | None = None) -> dict[str, float]:
+        """RGB-D in, chunks out: ms per stage and in total; exclusive: None = the engine's."""
         torch.set_num_threads(self.threads)  # process-wide: set before every run of this engine
-        return end_to_end(self.pipeline, frames, noise)
+        return end_to_end(self.pipeline, frames, noise, self.exclusive if exclusive is None else exclusive)
 
-    def model(self, clouds: list, noise: np.ndarray) -> dict[str, float]:
-        """The model stages alone on prepared clouds (what a server batch runs)."""
+    def model(self, clouds: list, noise: np.ndarray, exclusive: bool | None = None) -> dict[str, float]:
+        """The model stages alone on prepared clouds (what a server batch runs); exclusive: None = the engine's."""
         torch.set_num_threads(self.threads)
         start = time.perf_counter()
-        t = self.pipeline.run(clouds, noise).times
+        t = self.pipeline.run(clouds, noise, exclusive=self.exclusive if exclusive is None else exclusive).times
         total = (time.perf_counter() - start) * 1e3
         return {"encoder": t.encoder, "transformer": t.transformer, "diffusion": t.diffusion, "total": total}
 
@@ -87,10 +89,14 @@ def medians(rows: list[dict[str, float]]) -> dict[str, float]:
     return {k: median([r[k] for r in rows]) for k in rows[0]}
 
 
-def interleaved(engines: list[Engine], runs: int, frames, noise) -> dict[str, dict[str, float]]:
+def interleaved(engines: list[Engine], runs: int, frames, noise, pause_s: float) -> dict[str, dict[str, float]]:
     rows: dict[str, list] = {e.name: [] for e in engines}
     for run in range(runs + 1):
         for e in engines:
+            # Without a pause the engine after another one starts beside that one's winding-down
+            # threads (torch's OpenMP workers spin a while after their last parallel region) and
+            # its preprocessing pays ~2-3 ms for it; a lone request in a server starts from quiet.
+            time.sleep(pause_s)
             row = e.end_to_end(frames, noise)
             if run:  # the first round warms up
                 rows[e.name].append(row)
@@ -98,18 +104,18 @@ def interleaved(engines: list[Engine], runs: int, frames, noise) -> dict[str, di
 
 
 def end_to_end_table(
-    engines: list[Engine], runs: int, frames, noise
+    engines: list[Engine], runs: int, frames, noise, pause_s: float
 ) -> tuple[dict[str, Engine], dict[str, float], dict[str, dict[str, float]]]:
     """Table 1; returns the best engine of each kind, the bundle's share (%) of each eager one and
     the best engines' stage medians (ms, with "total" and "threads")."""
-    stats = interleaved(engines, runs, frames[:1], noise[:1])
+    stats = interleaved(engines, runs, frames[:1], noise[:1], pause_s)
     best = {}
     for kind in KINDS:
         candidates = [e for e in engines if e.name.rsplit("-", 1)[0] == kind]
         if candidates:
             best[kind] = min(candidates, key=lambda e: stats[e.name]["total"])
     bases = [kind for kind in ("eager", AS_FILED) if kind in best]
-    print(f"\n### 1. End to end, batch 1, frame 0: median ms over {runs} interleaved runs\n")
+    print(f"\n### 1. End to end, batch 1, frame 0: median ms over {runs} interleaved runs, {pause_s} s apart\n")
     shares = " | ".join(f"share of {kind} (best)" for kind in bases)
     print("| engine | threads | " + " | ".join(STAGES) + f" | total | {shares} |")
     print("|---|---|" + "---|" * (len(STAGES) + 1 + len(bases)))
@@ -139,7 +145,7 @@ def across_processes(args: argparse.Namespace) -> None:
     child = [sys.executable, __file__, "--end-to-end-only", "--runs", str(args.runs), "--threads"]
     child += [str(t) for t in args.threads]
     child += (["--system-malloc"] if args.system_malloc else []) + (["--no-as-filed"] if args.no_as_filed else [])
-    child += ["--no-spin"] if args.no_spin else []
+    child += (["--no-alone"] if args.no_alone else []) + ["--pause-s", str(args.pause_s)]
     per_process: list[dict[str, float]] = []
     stages: list[dict[str, dict[str, float]]] = []
     for index in range(args.processes):
@@ -217,8 +223,8 @@ def batching_table(engine: Engine, policy, frames, noise, batch: int, runs: int)
     e2e: dict[int, list[float]] = {size: [] for size in sizes}
     for run in range(runs + 1):
         for size in sizes:
-            row = engine.model(clouds[:size], noise[:size])
-            full = engine.end_to_end(frames[:size], noise[:size])["total"]
+            row = engine.model(clouds[:size], noise[:size], exclusive=False)
+            full = engine.end_to_end(frames[:size], noise[:size], exclusive=False)["total"]
             for timer in timers[size].values():
                 timer.once(modes=("streamed",))
             if run:
@@ -279,9 +285,10 @@ def make_engines(kinds: list[str], ckpt: Path, bundle: Bundle, threads: list[int
                 pipeline = EagerPipeline(policy, ProcessingConfig(), frame_threads=t)
             elif kind == AS_FILED:
                 pipeline = EagerPipeline(as_filed(policy), ProcessingConfig(), preprocess="open3d")
-            else:
-                pipeline = OnnxPipeline(bundle, RuntimeOptions(threads=t, encoder_threads=t, spin=kind == SPIN))
-            engines.append(Engine(f"{kind}-{t}t", pipeline, t))
+            else:  # rise-serve's options at these thread counts
+                spin = "alone" if kind == ALONE else RuntimeOptions().spin
+                pipeline = OnnxPipeline(bundle, RuntimeOptions(threads=t, encoder_threads=t, spin=spin))
+            engines.append(Engine(f"{kind}-{t}t", pipeline, t, exclusive=not kind.startswith("eager")))
     return engines
 
 
@@ -300,7 +307,14 @@ def main() -> None:
     p.add_argument(
         "--no-as-filed", action="store_true", help=f"skip {AS_FILED} (open3d preprocessing, dense-gather encoder)"
     )
-    p.add_argument("--no-spin", action="store_true", help=f"skip {SPIN} (the bundle with --spin)")
+    p.add_argument("--no-alone", action="store_true", help=f"skip {ALONE} (the bundle with --spin alone)")
+    p.add_argument(
+        "--pause-s",
+        type=float,
+        default=0.3,
+        help="idle seconds before each end-to-end run in table 1, so that no engine starts beside the previous "
+        "one's winding-down threads (0: back to back, as before 2026-12-24)",
+    )
     p.add_argument(
         "--processes",
         type=int,
@@ -333,12 +347,12 @@ def main() -> None:
     OnnxPipeline(bundle, RuntimeOptions(threads=args.threads[-1], encoder_threads=args.threads[-1]))
     load_ms = (time.perf_counter() - start) * 1e3
 
-    kinds = [k for k in KINDS if not (args.no_as_filed and k == AS_FILED) and not (args.no_spin and k == SPIN)]
+    kinds = [k for k in KINDS if not (args.no_as_filed and k == AS_FILED) and not (args.no_alone and k == ALONE)]
     engines = make_engines(kinds, ckpt, bundle, args.threads)
     recorded = RecordedFrames(default_frames())
     frames = [recorded.frame(i) for i in recorded.indices[: args.batch]]
     noise = np.stack([noise_from_seed(i, 20, 10) for i in range(args.batch)])
-    best, shares, best_stages = end_to_end_table(engines, args.runs, frames, noise)
+    best, shares, best_stages = end_to_end_table(engines, args.runs, frames, noise, args.pause_s)
     if args.end_to_end_only:
         print(json.dumps({"shares": shares, "best": best_stages}))
         return

@@ -201,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
         start = time.perf_counter()
         cloud = pipeline.prepare(source)
         preprocess_ms = (time.perf_counter() - start) * 1e3
-        out = pipeline.run([cloud], noise[None])
+        out = pipeline.run([cloud], noise[None], exclusive=True)  # one frame at a time, nothing else waits
     except user_errors as exc:
         return _fail(exc)
     chunk = out.chunks[0]

@@ -26,7 +26,7 @@ from .runtime_options import RuntimeOptions
 log = logging.getLogger(__name__)
 
 
-def _session(path, options: RuntimeOptions):
+def _session(path, options: RuntimeOptions, spin: bool):
     import onnxruntime as ort
 
     so = ort.SessionOptions()
@@ -36,7 +36,7 @@ def _session(path, options: RuntimeOptions):
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     # Two sessions and torch's pool share the cores: a pool that kept spinning after its run would
     # steal them from the next stage, so a spinning pool stops when its run returns.
-    so.add_session_config_entry("session.intra_op.allow_spinning", "1" if options.spin else "0")
+    so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spin else "0")
     so.add_session_config_entry("session.force_spinning_stop", "1")
     # a restart loads the graph ONNX Runtime optimised the first time (the same graph, much faster)
     return ort_cache.session(Path(path), so, options.ort_providers(), cache_root() / "ort-optimised")
@@ -61,9 +61,18 @@ class OnnxPipeline:
         self.device = torch.device(self.options.device)
         torch.set_num_threads(self.options.resolved_encoder_threads())  # torch runs only the encoder here
         self.encoder = self._load_encoder()
-        self.transformer = _session(bundle.path(TRANSFORMER_FILE), self.options)
+        always = self.options.spin == "always"
+        self.transformer = _session(bundle.path(TRANSFORMER_FILE), self.options, spin=always)
         self.design = bundle.diffusion_design
-        self.diffusion = _session(bundle.path(DIFFUSION_FILES[self.design]), self.options)
+        diffusion_path = bundle.path(DIFFUSION_FILES[self.design])
+        self.diffusion = _session(diffusion_path, self.options, spin=always)
+        # Waking a sleeping worker for each of the sampler's ~7 500 operators costs a lone request
+        # ~7 ms on 2 cores; a spinning worker avoids that but takes the core that the next frame's
+        # preprocessing needs in a busy server. So a spinning twin (~120 MB) runs only the batches
+        # the engine calls exclusive; how the workers wait is all it changes, not the actions.
+        workers = self.options.resolved_threads() > 1  # one thread has no workers to wake
+        alone = self.options.spin == "alone" and self.options.device == "cpu" and workers
+        self.spinning_diffusion = _session(diffusion_path, self.options, spin=True) if alone else None
         self.schedule = DDIMSchedule.official(self.config.num_train_timesteps, self.config.num_inference_steps)
         self.preprocessor = make_preprocessor(
             self.options.preprocess, self.options.device, self.options.resolved_frame_threads()
@@ -84,7 +93,7 @@ class OnnxPipeline:
     def prepare(self, frame: RGBD | np.ndarray) -> Cloud:
         return prepare_checked(frame, self.processing, self.preprocessor)
 
-    def run(self, clouds: Sequence[Cloud], noise: np.ndarray) -> BatchOutput:
+    def run(self, clouds: Sequence[Cloud], noise: np.ndarray, exclusive: bool = False) -> BatchOutput:
         noise = check_noise(noise, len(clouds), self.config)
         watch = Stopwatch()
         with watch.stage("encoder"), torch.inference_mode():
@@ -99,15 +108,19 @@ class OnnxPipeline:
         with watch.stage("transformer"):
             readout = self.transformer.run(None, {"tokens": token_np, "pos": pos_np, "padding_mask": mask_np})[0]
         with watch.stage("diffusion"):
-            normalized = self._sample(readout, noise)
+            normalized = self._sample(self.diffusion_session(exclusive), readout, noise)
         return batch_output(normalized, tokens.num_tokens, self.processing, watch.ms)
 
-    def _sample(self, readout: np.ndarray, noise: np.ndarray) -> np.ndarray:
+    def diffusion_session(self, exclusive: bool):
+        """The session that runs the diffusion head: the spinning twin for an exclusive batch, if any."""
+        return self.spinning_diffusion if exclusive and self.spinning_diffusion is not None else self.diffusion
+
+    def _sample(self, session, readout: np.ndarray, noise: np.ndarray) -> np.ndarray:
         if self.design == "unrolled":
-            return self.diffusion.run(None, {"readout": readout, "noise": noise})[0]
+            return session.run(None, {"readout": readout, "noise": noise})[0]
         sample = torch.from_numpy(noise.copy())
         for index, t in enumerate(self.schedule.timesteps):
             feed = {"sample": sample.numpy(), "timestep": np.array([t], dtype=np.int64), "readout": readout}
-            eps = torch.from_numpy(self.diffusion.run(None, feed)[0])
+            eps = torch.from_numpy(session.run(None, feed)[0])
             sample = self.schedule.step(index, sample, eps)
         return sample.numpy()

@@ -10,6 +10,7 @@ from ..protocol.options import option
 
 DEVICES = ("cpu", "cuda")
 BACKENDS = ("auto", "onnx", "torch")
+SPIN_POLICIES = ("off", "alone", "always")
 _PROVIDERS = {
     "cpu": "CPUExecutionProvider",
     "cuda": "CUDAExecutionProvider",
@@ -45,11 +46,16 @@ class RuntimeOptions:
         0,
         metavar="N",
     )
-    spin: bool = option(
-        "let ONNX Runtime's worker threads busy-wait between operators while a model runs (they stop when "
-        "the run returns): a little lower latency for one request at a time, but the spinning worker takes "
-        "a core from whatever runs beside it, such as the next frame's preprocessing in a busy server",
-        False,
+    spin: str = option(
+        "when ONNX Runtime's worker threads busy-wait between operators instead of sleeping (they stop when "
+        "the run returns). off: never. alone: in the diffusion head of an exclusive batch (nothing waits "
+        "behind it and no request came during the run before it: a robot that waits for its answers), "
+        "through a second, spinning session of its graph (~120 MB more memory); a lone robot was answered "
+        "6-13 ms sooner on 2 cores, but overload runs answered 1-10 % fewer frames/s (docs/benchmarks.md). "
+        "always: in every run of both models, where the spinning worker takes a core from whatever runs "
+        "beside it, such as the next frame's preprocessing in a busy server",
+        "off",
+        choices=SPIN_POLICIES,
     )
     retain_memory: bool = option(
         "keep memory a request frees mapped for the next one (glibc malloc) instead of returning it to the "
@@ -68,6 +74,8 @@ class RuntimeOptions:
         unknown = [p for p in self.providers if p not in _PROVIDERS]
         if unknown:
             raise ValueError(f"unknown providers {unknown}; choose from {sorted(_PROVIDERS)}")
+        if self.spin not in SPIN_POLICIES:
+            raise ValueError(f"spin must be one of {SPIN_POLICIES}, got {self.spin!r}")
         if self.preprocess not in PREPROCESSORS:
             raise ValueError(f"unknown preprocess {self.preprocess!r}; choose from {sorted(PREPROCESSORS)}")
 

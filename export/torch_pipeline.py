@@ -90,7 +90,7 @@ class TorchPipeline:
         return [tokens.tokens[:, :used], tokens.pos[:, :used], tokens.padding_mask[:, :used]]
 
     @torch.inference_mode()
-    def run(self, clouds: Sequence[Cloud], noise: np.ndarray) -> BatchOutput:
+    def run(self, clouds: Sequence[Cloud], noise: np.ndarray, exclusive: bool = False) -> BatchOutput:
         noise = check_noise(noise, len(clouds), self.config)
         watch = Stopwatch()
         with watch.stage("encoder"):

@@ -59,7 +59,10 @@ class Pipeline(Protocol):
 
     def prepare(self, frame: RGBD | np.ndarray) -> Cloud: ...
 
-    def run(self, clouds: Sequence[Cloud], noise: np.ndarray) -> BatchOutput: ...
+    def run(self, clouds: Sequence[Cloud], noise: np.ndarray, exclusive: bool = False) -> BatchOutput:
+        """exclusive: no other request waits while this batch runs, so it may keep the CPU's
+        threads busy-waiting between operators (the result is the same either way)."""
+        ...
 
 
 def noise_from_seed(seed: int, horizon: int, action_dim: int) -> np.ndarray:
@@ -149,7 +152,7 @@ class EagerPipeline:
         return prepare_checked(frame, self.processing, self.preprocessor)
 
     @torch.inference_mode()
-    def run(self, clouds: Sequence[Cloud], noise: np.ndarray) -> BatchOutput:
+    def run(self, clouds: Sequence[Cloud], noise: np.ndarray, exclusive: bool = False) -> BatchOutput:
         noise = check_noise(noise, len(clouds), self.config)
         watch = Stopwatch()
         with watch.stage("encoder"):

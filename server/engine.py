@@ -135,6 +135,8 @@ class Engine:
         self._stopping = False
         self._worker_free = 0.0  # when the running batch is planned to end
         self._running = 0  # size of the batch running now (0: none)
+        self._arrivals = 0  # requests that reached admission so far, admitted or refused
+        self._last_run_undisturbed = True  # no request reached admission while the last batch ran
         lowered = (config.compute_priority, config.compute_nice)
         self._prep = ThreadPoolExecutor(config.preprocess_threads, thread_name_prefix="rise-preprocess",
                                         initializer=lower_this_thread, initargs=lowered)  # fmt: skip
@@ -151,11 +153,13 @@ class Engine:
         config = self.pipeline.config
         clouds = [self.pipeline.prepare(points) for points in frames]
         measured = [1] + ([2] if self.config.max_batch >= 2 and len(clouds) >= 2 else [])
-        # the first run pays for lazy setup (allocations, kernel selection): run it unmeasured
-        for batch, observe in [(1, False)] + [(b, True) for b in measured]:
+        # The first run of each way the pipeline runs a batch (exclusive or not) pays for lazy
+        # setup (allocations, kernel selection): run them unmeasured. Admission then learns from
+        # the shared kind, which is what the batches ahead of a waiting request are.
+        for batch, exclusive, observe in [(1, True, False), (1, False, False)] + [(b, False, True) for b in measured]:
             noise = np.stack([noise_from_seed(k, config.num_action, config.action_dim) for k in range(batch)])
             start = self.clock()
-            self.pipeline.run(clouds[:batch], noise)
+            self.pipeline.run(clouds[:batch], noise, exclusive=exclusive)
             if observe:
                 self.times.observe_batch(batch, self.clock() - start)
         with self._cond:
@@ -255,6 +259,7 @@ class Engine:
 
     def _admit(self, arrival: _Arrival) -> float:
         """When `arrival` would be answered; ProtocolError(overloaded) unless by its due time. Holds the lock."""
+        self._arrivals += 1
         if self._state is not State.READY:
             reason = "starting: the model is loading" if self._state is State.STARTING else "shutting down"
             self._refuse(arrival, self._state.value, f"the server is {reason}; retry shortly or elsewhere",
@@ -412,13 +417,24 @@ class Engine:
         start = self.clock()
         noise = np.stack([self._noise(job, config.num_action, config.action_dim) for job in batch])
         self.metrics.batch_size.observe(len(batch))
+        with self._cond:
+            # Exclusive: nothing else waits, and no request came while the last batch ran (the robots
+            # wait for their answers, or there is one), so none is likely to need a core while this
+            # one runs. Where requests come during runs, even refused ones, a spinning worker would
+            # slow their handling and the next frame's preprocessing, and the server's capacity.
+            exclusive = not self._waiting and self._last_run_undisturbed
+            arrivals = self._arrivals
+        if exclusive:
+            self.metrics.exclusive_batches.inc()
         try:
-            out = self.pipeline.run([_cloud(job) for job in batch], noise)
+            out = self.pipeline.run([_cloud(job) for job in batch], noise, exclusive=exclusive)
         except Exception:
             log.exception("batch of %d failed: %s", len(batch), [job.request_id for job in batch])
             for job in batch:
                 job.fail(ErrorCode.INTERNAL, _internal_message("inference", job))
             return
+        with self._cond:  # before the replies go out: a robot's next request comes after its answer
+            self._last_run_undisturbed = self._arrivals == arrivals
         end = self.clock()
         self.times.observe_batch(len(batch), end - start)
         t = out.times

@@ -25,6 +25,7 @@ class ServerMetrics:
     idle_admissions: Counter
     late_answers: Counter
     batch_size: Histogram
+    exclusive_batches: Counter
     ready: Gauge
     model_info: Gauge
     input_warnings: Counter
@@ -80,6 +81,12 @@ class ServerMetrics:
                 "rise_batch_size",
                 "Frames per inference batch",
                 buckets=tuple(range(1, max_batch + 1)),
+                registry=registry,
+            ),
+            exclusive_batches=Counter(
+                "rise_exclusive_batches",
+                "Batches that ran with nothing waiting behind them after a run no request came during: the ones "
+                "whose diffusion head busy-waits under --spin alone",
                 registry=registry,
             ),
             ready=Gauge("rise_ready", "1 once the model is loaded and warmed up", registry=registry),

@@ -59,6 +59,7 @@ class FakePipeline:
         self.run_gate = Gate()
         self.prepare_gate = Gate()
         self.batches: list[list[int]] = []  # the tag of each frame (envelope()), per batch
+        self.exclusive: list[bool] = []  # per batch: did the engine say nothing else waited behind it
         self.fail_run = False
         self.empty = False
 
@@ -69,8 +70,9 @@ class FakePipeline:
         tag = float(frame.depth_scale) if isinstance(frame, RGBD) else 0.0
         return Cloud(feats=np.full((1, 6), tag, np.float32), coords=np.zeros((1, 3), np.int32))
 
-    def run(self, clouds: Sequence[Cloud], noise: np.ndarray) -> BatchOutput:
+    def run(self, clouds: Sequence[Cloud], noise: np.ndarray, exclusive: bool = False) -> BatchOutput:
         self.run_gate.pass_()
+        self.exclusive.append(exclusive)
         self.batches.append([round(float(c.feats[0, 0]) * 1000) for c in clouds])
         if self.fail_run:
             raise RuntimeError("\x1b[1;31m[Open3D Error] /root/Open3D/cpp/open3d/x.cpp:1: boom\x1b[0;m")
@@ -109,4 +111,5 @@ def make_engine(pipeline: FakePipeline, warm: bool = True, **config) -> Engine:
     if warm:
         engine.warm_up([np.zeros((4, 6), np.float32)] * 2)
         pipeline.batches.clear()
+        pipeline.exclusive.clear()
     return engine

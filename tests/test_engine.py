@@ -85,8 +85,8 @@ class _SlowAroundItsStages(FakePipeline):
 
     OUTSIDE_S = 0.05
 
-    def run(self, clouds, noise):
-        out = super().run(clouds, noise)
+    def run(self, clouds, noise, exclusive=False):
+        out = super().run(clouds, noise, exclusive)
         time.sleep(self.OUTSIDE_S)
         return replace(out, times=replace(out.times, encoder=1.0, transformer=1.0, diffusion=1.0))
 
@@ -235,6 +235,42 @@ def test_waiting_requests_run_together_when_their_promises_allow(pipeline, engin
     assert first.result(10).timings.batch_size == 1
     assert [f.result(10).timings.batch_size for f in rest] == [4, 4, 4, 4]
     assert pipeline.batches == [[1], [2, 3, 4, 5]]
+
+
+def test_a_batch_runs_exclusive_only_with_nothing_behind_it_after_a_run_no_request_came_during(pipeline, engines):
+    """An exclusive batch may keep the CPU's threads busy-waiting (the pipeline's choice). Where requests
+    come while batches run, even ones refused, the cores are left to their handling instead."""
+    engines.append(engine := make_engine(pipeline, warm=False, max_batch=1))
+    engine.warm_up([np.zeros((4, 6), np.float32)] * 2)
+    assert pipeline.exclusive[:2] == [True, False], "warm-up pays the first run of both kinds"
+    assert pipeline.exclusive[2:] == [False], "admission learns batch 1's time from the shared kind"
+    pipeline.exclusive.clear()
+    pipeline.batches.clear()
+
+    def submit(tag: int) -> Future:
+        return engine.submit(envelope(tag), time.monotonic())
+
+    submit(1).result(5)
+    pipeline.run_gate.close()
+    second = submit(2)
+    running(pipeline)
+    behind = [submit(3), submit(4)]  # they come while 2 runs
+    pipeline.run_gate.open()
+    assert all(isinstance(f.result(10), EngineResult) for f in [second, *behind])
+    submit(5).result(5)
+    pipeline.run_gate.close()
+    sixth = submit(6)
+    running(pipeline)
+    assert engine.refusal(0.001, time.monotonic(), "req-refused") is not None  # comes while 6 runs
+    pipeline.run_gate.open()
+    assert isinstance(sixth.result(10), EngineResult)
+    submit(7).result(5)
+    submit(8).result(5)
+    assert pipeline.batches == [[1], [2], [3], [4], [5], [6], [7], [8]]
+    # 3 ran with 4 behind it; 7 after the run that a refused request came during; the others alone
+    # after runs that no request came during (4: none came while 3 ran)
+    assert pipeline.exclusive == [True, True, False, True, True, True, False, True]
+    assert engine.metrics.exclusive_batches._value.get() == 6  # rise_exclusive_batches_total
 
 
 def test_a_batch_does_not_grow_past_a_members_deadline(pipeline, engines):

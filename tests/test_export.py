@@ -18,6 +18,7 @@ from rise_serve.export.cache import cache_key, resolve_bundle
 from rise_serve.export.exporter import ExportSettings, export_bundle
 from rise_serve.export.publish import OutputInUse
 from rise_serve.export.runtime import OnnxPipeline
+from rise_serve.export.runtime_options import RuntimeOptions
 from rise_serve.model.config import ProcessingConfig
 from rise_serve.model.inference import EagerPipeline, noise_from_seed
 from rise_serve.protocol.recordings.reader import RecordedFrames
@@ -46,10 +47,50 @@ def test_manifest_describes_the_model(golden_bundle, golden_ckpt):
     assert len(m["parity"]["cases"]) >= 3
 
 
+def _spins(session) -> bool:
+    return session.get_session_options().get_session_config_entry("session.intra_op.allow_spinning") == "1"
+
+
 def test_worker_threads_do_not_spin_by_default(onnx_pipeline):
-    # a spinning pool keeps a core busy after its stage and slows the next one on shared cores
+    # a spinning pool keeps a core busy while the next frame's preprocessing needs it
     for session in (onnx_pipeline.transformer, onnx_pipeline.diffusion):
-        assert session.get_session_options().get_session_config_entry("session.intra_op.allow_spinning") == "0"
+        assert not _spins(session)
+    assert onnx_pipeline.spinning_diffusion is None
+
+
+def test_spin_alone_runs_an_exclusive_batch_on_a_spinning_twin(golden_bundle, frames_dir):
+    # A batch that others wait behind runs the sleeping sessions, an exclusive one the diffusion
+    # head's spinning twin: the same graph, so the same actions.
+    pipeline = OnnxPipeline(golden_bundle, RuntimeOptions(threads=2, spin="alone"))
+    assert pipeline.spinning_diffusion is not None and _spins(pipeline.spinning_diffusion)
+    assert not _spins(pipeline.transformer) and not _spins(pipeline.diffusion)
+    pipeline.diffusion = CountingSession(pipeline.diffusion)
+    pipeline.spinning_diffusion = CountingSession(pipeline.spinning_diffusion)
+    cloud = pipeline.prepare(RecordedFrames(frames_dir).frame(0))
+    noise = noise_from_seed(0, 20, 10)[None]
+    shared = pipeline.run([cloud], noise).chunks[0].actions_normalized
+    assert (pipeline.diffusion.calls, pipeline.spinning_diffusion.calls) == (1, 0)
+    alone = pipeline.run([cloud], noise, exclusive=True).chunks[0].actions_normalized
+    assert (pipeline.diffusion.calls, pipeline.spinning_diffusion.calls) == (1, 1)
+    np.testing.assert_array_equal(alone, shared)
+
+
+@pytest.mark.parametrize("options", [RuntimeOptions(threads=2), RuntimeOptions(threads=1, spin="alone")])
+def test_no_spinning_twin_where_nothing_would_spin(golden_bundle, options):
+    # --spin off (the default), or one thread (no workers to wake): an exclusive batch runs the one session
+    pipeline = OnnxPipeline(golden_bundle, options)
+    assert pipeline.spinning_diffusion is None and pipeline.diffusion_session(True) is pipeline.diffusion
+    assert not _spins(pipeline.diffusion)
+
+
+def test_spin_always_spins_both_models(golden_bundle):
+    pipeline = OnnxPipeline(golden_bundle, RuntimeOptions(threads=2, spin="always"))
+    assert _spins(pipeline.transformer) and _spins(pipeline.diffusion) and pipeline.spinning_diffusion is None
+
+
+def test_an_unknown_spin_policy_is_refused():
+    with pytest.raises(ValueError, match="spin must be one of"):
+        RuntimeOptions(spin="sometimes")
 
 
 def test_unrolled_graph_shares_weights(golden_bundle):

@@ -1,4 +1,4 @@
-"""--spin lets ONNX Runtime's workers busy-wait only while a model runs.
+"""--spin always lets ONNX Runtime's workers busy-wait only while a model runs.
 
 A pool left spinning after its run takes a core from the stage after it (preprocessing, the
 encoder, the other session) on a machine with few cores, so the sessions stop their workers
@@ -41,7 +41,7 @@ def _cpu_ticks(tid: int) -> int:
 
 def test_spinning_workers_stop_when_a_run_returns(golden_bundle):
     before = _threads()
-    pipeline = OnnxPipeline(golden_bundle, RuntimeOptions(threads=2, encoder_threads=1, spin=True))
+    pipeline = OnnxPipeline(golden_bundle, RuntimeOptions(threads=2, encoder_threads=1, spin="always"))
     workers = _threads() - before
     assert workers, "a 2-thread session starts a worker thread"
     session = pipeline.transformer

@@ -116,9 +116,9 @@ class _RecordingPipeline(FakePipeline):
         self.seen["prepare"] = _here()
         return super().prepare(frame)
 
-    def run(self, clouds, noise):
+    def run(self, clouds, noise, exclusive=False):
         self.seen["run"] = _here()
-        return super().run(clouds, noise)
+        return super().run(clouds, noise, exclusive)
 
 
 @pytest.mark.parametrize("priority", [IDLE, NICE])
