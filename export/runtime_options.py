@@ -51,7 +51,7 @@ class RuntimeOptions:
         "the run returns). off: never. alone: in the diffusion head of an exclusive batch (nothing waits "
         "behind it and no request came during the run before it: a robot that waits for its answers), "
         "through a second, spinning session of its graph (~120 MB more memory); a lone robot was answered "
-        "6-13 ms sooner on 2 cores, but overload runs answered 1-10 % fewer frames/s (docs/benchmarks.md). "
+        "6-13 ms sooner on 2 cores (suits a server for one robot; docs/benchmarks.md). "
         "always: in every run of both models, where the spinning worker takes a core from whatever runs "
         "beside it, such as the next frame's preprocessing in a busy server",
         "off",

@@ -49,6 +49,8 @@ def load_bundle_policy(bundle: Bundle) -> RISE:
 class TorchPipeline:
     """Bundle-backed pipeline implementing `rise_serve.model.inference.Pipeline` in PyTorch."""
 
+    exclusive_differs = False
+
     def __init__(self, bundle: Bundle, options: RuntimeOptions | None = None):
         self.options = options or RuntimeOptions()
         self.device = require_device(self.options.device)

@@ -56,6 +56,9 @@ class Pipeline(Protocol):
 
     config: RiseConfig
     processing: ProcessingConfig
+    # True when an exclusive run is faster than a shared one (it busy-waits), so that the engine
+    # learns its time apart from the shared runs that admission plans the batches ahead with
+    exclusive_differs: bool
 
     def prepare(self, frame: RGBD | np.ndarray) -> Cloud: ...
 
@@ -133,6 +136,8 @@ class Stopwatch:
 
 class EagerPipeline:
     """The RISE model in eager PyTorch; the reference the exported pipeline is checked against."""
+
+    exclusive_differs = False
 
     def __init__(
         self,

@@ -436,7 +436,9 @@ class Engine:
         with self._cond:  # before the replies go out: a robot's next request comes after its answer
             self._last_run_undisturbed = self._arrivals == arrivals
         end = self.clock()
-        self.times.observe_batch(len(batch), end - start)
+        # A faster exclusive run mixed into the shared estimate widens the deviation admission plans
+        # with (overload goodput fell 1-10 % with --spin alone until these were kept apart)
+        self.times.observe_batch(len(batch), end - start, exclusive=exclusive and self.pipeline.exclusive_differs)
         t = out.times
         model_ms = t.encoder + t.transformer + t.diffusion
         for job, chunk in zip(batch, out.chunks, strict=True):

@@ -46,13 +46,16 @@ class ServiceTimes:
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self._batch: dict[int, _Estimate] = {}
+        self._exclusive: dict[int, _Estimate] = {}  # runs the pipeline made faster (kept apart)
         self._prepare: _Estimate | None = None
 
-    def observe_batch(self, size: int, seconds: float) -> None:
+    def observe_batch(self, size: int, seconds: float, exclusive: bool = False) -> None:
+        """exclusive: a run faster than a shared one would be; it only counts for fastest_answer."""
         with self._lock:
-            known = self._batch.get(size)
+            table = self._exclusive if exclusive else self._batch
+            known = table.get(size)
             if known is None:
-                self._batch[size] = _Estimate(seconds)
+                table[size] = _Estimate(seconds)
             else:
                 known.add(seconds)
 
@@ -78,7 +81,8 @@ class ServiceTimes:
         shorter than this could not be met even by an idle server on its best day."""
         with self._lock:
             prepare = self._prepare.fastest if self._prepare is not None else 0.0
-            single = min((e.fastest for e in self._batch.values()), default=0.0)
+            runs = [*self._batch.values(), *self._exclusive.values()]
+            single = min((e.fastest for e in runs), default=0.0)
             return prepare + single
 
     def batch(self, size: int) -> float:

@@ -53,6 +53,8 @@ class Gate:
 class FakePipeline:
     """Implements the engine's Pipeline interface; records every batch it runs."""
 
+    exclusive_differs = False
+
     def __init__(self) -> None:
         self.config = RiseConfig()
         self.processing = ProcessingConfig()

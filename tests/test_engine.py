@@ -273,6 +273,19 @@ def test_a_batch_runs_exclusive_only_with_nothing_behind_it_after_a_run_no_reque
     assert engine.metrics.exclusive_batches._value.get() == 6  # rise_exclusive_batches_total
 
 
+@pytest.mark.parametrize("differs", [True, False])
+def test_an_exclusive_run_is_learnt_apart_only_where_the_pipeline_runs_it_faster(pipeline, engines, differs):
+    # mixed into the shared estimate, faster exclusive runs widen the deviation admission plans with;
+    # where they are ordinary runs they must still re-measure it (an idle server relearns stale times)
+    pipeline.exclusive_differs = differs
+    engines.append(engine := make_engine(pipeline))
+    engine.times = times(b1=0.5)
+    engine.submit(envelope(1), time.monotonic()).result(5)  # alone: an exclusive batch, instant here
+    assert pipeline.exclusive == [True]
+    assert (engine.times.batch(1) == 0.5) is differs
+    assert engine.times.fastest_answer() < 0.5
+
+
 def test_a_batch_does_not_grow_past_a_members_deadline(pipeline, engines):
     engines.append(engine := make_engine(pipeline, max_batch=8))
     engine.times = times(b1=0.5, b2=5.0)  # a second member would take the batch to 5 s

@@ -62,3 +62,17 @@ def test_estimates_plan_for_the_slow_runs():
     assert times.spread(1) == pytest.approx(DEVIATIONS * deviation)
     times.observe_prepare(0.1)
     assert times.prepare() == pytest.approx(0.1)
+
+
+def test_exclusive_runs_leave_the_plan_alone_but_count_as_the_fastest_answer():
+    # a run the pipeline made faster (busy-waiting workers) says nothing about the shared batches
+    # that admission plans the requests ahead with, but an idle server could answer that fast
+    times = ServiceTimes()
+    times.observe_batch(1, 1.0)
+    times.observe_batch(1, 2.0)
+    planned, spread = times.batch(1), times.spread(1)
+    times.observe_prepare(0.1)
+    for _ in range(5):
+        times.observe_batch(1, 0.4, exclusive=True)
+    assert (times.batch(1), times.spread(1)) == (planned, spread)
+    assert times.fastest_answer() == pytest.approx(0.1 + 0.4)
