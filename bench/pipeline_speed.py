@@ -5,7 +5,8 @@
     python bench/pipeline_speed.py --processes 5 --runs 5        # table 1 only, in 5 processes: median share
 
 Everything is measured in one process, configurations interleaved run by run (table 1's runs
---pause-s apart), medians reported, so the ratios are fair on a shared, noisy machine. Prints the CPU and four tables:
+--pause-s apart), medians reported, so the ratios are fair on a shared, noisy machine. Prints
+the CPU and four tables:
 
 1. End to end at batch 1 (real 1280x720 frame 0, RGB-D in -> chunk out, exact preprocessing):
    eager, eager-as-filed, bundle and bundle-alone at every thread count, per stage; the best
@@ -19,10 +20,12 @@ Everything is measured in one process, configurations interleaved run by run (ta
    official eval script.
 2. Floors: each model stage's arithmetic, the sgemm rate this machine reaches on exactly those
    products, the floor that gives and the bundle's measured / floor (as it runs a lone request;
-   floors.py says what is counted). The products run alone interleaved with the stages, so both see the same load.
+   floors.py says what is counted). The products run alone interleaved with the stages, so both
+   see the same load.
 3. Batching: bundle frames/s at batch 1 and --batch, for the model stages (what a server batch
    runs, here as batches that others wait behind; preprocessing happens per request as frames
-   arrive) and end to end, against the ceiling that the same products give sgemm (also interleaved).
+   arrive) and end to end, against the ceiling that the same products give sgemm (also
+   interleaved).
 4. Bundle load time and peak memory (one subprocess per engine).
 
 The process keeps freed memory mapped, as rise-serve does (`model/allocator.py`); run it again
@@ -37,7 +40,7 @@ import json
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -74,15 +77,18 @@ class Engine:
     def end_to_end(self, frames: list, noise: np.ndarray, exclusive: bool | None = None) -> dict[str, float]:
         """RGB-D in, chunks out: ms per stage and in total; exclusive: None = the engine's."""
         torch.set_num_threads(self.threads)  # process-wide: set before every run of this engine
-        return end_to_end(self.pipeline, frames, noise, self.exclusive if exclusive is None else exclusive)
+        return end_to_end(self.pipeline, frames, noise, self._exclusive(exclusive))
 
     def model(self, clouds: list, noise: np.ndarray, exclusive: bool | None = None) -> dict[str, float]:
         """The model stages alone on prepared clouds (what a server batch runs); exclusive: None = the engine's."""
         torch.set_num_threads(self.threads)
         start = time.perf_counter()
-        t = self.pipeline.run(clouds, noise, exclusive=self.exclusive if exclusive is None else exclusive).times
+        t = self.pipeline.run(clouds, noise, exclusive=self._exclusive(exclusive)).times
         total = (time.perf_counter() - start) * 1e3
         return {"encoder": t.encoder, "transformer": t.transformer, "diffusion": t.diffusion, "total": total}
+
+    def _exclusive(self, asked: bool | None) -> bool:
+        return self.exclusive if asked is None else asked
 
 
 def medians(rows: list[dict[str, float]]) -> dict[str, float]:
@@ -286,8 +292,8 @@ def make_engines(kinds: list[str], ckpt: Path, bundle: Bundle, threads: list[int
             elif kind == AS_FILED:
                 pipeline = EagerPipeline(as_filed(policy), ProcessingConfig(), preprocess="open3d")
             else:  # rise-serve's options at these thread counts
-                spin = "alone" if kind == ALONE else RuntimeOptions().spin
-                pipeline = OnnxPipeline(bundle, RuntimeOptions(threads=t, encoder_threads=t, spin=spin))
+                options = RuntimeOptions(threads=t, encoder_threads=t)
+                pipeline = OnnxPipeline(bundle, replace(options, spin="alone") if kind == ALONE else options)
             engines.append(Engine(f"{kind}-{t}t", pipeline, t, exclusive=not kind.startswith("eager")))
     return engines
 

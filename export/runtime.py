@@ -73,7 +73,6 @@ class OnnxPipeline:
         workers = self.options.resolved_threads() > 1  # one thread has no workers to wake
         alone = self.options.spin == "alone" and self.options.device == "cpu" and workers
         self.spinning_diffusion = _session(diffusion_path, self.options, spin=True) if alone else None
-        self.exclusive_differs = self.spinning_diffusion is not None
         self.schedule = DDIMSchedule.official(self.config.num_train_timesteps, self.config.num_inference_steps)
         self.preprocessor = make_preprocessor(
             self.options.preprocess, self.options.device, self.options.resolved_frame_threads()
@@ -111,6 +110,10 @@ class OnnxPipeline:
         with watch.stage("diffusion"):
             normalized = self._sample(self.diffusion_session(exclusive), readout, noise)
         return batch_output(normalized, tokens.num_tokens, self.processing, watch.ms)
+
+    @property
+    def exclusive_differs(self) -> bool:
+        return self.spinning_diffusion is not None
 
     def diffusion_session(self, exclusive: bool):
         """The session that runs the diffusion head: the spinning twin for an exclusive batch, if any."""

@@ -56,9 +56,12 @@ class Pipeline(Protocol):
 
     config: RiseConfig
     processing: ProcessingConfig
-    # True when an exclusive run is faster than a shared one (it busy-waits), so that the engine
-    # learns its time apart from the shared runs that admission plans the batches ahead with
-    exclusive_differs: bool
+
+    @property
+    def exclusive_differs(self) -> bool:
+        """True when an exclusive run is faster than a shared one (it busy-waits), so that the engine
+        learns its time apart from the shared runs that admission plans the batches ahead with."""
+        ...
 
     def prepare(self, frame: RGBD | np.ndarray) -> Cloud: ...
 

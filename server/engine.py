@@ -153,10 +153,12 @@ class Engine:
         config = self.pipeline.config
         clouds = [self.pipeline.prepare(points) for points in frames]
         measured = [1] + ([2] if self.config.max_batch >= 2 and len(clouds) >= 2 else [])
-        # The first run of each way the pipeline runs a batch (exclusive or not) pays for lazy
-        # setup (allocations, kernel selection): run them unmeasured. Admission then learns from
-        # the shared kind, which is what the batches ahead of a waiting request are.
-        for batch, exclusive, observe in [(1, True, False), (1, False, False)] + [(b, False, True) for b in measured]:
+        # The first run of each way the pipeline runs a batch (exclusive, where that is a different
+        # run, and shared) pays for lazy setup (allocations, kernel selection): run them unmeasured.
+        # Admission then learns from the shared kind, which is what the batches ahead of a waiting
+        # request are.
+        kinds = [True, False] if self.pipeline.exclusive_differs else [False]
+        for batch, exclusive, observe in [(1, k, False) for k in kinds] + [(b, False, True) for b in measured]:
             noise = np.stack([noise_from_seed(k, config.num_action, config.action_dim) for k in range(batch)])
             start = self.clock()
             self.pipeline.run(clouds[:batch], noise, exclusive=exclusive)

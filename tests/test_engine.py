@@ -240,12 +240,7 @@ def test_waiting_requests_run_together_when_their_promises_allow(pipeline, engin
 def test_a_batch_runs_exclusive_only_with_nothing_behind_it_after_a_run_no_request_came_during(pipeline, engines):
     """An exclusive batch may keep the CPU's threads busy-waiting (the pipeline's choice). Where requests
     come while batches run, even ones refused, the cores are left to their handling instead."""
-    engines.append(engine := make_engine(pipeline, warm=False, max_batch=1))
-    engine.warm_up([np.zeros((4, 6), np.float32)] * 2)
-    assert pipeline.exclusive[:2] == [True, False], "warm-up pays the first run of both kinds"
-    assert pipeline.exclusive[2:] == [False], "admission learns batch 1's time from the shared kind"
-    pipeline.exclusive.clear()
-    pipeline.batches.clear()
+    engines.append(engine := make_engine(pipeline, max_batch=1))
 
     def submit(tag: int) -> Future:
         return engine.submit(envelope(tag), time.monotonic())
@@ -271,6 +266,15 @@ def test_a_batch_runs_exclusive_only_with_nothing_behind_it_after_a_run_no_reque
     # after runs that no request came during (4: none came while 3 ran)
     assert pipeline.exclusive == [True, True, False, True, True, True, False, True]
     assert engine.metrics.exclusive_batches._value.get() == 6  # rise_exclusive_batches_total
+
+
+@pytest.mark.parametrize("differs", [True, False])
+def test_warm_up_pays_the_first_run_of_each_kind_and_learns_from_the_shared_one(pipeline, engines, differs):
+    pipeline.exclusive_differs = differs
+    engines.append(engine := make_engine(pipeline, warm=False, max_batch=1))
+    engine.warm_up([np.zeros((4, 6), np.float32)] * 2)
+    # unmeasured: an exclusive run only where it is a different run; then batch 1 measured, shared
+    assert pipeline.exclusive == ([True] if differs else []) + [False, False]
 
 
 @pytest.mark.parametrize("differs", [True, False])
