@@ -1,13 +1,15 @@
-"""RGB-D preprocessing strategies side by side: open3d, exact (numpy replay), fast (torch).
+"""RGB-D preprocessing strategies side by side: open3d, exact (compiled voxel sums), exact-numpy, fast (torch).
 
     python bench/preprocess_speed.py [--runs 3] [--rounds 3] [--every 1] [--threads 1] [--no-actions]
     python bench/preprocess_speed.py --threads 2 --baseline-ref 3980dfa --no-actions   # exact then and now
 
 Timing runs each strategy in its own process (open3d's OpenMP workers, which keep spinning
 after a call, would otherwise slow whatever runs next), the processes alternating for
---rounds rounds; a frame's time is the median of all its runs. Prints (markdown): the CPU and
-load, per-frame medians and their ratios, bit-identity of exact against open3d on every
-frame (voxel rows and final cloud), synthetic [N, 6] clouds, and fast mode's deviation from
+--rounds rounds; a frame's time is the median of all its runs. `exact` is the default exact
+preprocessing (the compiled voxel sums of model/voxel_kernel.c), `exact-numpy` the numpy replay
+it falls back to where no C compiler was found at install. Prints (markdown): the CPU and
+load, per-frame medians and their ratios, bit-identity of both exact paths against open3d on
+every frame (voxel rows and final cloud), synthetic [N, 6] clouds, and fast mode's deviation from
 exact in normalised actions through the eager model with the golden weights and the same noise.
 --baseline-ref adds the exact replay as of a git commit (its model/backproject.py, voxel_grid.py
 and stl_hash_order.py, loaded from git) as one more alternating process, checked bit for bit
@@ -30,7 +32,7 @@ import numpy as np
 import torch
 
 from common import cpu_flags, default_frames, golden_checkpoint, median, package_at
-from rise_serve.model import preprocess_open3d
+from rise_serve.model import preprocess_open3d, voxel_kernel
 from rise_serve.model.allocator import retain_freed_memory
 from rise_serve.model.backproject import backproject
 from rise_serve.model.checkpoint import load_policy
@@ -38,10 +40,12 @@ from rise_serve.model.cloud import finish_cloud
 from rise_serve.model.config import ProcessingConfig
 from rise_serve.model.inference import EagerPipeline, noise_from_seed
 from rise_serve.model.preprocess import make_preprocessor
+from rise_serve.model.preprocess_exact import ExactPreprocessor
 from rise_serve.model.voxel_grid import voxel_down_sample
 from rise_serve.protocol.recordings.reader import RecordedFrames
 
-STRATEGIES = ("open3d", "exact", "fast")
+STRATEGIES = ("open3d", "exact", "fast")  # the array path has no compiled form
+FRAME_STRATEGIES = ("open3d", "exact", "exact-numpy", "fast")
 CONFIG = ProcessingConfig()
 
 
@@ -83,6 +87,8 @@ def time_child(strategy: str, folder: Path, indices: list[int], runs: int, threa
         a, b = prep.frame(first, CONFIG), now.frame(first, CONFIG)
         if not (np.array_equal(a.feats, b.feats) and np.array_equal(a.coords, b.coords)):
             raise SystemExit(f"{strategy} and today's exact disagree on frame {indices[0]}")
+    elif strategy == "exact-numpy":
+        prep = ExactPreprocessor(threads, compiled=False)
     else:
         prep = make_preprocessor(strategy, threads=threads)
     out = {}
@@ -109,17 +115,25 @@ def frame_timings(
 
 
 def bit_identity(frames: RecordedFrames, indices: list[int]) -> tuple[int, int]:
-    """(frames whose voxel rows match open3d bit for bit and in order, frames whose cloud does)."""
+    """(frames whose voxel rows match open3d bit for bit and in order, frames whose cloud does, by
+    both exact paths)."""
     rows_equal = clouds_equal = 0
-    exact, reference = make_preprocessor("exact"), make_preprocessor("open3d")
+    exacts, reference = (make_preprocessor("exact"), ExactPreprocessor(compiled=False)), make_preprocessor("open3d")
     for index in indices:
         frame = frames.frame(index)
         points, colors = backproject(frame, CONFIG.depth_trunc)
         ours = voxel_down_sample(points, colors, CONFIG.voxel_size)
         theirs = preprocess_open3d.down_sample(preprocess_open3d.rgbd_to_points(frame, CONFIG), CONFIG)
-        rows_equal += np.array_equal(ours.points, theirs[0]) and np.array_equal(ours.colors, theirs[1])
-        a, b = exact.frame(frame, CONFIG), reference.frame(frame, CONFIG)
-        clouds_equal += np.array_equal(a.feats, b.feats) and np.array_equal(a.coords, b.coords)
+        compiled = voxel_kernel.frame_voxel_means(frame, CONFIG.depth_trunc, CONFIG.voxel_size)
+        rows_equal += all(
+            np.array_equal(means.points, theirs[0]) and np.array_equal(means.colors, theirs[1])
+            for means in (ours, compiled)
+        )
+        b = reference.frame(frame, CONFIG)
+        clouds_equal += all(
+            np.array_equal(a.feats, b.feats) and np.array_equal(a.coords, b.coords)
+            for a in (exact.frame(frame, CONFIG) for exact in exacts)
+        )
     return rows_equal, clouds_equal
 
 
@@ -180,18 +194,21 @@ def main() -> None:
     print(f"load average at start (1/5/15 min): {load_average()}")
 
     baseline = f"exact@{args.baseline_ref}" if args.baseline_ref else None
-    strategies = STRATEGIES + ((baseline,) if baseline else ())
+    strategies = FRAME_STRATEGIES + ((baseline,) if baseline else ())
     per_frame = frame_timings(folder, indices, args.runs, args.rounds, args.threads, strategies)
     total_runs = args.runs * args.rounds
     print(f"\n### RGB-D frames ({len(indices)} frames, 1280x720): per-frame medians of {total_runs} runs, ms\n")
     print("Each column on its own: median, min and max over the frames of the per-frame value.\n")
-    print("| over frames | open3d | exact | fast | open3d / exact | open3d / fast |")
-    print("|---|---|---|---|---|---|")
+    columns = ("open3d", "exact", "exact-numpy", "fast", "open3d / exact", "exact-numpy / exact", "open3d / fast")
+    print("| over frames | " + " | ".join(columns) + " |")
+    print("|---|---|---|---|---|---|---|---|")
     ratios_exact = [o / e for o, e in zip(per_frame["open3d"], per_frame["exact"], strict=True)]
+    ratios_numpy = [n / e for n, e in zip(per_frame["exact-numpy"], per_frame["exact"], strict=True)]
     ratios_fast = [o / f for o, f in zip(per_frame["open3d"], per_frame["fast"], strict=True)]
     for label, pick in (("median", median), ("min", min), ("max", max)):
-        cells = [f"{pick(per_frame[name]):.1f}" for name in STRATEGIES]
-        print(f"| {label} | " + " | ".join(cells) + f" | {pick(ratios_exact):.2f}x | {pick(ratios_fast):.2f}x |")
+        cells = [f"{pick(per_frame[name]):.1f}" for name in FRAME_STRATEGIES]
+        ratios = (pick(ratios_exact), pick(ratios_numpy), pick(ratios_fast))
+        print(f"| {label} | " + " | ".join(cells) + " | " + " | ".join(f"{r:.2f}x" for r in ratios) + " |")
     print(
         "\nopen3d / exact per frame: " + ", ".join(f"{i}: {r:.2f}" for i, r in zip(indices, ratios_exact, strict=True))
     )
@@ -205,7 +222,7 @@ def main() -> None:
 
     rows_equal, clouds_equal = bit_identity(frames, indices)
     print(f"\nexact vs open3d, bit for bit and in order: voxel rows {rows_equal}/{len(indices)} frames, ", end="")
-    print(f"final clouds {clouds_equal}/{len(indices)} frames")
+    print(f"final clouds {clouds_equal}/{len(indices)} frames (exact and exact-numpy both)")
 
     print("\n### Synthetic [N, 6] clouds (array path), median ms\n")
     print("| cloud | open3d | exact | fast | open3d / exact |")

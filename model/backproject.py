@@ -18,13 +18,22 @@ again in the second pass).
 from __future__ import annotations
 
 from functools import lru_cache
+from typing import NamedTuple
 
 import numpy as np
 
-from ..protocol.frames import RGBD
+from ..protocol.frames import RGBD, Intrinsics
 from .voxel_grid import BLOCK_POINTS
 
-__all__ = ["FrameBlocks", "backproject", "float32_below", "valid_depth_units"]
+__all__ = [
+    "DepthExtremes",
+    "FrameBlocks",
+    "backproject",
+    "bounds_from_extremes",
+    "float32_below",
+    "float32_metres",
+    "valid_depth_units",
+]
 
 
 def float32_below(depth: np.ndarray, limit: float) -> np.ndarray:
@@ -91,32 +100,53 @@ class FrameBlocks:
         return out
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """Per-axis (min, max) of all the points, from each column's and row's depth extremes.
-
-        Along one column x = (u - cx) * z / fx is monotone in z (rounding is monotone), and
-        so is y along a row, so the extremes lie at the nearest or farthest depth there.
-        """
-        depth, valid = self.depth, self.valid
-        columns, rows = valid.any(axis=0), self.per_row > 0
-        top = np.iinfo(np.uint16).max
-        near = [self._metres(depth.min(axis=a, where=valid, initial=top)) for a in (0, 1)]
-        far = [self._metres(depth.max(axis=a, where=valid, initial=0)) for a in (0, 1)]
-        x = np.concatenate([self.column * z / self.k.fx for z in (near[0], far[0])])[np.tile(columns, 2)]
-        y = np.concatenate([self.row * z / self.k.fy for z in (near[1], far[1])])[np.tile(rows, 2)]
-        low = np.array([x.min(), y.min(), near[0][columns].min()])
-        high = np.array([x.max(), y.max(), far[0][columns].max()])
-        return low, high
+        """Per-axis (min, max) of all the points, from each column's and row's depth extremes."""
+        depth, valid, top = self.depth, self.valid, np.iinfo(np.uint16).max
+        nearest = [depth.min(axis=a, where=valid, initial=top) for a in (0, 1)]
+        farthest = [depth.max(axis=a, where=valid, initial=0) for a in (0, 1)]
+        return bounds_from_extremes(self.k, self.scale, DepthExtremes(*nearest, *farthest))
 
     def _rows(self, block: int) -> slice:
         return slice(self.bands[block], self.bands[block] + self.band)
 
     def _metres(self, units: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        """RGBD.depth_metres' float32 metres (float64 product, then rounded), widened to float64."""
-        metres = np.multiply(units, self.scale, dtype=np.float64).astype(np.float32)
-        if out is None:
-            return metres.astype(np.float64)
-        out[...] = metres
-        return out
+        return float32_metres(units, self.scale, out)
+
+
+class DepthExtremes(NamedTuple):
+    """The least and greatest valid depth (uint16 units) of each column and row: 65535 and 0 where none."""
+
+    column_min: np.ndarray
+    row_min: np.ndarray
+    column_max: np.ndarray
+    row_max: np.ndarray
+
+
+def bounds_from_extremes(k: Intrinsics, depth_scale: float, extremes: DepthExtremes) -> tuple[np.ndarray, np.ndarray]:
+    """Per-axis (min, max) of a frame's points, from its depth extremes.
+
+    Along one column x = (u - cx) * z / fx is monotone in z (rounding is monotone), and so is
+    y along a row, so the extremes lie at the nearest or farthest depth there.
+    """
+    columns, rows = extremes.column_max > 0, extremes.row_max > 0  # valid depths are >= 1 unit
+    near = [float32_metres(extremes.column_min, depth_scale), float32_metres(extremes.row_min, depth_scale)]
+    far = [float32_metres(extremes.column_max, depth_scale), float32_metres(extremes.row_max, depth_scale)]
+    column = np.arange(len(columns)) - k.cx  # u - cx, float64
+    row = np.arange(len(rows)) - k.cy
+    x = np.concatenate([column * z / k.fx for z in (near[0], far[0])])[np.tile(columns, 2)]
+    y = np.concatenate([row * z / k.fy for z in (near[1], far[1])])[np.tile(rows, 2)]
+    low = np.array([x.min(), y.min(), near[0][columns].min()])
+    high = np.array([x.max(), y.max(), far[0][columns].max()])
+    return low, high
+
+
+def float32_metres(units: np.ndarray, depth_scale: float, out: np.ndarray | None = None) -> np.ndarray:
+    """RGBD.depth_metres' float32 metres (float64 product, then rounded), widened to float64."""
+    metres = np.multiply(units, depth_scale, dtype=np.float64).astype(np.float32)
+    if out is None:
+        return metres.astype(np.float64)
+    out[...] = metres
+    return out
 
 
 def backproject(frame: RGBD, depth_trunc: float) -> tuple[np.ndarray, np.ndarray]:

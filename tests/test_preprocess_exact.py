@@ -8,15 +8,18 @@ from __future__ import annotations
 
 import threading
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import nullcontext
 
 import numpy as np
 import pytest
 
 from rise_serve.model import preprocess_open3d as o3d_path
+from rise_serve.model import voxel_kernel
 from rise_serve.model.backproject import FrameBlocks, backproject
 from rise_serve.model.config import ProcessingConfig
 from rise_serve.model.preprocess import make_preprocessor
-from rise_serve.model.voxel_grid import Grid, _first_occurrence, voxel_down_sample
+from rise_serve.model.preprocess_exact import ExactPreprocessor
+from rise_serve.model.voxel_grid import Grid, _first_occurrence, voxel_down_sample, voxel_means
 from rise_serve.protocol.frames import RGBD
 from rise_serve.protocol.recordings.reader import RecordedFrames
 
@@ -177,3 +180,68 @@ def test_voxels_are_numbered_in_order_of_first_occurrence(span):
     numbers, firsts = _first_occurrence(keys)
     assert numbers.tolist() == [expected[k] for k in keys.tolist()]
     assert keys[firsts].tolist() == list(expected)
+
+
+# ---- the compiled voxel sums (model/voxel_kernel.c) against open3d and the numpy replay ----
+
+
+def test_the_compiled_voxel_sums_are_built():
+    # pip install builds them where a C compiler is found; without them the exact preprocessing
+    # still gives the same clouds through the numpy replay, ~2.4x slower, so this install must have them
+    assert voxel_kernel.available(), "model/_voxel_kernel was not built: reinstall with a C compiler (gcc or clang)"
+    assert make_preprocessor("exact").compiled
+
+
+def frame_means(frame: RGBD, config: ProcessingConfig, compiled: bool, threads: int) -> np.ndarray:
+    """The voxel means before the workspace crop, as rows, from either implementation."""
+    with ThreadPoolExecutor(max_workers=1) if threads > 1 else nullcontext() as helper:
+        if compiled:
+            means = voxel_kernel.frame_voxel_means(frame, config.depth_trunc, config.voxel_size, helper)
+        else:
+            blocks = FrameBlocks(frame, config.depth_trunc)
+            means = voxel_means(blocks, Grid(*blocks.bounds(), config.voxel_size), helper)
+    return rows(means.points, means.colors)
+
+
+@pytest.mark.parametrize("threads", (1, 2))
+@pytest.mark.parametrize("index", FRAME_INDICES)
+def test_compiled_voxel_sums_are_bit_identical_to_open3d(frames, index, threads):
+    frame = frames.frame(index)
+    reference = rows(*o3d_path.down_sample(o3d_path.rgbd_to_points(frame, CONFIG), CONFIG))
+    compiled = frame_means(frame, CONFIG, compiled=True, threads=threads)
+    assert len(compiled) > 8000
+    assert np.array_equal(compiled, reference)  # every bit, in open3d's row order
+    assert np.array_equal(frame_means(frame, CONFIG, compiled=False, threads=threads), reference)
+    ours = ExactPreprocessor(threads, compiled=True).frame(frame, CONFIG)
+    theirs = make_preprocessor("open3d").frame(frame, CONFIG)
+    assert np.array_equal(ours.feats, theirs.feats) and np.array_equal(ours.coords, theirs.coords)
+
+
+@pytest.mark.parametrize("trunc", (0.45, 0.8, 5.0))
+def test_compiled_voxel_sums_with_holes_and_truncation(frames, trunc):
+    # a third of the pixels without depth, scattered (runs of one voxel broken mid-row), and a
+    # mirrored, non-contiguous view of the frame: the pixels open3d keeps and their order change
+    frame = frames.frame(12)
+    rng = np.random.default_rng(5)
+    depth = np.where(rng.random(frame.depth.shape) < 0.33, 0, frame.depth).astype(np.uint16)[:, ::-1]
+    holed = RGBD(color=frame.color[:, ::-1], depth=depth, intrinsics=frame.intrinsics, depth_scale=frame.depth_scale)
+    config = ProcessingConfig(depth_trunc=trunc)
+    reference = rows(*o3d_path.down_sample(o3d_path.rgbd_to_points(holed, config), config))
+    assert len(reference) > 1000
+    for threads in (1, 2):
+        assert np.array_equal(frame_means(holed, config, compiled=True, threads=threads), reference)
+
+
+def test_compiled_voxel_sums_of_a_frame_without_points(frames):
+    frame = frames.frame(0)
+    blank = RGBD(color=frame.color, depth=np.zeros_like(frame.depth), intrinsics=frame.intrinsics)
+    nothing_kept = ProcessingConfig(depth_trunc=1e-9)  # below one depth unit: no uint16 value is kept
+    for f, config in ((blank, CONFIG), (frame, nothing_kept)):
+        cloud = ExactPreprocessor(2, compiled=True).frame(f, config)
+        assert cloud.feats.shape == (0, 6) and cloud.coords.shape == (0, 3)
+        assert len(o3d_path.rgbd_to_points(f, config).points) == 0
+
+
+def test_the_numpy_replay_can_be_chosen_and_the_compiled_one_required():
+    assert not ExactPreprocessor(compiled=False).compiled
+    assert ExactPreprocessor(compiled=True).compiled

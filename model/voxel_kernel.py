@@ -1,0 +1,144 @@
+"""The exact preprocessing of an RGB-D frame through the compiled voxel sums (`voxel_kernel.c`).
+
+The same float64 operations as the numpy replay (`backproject`, `voxel_grid`) in one pass
+over the frame, without the numpy replay's temporaries: bit-identical rows in open3d's order.
+The extension is built by `pip install` where a C compiler is found; without it `available()`
+is False and the exact preprocessing runs the numpy replay instead.
+
+With a helper thread, the helper adds the colours while the caller adds the coordinates and
+then works out open3d's row order; each side numbers the voxels itself, the same way.
+"""
+
+from __future__ import annotations
+
+import ctypes
+from concurrent.futures import Executor
+from functools import cache
+
+import numpy as np
+
+from ..protocol.frames import RGBD
+from .backproject import DepthExtremes, bounds_from_extremes, valid_depth_units
+from .stl_hash_order import hash_eigen3, unordered_map_order
+from .voxel_grid import Grid, VoxelMeans
+
+__all__ = ["NOT_BUILT", "available", "frame_voxel_means"]
+
+NOT_BUILT = (
+    "the compiled voxel sums (rise_serve.model._voxel_kernel) are not built: reinstall rise-serve where a C "
+    "compiler is found (apt-get install gcc), e.g. pip install --force-reinstall --no-deps -e ."
+)
+
+_PART_ALL, _PART_POINTS, _PART_COLOURS = 0, 1, 2
+_ERRORS = {-1: "out of memory", -2: "more voxels than points", -3: "unknown part"}
+
+
+class _Geometry(ctypes.Structure):
+    _fields_ = [
+        ("cx", ctypes.c_double),
+        ("cy", ctypes.c_double),
+        ("fx", ctypes.c_double),
+        ("fy", ctypes.c_double),
+        ("depth_scale", ctypes.c_double),
+        ("origin", ctypes.c_double * 3),
+        ("voxel_size", ctypes.c_double),
+        ("ny", ctypes.c_double),
+        ("nz", ctypes.c_double),
+    ]
+
+
+@cache
+def _library() -> ctypes.CDLL | None:
+    try:
+        from . import _voxel_kernel  # type: ignore[attr-defined]  # built by pip install, if it could be
+    except ImportError:
+        return None
+    lib = ctypes.CDLL(_voxel_kernel.__file__)
+    pointer, count = ctypes.c_void_p, ctypes.c_int64
+    lib.rise_depth_extremes.restype = count
+    lib.rise_depth_extremes.argtypes = [pointer, count, count, count, count, pointer, pointer, pointer, pointer]
+    lib.rise_frame_voxel_sums.restype = count
+    lib.rise_frame_voxel_sums.argtypes = [
+        *(pointer, pointer, count, count, count, count, ctypes.POINTER(_Geometry), ctypes.c_int, count),
+        *(pointer, pointer, pointer, pointer),
+    ]
+    return lib
+
+
+def available() -> bool:
+    """Whether the compiled voxel sums were built with this installation."""
+    return _library() is not None
+
+
+def _address(array: np.ndarray | None) -> int | None:
+    return None if array is None else array.ctypes.data
+
+
+def frame_voxel_means(frame: RGBD, depth_trunc: float, voxel_size: float, helper: Executor | None = None) -> VoxelMeans:
+    """open3d's voxel means of the frame's points (0 < depth < depth_trunc), in open3d's row order."""
+    lib = _library()
+    if lib is None:
+        raise RuntimeError(NOT_BUILT)
+    depth = np.ascontiguousarray(frame.depth, dtype=np.uint16)
+    colour = np.ascontiguousarray(frame.color, dtype=np.uint8)
+    height, width = depth.shape
+    low, high = valid_depth_units(frame.depth_scale, depth_trunc)
+    if low > high:
+        return _empty()
+    span = high - low
+    extremes = DepthExtremes(*(np.empty(n, dtype=np.uint16) for n in (width, height, width, height)))
+    count = lib.rise_depth_extremes(
+        _address(depth),
+        height,
+        width,
+        low,
+        span,
+        *(_address(e) for e in (extremes.column_min, extremes.column_max)),
+        *(_address(e) for e in (extremes.row_min, extremes.row_max)),
+    )
+    if count == 0:
+        return _empty()
+    grid = Grid(*bounds_from_extremes(frame.intrinsics, frame.depth_scale, extremes), voxel_size)
+    k = frame.intrinsics
+    geometry = _Geometry(
+        k.cx, k.cy, k.fx, k.fy, frame.depth_scale, (ctypes.c_double * 3)(*grid.origin), voxel_size, grid.ny, grid.nz
+    )
+    # at most one voxel per point; only the voxels' rows are ever touched
+    point_sums, colour_sums = np.empty((count, 3)), np.empty((count, 3))
+    counts, keys = np.empty(count), np.empty(count, dtype=np.int64)
+
+    def sums(part: int, with_keys: bool) -> int:
+        n = lib.rise_frame_voxel_sums(
+            _address(depth),
+            _address(colour),
+            height,
+            width,
+            low,
+            span,
+            ctypes.byref(geometry),
+            part,
+            count,
+            _address(point_sums),
+            _address(colour_sums),
+            _address(counts),
+            _address(keys) if with_keys else None,
+        )
+        if n < 0:
+            raise MemoryError(f"the compiled voxel sums failed: {_ERRORS.get(n, n)}")
+        return n
+
+    if helper is None:
+        voxels = sums(_PART_ALL, True)
+        order = unordered_map_order(hash_eigen3(*grid.decode(keys[:voxels])))
+    else:
+        colours = helper.submit(sums, _PART_COLOURS, False)  # ctypes lets go of the GIL for the call
+        voxels = sums(_PART_POINTS, True)
+        order = unordered_map_order(hash_eigen3(*grid.decode(keys[:voxels])))
+        if colours.result() != voxels:
+            raise RuntimeError("the two halves of the voxel sums numbered the voxels differently")
+    per_voxel = counts[:voxels, None]
+    return VoxelMeans(points=(point_sums[:voxels] / per_voxel)[order], colors=(colour_sums[:voxels] / per_voxel)[order])
+
+
+def _empty() -> VoxelMeans:
+    return VoxelMeans(points=np.zeros((0, 3)), colors=np.zeros((0, 3)))
