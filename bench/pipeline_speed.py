@@ -1,7 +1,7 @@
 """The exported bundle against the eager PyTorch pipeline, and every model stage against its floor.
 
     python bench/pipeline_speed.py [--runs 9] [--threads 1 2] [--batch 8] [--system-malloc] [--no-as-filed]
-                                   [--no-alone]
+                                   [--no-off]
     python bench/pipeline_speed.py --processes 5 --runs 5        # table 1 only, in 5 processes: median share
 
 Everything is measured in one process, configurations interleaved run by run (table 1's runs
@@ -9,11 +9,11 @@ Everything is measured in one process, configurations interleaved run by run (ta
 the CPU and four tables:
 
 1. End to end at batch 1 (real 1280x720 frame 0, RGB-D in -> chunk out, exact preprocessing):
-   eager, eager-as-filed, bundle and bundle-alone at every thread count, per stage; the best
+   eager, eager-as-filed, bundle and bundle-off at every thread count, per stage; the best
    thread count of each and each bundle's total as a share of each eager one's. Both bundles run
-   a lone request as rise-serve does (an exclusive batch): `bundle` with its defaults (workers
-   sleep between operators), `bundle-alone` with --spin alone (the diffusion head's workers
-   busy-wait through an exclusive batch; --no-alone skips it).
+   a lone request as rise-serve does (an exclusive batch): `bundle` with its defaults (--spin
+   alone: the diffusion head's workers busy-wait through an exclusive batch), `bundle-off` with
+   --spin off (workers sleep between operators; --no-off skips it).
    `eager` is today's eager model, which shares the bundle's preprocessing and encoder;
    `eager-as-filed` is the eager pipeline issue 10 measured at the official pipeline's speed
    (open3d preprocessing, every sparse convolution a dense gather), the stand-in for the
@@ -60,9 +60,9 @@ from rise_serve.protocol.recordings.reader import RecordedFrames
 
 WORK = Path("/tmp/rise-bench")
 AS_FILED = "eager-as-filed"  # open3d preprocessing + dense-gather encoder: the issue's eager pipeline
-ALONE = "bundle-alone"  # --spin alone: the diffusion head spins through an exclusive batch
-KINDS = ("eager", AS_FILED, "bundle", ALONE)
-BUNDLES = ("bundle", ALONE)
+OFF = "bundle-off"  # --spin off: no worker busy-waits, not even through an exclusive batch
+KINDS = ("eager", AS_FILED, "bundle", OFF)
+BUNDLES = ("bundle", OFF)
 STAGES = ("preprocess", "encoder", "transformer", "diffusion")
 TARGETS = {"encoder": 3.0, "transformer": 2.0, "diffusion": 1.5}
 
@@ -151,7 +151,7 @@ def across_processes(args: argparse.Namespace) -> None:
     child = [sys.executable, __file__, "--end-to-end-only", "--runs", str(args.runs), "--threads"]
     child += [str(t) for t in args.threads]
     child += (["--system-malloc"] if args.system_malloc else []) + (["--no-as-filed"] if args.no_as_filed else [])
-    child += (["--no-alone"] if args.no_alone else []) + ["--pause-s", str(args.pause_s)]
+    child += (["--no-off"] if args.no_off else []) + ["--pause-s", str(args.pause_s)]
     per_process: list[dict[str, float]] = []
     stages: list[dict[str, dict[str, float]]] = []
     for index in range(args.processes):
@@ -293,7 +293,7 @@ def make_engines(kinds: list[str], ckpt: Path, bundle: Bundle, threads: list[int
                 pipeline = EagerPipeline(as_filed(policy), ProcessingConfig(), preprocess="open3d")
             else:  # rise-serve's options at these thread counts
                 options = RuntimeOptions(threads=t, encoder_threads=t)
-                pipeline = OnnxPipeline(bundle, replace(options, spin="alone") if kind == ALONE else options)
+                pipeline = OnnxPipeline(bundle, replace(options, spin="off") if kind == OFF else options)
             engines.append(Engine(f"{kind}-{t}t", pipeline, t, exclusive=not kind.startswith("eager")))
     return engines
 
@@ -313,7 +313,7 @@ def main() -> None:
     p.add_argument(
         "--no-as-filed", action="store_true", help=f"skip {AS_FILED} (open3d preprocessing, dense-gather encoder)"
     )
-    p.add_argument("--no-alone", action="store_true", help=f"skip {ALONE} (the bundle with --spin alone)")
+    p.add_argument("--no-off", action="store_true", help=f"skip {OFF} (the bundle with --spin off)")
     p.add_argument(
         "--pause-s",
         type=float,
@@ -353,7 +353,7 @@ def main() -> None:
     OnnxPipeline(bundle, RuntimeOptions(threads=args.threads[-1], encoder_threads=args.threads[-1]))
     load_ms = (time.perf_counter() - start) * 1e3
 
-    kinds = [k for k in KINDS if not (args.no_as_filed and k == AS_FILED) and not (args.no_alone and k == ALONE)]
+    kinds = [k for k in KINDS if not (args.no_as_filed and k == AS_FILED) and not (args.no_off and k == OFF)]
     engines = make_engines(kinds, ckpt, bundle, args.threads)
     recorded = RecordedFrames(default_frames())
     frames = [recorded.frame(i) for i in recorded.indices[: args.batch]]

@@ -160,6 +160,8 @@ def build_pipeline(config: InferConfig) -> Pipeline:
             frame_threads=runtime.resolved_frame_threads(),
         )
     runtime = replace(runtime, backend=config.engine)
+    if runtime.spin == "alone":  # every frame here runs alone: spin both models, no second session
+        runtime = replace(runtime, spin="always")
     require_device(runtime.device)  # before a first-use export, which takes a while
     bundle = resolve_bundle(config.ckpt, settings, progress=True)  # a bar on a terminal, lines in a log
     return create_pipeline(bundle, runtime)

@@ -48,13 +48,13 @@ class RuntimeOptions:
     )
     spin: str = option(
         "when ONNX Runtime's worker threads busy-wait between operators instead of sleeping (they stop when "
-        "the run returns). off: never. alone: in the diffusion head of an exclusive batch (nothing waits "
+        "the run returns). alone (default): in the diffusion head of an exclusive batch (nothing waits "
         "behind it and no request came during the run before it: a robot that waits for its answers), "
-        "through a second, spinning session of its graph (~120 MB more memory); a lone robot was answered "
-        "6-13 ms sooner on 2 cores (suits a server for one robot; docs/benchmarks.md). "
-        "always: in every run of both models, where the spinning worker takes a core from whatever runs "
-        "beside it, such as the next frame's preprocessing in a busy server",
-        "off",
+        "through a second, spinning session of its graph (~120 MB more memory); 1-3 robots were answered "
+        "3-15 ms sooner at the median on 2 cores, 4 robots at 2-2.5 Hz about the same (docs/benchmarks.md). "
+        "off: never (the memory back). always: in every run of both models, where the spinning worker takes "
+        "a core from whatever runs beside it, such as the next frame's preprocessing in a busy server",
+        "alone",
         choices=SPIN_POLICIES,
     )
     retain_memory: bool = option(

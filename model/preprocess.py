@@ -7,7 +7,7 @@ workspace crop, ImageNet colour normalisation, int32 truncation of xyz / voxel_s
 open3d's voxel row order decides which duplicate voxel survives later, so it matters.
 
 Strategies (`--preprocess`):
-  exact   open3d 0.20's rows and row order, bit for bit, replayed in numpy (default; no open3d)
+  exact   open3d 0.20's rows and row order, bit for bit, replayed in C or numpy (default; no open3d)
   open3d  open3d itself (needs it installed; for checking the replay)
   fast    torch on the inference device (CPU or CUDA); voxels in key order, not open3d's
   workspace  exact's rows in pixel order, averaging only voxels near the workspace box (training)
@@ -85,7 +85,7 @@ PREPROCESSORS: dict[str, Callable[[str, int], Preprocessor]] = {
 DEFAULT_PREPROCESS = "exact"
 PREPROCESS_HELP = (
     "RGB-D -> point cloud: exact = the official open3d 0.20 cloud bit for bit, replayed in C "
-    "(default; open3d not needed; in numpy, ~2.4x slower, where no C compiler was found at install); "
+    "(default; open3d not needed; in numpy, ~3x slower, where no C compiler was found at install); "
     "open3d = open3d itself (for checking; must be installed); "
     "fast = torch on the inference device (meant for CUDA), the same voxels in key order instead of "
     "open3d's (normalised actions move by up to ~1.5e-3); workspace = exact's cloud in pixel order "

@@ -51,11 +51,14 @@ def _spins(session) -> bool:
     return session.get_session_options().get_session_config_entry("session.intra_op.allow_spinning") == "1"
 
 
-def test_worker_threads_do_not_spin_by_default(onnx_pipeline):
-    # a spinning pool keeps a core busy while the next frame's preprocessing needs it
-    for session in (onnx_pipeline.transformer, onnx_pipeline.diffusion):
+def test_by_default_only_the_diffusion_heads_twin_spins(golden_bundle):
+    # a spinning pool keeps a core busy while the next frame's preprocessing needs it, so the
+    # sessions shared batches run on sleep between operators; an exclusive batch's diffusion spins
+    pipeline = OnnxPipeline(golden_bundle, RuntimeOptions(threads=2))
+    for session in (pipeline.transformer, pipeline.diffusion):
         assert not _spins(session)
-    assert onnx_pipeline.spinning_diffusion is None
+    assert pipeline.spinning_diffusion is not None and _spins(pipeline.spinning_diffusion)
+    assert pipeline.exclusive_differs
 
 
 def test_spin_alone_runs_an_exclusive_batch_on_a_spinning_twin(golden_bundle, frames_dir):
@@ -75,9 +78,9 @@ def test_spin_alone_runs_an_exclusive_batch_on_a_spinning_twin(golden_bundle, fr
     np.testing.assert_array_equal(alone, shared)
 
 
-@pytest.mark.parametrize("options", [RuntimeOptions(threads=2), RuntimeOptions(threads=1, spin="alone")])
+@pytest.mark.parametrize("options", [RuntimeOptions(threads=2, spin="off"), RuntimeOptions(threads=1)])
 def test_no_spinning_twin_where_nothing_would_spin(golden_bundle, options):
-    # --spin off (the default), or one thread (no workers to wake): an exclusive batch runs the one session
+    # --spin off, or one thread (no workers to wake): an exclusive batch runs the one session
     pipeline = OnnxPipeline(golden_bundle, options)
     assert pipeline.spinning_diffusion is None and pipeline.diffusion_session(True) is pipeline.diffusion
     assert not _spins(pipeline.diffusion)
