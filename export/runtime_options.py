@@ -50,8 +50,8 @@ class RuntimeOptions:
         "when ONNX Runtime's worker threads busy-wait between operators instead of sleeping (they stop when "
         "the run returns). alone (default): in the diffusion head of an exclusive batch (nothing waits "
         "behind it and no request came during the run before it: a robot that waits for its answers), "
-        "through a second, spinning session of its graph (~120 MB more memory); 1-3 robots were answered "
-        "3-15 ms sooner at the median on 2 cores, 4 robots at 2-2.5 Hz about the same (docs/benchmarks.md). "
+        "through a second, spinning session of its graph (~120 MB more memory); 1-4 robots were answered "
+        "4-8 ms sooner at the median on 2 cores (bench/spin_ab.py, docs/benchmarks.md). "
         "off: never (the memory back). always: in every run of both models, where the spinning worker takes "
         "a core from whatever runs beside it, such as the next frame's preprocessing in a busy server",
         "alone",
