@@ -28,7 +28,7 @@
 #endif
 
 enum { PART_ALL = 0, PART_POINTS = 1, PART_COLOURS = 2 };
-enum { ERROR_MEMORY = -1, ERROR_CAPACITY = -2, ERROR_PART = -3 };
+enum { ERROR_MEMORY = -1, ERROR_CAPACITY = -2, ERROR_PART = -3, ERROR_KEY = -4 };
 
 /* ---- voxel numbering: an open-addressing table from voxel key to its first-occurrence number ---- */
 
@@ -78,6 +78,7 @@ static int table_grow(VoxelTable *t) {
 
 /* The voxel's number, a new one (stored in *fresh = 1) if the key was not seen before; < 0 on error. */
 static int64_t table_number(VoxelTable *t, int64_t key, int64_t capacity, int *fresh) {
+    if (key < 0) return ERROR_KEY; /* a point below the grid origin: the bounds were not this frame's */
     uint64_t at = slot_of(key, t->mask);
     while (t->keys[at] >= 0 && t->keys[at] != key) at = (at + 1) & t->mask;
     *fresh = t->keys[at] != key;

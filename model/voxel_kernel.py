@@ -30,7 +30,7 @@ NOT_BUILT = (
 )
 
 _PART_ALL, _PART_POINTS, _PART_COLOURS = 0, 1, 2
-_ERRORS = {-1: "out of memory", -2: "more voxels than points", -3: "unknown part"}
+_ERRORS = {-1: "out of memory", -2: "more voxels than points", -3: "unknown part", -4: "a point outside the grid"}
 
 
 class _Geometry(ctypes.Structure):
@@ -82,6 +82,8 @@ def frame_voxel_means(frame: RGBD, depth_trunc: float, voxel_size: float, helper
     depth = np.ascontiguousarray(frame.depth, dtype=np.uint16)
     colour = np.ascontiguousarray(frame.color, dtype=np.uint8)
     height, width = depth.shape
+    if colour.shape != (height, width, 3):  # RGBD checks it too; the C code reads both by these sizes
+        raise ValueError(f"colour {colour.shape} does not match depth {depth.shape}: expected ({height}, {width}, 3)")
     low, high = valid_depth_units(frame.depth_scale, depth_trunc)
     if low > high:
         return _empty()
@@ -123,8 +125,10 @@ def frame_voxel_means(frame: RGBD, depth_trunc: float, voxel_size: float, helper
             _address(counts),
             _address(keys) if with_keys else None,
         )
+        if n == -1:
+            raise MemoryError("the compiled voxel sums ran out of memory")
         if n < 0:
-            raise MemoryError(f"the compiled voxel sums failed: {_ERRORS.get(n, n)}")
+            raise RuntimeError(f"the compiled voxel sums failed: {_ERRORS.get(n, n)}")
         return n
 
     if helper is None:

@@ -15,7 +15,7 @@ import pytest
 
 from rise_serve.model import preprocess_open3d as o3d_path
 from rise_serve.model import voxel_kernel
-from rise_serve.model.backproject import FrameBlocks, backproject
+from rise_serve.model.backproject import FrameBlocks, backproject, bounds_from_extremes
 from rise_serve.model.config import ProcessingConfig
 from rise_serve.model.preprocess import make_preprocessor
 from rise_serve.model.preprocess_exact import ExactPreprocessor
@@ -245,3 +245,15 @@ def test_compiled_voxel_sums_of_a_frame_without_points(frames):
 def test_the_numpy_replay_can_be_chosen_and_the_compiled_one_required():
     assert not ExactPreprocessor(compiled=False).compiled
     assert ExactPreprocessor(compiled=True).compiled
+
+
+def test_compiled_voxel_sums_refuse_a_point_outside_their_grid(frames, monkeypatch):
+    # the grid comes from the frame's own depth extremes, so every point lies in it; were that
+    # ever broken, a negative voxel key must stop the pass instead of corrupting its table
+    def shifted(*args):
+        low, high = bounds_from_extremes(*args)
+        return low + 0.5, high
+
+    monkeypatch.setattr(voxel_kernel, "bounds_from_extremes", shifted)
+    with pytest.raises(RuntimeError, match="a point outside the grid"):
+        voxel_kernel.frame_voxel_means(frames.frame(0), CONFIG.depth_trunc, CONFIG.voxel_size)
