@@ -8,6 +8,11 @@ are averaged, each with all its points in their order (`Grid.meets`), so every r
 keeps is exact's, bit for bit. Rows come in order of each voxel's first pixel, not open3d's
 hash order, so this suits training (where row order carries no meaning) rather than
 bit-for-bit parity with the official eval.
+
+Where the compiled voxel sums are built (`voxel_kernel`), a frame is averaged whole in C and then
+cropped: the same rows in the same order (the near-box voxels' first pixels come in the order
+of all voxels' first pixels), and faster than the numpy pass even when the box is a small part
+of the view.
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..protocol.frames import RGBD
+from . import voxel_kernel
 from .backproject import FrameBlocks
 from .cloud import Cloud, check_point_array, finish_cloud
 from .config import ProcessingConfig
@@ -28,7 +34,17 @@ SLACK_M = 1e-4
 class WorkspacePreprocessor:
     name = "workspace"
 
+    def __init__(self, compiled: bool | None = None):
+        """compiled: frames through the compiled voxel sums (True), the numpy pass (False), or the
+        compiled sums where they were built (None)."""
+        if compiled and not voxel_kernel.available():
+            raise RuntimeError(voxel_kernel.NOT_BUILT)
+        self.compiled = voxel_kernel.available() if compiled is None else compiled
+
     def frame(self, frame: RGBD, config: ProcessingConfig) -> Cloud:
+        if self.compiled:
+            means = voxel_kernel.frame_voxel_means(frame, config.depth_trunc, config.voxel_size, open3d_order=False)
+            return finish_cloud(means.points, means.colors, config)
         blocks = FrameBlocks(frame, config.depth_trunc)
         if blocks.count == 0:
             return _empty(config)

@@ -74,8 +74,11 @@ def _address(array: np.ndarray | None) -> int | None:
     return None if array is None else array.ctypes.data
 
 
-def frame_voxel_means(frame: RGBD, depth_trunc: float, voxel_size: float, helper: Executor | None = None) -> VoxelMeans:
-    """open3d's voxel means of the frame's points (0 < depth < depth_trunc), in open3d's row order."""
+def frame_voxel_means(
+    frame: RGBD, depth_trunc: float, voxel_size: float, helper: Executor | None = None, open3d_order: bool = True
+) -> VoxelMeans:
+    """open3d's voxel means of the frame's points (0 < depth < depth_trunc), in open3d's row order
+    (open3d_order=False: in order of each voxel's first pixel, `voxel_means_first_seen`'s order)."""
     lib = _library()
     if lib is None:
         raise RuntimeError(NOT_BUILT)
@@ -131,13 +134,16 @@ def frame_voxel_means(frame: RGBD, depth_trunc: float, voxel_size: float, helper
             raise RuntimeError(f"the compiled voxel sums failed: {_ERRORS.get(n, n)}")
         return n
 
+    def row_order(voxels: int) -> np.ndarray | slice:
+        return unordered_map_order(hash_eigen3(*grid.decode(keys[:voxels]))) if open3d_order else slice(None)
+
     if helper is None:
         voxels = sums(_PART_ALL, True)
-        order = unordered_map_order(hash_eigen3(*grid.decode(keys[:voxels])))
+        order = row_order(voxels)
     else:
         colours = helper.submit(sums, _PART_COLOURS, False)  # ctypes lets go of the GIL for the call
         voxels = sums(_PART_POINTS, True)
-        order = unordered_map_order(hash_eigen3(*grid.decode(keys[:voxels])))
+        order = row_order(voxels)
         if colours.result() != voxels:
             raise RuntimeError("the two halves of the voxel sums numbered the voxels differently")
     per_voxel = counts[:voxels, None]

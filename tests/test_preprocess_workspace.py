@@ -14,6 +14,7 @@ from rise_serve.client.sim.world import SimConfig, Tabletop
 from rise_serve.model.cloud import Cloud
 from rise_serve.model.config import ProcessingConfig
 from rise_serve.model.preprocess import make_preprocessor
+from rise_serve.model.preprocess_workspace import WorkspacePreprocessor
 from rise_serve.protocol.recordings.reader import RecordedFrames
 
 OFFICIAL = ProcessingConfig()
@@ -68,3 +69,21 @@ def test_a_box_that_misses_the_scene_gives_an_empty_cloud(frames_dir):
     far = ProcessingConfig(workspace_min=(-0.5, -0.5, 2.0), workspace_max=(0.5, 0.5, 2.5))
     cloud = make_preprocessor("workspace").frame(frame, far)
     assert cloud.feats.shape == (0, 6) and cloud.coords.shape == (0, 3)
+
+
+@pytest.mark.parametrize(
+    ("source", "config"),
+    [("real-0", OFFICIAL), ("real-0", CUT), ("real-29", CUT), ("sim", TABLETOP), ("sim", OFFICIAL)],
+    ids=("real-0-official", "real-0-cut", "real-29-cut", "sim-tabletop", "sim-official"),
+)
+def test_the_compiled_pass_gives_the_numpy_pass_rows_in_its_order(frames_dir, source, config):
+    # averaging every voxel in C and cropping after keeps the near-box voxels' sums and their
+    # first-pixel order: the same cloud as averaging only near-box voxels, bit for bit and in order
+    if source == "sim":
+        frame = Tabletop(SimConfig(), 1_000_002).render()
+    else:
+        frame = RecordedFrames(frames_dir).frame(int(source.split("-")[1]))
+    compiled = WorkspacePreprocessor(compiled=True).frame(frame, config)
+    replayed = WorkspacePreprocessor(compiled=False).frame(frame, config)
+    assert len(compiled) > 0
+    assert np.array_equal(compiled.feats, replayed.feats) and np.array_equal(compiled.coords, replayed.coords)
