@@ -10,7 +10,7 @@ Strategies (`--preprocess`):
   exact   open3d 0.20's rows and row order, bit for bit, replayed in C or numpy (default; no open3d)
   open3d  open3d itself (needs it installed; for checking the replay)
   fast    torch on the inference device (CPU or CUDA); voxels in key order, not open3d's
-  workspace  exact's rows in pixel order, averaging only voxels near the workspace box (training)
+  workspace  exact's rows in pixel order, after the workspace crop (training)
 """
 
 from __future__ import annotations
@@ -89,8 +89,8 @@ PREPROCESS_HELP = (
     "open3d = open3d itself (for checking; must be installed); "
     "fast = torch on the inference device (meant for CUDA), the same voxels in key order instead of "
     "open3d's (normalised actions move by up to ~1.5e-3); workspace = exact's cloud in pixel order "
-    "instead of open3d's, averaging only the voxels near the workspace box (what rise-train uses: "
-    "cheaper when the box is a small part of the view)"
+    "instead of open3d's, the same rows after the workspace crop (what rise-train uses; without the C "
+    "build it averages only the voxels near the box)"
 )
 
 
