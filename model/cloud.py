@@ -6,6 +6,7 @@ means, the inclusive workspace crop, ImageNet colour normalisation, int32 coordi
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -39,12 +40,28 @@ def check_point_array(points: np.ndarray) -> None:
 def finish_cloud(points: np.ndarray, colors: np.ndarray, config: ProcessingConfig) -> Cloud:
     """Voxel means (float64 [M, 3] each, in row order) -> the official policy input."""
     xyz = points.astype(np.float32)
-    rgb = colors.astype(np.float32)
-    # float32 values against float64 bounds, inclusive, as the official crop compares them.
-    lo, hi = np.asarray(config.workspace_min), np.asarray(config.workspace_max)
-    inside = np.all((xyz >= lo) & (xyz <= hi), axis=1)
-    xyz, rgb = xyz[inside], rgb[inside]
-    rgb_norm = (rgb - np.asarray(config.img_mean)) / np.asarray(config.img_std)  # float64, as numpy promotes
-    feats = np.concatenate([xyz, rgb_norm], axis=-1).astype(np.float32)
-    coords = (feats[:, :3] / np.float32(config.voxel_size)).astype(np.int32)  # truncates toward zero
+    # The official crop compares float32 values with float64 bounds, inclusive; the nearest float32
+    # bounds inward split float32 values the same way, so no column is widened (one per axis: a
+    # row-wise `all` over [M, 3] costs six times more).
+    low, high = float32_bounds_within(config.workspace_min, config.workspace_max)
+    inside = (xyz[:, 0] >= low[0]) & (xyz[:, 0] <= high[0])
+    for axis in (1, 2):
+        inside &= (xyz[:, axis] >= low[axis]) & (xyz[:, axis] <= high[axis])
+    if not inside.all():
+        xyz, colors = xyz[inside], colors[inside]
+    feats = np.empty((len(xyz), 6), dtype=np.float32)
+    feats[:, :3] = xyz
+    # float32 colours normalised in float64, as numpy promotes them, then rounded to float32
+    feats[:, 3:] = (colors.astype(np.float32) - np.asarray(config.img_mean)) / np.asarray(config.img_std)
+    coords = (xyz / np.float32(config.voxel_size)).astype(np.int32)  # truncates toward zero
     return Cloud(feats=feats, coords=coords)
+
+
+def float32_bounds_within(low: Sequence[float], high: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+    """The least float32 >= each low and the greatest float32 <= each high: a float32 v lies in
+    [low, high] compared in float64 exactly when it lies in these bounds compared in float32."""
+    low64, high64 = np.asarray(low, dtype=np.float64), np.asarray(high, dtype=np.float64)
+    low32, high32 = low64.astype(np.float32), high64.astype(np.float32)
+    low32 = np.where(low32.astype(np.float64) < low64, np.nextafter(low32, np.float32(np.inf)), low32)
+    high32 = np.where(high32.astype(np.float64) > high64, np.nextafter(high32, np.float32(-np.inf)), high32)
+    return low32.astype(np.float32), high32.astype(np.float32)

@@ -16,6 +16,7 @@ import pytest
 from rise_serve.model import preprocess_open3d as o3d_path
 from rise_serve.model import voxel_kernel
 from rise_serve.model.backproject import FrameBlocks, backproject, bounds_from_extremes
+from rise_serve.model.cloud import finish_cloud
 from rise_serve.model.config import ProcessingConfig
 from rise_serve.model.preprocess import make_preprocessor
 from rise_serve.model.preprocess_exact import ExactPreprocessor
@@ -257,3 +258,26 @@ def test_compiled_voxel_sums_refuse_a_point_outside_their_grid(frames, monkeypat
     monkeypatch.setattr(voxel_kernel, "bounds_from_extremes", shifted)
     with pytest.raises(RuntimeError, match="a point outside the grid"):
         voxel_kernel.frame_voxel_means(frames.frame(0), CONFIG.depth_trunc, CONFIG.voxel_size)
+
+
+def test_the_crop_compares_float32_points_with_float64_bounds_inclusively():
+    # the official crop: float32 means against float64 bounds, inclusive, then ImageNet colour
+    # normalisation in float64 and int32 truncation; finish_cloud compares in float32 against the
+    # nearest float32 bounds inward, which must split float32 values the same way
+    config = ProcessingConfig(workspace_min=(-0.12, -0.08, 0.34), workspace_max=(0.12, 0.08, 0.55))
+    axes = []
+    for low, high in zip(config.workspace_min, config.workspace_max, strict=True):
+        assert float(np.float32(low)) != low and float(np.float32(high)) != high  # bounds between float32 values
+        around = [np.float32(low), np.float32(high)]
+        axes.append([np.nextafter(v, d) for v in around for d in (np.float32(-1), np.float32(1))] + around)
+    points = np.array(np.meshgrid(*axes)).reshape(3, -1).T.astype(np.float64)
+    colors = np.random.default_rng(2).random(points.shape)
+    cloud = finish_cloud(points, colors, config)
+
+    xyz = points.astype(np.float32)
+    lo, hi = np.array(config.workspace_min), np.array(config.workspace_max)
+    kept = np.all((xyz.astype(np.float64) >= lo) & (xyz.astype(np.float64) <= hi), axis=1)
+    assert 0 < kept.sum() < len(points)
+    rgb = (colors.astype(np.float32)[kept].astype(np.float64) - np.array(config.img_mean)) / np.array(config.img_std)
+    assert np.array_equal(cloud.feats, np.concatenate([xyz[kept], rgb.astype(np.float32)], axis=1))
+    assert np.array_equal(cloud.coords, (xyz[kept] / np.float32(config.voxel_size)).astype(np.int32))
