@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["LIBSTDCXX_BUCKET_COUNTS", "MAX_KEYS", "hash_eigen3", "unordered_map_order"]
+__all__ = ["LIBSTDCXX_BUCKET_COUNTS", "MAX_KEYS", "check_key_count", "hash_eigen3", "unordered_map_order"]
 
 # Bucket counts a default-constructed libstdc++ unordered_map passes through (max load
 # factor 1), measured with shared/tools/open3d-order/schedule.cpp on libstdc++ 6.0.30. The
@@ -78,11 +78,7 @@ def unordered_map_order(hashes: np.ndarray) -> np.ndarray:
     Returns int64 [n]: insertion ranks in the order the map iterates them.
     """
     n = len(hashes)
-    if n > MAX_KEYS:
-        raise ValueError(
-            f"{n} distinct voxels exceed the measured libstdc++ growth schedule ({MAX_KEYS}); "
-            "use --preprocess open3d for a cloud this large"
-        )
+    check_key_count(n)
     order = np.zeros(0, dtype=np.int64)
     # Segment k holds the keys inserted while the table has counts[k] buckets: ranks
     # counts[k-1] .. counts[k]-1 (the first key is inserted after growing from 1 to 13).
@@ -94,6 +90,15 @@ def unordered_map_order(hashes: np.ndarray) -> np.ndarray:
         sequence = np.concatenate([order, np.arange(start, stop, dtype=np.int64)])
         order = _insert_into_empty_table(sequence, hashes, LIBSTDCXX_BUCKET_COUNTS[k])
     return order
+
+
+def check_key_count(n: int) -> None:
+    """Refuse more keys than the growth schedule was measured for."""
+    if n > MAX_KEYS:
+        raise ValueError(
+            f"{n} distinct voxels exceed the measured libstdc++ growth schedule ({MAX_KEYS}); "
+            "use --preprocess open3d for a cloud this large"
+        )
 
 
 def _insert_into_empty_table(sequence: np.ndarray, hashes: np.ndarray, buckets: int) -> np.ndarray:

@@ -252,6 +252,92 @@ int64_t rise_frame_voxel_sums(const uint16_t *depth, const uint8_t *colour, int6
     return result;
 }
 
+/* ---- open3d's row order: the iteration order of libstdc++'s unordered_map, replayed ---- */
+
+/* open3d's hash_eigen of the voxel's int32 indices: boost's hash_combine over std::hash<int>, which
+ * converts (sign-extends) each index to size_t. */
+static uint64_t hash_eigen3(int64_t ix, int64_t iy, int64_t iz) {
+    const int64_t index[3] = {ix, iy, iz};
+    uint64_t seed = 0;
+    for (int axis = 0; axis < 3; axis++) seed ^= (uint64_t)index[axis] + 0x9E3779B9ull + (seed << 6) + (seed >> 2);
+    return seed;
+}
+
+/* The order in which a std::unordered_map (libstdc++'s _Hashtable, unique keys) iterates keys
+ * inserted in first-occurrence order: one singly linked list through every node, each bucket
+ * remembering the node before its first one. A key whose bucket has nodes goes first in that
+ * bucket's run; a key whose bucket is empty goes to the front of the list (libstdc++'s
+ * _M_insert_bucket_begin), and before the insertion that would exceed the bucket count the
+ * table grows to the next count of `schedule` and relinks the old list in order by the same
+ * rules (_M_rehash_aux). keys: the voxels' packed keys (ix * ny + iy) * nz + iz, in insertion
+ * order; schedule: the bucket counts the table passes through (1 first); order: the insertion
+ * ranks in iteration order. Returns 0, ERROR_CAPACITY past the schedule, or ERROR_MEMORY. */
+int64_t rise_open3d_order(const int64_t *keys, int64_t n, int64_t ny, int64_t nz, const int64_t *schedule,
+                          int64_t steps, int64_t *order) {
+    if (n == 0) return 0;
+    if (n > schedule[steps - 1]) return ERROR_CAPACITY;
+    const int64_t before_begin = n, none = -1; /* node n stands for the list head's predecessor */
+    int64_t *next = malloc((n + 1) * sizeof(int64_t));
+    uint64_t *hashes = malloc(n * sizeof(uint64_t));
+    int64_t *buckets = NULL, bucket_count = 0, step = 1; /* the first key comes after growing from 1 bucket */
+    int64_t result = 0;
+    if (!next || !hashes) {
+        result = ERROR_MEMORY;
+        goto done;
+    }
+    for (int64_t i = 0; i < n; i++) {
+        const int64_t key = keys[i], iz = key % nz, rest = key / nz;
+        hashes[i] = hash_eigen3(rest / ny, rest % ny, iz);
+    }
+    next[before_begin] = none;
+    for (int64_t rank = 0; rank < n; rank++) {
+        if (rank >= bucket_count) { /* grow: the table holds bucket_count keys before the next one */
+            while (step < steps && schedule[step] <= rank) step++;
+            bucket_count = schedule[step];
+            free(buckets);
+            buckets = malloc(bucket_count * sizeof(int64_t));
+            if (!buckets) {
+                result = ERROR_MEMORY;
+                goto done;
+            }
+            for (int64_t b = 0; b < bucket_count; b++) buckets[b] = none;
+            int64_t node = next[before_begin], first_bucket = 0;
+            next[before_begin] = none;
+            while (node != none) {
+                const int64_t following = next[node], bucket = (int64_t)(hashes[node] % (uint64_t)bucket_count);
+                if (buckets[bucket] == none) {
+                    next[node] = next[before_begin];
+                    next[before_begin] = node;
+                    buckets[bucket] = before_begin;
+                    if (next[node] != none) buckets[first_bucket] = node;
+                    first_bucket = bucket;
+                } else {
+                    next[node] = next[buckets[bucket]];
+                    next[buckets[bucket]] = node;
+                }
+                node = following;
+            }
+        }
+        const int64_t bucket = (int64_t)(hashes[rank] % (uint64_t)bucket_count);
+        if (buckets[bucket] != none) {
+            next[rank] = next[buckets[bucket]];
+            next[buckets[bucket]] = rank;
+        } else {
+            next[rank] = next[before_begin];
+            next[before_begin] = rank;
+            if (next[rank] != none) buckets[(int64_t)(hashes[next[rank]] % (uint64_t)bucket_count)] = rank;
+            buckets[bucket] = before_begin;
+        }
+    }
+    int64_t at = 0;
+    for (int64_t node = next[before_begin]; node != none; node = next[node]) order[at++] = node;
+done:
+    free(next);
+    free(hashes);
+    free(buckets);
+    return result;
+}
+
 static struct PyModuleDef module = {
     PyModuleDef_HEAD_INIT, "_voxel_kernel", "C voxel sums for the exact preprocessing, called through ctypes.", -1, NULL,
 };

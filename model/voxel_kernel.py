@@ -6,7 +6,9 @@ The extension is built by `pip install` where a C compiler is found; without it 
 is False and the exact preprocessing runs the numpy replay instead.
 
 With a helper thread, the helper adds the colours while the caller adds the coordinates and
-then works out open3d's row order; each side numbers the voxels itself, the same way.
+then works out open3d's row order; each side numbers the voxels itself, the same way. The row
+order is replayed in C too (`open3d_row_order`: libstdc++'s table walked node by node, where
+`stl_hash_order` sorts per growth segment; tests/test_stl_hash_order.py holds the two together).
 """
 
 from __future__ import annotations
@@ -19,10 +21,10 @@ import numpy as np
 
 from ..protocol.frames import RGBD
 from .backproject import DepthExtremes, bounds_from_extremes, valid_depth_units
-from .stl_hash_order import hash_eigen3, unordered_map_order
+from .stl_hash_order import LIBSTDCXX_BUCKET_COUNTS, check_key_count
 from .voxel_grid import Grid, VoxelMeans
 
-__all__ = ["NOT_BUILT", "available", "frame_voxel_means"]
+__all__ = ["NOT_BUILT", "available", "frame_voxel_means", "open3d_row_order"]
 
 NOT_BUILT = (
     "the compiled voxel sums (rise_serve.model._voxel_kernel) are not built: reinstall rise-serve where a C "
@@ -57,6 +59,8 @@ def _library() -> ctypes.CDLL | None:
     pointer, count = ctypes.c_void_p, ctypes.c_int64
     lib.rise_depth_extremes.restype = count
     lib.rise_depth_extremes.argtypes = [pointer, count, count, count, count, pointer, pointer, pointer, pointer]
+    lib.rise_open3d_order.restype = count
+    lib.rise_open3d_order.argtypes = [pointer, count, count, count, pointer, count, pointer]
     lib.rise_frame_voxel_sums.restype = count
     lib.rise_frame_voxel_sums.argtypes = [
         *(pointer, pointer, count, count, count, count, ctypes.POINTER(_Geometry), ctypes.c_int, count),
@@ -135,7 +139,7 @@ def frame_voxel_means(
         return n
 
     def row_order(voxels: int) -> np.ndarray | slice:
-        return unordered_map_order(hash_eigen3(*grid.decode(keys[:voxels]))) if open3d_order else slice(None)
+        return open3d_row_order(keys[:voxels], grid) if open3d_order else slice(None)
 
     if helper is None:
         voxels = sums(_PART_ALL, True)
@@ -148,6 +152,28 @@ def frame_voxel_means(
             raise RuntimeError("the two halves of the voxel sums numbered the voxels differently")
     per_voxel = counts[:voxels, None]
     return VoxelMeans(points=(point_sums[:voxels] / per_voxel)[order], colors=(colour_sums[:voxels] / per_voxel)[order])
+
+
+def open3d_row_order(keys: np.ndarray, grid: Grid) -> np.ndarray:
+    """`unordered_map_order(hash_eigen3(*grid.decode(keys)))` in C: the same ranks, one pass."""
+    lib = _library()
+    if lib is None:
+        raise RuntimeError(NOT_BUILT)
+    check_key_count(len(keys))
+    keys = np.ascontiguousarray(keys, dtype=np.int64)
+    order = np.empty(len(keys), dtype=np.int64)
+    schedule = _SCHEDULE
+    status = lib.rise_open3d_order(
+        _address(keys), len(keys), grid.ny, grid.nz, _address(schedule), len(schedule), _address(order)
+    )
+    if status == -1:
+        raise MemoryError("the compiled row-order replay ran out of memory")
+    if status < 0:
+        raise RuntimeError(f"the compiled row-order replay failed: {_ERRORS.get(status, status)}")
+    return order
+
+
+_SCHEDULE = np.array(LIBSTDCXX_BUCKET_COUNTS, dtype=np.int64)
 
 
 def _empty() -> VoxelMeans:

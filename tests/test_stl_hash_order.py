@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
-from rise_serve.model.stl_hash_order import LIBSTDCXX_BUCKET_COUNTS, hash_eigen3, unordered_map_order
+from rise_serve.model import voxel_kernel
+from rise_serve.model.stl_hash_order import LIBSTDCXX_BUCKET_COUNTS, MAX_KEYS, hash_eigen3, unordered_map_order
 
 MASK = (1 << 64) - 1
 
@@ -95,3 +98,24 @@ def test_hash_eigen_matches_arbitrary_precision_arithmetic():
     index[:, :4] = [[0, -1, 2**31 - 1, -(2**31)]] * 3  # sign extension of negative indices
     expected = [python_hash(tuple(int(v) for v in column)) for column in index.T]
     assert hash_eigen3(*index).tolist() == expected
+
+
+@pytest.mark.parametrize("n", [1, 12, 13, 14, 29, 30, 3_000, 60_000])  # around growths; 60 k: 13 rehashes
+def test_the_compiled_replay_walks_the_table_the_same_way(n):
+    # model/voxel_kernel.c replays the table node by node (its own linked list, as literal_order
+    # does); the closed form sorts per growth segment: two independent routes to open3d's order
+    rng = np.random.default_rng(n)
+    grid = SimpleNamespace(ny=301, nz=257)  # open3d_row_order reads only the packing of the keys
+    keys = rng.choice(400 * grid.ny * grid.nz, size=n, replace=False).astype(np.int64)
+    rest, iz = np.divmod(keys, grid.nz)
+    ix, iy = np.divmod(rest, grid.ny)
+    hashes = hash_eigen3(ix, iy, iz)
+    compiled = voxel_kernel.open3d_row_order(keys, grid).tolist()
+    assert compiled == unordered_map_order(hashes).tolist()
+    if n <= 3_000:
+        assert compiled == literal_order([int(h) for h in hashes])
+
+
+def test_the_compiled_replay_refuses_more_keys_than_the_schedule():
+    with pytest.raises(ValueError, match="--preprocess open3d"):
+        voxel_kernel.open3d_row_order(np.broadcast_to(np.int64(0), (MAX_KEYS + 1,)), SimpleNamespace(ny=1, nz=1))
