@@ -35,10 +35,8 @@ class ExactPreprocessor:
         the compiled sums where they were built (None)."""
         if threads < 1:
             raise ValueError(f"threads must be >= 1, got {threads}")
-        if compiled and not voxel_kernel.available():
-            raise RuntimeError(voxel_kernel.NOT_BUILT)
         self.threads = threads
-        self.compiled = voxel_kernel.available() if compiled is None else compiled
+        self.compiled = voxel_kernel.use_compiled(compiled)
         if compiled is None and not self.compiled:
             _warn_numpy_replay()
 

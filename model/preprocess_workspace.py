@@ -37,9 +37,7 @@ class WorkspacePreprocessor:
     def __init__(self, compiled: bool | None = None):
         """compiled: frames through the compiled voxel sums (True), the numpy pass (False), or the
         compiled sums where they were built (None)."""
-        if compiled and not voxel_kernel.available():
-            raise RuntimeError(voxel_kernel.NOT_BUILT)
-        self.compiled = voxel_kernel.available() if compiled is None else compiled
+        self.compiled = voxel_kernel.use_compiled(compiled)
 
     def frame(self, frame: RGBD, config: ProcessingConfig) -> Cloud:
         if self.compiled:

@@ -24,7 +24,7 @@ from .backproject import DepthExtremes, bounds_from_extremes, valid_depth_units
 from .stl_hash_order import LIBSTDCXX_BUCKET_COUNTS, check_key_count
 from .voxel_grid import Grid, VoxelMeans
 
-__all__ = ["NOT_BUILT", "available", "frame_voxel_means", "open3d_row_order"]
+__all__ = ["NOT_BUILT", "available", "frame_voxel_means", "open3d_row_order", "use_compiled"]
 
 NOT_BUILT = (
     "the compiled voxel sums (rise_serve.model._voxel_kernel) are not built: reinstall rise-serve where a C "
@@ -72,6 +72,14 @@ def _library() -> ctypes.CDLL | None:
 def available() -> bool:
     """Whether the compiled voxel sums were built with this installation."""
     return _library() is not None
+
+
+def use_compiled(asked: bool | None) -> bool:
+    """Whether a preprocessor runs frames through the compiled sums: `asked`, or where they were built
+    (None); asking for them where they were not built raises, saying how to build them."""
+    if asked and not available():
+        raise RuntimeError(NOT_BUILT)
+    return available() if asked is None else asked
 
 
 def _address(array: np.ndarray | None) -> int | None:

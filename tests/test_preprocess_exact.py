@@ -248,6 +248,21 @@ def test_the_numpy_replay_can_be_chosen_and_the_compiled_one_required():
     assert ExactPreprocessor(compiled=True).compiled
 
 
+def test_without_the_build_the_numpy_replay_runs_and_says_so(frames, monkeypatch, caplog):
+    # an install where pip found no C compiler: the default falls back (one warning that says how
+    # to build it), the same cloud; asking for the compiled sums there says the same
+    monkeypatch.setattr(voxel_kernel, "available", lambda: False)
+    with pytest.raises(RuntimeError, match="apt-get install gcc"):
+        ExactPreprocessor(compiled=True)
+    with caplog.at_level("WARNING"):
+        fallback = ExactPreprocessor(2)
+    assert not fallback.compiled
+    assert any("numpy replay" in r.getMessage() and "C compiler" in r.getMessage() for r in caplog.records)
+    frame = frames.frame(29)
+    ours, theirs = fallback.frame(frame, CONFIG), make_preprocessor("open3d").frame(frame, CONFIG)
+    assert np.array_equal(ours.feats, theirs.feats) and np.array_equal(ours.coords, theirs.coords)
+
+
 def test_compiled_voxel_sums_refuse_a_point_outside_their_grid(frames, monkeypatch):
     # the grid comes from the frame's own depth extremes, so every point lies in it; were that
     # ever broken, a negative voxel key must stop the pass instead of corrupting its table
