@@ -9,9 +9,12 @@ from __future__ import annotations
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import nullcontext
+from functools import cache
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from rise_serve.model import preprocess_open3d as o3d_path
 from rise_serve.model import voxel_kernel
@@ -200,6 +203,8 @@ def frame_means(frame: RGBD, config: ProcessingConfig, compiled: bool, threads: 
             means = voxel_kernel.frame_voxel_means(frame, config.depth_trunc, config.voxel_size, helper)
         else:
             blocks = FrameBlocks(frame, config.depth_trunc)
+            if blocks.count == 0:  # no grid without points (ExactPreprocessor.frame does the same)
+                return np.zeros((0, 6))
             means = voxel_means(blocks, Grid(*blocks.bounds(), config.voxel_size), helper)
     return rows(means.points, means.colors)
 
@@ -296,3 +301,41 @@ def test_the_crop_compares_float32_points_with_float64_bounds_inclusively():
     rgb = (colors.astype(np.float32)[kept].astype(np.float64) - np.array(config.img_mean)) / np.array(config.img_std)
     assert np.array_equal(cloud.feats, np.concatenate([xyz[kept], rgb.astype(np.float32)], axis=1))
     assert np.array_equal(cloud.coords, (xyz[kept] / np.float32(config.voxel_size)).astype(np.int32))
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    height=st.integers(1, 24),
+    width=st.integers(1, 40),
+    seed=st.integers(0, 2**32 - 1),
+    holes=st.floats(0.0, 0.9),
+    depth_scale=st.sampled_from([0.001, 0.0001, 0.000125, 0.00025]),
+    trunc=st.floats(0.05, 5.0),
+    voxel=st.sampled_from([0.005, 0.01, 0.0037]),
+    centre=st.tuples(st.floats(-30, 70), st.floats(-30, 50)),
+)
+def test_compiled_and_numpy_replays_agree_on_random_frames(
+    height, width, seed, holes, depth_scale, trunc, voxel, centre
+):
+    # small random frames (any size, holes, depth units, truncation, principal point off the
+    # image, odd voxel sizes, depths in a narrow band so that voxels repeat): the compiled pass
+    # and the numpy replay, both checked against open3d on real frames above, agree bit for bit
+    rng = np.random.default_rng(seed)
+    depth = rng.integers(1, 6000, size=(height, width)).astype(np.uint16)
+    if rng.random() < 0.5:  # a narrow band: many pixels per voxel, long runs of one key
+        depth = (depth % 40 + 3000).astype(np.uint16)
+    depth[rng.random((height, width)) < holes] = 0
+    color = rng.integers(0, 256, size=(height, width, 3)).astype(np.uint8)
+    frame = RGBD(color=color, depth=depth, intrinsics=(500.0, 480.0, *centre), depth_scale=depth_scale)
+    config = ProcessingConfig(depth_trunc=trunc, voxel_size=voxel)
+    for threads in (1, 2):
+        compiled = frame_means(frame, config, compiled=True, threads=threads)
+        replayed = frame_means(frame, config, compiled=False, threads=threads)
+        assert np.array_equal(compiled, replayed)
+        ours, theirs = (exact_preprocessor(threads, compiled).frame(frame, config) for compiled in (True, False))
+        assert np.array_equal(ours.feats, theirs.feats) and np.array_equal(ours.coords, theirs.coords)
+
+
+@cache
+def exact_preprocessor(threads: int, compiled: bool) -> ExactPreprocessor:
+    return ExactPreprocessor(threads, compiled=compiled)  # one helper thread for all examples, not one each
