@@ -365,3 +365,20 @@ def test_publish_replaces_a_bundle_and_leaves_nothing_behind(tmp_path, monkeypat
     assert (out / "weights.bin").read_bytes() == b"new"
     assert [p.name for p in tmp_path.iterdir()] == ["model.rise"]
     assert oct(out.stat().st_mode & 0o777) == "0o755"
+
+
+@pytest.mark.parametrize(("asked", "runs"), [("alone", "always"), ("off", "off")])
+def test_rise_infer_spins_both_models_under_the_default(golden_bundle, tmp_path, asked, runs):
+    # every frame rise-infer runs is alone: the default spins both models in their one session
+    # each (no twin to build), while an explicit --spin off is kept
+    from rise_serve.export.infer_cli import InferConfig, build_pipeline
+
+    config = InferConfig(
+        ckpt=golden_bundle.root,
+        out=tmp_path / "out.npz",
+        frames=tmp_path,
+        runtime=RuntimeOptions(threads=2, spin=asked),
+    )
+    pipeline = build_pipeline(config)
+    assert pipeline.options.spin == runs and pipeline.spinning_diffusion is None
+    assert _spins(pipeline.transformer) == _spins(pipeline.diffusion) == (runs == "always")
