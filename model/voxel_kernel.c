@@ -154,11 +154,28 @@ static void running_switch(Running *r, int64_t number, int fresh) {
 /* Valid pixels are 0 < metres < depth_trunc: the uint16 range [low, low + span], found by wrapping. */
 static int is_valid(uint16_t d, uint16_t low, uint16_t span) { return (uint16_t)(d - low) <= span; }
 
-/* Per-column and per-row least and greatest valid depth (65535 / 0 where none) and the valid count.
- * Branch-free, so that it vectorises: an invalid pixel counts as 65535 for the least and 0 for the greatest. */
+static uint16_t least_of(const uint16_t *restrict values, int64_t n) {
+    uint16_t least = UINT16_MAX;
+    for (int64_t i = 0; i < n; i++) least = values[i] < least ? values[i] : least;
+    return least;
+}
+
+static uint16_t greatest_of(const uint16_t *restrict values, int64_t n) {
+    uint16_t greatest = 0;
+    for (int64_t i = 0; i < n; i++) greatest = values[i] > greatest ? values[i] : greatest;
+    return greatest;
+}
+
+/* Per-column and per-row least and greatest valid depth (65535 / 0 where none) and the valid count,
+ * or ERROR_MEMORY. An invalid pixel counts as 65535 for the least and 0 for the greatest, so every
+ * loop is branch-free and vectorises; the rows' extremes are reduced from a row of those values
+ * (GCC does not vectorise a select feeding a reduction in the same loop). */
 VECTOR_CLONES int64_t rise_depth_extremes(const uint16_t *restrict depth, int64_t height, int64_t width, int64_t low,
                                           int64_t span, uint16_t *restrict column_min, uint16_t *restrict column_max,
                                           uint16_t *restrict row_min, uint16_t *restrict row_max) {
+    uint16_t *as_least = malloc(2 * width * sizeof(uint16_t));
+    if (!as_least) return ERROR_MEMORY;
+    uint16_t *as_greatest = as_least + width;
     int64_t count = 0;
     for (int64_t u = 0; u < width; u++) {
         column_min[u] = UINT16_MAX;
@@ -166,22 +183,21 @@ VECTOR_CLONES int64_t rise_depth_extremes(const uint16_t *restrict depth, int64_
     }
     for (int64_t v = 0; v < height; v++) {
         const uint16_t *restrict line = depth + v * width;
-        uint16_t least = UINT16_MAX, greatest = 0;
         int64_t valid_in_row = 0;
         for (int64_t u = 0; u < width; u++) {
             const uint16_t d = line[u];
-            const int valid = (uint16_t)(d - (uint16_t)low) <= (uint16_t)span;
-            const uint16_t as_least = valid ? d : UINT16_MAX, as_greatest = valid ? d : 0;
+            const int valid = is_valid(d, (uint16_t)low, (uint16_t)span);
+            as_least[u] = valid ? d : UINT16_MAX;
+            as_greatest[u] = valid ? d : 0;
             valid_in_row += valid;
-            least = as_least < least ? as_least : least;
-            greatest = as_greatest > greatest ? as_greatest : greatest;
-            column_min[u] = as_least < column_min[u] ? as_least : column_min[u];
-            column_max[u] = as_greatest > column_max[u] ? as_greatest : column_max[u];
+            column_min[u] = as_least[u] < column_min[u] ? as_least[u] : column_min[u];
+            column_max[u] = as_greatest[u] > column_max[u] ? as_greatest[u] : column_max[u];
         }
         count += valid_in_row;
-        row_min[v] = least;
-        row_max[v] = greatest;
+        row_min[v] = least_of(as_least, width);
+        row_max[v] = greatest_of(as_greatest, width);
     }
+    free(as_least);
     return count;
 }
 

@@ -74,6 +74,22 @@ def available() -> bool:
     return _library() is not None
 
 
+def _loaded() -> ctypes.CDLL:
+    lib = _library()
+    if lib is None:
+        raise RuntimeError(NOT_BUILT)
+    return lib
+
+
+def _checked(status: int, what: str) -> int:
+    """A C call's result, or the error its negative status names."""
+    if status == -1:
+        raise MemoryError(f"the compiled {what} ran out of memory")
+    if status < 0:
+        raise RuntimeError(f"the compiled {what} failed: {_ERRORS.get(status, status)}")
+    return status
+
+
 def use_compiled(asked: bool | None) -> bool:
     """Whether a preprocessor runs frames through the compiled sums: `asked`, or where they were built
     (None); asking for them where they were not built raises, saying how to build them."""
@@ -91,9 +107,7 @@ def frame_voxel_means(
 ) -> VoxelMeans:
     """open3d's voxel means of the frame's points (0 < depth < depth_trunc), in open3d's row order
     (open3d_order=False: in order of each voxel's first pixel, `voxel_means_first_seen`'s order)."""
-    lib = _library()
-    if lib is None:
-        raise RuntimeError(NOT_BUILT)
+    lib = _loaded()
     depth = np.ascontiguousarray(frame.depth, dtype=np.uint16)
     colour = np.ascontiguousarray(frame.color, dtype=np.uint8)
     height, width = depth.shape
@@ -104,7 +118,7 @@ def frame_voxel_means(
         return _empty()
     span = high - low
     extremes = DepthExtremes(*(np.empty(n, dtype=np.uint16) for n in (width, height, width, height)))
-    count = lib.rise_depth_extremes(
+    status = lib.rise_depth_extremes(
         _address(depth),
         height,
         width,
@@ -113,6 +127,7 @@ def frame_voxel_means(
         *(_address(e) for e in (extremes.column_min, extremes.column_max)),
         *(_address(e) for e in (extremes.row_min, extremes.row_max)),
     )
+    count = _checked(status, "depth extremes")
     if count == 0:
         return _empty()
     grid = Grid(*bounds_from_extremes(frame.intrinsics, frame.depth_scale, extremes), voxel_size)
@@ -140,11 +155,7 @@ def frame_voxel_means(
             _address(counts),
             _address(keys) if with_keys else None,
         )
-        if n == -1:
-            raise MemoryError("the compiled voxel sums ran out of memory")
-        if n < 0:
-            raise RuntimeError(f"the compiled voxel sums failed: {_ERRORS.get(n, n)}")
-        return n
+        return _checked(n, "voxel sums")
 
     def row_order(voxels: int) -> np.ndarray | slice:
         return open3d_row_order(keys[:voxels], grid) if open3d_order else slice(None)
@@ -164,20 +175,14 @@ def frame_voxel_means(
 
 def open3d_row_order(keys: np.ndarray, grid: Grid) -> np.ndarray:
     """`unordered_map_order(hash_eigen3(*grid.decode(keys)))` in C: the same ranks, one pass."""
-    lib = _library()
-    if lib is None:
-        raise RuntimeError(NOT_BUILT)
+    lib = _loaded()
     check_key_count(len(keys))
     keys = np.ascontiguousarray(keys, dtype=np.int64)
     order = np.empty(len(keys), dtype=np.int64)
-    schedule = _SCHEDULE
     status = lib.rise_open3d_order(
-        _address(keys), len(keys), grid.ny, grid.nz, _address(schedule), len(schedule), _address(order)
+        _address(keys), len(keys), grid.ny, grid.nz, _address(_SCHEDULE), len(_SCHEDULE), _address(order)
     )
-    if status == -1:
-        raise MemoryError("the compiled row-order replay ran out of memory")
-    if status < 0:
-        raise RuntimeError(f"the compiled row-order replay failed: {_ERRORS.get(status, status)}")
+    _checked(status, "row-order replay")
     return order
 
 
