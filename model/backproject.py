@@ -23,6 +23,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ..protocol.frames import RGBD, Intrinsics
+from .cloud import float32_at_or_above
 from .voxel_grid import BLOCK_POINTS
 
 __all__ = [
@@ -42,10 +43,7 @@ def float32_below(depth: np.ndarray, limit: float) -> np.ndarray:
     The smallest float32 t with float64(t) >= limit splits float32 values exactly as
     the float64 comparison does, so the array never has to be widened.
     """
-    t = np.float32(limit)
-    if float(t) < limit:
-        t = np.nextafter(t, np.float32(np.inf))
-    return depth < t
+    return depth < float32_at_or_above(limit)
 
 
 class FrameBlocks:
@@ -75,7 +73,7 @@ class FrameBlocks:
         rows = self._rows(block)
         mask = self.valid[rows]
         xyz = np.empty((3, int(self.per_row[rows].sum())))
-        z = self._metres(self.depth[rows][mask], out=xyz[2])
+        z = float32_metres(self.depth[rows][mask], self.scale, out=xyz[2])
         np.multiply(np.broadcast_to(self.column, mask.shape)[mask], z, out=xyz[0])
         xyz[0] /= self.k.fx
         np.multiply(np.repeat(self.row[rows], self.per_row[rows]), z, out=xyz[1])
@@ -108,9 +106,6 @@ class FrameBlocks:
 
     def _rows(self, block: int) -> slice:
         return slice(self.bands[block], self.bands[block] + self.band)
-
-    def _metres(self, units: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        return float32_metres(units, self.scale, out)
 
 
 class DepthExtremes(NamedTuple):

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -43,7 +44,7 @@ def finish_cloud(points: np.ndarray, colors: np.ndarray, config: ProcessingConfi
     # The official crop compares float32 values with float64 bounds, inclusive; the nearest float32
     # bounds inward split float32 values the same way, so no column is widened (one per axis: a
     # row-wise `all` over [M, 3] costs six times more).
-    low, high = float32_bounds_within(config.workspace_min, config.workspace_max)
+    low, high = float32_bounds_within(tuple(config.workspace_min), tuple(config.workspace_max))
     inside = (xyz[:, 0] >= low[0]) & (xyz[:, 0] <= high[0])
     for axis in (1, 2):
         inside &= (xyz[:, axis] >= low[axis]) & (xyz[:, axis] <= high[axis])
@@ -57,11 +58,25 @@ def finish_cloud(points: np.ndarray, colors: np.ndarray, config: ProcessingConfi
     return Cloud(feats=feats, coords=coords)
 
 
+def float32_at_or_above(value: float) -> np.float32:
+    """The least float32 >= value: float32 v >= value (compared in float64) iff v >= it."""
+    nearest = np.float32(value)
+    return np.nextafter(nearest, np.float32(np.inf)) if float(nearest) < value else nearest
+
+
+def float32_at_or_below(value: float) -> np.float32:
+    """The greatest float32 <= value: float32 v <= value (compared in float64) iff v <= it."""
+    nearest = np.float32(value)
+    return np.nextafter(nearest, np.float32(-np.inf)) if float(nearest) > value else nearest
+
+
+@lru_cache(maxsize=16)
 def float32_bounds_within(low: Sequence[float], high: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
-    """The least float32 >= each low and the greatest float32 <= each high: a float32 v lies in
-    [low, high] compared in float64 exactly when it lies in these bounds compared in float32."""
-    low64, high64 = np.asarray(low, dtype=np.float64), np.asarray(high, dtype=np.float64)
-    low32, high32 = low64.astype(np.float32), high64.astype(np.float32)
-    low32 = np.where(low32.astype(np.float64) < low64, np.nextafter(low32, np.float32(np.inf)), low32)
-    high32 = np.where(high32.astype(np.float64) > high64, np.nextafter(high32, np.float32(-np.inf)), high32)
-    return low32.astype(np.float32), high32.astype(np.float32)
+    """Per axis, the float32 bounds inward of [low, high] (a config's workspace box: computed once)."""
+    inward = (
+        np.array([float32_at_or_above(v) for v in low], dtype=np.float32),
+        np.array([float32_at_or_below(v) for v in high], dtype=np.float32),
+    )
+    for bounds in inward:
+        bounds.flags.writeable = False  # shared by every call with the same box
+    return inward
