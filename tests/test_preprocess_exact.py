@@ -248,9 +248,21 @@ def test_compiled_voxel_sums_of_a_frame_without_points(frames):
         assert len(o3d_path.rgbd_to_points(f, config).points) == 0
 
 
-def test_the_numpy_replay_can_be_chosen_and_the_compiled_one_required():
-    assert not ExactPreprocessor(compiled=False).compiled
-    assert ExactPreprocessor(compiled=True).compiled
+def test_compiled_false_runs_the_numpy_replay_and_true_the_compiled_pass(frames, monkeypatch):
+    # which path runs, not just which flag is set: with the C pass made to fail, compiled=False still
+    # gives open3d's cloud and compiled=True reaches the C pass
+    def no_c_pass(*args, **kwargs):
+        raise AssertionError("the compiled pass ran")
+
+    monkeypatch.setattr(voxel_kernel, "frame_voxel_means", no_c_pass)
+    frame = frames.frame(6)
+    ours, theirs = (
+        ExactPreprocessor(2, compiled=False).frame(frame, CONFIG),
+        make_preprocessor("open3d").frame(frame, CONFIG),
+    )
+    assert np.array_equal(ours.feats, theirs.feats) and np.array_equal(ours.coords, theirs.coords)
+    with pytest.raises(AssertionError, match="the compiled pass ran"):
+        ExactPreprocessor(2, compiled=True).frame(frame, CONFIG)
 
 
 def test_without_the_build_the_numpy_replay_runs_and_says_so(frames, monkeypatch, caplog):
