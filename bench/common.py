@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import json
 import os
 import statistics
 import subprocess
@@ -161,3 +162,14 @@ class Server(ServeProcess):
             self.start(ready_timeout)
         except (RuntimeError, TimeoutError) as exc:
             raise SystemExit(str(exc)) from exc
+
+
+def run_rise_load(options: list[str], report: Path) -> dict:
+    """rise-load with `options` (which must include --report `report`); the report's first result.
+    Exit 1 (objectives missed) still has a report; anything else is the run failing."""
+    done = subprocess.run(
+        [sys.executable, "-m", "rise_serve.client.loadtest.cli", *options], capture_output=True, text=True
+    )
+    if done.returncode not in (0, 1):
+        raise SystemExit(f"rise-load failed ({done.returncode}): {done.stderr}")
+    return json.loads(report.read_text())["results"][0]

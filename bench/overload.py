@@ -20,9 +20,7 @@ health p99 < 50 ms. rise-load's reports and plots (capacity drawn as a line) go 
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
-import subprocess
 import sys
 import threading
 import time
@@ -30,7 +28,7 @@ from pathlib import Path
 
 import httpx
 
-from common import REPO, Server, cpu_line, default_frames, golden_checkpoint, percentile
+from common import REPO, Server, cpu_line, default_frames, golden_checkpoint, percentile, run_rise_load
 from rise_serve.client.policy_client import PolicyClient
 from rise_serve.protocol.recordings.reader import RecordedFrames
 from rise_serve.protocol.transport import HttpTransport, ZenohTransport
@@ -130,11 +128,7 @@ def rise_load(server: Server, transport: str, hz: float, args, name: str, deadli
         options += ["--send-deadline", "--deadline-ms", f"{deadline_ms:.0f}"]
     else:  # the server's budget is the report's and the plot's deadline line, but is not sent
         options += ["--deadline-ms", f"{MAX_WAIT_MS:.0f}"]
-    done = subprocess.run([sys.executable, "-m", "rise_serve.client.loadtest.cli", *options], capture_output=True,
-                          text=True)  # fmt: skip
-    if done.returncode not in (0, 1):
-        raise SystemExit(f"rise-load failed ({done.returncode}): {done.stderr}")
-    return json.loads((args.out / f"{name}.json").read_text())["results"][0]
+    return run_rise_load(options, args.out / f"{name}.json")
 
 
 def main() -> int:

@@ -13,12 +13,9 @@ Robots below capacity answer every frame, so the median latency is what a policy
 from __future__ import annotations
 
 import argparse
-import json
-import subprocess
-import sys
 from pathlib import Path
 
-from common import Server, cpu_line, default_frames, golden_checkpoint, median
+from common import Server, cpu_line, default_frames, golden_checkpoint, median, run_rise_load
 
 WORK = Path("/tmp/rise-bench/spin-ab")
 
@@ -34,8 +31,7 @@ def run_load(server: Server, transport: str, robots: int, hz: float, seconds: fl
     args = ["--frames", str(default_frames()), "--transport", transport, "--server", target]
     args += ["--robots", str(robots), "--hz", str(hz), "--duration", str(seconds), "--warmup", "2"]
     args += ["--timeout", "30", "--quiet", "--report", str(report)]
-    subprocess.run([sys.executable, "-m", "rise_serve.client.loadtest.cli", *args], check=True, capture_output=True)
-    return float(json.loads(report.read_text())["results"][0]["latency_ms"]["p50"])
+    return float(run_rise_load(args, report)["latency_ms"]["p50"])
 
 
 def main() -> None:
