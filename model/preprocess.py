@@ -85,7 +85,7 @@ PREPROCESSORS: dict[str, Callable[[str, int], Preprocessor]] = {
 DEFAULT_PREPROCESS = "exact"
 PREPROCESS_HELP = (
     "RGB-D -> point cloud: exact = the official open3d 0.20 cloud bit for bit, replayed in C "
-    "(default; open3d not needed; in numpy, ~3x slower, where no C compiler was found at install); "
+    "(default; open3d not needed; in numpy, 3-4x slower, where no C compiler was found at install); "
     "open3d = open3d itself (for checking; must be installed); "
     "fast = torch on the inference device (meant for CUDA), the same voxels in key order instead of "
     "open3d's (normalised actions move by up to ~1.5e-3); workspace = exact's cloud in pixel order "

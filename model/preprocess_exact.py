@@ -62,7 +62,7 @@ class ExactPreprocessor:
 
 @cache
 def _warn_numpy_replay() -> None:
-    log.warning("exact preprocessing runs the numpy replay (the same clouds, ~3x slower): %s", voxel_kernel.NOT_BUILT)
+    log.warning("exact preprocessing runs the numpy replay (the same clouds, 3-4x slower): %s", voxel_kernel.NOT_BUILT)
 
 
 def _finish(means: VoxelMeans, config: ProcessingConfig) -> Cloud:

@@ -191,7 +191,7 @@ def test_voxels_are_numbered_in_order_of_first_occurrence(span):
 
 def test_the_compiled_voxel_sums_are_built():
     # pip install builds them where a C compiler is found; without them the exact preprocessing
-    # still gives the same clouds through the numpy replay, ~3x slower, so this install must have them
+    # still gives the same clouds through the numpy replay, 3-4x slower, so this install must have them
     assert voxel_kernel.available(), "model/_voxel_kernel was not built: reinstall with a C compiler (gcc or clang)"
     assert make_preprocessor("exact").compiled
 
