@@ -6,12 +6,15 @@
 Each receives the whole request (the queryable takes the payload's bytes, the endpoint awaits
 the body, as any server must) and answers with a reply the size of an action chunk reply.
 Run as separate processes, like rise-serve, with the same uvicorn loop and HTTP parser.
-"""
 
-from __future__ import annotations
+No `from __future__ import annotations` here: FastAPI resolves a route's annotations in the
+module's globals, so a string "Request" naming the function-local import made `request` a
+required query parameter, and the endpoint answered 422 without reading the body.
+"""
 
 import importlib.util
 import signal
+import socket
 import sys
 import threading
 
@@ -65,8 +68,23 @@ def http_peer(address: str) -> None:
     def best(module: str) -> str:
         return module if importlib.util.find_spec(module) else "auto"
 
+    # Hosted as rise-serve hosts its app (server/frontends/http_frontend.py): uvicorn.Server on a
+    # thread over a socket bound beforehand. uvicorn.run on the main thread took 5.3 ms to receive
+    # the 4.4 MB body here against 1.6 ms on a thread (scratch, same app, 2026-12-24), so that
+    # floor would hide up to 4 ms of our own overhead.
+    sock = socket.create_server((host, int(port)), backlog=2048)
+    server = uvicorn.Server(
+        uvicorn.Config(app, log_level="warning", loop=best("uvloop"), http=best("httptools"), ws="none")
+    )
+    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]})
+    thread.start()
     print("ready", flush=True)
-    uvicorn.run(app, host=host, port=int(port), log_level="warning", loop=best("uvloop"), http=best("httptools"))
+    done = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    done.wait()
+    server.should_exit = True
+    thread.join(30)
+    sock.close()
 
 
 if __name__ == "__main__":

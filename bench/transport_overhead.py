@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 
 import httpx
-from bare_peers import KEY
+from bare_peers import KEY, REPLY_BYTES
 
 from common import Server, cpu_line, default_frames, golden_checkpoint, percentile
 from rise_serve.client.policy_client import PolicyClient
@@ -123,7 +123,8 @@ def overhead(server: Server, frame, requests: int) -> None:
     def bare_fastapi() -> float:
         start = time.perf_counter()
         answer = bare_http.post("/echo", content=payload, headers={"content-type": "application/msgpack"})
-        assert answer.content
+        if answer.status_code != 200 or len(answer.content) != REPLY_BYTES:  # a floor that skipped the body
+            raise SystemExit(f"the bare endpoint answered {answer.status_code} with {len(answer.content)} bytes")
         return (time.perf_counter() - start) * 1e3
 
     clients = {
