@@ -11,7 +11,7 @@ import torch
 
 from rise_serve.model.batching import collate
 from rise_serve.model.preprocess import Cloud
-from rise_serve.model.sparse import SparseConv3d, SparseTensor, kernel_offsets, quantize
+from rise_serve.model.sparse import SparseConv3d, SparseTensor, kernel_offsets, quantize, sparse_kernel
 from rise_serve.model.sparse import coords as coords_module
 from rise_serve.model.sparse.coords import CoordinateManager
 from rise_serve.model.sparse.flops import conv_flops, conv_work
@@ -29,6 +29,12 @@ def unique_first(coords: torch.Tensor) -> torch.Tensor:
     for i, row in enumerate(map(tuple, coords.tolist())):
         seen.setdefault(row, i)
     return torch.tensor(sorted(seen.values()))
+
+
+@pytest.fixture
+def compiled_maps():
+    if not sparse_kernel.available():
+        pytest.fail(sparse_kernel.NOT_BUILT)
 
 
 @pytest.fixture
@@ -90,11 +96,16 @@ def test_strided_set_is_lexicographic_floor_and_inverse_points_into_it(grid, in_
     assert torch.equal(coarse.coords[inverse], floored)
 
 
-@pytest.mark.parametrize("grid", [True, False])
+@pytest.fixture
+def torch_maps(monkeypatch):
+    """Build kernel maps with torch where the compiled ones would be used."""
+    monkeypatch.setattr(sparse_kernel, "available", lambda: False)
+
+
+@pytest.mark.parametrize("path", ["compiled", "torch", "sorted keys"])
 @pytest.mark.parametrize(("kernel_size", "ratio"), [(3, 1), (3, 2), (2, 2), (1, 2), (1, 1)])
-def test_kernel_maps_hold_exactly_the_present_pairs(grid, kernel_size, ratio, request):
-    if not grid:
-        request.getfixturevalue("no_grid")
+def test_kernel_maps_hold_exactly_the_present_pairs(path, kernel_size, ratio, request):
+    request.getfixturevalue({"compiled": "compiled_maps", "torch": "torch_maps", "sorted keys": "no_grid"}[path])
     coords = random_coords(2)
     manager = CoordinateManager(coords[quantize(coords).unique_rows])
     manager.strided(1, 2)

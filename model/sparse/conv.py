@@ -6,15 +6,21 @@
     pairs  gather-GEMM-scatter per kernel offset (MinkowskiEngine / spconv style): only the
            pairs present are multiplied. The scatter is `index_add_`, which is deterministic
            on the CPU but uses atomics on CUDA, so it is the CPU default only.
-    auto   pairs on the CPU for convolutions with >= 32 input channels, dense otherwise.
+    direct the compiled kernel (sparse_kernel.c): each output row sums its present neighbours'
+           products in registers, from the same table as dense, without the gathered matrix and
+           without multiplying zeros. CPU float32 inference only; elsewhere it runs dense.
+    auto   on the CPU: direct for convolutions with < 32 input channels (the 6-channel stem)
+           where it is built (dense where not), pairs for the others; dense on CUDA.
 
-Both give the same sums in a different order (float32 rounding apart).
+All give the same sums (dense and direct in the same order; pairs in another, float32
+rounding apart).
 """
 
 from __future__ import annotations
 
 import torch
 
+from . import sparse_kernel
 from .kernel_map import KernelMap, NeighbourTable
 from .tensor import SparseTensor
 
@@ -25,8 +31,19 @@ def dense_conv(feats: torch.Tensor, table: NeighbourTable, kernel: torch.Tensor)
         return feats.new_zeros(table.num_out, kernel.shape[-1])
     padded = torch.cat((feats, feats.new_zeros(1, feats.shape[1])))
     gathered = padded.index_select(0, table.neighbours.reshape(-1)).reshape(table.num_out, -1)
-    weights = kernel if table.offsets == tuple(range(len(kernel))) else kernel[list(table.offsets)]
-    return gathered @ weights.reshape(-1, kernel.shape[-1])
+    return gathered @ _table_weights(table, kernel).reshape(-1, kernel.shape[-1])
+
+
+def direct_conv(feats: torch.Tensor, table: NeighbourTable, kernel: torch.Tensor) -> torch.Tensor:
+    """dense_conv's result through the compiled kernel where it applies, dense_conv's own elsewhere."""
+    if not table.offsets or not sparse_kernel.takes(feats, kernel):
+        return dense_conv(feats, table, kernel)
+    return sparse_kernel.gather_conv(feats, table.neighbours, _table_weights(table, kernel))
+
+
+def _table_weights(table: NeighbourTable, kernel: torch.Tensor) -> torch.Tensor:
+    """The kernel's weights for the table's offsets, in its column order."""
+    return kernel if table.offsets == tuple(range(len(kernel))) else kernel[list(table.offsets)]
 
 
 def pair_conv(feats: torch.Tensor, kmap: KernelMap, kernel: torch.Tensor) -> torch.Tensor:
@@ -53,9 +70,11 @@ def pair_conv(feats: torch.Tensor, kmap: KernelMap, kernel: torch.Tensor) -> tor
     return out.index_add_(0, kmap.out_rows[:scattered], products)
 
 
-STRATEGIES = ("auto", "dense", "pairs")
+STRATEGIES = ("auto", "dense", "direct", "pairs")
 # Below this many input channels the per-offset scatter of C_out-wide rows costs more than
-# the dense gather's extra multiply-adds (the 6-channel stem: measured in bench/encoder_speed.py).
+# the dense gather's extra multiply-adds (the 6-channel stem: measured in bench/encoder_speed.py),
+# and a row's sums fit in registers while its few inputs stream: the compiled kernel's case.
+# At 64 channels and more MKL's blocked products win (64->64: 1.0 ms pairs, 1.5 direct; scratch).
 PAIRS_MIN_IN_CHANNELS = 32
 
 
@@ -64,10 +83,13 @@ def sparse_conv(
 ) -> torch.Tensor:
     """Features of the convolution of `x` at `out_stride`, computed with the named strategy."""
     if strategy == "auto":
-        on_cpu = x.feats.device.type == "cpu"
-        strategy = "pairs" if on_cpu and kernel.shape[1] >= PAIRS_MIN_IN_CHANNELS else "dense"
+        if x.feats.device.type != "cpu":
+            strategy = "dense"
+        else:
+            strategy = "pairs" if kernel.shape[1] >= PAIRS_MIN_IN_CHANNELS else "direct"
     if strategy == "pairs":
         return pair_conv(x.feats, x.manager.kernel_map(x.stride, out_stride, kernel_size), kernel)
-    if strategy == "dense":
-        return dense_conv(x.feats, x.manager.neighbour_table(x.stride, out_stride, kernel_size), kernel)
+    if strategy in ("dense", "direct"):
+        table = x.manager.neighbour_table(x.stride, out_stride, kernel_size)
+        return (dense_conv if strategy == "dense" else direct_conv)(x.feats, table, kernel)
     raise ValueError(f"sparse convolution strategy must be one of {STRATEGIES}, got {strategy!r}")

@@ -17,7 +17,18 @@ import itertools
 import numpy as np
 import torch
 
-from .kernel_map import KernelMap, NeighbourTable, pairs_from_rows, symmetric_pairs, table_from_rows
+from . import sparse_kernel
+from .kernel_map import (
+    KernelMap,
+    NeighbourTable,
+    compiled_symmetric_map,
+    map_from_blocks,
+    pairs_from_rows,
+    symmetric_pairs,
+    table_from_rows,
+)
+from .sparse_kernel import grid_pairs, grid_table
+from .sparse_kernel import symmetric_pairs as compiled_symmetric_pairs
 
 _COORD_BITS = 18
 _COORD_OFFSET = 1 << (_COORD_BITS - 1)
@@ -185,15 +196,25 @@ class CoordinateSet:
         shape = (len(offsets), len(base)) if offset_major else (len(base), len(offsets))
         if len(self) == 0 or len(base) == 0:
             return torch.full(shape, len(self), dtype=torch.int64, device=base.coords.device)
-        if self._grid is not None and self._fits(base, offsets):
-            _, e1, e2 = self._extent
-            step = offsets // self.stride
-            delta = (step[:, 0] * e1 + step[:, 1]) * e2 + step[:, 2]
-            at = base.linear() if base is self else self._linear(base.coords)
-            query = delta.unsqueeze(1) + at.unsqueeze(0) if offset_major else at.unsqueeze(1) + delta.unsqueeze(0)
-            return self._grid.index_select(0, query.reshape(-1)).reshape(shape)
+        query = self.grid_query(base, offsets)
+        if query is not None:
+            grid, at, delta = query
+            cells = delta.unsqueeze(1) + at.unsqueeze(0) if offset_major else at.unsqueeze(1) + delta.unsqueeze(0)
+            return grid.index_select(0, cells.reshape(-1)).reshape(shape)
         rows = self._search(base, offsets)
         return rows if offset_major else rows.t().contiguous()
+
+    def grid_query(
+        self, base: CoordinateSet, offsets: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
+        """(grid, at, delta): row of base.coords[i] + offsets[j] = grid[at[i] + delta[j]] (len(self)
+        where absent); None where this set has no grid or the queries could leave it."""
+        if self._grid is None or not self._fits(base, offsets):
+            return None
+        _, e1, e2 = self._extent
+        step = offsets // self.stride
+        delta = (step[:, 0] * e1 + step[:, 1]) * e2 + step[:, 2]
+        return self._grid, base.linear() if base is self else self._linear(base.coords), delta
 
     def _fits(self, base: CoordinateSet, offsets: torch.Tensor) -> bool:
         # The base set's padded box, in this set's cells, bounds every query without a pass over the rows.
@@ -311,7 +332,9 @@ class CoordinateManager:
         if cache_key not in self._tables:
             source, target = self._source_target(in_stride, out_stride)
             offsets = kernel_offsets(kernel_size).to(source.coords.device) * in_stride
-            self._tables[cache_key] = table_from_rows(source.lookup(target, offsets, offset_major=False), len(source))
+            query = _compiled_query(source, target, offsets)
+            rows = source.lookup(target, offsets, offset_major=False) if query is None else grid_table(*query)
+            self._tables[cache_key] = table_from_rows(rows, len(source))
         return self._tables[cache_key]
 
     def _source_target(self, in_stride: int, out_stride: int) -> tuple[CoordinateSet, CoordinateSet]:
@@ -327,6 +350,22 @@ class CoordinateManager:
         offsets = kernel_offsets(kernel_size).to(source.coords.device) * in_stride
         if target is source and kernel_size % 2 and len(source):
             upper = list(range(volume // 2 + 1, volume))
+            query = _compiled_query(source, source, offsets[upper]) if upper else None
+            if query is not None:
+                return compiled_symmetric_map(*compiled_symmetric_pairs(*query), upper, len(source), volume)
             half = source.lookup(source, offsets[upper]) if upper else offsets.new_zeros((0, len(source)))
             return symmetric_pairs(half, upper, len(source), volume)
+        query = _compiled_query(source, target, offsets)
+        if query is not None:
+            in_rows, out_rows, counts = grid_pairs(*query, len(source))
+            return map_from_blocks(in_rows, out_rows, range(volume), counts, len(source), len(target), volume)
         return pairs_from_rows(source.lookup(target, offsets), list(range(volume)), len(source), volume)
+
+
+def _compiled_query(
+    source: CoordinateSet, target: CoordinateSet, offsets: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
+    """The grid query the compiled kernel maps answer (CPU, built, both sets non-empty), else None."""
+    if not len(source) or not len(target) or source.coords.device.type != "cpu" or not sparse_kernel.available():
+        return None
+    return source.grid_query(target, offsets)

@@ -14,6 +14,7 @@ Everything here is plain torch on the coordinates' device, so it runs on CPU and
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -121,6 +122,41 @@ def pairs_from_rows(rows: torch.Tensor, offsets: list[int], num_in: int, kernel_
         num_out=num_out,
         kernel_volume=kernel_volume,
     )
+
+
+def map_from_blocks(
+    in_rows: torch.Tensor,
+    out_rows: torch.Tensor,
+    offsets: Sequence[int],
+    counts: Sequence[int],
+    num_in: int,
+    num_out: int,
+    kernel_volume: int,
+    identity_block: int | None = None,
+) -> KernelMap:
+    """A map from pair lists laid out block by block, `counts[j]` pairs through `offsets[j]`;
+    empty blocks are left out (identity_block indexes the blocks kept)."""
+    kept = [j for j, c in enumerate(counts) if c]
+    return KernelMap(
+        in_rows=in_rows,
+        out_rows=out_rows,
+        offsets=tuple(offsets[j] for j in kept),
+        counts=tuple(counts[j] for j in kept),
+        num_in=num_in,
+        num_out=num_out,
+        kernel_volume=kernel_volume,
+        identity_block=identity_block,
+    )
+
+
+def compiled_symmetric_map(
+    in_rows: torch.Tensor, out_rows: torch.Tensor, upper_counts: list[int], upper: list[int], num_rows: int, volume: int
+) -> KernelMap:
+    """`symmetric_pairs`' map from pair lists already in its layout (sparse_kernel.symmetric_pairs)."""
+    offsets = [volume - 1 - k for k in reversed(upper)] + upper + [volume // 2]
+    counts = [*reversed(upper_counts), *upper_counts, num_rows]
+    identity = 2 * sum(1 for c in upper_counts if c)  # the centre, after the blocks kept
+    return map_from_blocks(in_rows, out_rows, offsets, counts, num_rows, num_rows, volume, identity)
 
 
 def symmetric_pairs(half_rows: torch.Tensor, half_offsets: list[int], num_rows: int, kernel_volume: int) -> KernelMap:

@@ -1,0 +1,156 @@
+"""The compiled sparse kernels (`sparse_kernel.c`): kernel maps from a lookup grid, and a
+few-channel convolution from its neighbour table.
+
+Built by `pip install` where a C compiler is found; without it `available()` is False: the
+coordinate sets build their maps with torch, and the `direct` strategy (conv.py) runs the
+dense gather instead.
+"""
+
+from __future__ import annotations
+
+import ctypes
+from functools import cache
+
+import torch
+
+__all__ = ["LANES", "NOT_BUILT", "available", "gather_conv", "grid_pairs", "grid_table", "symmetric_pairs", "takes"]
+
+NOT_BUILT = (
+    "the compiled sparse convolution (rise_serve.model.sparse._sparse_kernel) is not built: reinstall "
+    "rise-serve where a C compiler is found (apt-get install gcc), e.g. pip install --force-reinstall --no-deps -e ."
+)
+LANES = 16  # C_out must be a multiple of this (one AVX-512 register of float32)
+
+
+@cache
+def _library() -> ctypes.CDLL | None:
+    try:
+        from . import _sparse_kernel  # type: ignore[attr-defined]  # built by pip install, if it could be
+    except ImportError:
+        return None
+    lib = ctypes.CDLL(_sparse_kernel.__file__)
+    pointer, count = ctypes.c_void_p, ctypes.c_int64
+    lib.rise_gather_conv.restype = count
+    lib.rise_gather_conv.argtypes = [pointer, count, count, pointer, count, pointer, count, pointer, count, count]
+    for name in ("rise_grid_pairs", "rise_symmetric_pairs", "rise_grid_table"):
+        getattr(lib, name).restype = count
+    lib.rise_grid_pairs.argtypes = [pointer, count, pointer, count, pointer, count, count, pointer, pointer, pointer]
+    lib.rise_symmetric_pairs.argtypes = [pointer, count, pointer, count, pointer, count, pointer, pointer, pointer]
+    lib.rise_grid_table.argtypes = [pointer, count, pointer, count, pointer, count, pointer]
+    return lib
+
+
+def _loaded() -> ctypes.CDLL:
+    lib = _library()
+    if lib is None:
+        raise RuntimeError(NOT_BUILT)
+    return lib
+
+
+def _checked(status: int) -> int:
+    if status == -2:  # the callers' box check (`CoordinateSet._fits`) should have ruled it out
+        raise IndexError("a kernel map query fell outside its coordinate set's lookup grid")
+    if status < 0:
+        raise ValueError(f"the compiled sparse kernel refused its arguments (status {status})")
+    return status
+
+
+def _int64(*tensors: torch.Tensor) -> list[torch.Tensor]:
+    if any(t.dtype != torch.int64 or t.device.type != "cpu" for t in tensors):
+        raise ValueError("the compiled kernel maps take int64 CPU tensors")
+    return [t.contiguous() for t in tensors]
+
+
+def grid_pairs(
+    grid: torch.Tensor, at: torch.Tensor, deltas: torch.Tensor, num_in: int
+) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
+    """(in_rows, out_rows, counts): for each offset j in order, the base rows i (ascending) whose
+    cell at[i] + deltas[j] holds a grid row v < num_in, as pairs (v, i); counts[j] per offset."""
+    grid, at, deltas = _int64(grid, at, deltas)
+    in_rows, out_rows = (at.new_empty(len(deltas) * len(at)) for _ in range(2))
+    counts = at.new_empty(len(deltas))
+    total = _checked(
+        _loaded().rise_grid_pairs(
+            *(grid.data_ptr(), len(grid), at.data_ptr(), len(at), deltas.data_ptr(), len(deltas), num_in),
+            *(in_rows.data_ptr(), out_rows.data_ptr(), counts.data_ptr()),
+        )
+    )
+    return in_rows[:total], out_rows[:total], counts.tolist()
+
+
+def symmetric_pairs(
+    grid: torch.Tensor, at: torch.Tensor, upper_deltas: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
+    """The stride-1 map of a set onto itself from the offsets above the centre: (in_rows, out_rows,
+    counts of the upper blocks), laid out as `kernel_map.symmetric_pairs` lays them out."""
+    grid, at, upper_deltas = _int64(grid, at, upper_deltas)
+    capacity = (2 * len(upper_deltas) + 1) * len(at)
+    in_rows, out_rows = (at.new_empty(capacity) for _ in range(2))
+    counts = at.new_empty(len(upper_deltas))
+    total = _checked(
+        _loaded().rise_symmetric_pairs(
+            *(grid.data_ptr(), len(grid), at.data_ptr(), len(at), upper_deltas.data_ptr(), len(upper_deltas)),
+            *(in_rows.data_ptr(), out_rows.data_ptr(), counts.data_ptr()),
+        )
+    )
+    return in_rows[:total], out_rows[:total], counts.tolist()
+
+
+def grid_table(grid: torch.Tensor, at: torch.Tensor, deltas: torch.Tensor) -> torch.Tensor:
+    """rows[i, j] = grid[at[i] + deltas[j]]: the output-major lookup a dense gather reads."""
+    grid, at, deltas = _int64(grid, at, deltas)
+    rows = at.new_empty(len(at), len(deltas))
+    _checked(
+        _loaded().rise_grid_table(
+            grid.data_ptr(), len(grid), at.data_ptr(), len(at), deltas.data_ptr(), len(deltas), rows.data_ptr()
+        )
+    )
+    return rows
+
+
+def available() -> bool:
+    """Whether the compiled sparse convolution was built with this installation."""
+    return _library() is not None
+
+
+def takes(feats: torch.Tensor, kernel: torch.Tensor) -> bool:
+    """Whether `gather_conv` runs this convolution: built, CPU float32 inference, C_out a multiple of LANES."""
+    return (
+        available()
+        and feats.device.type == "cpu"
+        and feats.dtype == kernel.dtype == torch.float32
+        and kernel.shape[-1] % LANES == 0
+        and not (torch.is_grad_enabled() and (feats.requires_grad or kernel.requires_grad))
+    )
+
+
+def gather_conv(feats: torch.Tensor, neighbours: torch.Tensor, kernel: torch.Tensor) -> torch.Tensor:
+    """out[u] = sum_j feats[neighbours[u, j]] @ kernel[j] over the neighbours present (< len(feats)).
+
+    feats [N_in, C_in] float32; neighbours [N_out, K] int64 with len(feats) where absent, as a
+    `NeighbourTable` holds them; kernel [K, C_in, C_out]. No gradient: `takes` says when it applies.
+    """
+    lib = _loaded()
+    num_out, volume = neighbours.shape
+    if kernel.shape[:2] != (volume, feats.shape[1]) or neighbours.dtype != torch.int64:
+        raise ValueError(
+            f"kernel {tuple(kernel.shape)} must be [K={volume}, C_in={feats.shape[1]}, C_out] for an int64 "
+            f"[N_out, K] table, got a {neighbours.dtype} table"
+        )
+    feats, neighbours, kernel = feats.contiguous(), neighbours.contiguous(), kernel.contiguous()
+    out = feats.new_empty(num_out, kernel.shape[2])
+    status = lib.rise_gather_conv(
+        feats.data_ptr(),
+        feats.shape[0],
+        feats.shape[1],
+        neighbours.data_ptr(),
+        volume,
+        kernel.data_ptr(),
+        kernel.shape[2],
+        out.data_ptr(),
+        0,
+        num_out,
+    )
+    if status:
+        raise ValueError(f"the compiled sparse convolution refused its arguments (status {status})")
+    return out
