@@ -157,3 +157,59 @@ def test_auto_runs_the_stem_through_the_compiled_kernel(golden_policy, golden, m
     with torch.inference_mode():
         golden_policy.sparse_encoder(x, 1, [cloud.coords])
     assert calls == [torch.Size([len(x.feats), 6])]  # the 6-channel stem only
+
+
+def torch_pair_conv(monkeypatch, feats, kmap, kernel) -> torch.Tensor:
+    with monkeypatch.context() as patch:
+        patch.setattr(sparse_kernel, "available", lambda: False)
+        return conv.pair_conv(feats, kmap, kernel)
+
+
+@pytest.mark.parametrize("c_out", [64, 128])  # one column block: the team splits rows; two: columns
+@pytest.mark.parametrize("key", [(1, 1, 3), (1, 2, 3), (2, 2, 3), (1, 2, 1)])
+def test_compiled_pair_convolution_is_torchs_at_any_thread_count(monkeypatch, golden, key, c_out):
+    # the stride-1 map's mirrored half has output rows out of order: a split by rows must not
+    # assume they ascend (it did, and lost sums at 2 threads only)
+    cloud = Cloud(feats=golden["cloud"], coords=golden["coords"])
+    x = collate([cloud])
+    x.manager.strided(1, 2)
+    source = 2 if key[0] == 2 else 1
+    generator = torch.Generator().manual_seed(c_out)
+    feats = torch.randn(len(x.manager.coordinates(source)), 32, generator=generator)
+    kmap = x.manager.kernel_map(*key)
+    kernel = torch.randn(kmap.kernel_volume, 32, c_out, generator=generator) / 16
+    expected = torch_pair_conv(monkeypatch, feats, kmap, kernel)
+    exact = torch.zeros(kmap.num_out, c_out, dtype=torch.float64)
+    for offset, rows in kmap.blocks():
+        products = feats.double()[kmap.in_rows[rows]] @ kernel.double()[offset]
+        exact.index_add_(0, kmap.out_rows[rows], products)
+    before = torch.get_num_threads()
+    try:
+        for threads in (1, 2, 3):
+            torch.set_num_threads(threads)
+            with torch.inference_mode():
+                out = conv.pair_conv(feats, kmap, kernel)
+            torch.testing.assert_close(out, expected, atol=2e-5, rtol=1e-5)
+            torch.testing.assert_close(out.double(), exact, atol=2e-5, rtol=1e-5)
+            if threads == 1:
+                single = out
+            assert torch.equal(out, single), f"{threads} threads changed the sums"
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_the_compiled_pair_convolution_runs_where_it_applies(monkeypatch, golden):
+    cloud = Cloud(feats=golden["cloud"], coords=golden["coords"])
+    x = collate([cloud])
+    kmap = x.manager.kernel_map(1, 1, 3)
+    feats = torch.randn(len(x.feats), 32)
+    calls = []
+    compiled = sparse_kernel.pair_conv
+    monkeypatch.setattr(sparse_kernel, "pair_conv", lambda *a: calls.append(1) or compiled(*a))
+    with torch.inference_mode():
+        conv.pair_conv(feats, kmap, torch.randn(27, 32, 64))  # runs it
+        conv.pair_conv(feats, kmap, torch.randn(27, 32, 48))  # 48 columns: torch
+        conv.pair_conv(feats.double(), kmap, torch.randn(27, 32, 64, dtype=torch.float64))  # float64: torch
+    weights = torch.randn(27, 32, 64, requires_grad=True)
+    conv.pair_conv(feats, kmap, weights).sum().backward()  # training: torch, with gradients
+    assert calls == [1] and weights.grad is not None and weights.grad.abs().sum() > 0

@@ -5,7 +5,9 @@
            the zeros of missing neighbours too (the maps of real clouds are 26-49 % full).
     pairs  gather-GEMM-scatter per kernel offset (MinkowskiEngine / spconv style): only the
            pairs present are multiplied. The scatter is `index_add_`, which is deterministic
-           on the CPU but uses atomics on CUDA, so it is the CPU default only.
+           on the CPU but uses atomics on CUDA, so it is the CPU default only. On the CPU, for
+           inference, the compiled kernel fuses the three (sparse_kernel.c): each tile of six
+           pairs by 64 output columns stays in registers while the weights stream once.
     direct the compiled kernel (sparse_kernel.c): each output row sums its present neighbours'
            products in registers, from the same table as dense, without the gathered matrix and
            without multiplying zeros. CPU float32 inference only; elsewhere it runs dense.
@@ -47,7 +49,17 @@ def _table_weights(table: NeighbourTable, kernel: torch.Tensor) -> torch.Tensor:
 
 
 def pair_conv(feats: torch.Tensor, kmap: KernelMap, kernel: torch.Tensor) -> torch.Tensor:
-    """Per kernel offset: gather its input rows, multiply by its weights, add into its outputs."""
+    """Per kernel offset: gather its input rows, multiply by its weights, add into its outputs.
+
+    Through the compiled kernel where it applies (CPU float32 inference, C_out a multiple of 64):
+    the same products summed in the same order, without the gathered rows and the products
+    written out in between; in torch otherwise."""
+    if kmap.num_pairs and sparse_kernel.takes(feats, kernel, sparse_kernel.PAIR_COLUMNS):
+        blocks = kmap.blocks()
+        order = list(range(len(blocks)))
+        if kmap.identity_block is not None:  # torch's path starts from the centre's plain matmul
+            order.insert(0, order.pop(kmap.identity_block))
+        return sparse_kernel.pair_conv(feats, kmap.in_rows, kmap.out_rows, blocks, order, kernel, kmap.num_out)
     blocks = kmap.blocks()
     if kmap.identity_block is not None:  # the last block: every row reads itself, one plain matmul
         out = feats @ kernel[blocks.pop()[0]]

@@ -4,6 +4,14 @@ few-channel convolution from its neighbour table.
 Built by `pip install` where a C compiler is found; without it `available()` is False: the
 coordinate sets build their maps with torch, and the `direct` strategy (conv.py) runs the
 dense gather instead.
+
+The convolutions run on an OpenMP team of torch.get_num_threads() threads, as torch's own
+operators do (they name their team size too: OpenMP's default is per calling thread, and a
+server's engine thread is not the one that set it). The shared object names libgomp.so.1, which
+torch has already loaded (it is imported first, here): the dynamic loader reuses a loaded
+library of that name, so the team comes from torch's own pool, whose workers, still spinning
+from torch's last parallel operator, take the work at once. A second OpenMP runtime would put a
+second set of threads on the same cores.
 """
 
 from __future__ import annotations
@@ -13,13 +21,25 @@ from functools import cache
 
 import torch
 
-__all__ = ["LANES", "NOT_BUILT", "available", "gather_conv", "grid_pairs", "grid_table", "symmetric_pairs", "takes"]
+__all__ = [
+    "LANES",
+    "NOT_BUILT",
+    "PAIR_COLUMNS",
+    "available",
+    "gather_conv",
+    "grid_pairs",
+    "grid_table",
+    "pair_conv",
+    "symmetric_pairs",
+    "takes",
+]
 
 NOT_BUILT = (
     "the compiled sparse convolution (rise_serve.model.sparse._sparse_kernel) is not built: reinstall "
     "rise-serve where a C compiler is found (apt-get install gcc), e.g. pip install --force-reinstall --no-deps -e ."
 )
-LANES = 16  # C_out must be a multiple of this (one AVX-512 register of float32)
+LANES = 16  # gather_conv: C_out a multiple of this (one AVX-512 register of float32)
+PAIR_COLUMNS = 64  # pair_conv: C_out a multiple of this (its tiles are 64 columns wide)
 
 
 @cache
@@ -32,6 +52,11 @@ def _library() -> ctypes.CDLL | None:
     pointer, count = ctypes.c_void_p, ctypes.c_int64
     lib.rise_gather_conv.restype = count
     lib.rise_gather_conv.argtypes = [pointer, count, count, pointer, count, pointer, count, pointer, count, count]
+    lib.rise_pair_conv.restype = count
+    lib.rise_pair_conv.argtypes = [
+        *(pointer, count, pointer, pointer, pointer, pointer, pointer, count),
+        *(pointer, count, pointer, count, count),
+    ]
     for name in ("rise_grid_pairs", "rise_symmetric_pairs", "rise_grid_table"):
         getattr(lib, name).restype = count
     lib.rise_grid_pairs.argtypes = [pointer, count, pointer, count, pointer, count, count, pointer, pointer, pointer]
@@ -48,6 +73,8 @@ def _loaded() -> ctypes.CDLL:
 
 
 def _checked(status: int) -> int:
+    if status == -3:
+        raise MemoryError("the compiled sparse convolution ran out of memory")
     if status == -2:  # the callers' box check (`CoordinateSet._fits`) should have ruled it out
         raise IndexError("a kernel map query fell outside its coordinate set's lookup grid")
     if status < 0:
@@ -113,13 +140,14 @@ def available() -> bool:
     return _library() is not None
 
 
-def takes(feats: torch.Tensor, kernel: torch.Tensor) -> bool:
-    """Whether `gather_conv` runs this convolution: built, CPU float32 inference, C_out a multiple of LANES."""
+def takes(feats: torch.Tensor, kernel: torch.Tensor, columns: int = LANES) -> bool:
+    """Whether the compiled kernels run this convolution: built, CPU float32 inference, C_out a
+    multiple of `columns` (LANES for `gather_conv`, PAIR_COLUMNS for `pair_conv`)."""
     return (
         available()
         and feats.device.type == "cpu"
         and feats.dtype == kernel.dtype == torch.float32
-        and kernel.shape[-1] % LANES == 0
+        and kernel.shape[-1] % columns == 0
         and not (torch.is_grad_enabled() and (feats.requires_grad or kernel.requires_grad))
     )
 
@@ -148,9 +176,45 @@ def gather_conv(feats: torch.Tensor, neighbours: torch.Tensor, kernel: torch.Ten
         kernel.data_ptr(),
         kernel.shape[2],
         out.data_ptr(),
-        0,
         num_out,
+        torch.get_num_threads(),
     )
-    if status:
-        raise ValueError(f"the compiled sparse convolution refused its arguments (status {status})")
+    _checked(status)
+    return out
+
+
+def pair_conv(
+    feats: torch.Tensor,
+    in_rows: torch.Tensor,
+    out_rows: torch.Tensor,
+    blocks: list[tuple[int, slice]],
+    order: list[int],
+    kernel: torch.Tensor,
+    num_out: int,
+) -> torch.Tensor:
+    """out[u] = sum over the pairs (v, u): feats[v] @ kernel[offset of the pair's block], the blocks
+    (kernel offset, slice of the pair lists, as `KernelMap.blocks()`) summed in `order`.
+
+    feats [N_in, C_in] float32, kernel [K, C_in, C_out] with C_out a multiple of PAIR_COLUMNS;
+    each output row at most once per block (as in every `KernelMap`). No gradient.
+    """
+    lib = _loaded()
+    volume, c_in, c_out = kernel.shape
+    if feats.shape[1] != c_in or c_out % PAIR_COLUMNS:
+        raise ValueError(f"kernel {tuple(kernel.shape)} must be [K, C_in={feats.shape[1]}, C_out % 64 == 0]")
+    in_rows, out_rows = _int64(in_rows, out_rows)
+    feats, kernel = feats.contiguous(), kernel.contiguous()
+    starts = torch.tensor([rows.start for _, rows in blocks] + [blocks[-1][1].stop if blocks else 0])
+    offsets = torch.tensor([offset for offset, _ in blocks], dtype=torch.int64)
+    if len(offsets) and (offsets.min() < 0 or offsets.max() >= volume):
+        raise ValueError(f"block offsets must index the kernel's {volume} offsets")
+    sequence = torch.tensor(order, dtype=torch.int64)
+    out = feats.new_empty(num_out, c_out)
+    _checked(
+        lib.rise_pair_conv(
+            *(feats.data_ptr(), c_in, in_rows.data_ptr(), out_rows.data_ptr()),
+            *(starts.data_ptr(), offsets.data_ptr(), sequence.data_ptr(), len(blocks)),
+            *(kernel.data_ptr(), c_out, out.data_ptr(), num_out, torch.get_num_threads()),
+        )
+    )
     return out
