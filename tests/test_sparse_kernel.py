@@ -13,7 +13,7 @@ import torch
 from rise_serve.model.batching import collate
 from rise_serve.model.preprocess import Cloud
 from rise_serve.model.sparse import SparseConv3d, SparseTensor, conv, quantize, sparse_kernel
-from rise_serve.model.sparse.coords import CoordinateManager
+from rise_serve.model.sparse.coords import CoordinateManager, CoordinateSet
 from rise_serve.model.sparse.kernel_map import NeighbourTable
 
 MAPS = [(1, 1, 3), (1, 2, 3), (1, 2, 1), (2, 2, 3), (2, 4, 3), (2, 4, 2), (4, 4, 3), (4, 8, 3), (8, 8, 3)]
@@ -68,12 +68,55 @@ def test_compiled_maps_on_the_golden_cloud(monkeypatch, golden):
     assert_same_maps(compiled, every_map(coords))
 
 
+def set_structures(coords: torch.Tensor) -> list[torch.Tensor]:
+    """Everything duplicate removal and three coarsenings build: rows, grids, inverses."""
+    found = CoordinateSet.first_occurrences(coords)
+    assert found is not None
+    unique, first = found
+    out = [unique.coords, unique._grid, unique.linear(), first]
+    manager = CoordinateManager(unique.coords, base=unique)
+    for stride in (2, 4, 8):
+        coarse, inverse = manager.strided(stride // 2, stride)
+        out += [coarse.coords, coarse._grid, inverse]
+    return out
+
+
+@pytest.mark.parametrize(("seed", "n", "span", "batches"), [(0, 400, 12, 2), (3, 5000, 30, 2), (4, 1, 1, 1)])
+def test_compiled_duplicate_removal_and_coarsening_are_torchs(monkeypatch, seed, n, span, batches):
+    rng = np.random.default_rng(seed)
+    coords = np.concatenate([rng.integers(0, batches, (n, 1)), rng.integers(-span, span, (n, 3))], axis=1)
+    coords = torch.from_numpy(coords).long()  # with duplicates: the first of each must survive
+    compiled = set_structures(coords)
+    monkeypatch.setattr(sparse_kernel, "available", lambda: False)
+    for a, b in zip(compiled, set_structures(coords), strict=True):
+        assert torch.equal(a, b)
+
+
+def test_compiled_sum_pooling_is_index_add(golden):
+    cloud = Cloud(feats=golden["cloud"], coords=golden["coords"])
+    x = collate([cloud])
+    coarse, inverse = x.manager.strided(1, 2)
+    feats = torch.randn(len(x.feats), 64)
+    expected = feats.new_zeros(len(coarse), 64).index_add_(0, inverse, feats)
+    before = torch.get_num_threads()
+    try:
+        for threads in (1, 2, 3):
+            torch.set_num_threads(threads)
+            assert torch.equal(sparse_kernel.sum_pool(feats, inverse, len(coarse)), expected)
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_a_query_outside_the_grid_is_refused():
     grid = torch.tensor([0, 1, 2, 3], dtype=torch.int64)
     with pytest.raises(IndexError, match="outside"):
         sparse_kernel.grid_pairs(grid, torch.tensor([1, 3]), torch.tensor([0, 1]), 4)
     with pytest.raises(IndexError, match="outside"):
         sparse_kernel.grid_table(grid, torch.tensor([0]), torch.tensor([-1]))
+    with pytest.raises(IndexError, match="outside"):
+        sparse_kernel.first_occurrences(torch.tensor([0, 4]), 4)
+    with pytest.raises(IndexError, match="outside"):
+        sparse_kernel.sum_pool(torch.zeros(2, 16), torch.tensor([0, 2]), 2)
 
 
 def padded(kernel: torch.Tensor, width: int) -> torch.Tensor:

@@ -146,13 +146,18 @@ class CoordinateSet:
         raw = cls(coords, 1, index_grid=False)
         if not len(coords) or not grid_pays(raw._cells(), len(coords)):
             return None
-        at, rows_in = raw.linear(), torch.arange(len(coords), device=coords.device)
-        grid = torch.full((raw._cells(),), len(coords), dtype=torch.int64, device=coords.device)
-        grid.scatter_reduce_(0, at, rows_in, "amin")
-        first = (grid.index_select(0, at) == rows_in).nonzero().squeeze(1)  # ascending: input order
-        kept_at = at.index_select(0, first)
-        grid.fill_(len(first))
-        grid[kept_at] = torch.arange(len(first), device=coords.device)
+        at = raw.linear()
+        if _compiled(coords):
+            grid, first = sparse_kernel.first_occurrences(at, raw._cells())
+            kept_at = at.index_select(0, first)
+        else:
+            rows_in = torch.arange(len(coords), device=coords.device)
+            grid = torch.full((raw._cells(),), len(coords), dtype=torch.int64, device=coords.device)
+            grid.scatter_reduce_(0, at, rows_in, "amin")
+            first = (grid.index_select(0, at) == rows_in).nonzero().squeeze(1)  # ascending: input order
+            kept_at = at.index_select(0, first)
+            grid.fill_(len(first))
+            grid[kept_at] = torch.arange(len(first), device=coords.device)
         unique = cls._from_grid(coords.index_select(0, first), 1, raw._low, raw._extent, raw._batches, grid)
         unique._own_linear = kept_at
         return unique, first
@@ -241,11 +246,14 @@ class CoordinateSet:
         device = self.coords.device
         coarse = CoordinateSet._from_grid(self.coords[:0], out_stride, low, extent, self._batches, self._grid[:0])
         at = coarse._linear(self.coords)
-        occupied = torch.zeros(coarse._cells(), dtype=torch.bool, device=device)
-        occupied[at] = True
-        cells = occupied.nonzero().squeeze(1)  # ascending linear index = lexicographic order
-        grid = torch.full((coarse._cells(),), len(cells), dtype=torch.int64, device=device)
-        grid[cells] = torch.arange(len(cells), device=device)
+        if _compiled(self.coords):
+            grid, cells = sparse_kernel.coarse_cells(at, coarse._cells())
+        else:
+            occupied = torch.zeros(coarse._cells(), dtype=torch.bool, device=device)
+            occupied[at] = True
+            cells = occupied.nonzero().squeeze(1)  # ascending linear index = lexicographic order
+            grid = torch.full((coarse._cells(),), len(cells), dtype=torch.int64, device=device)
+            grid[cells] = torch.arange(len(cells), device=device)
         e0, e1, e2 = extent
         z, rest = cells % e2, cells // e2
         y, rest = rest % e1, rest // e1
@@ -362,10 +370,15 @@ class CoordinateManager:
         return pairs_from_rows(source.lookup(target, offsets), list(range(volume)), len(source), volume)
 
 
+def _compiled(coords: torch.Tensor) -> bool:
+    """Whether the compiled kernels build this set's structures: CPU, and built."""
+    return coords.device.type == "cpu" and sparse_kernel.available()
+
+
 def _compiled_query(
     source: CoordinateSet, target: CoordinateSet, offsets: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
     """The grid query the compiled kernel maps answer (CPU, built, both sets non-empty), else None."""
-    if not len(source) or not len(target) or source.coords.device.type != "cpu" or not sparse_kernel.available():
+    if not len(source) or not len(target) or not _compiled(source.coords):
         return None
     return source.grid_query(target, offsets)

@@ -139,6 +139,72 @@ int64_t rise_grid_table(const int64_t *grid, int64_t cells, const int64_t *at, i
     return 0;
 }
 
+/* ---- coordinate sets ---- */
+
+/* Keep-first duplicate removal on a grid of `cells` cells: row i lies in cell at[i]. Fills the
+ * grid with the number of each cell's distinct coordinate, in order of first appearance (the
+ * count of them where empty), writes the row where each first appears to first[], and returns
+ * the count. A bitmap (cells / 8 bytes, cache-resident) counts the distinct cells first, so the
+ * grid is written in one pass and then only at the rows' cells. */
+VECTOR_CLONES int64_t rise_first_occurrences(const int64_t *at, int64_t n, int64_t *grid, int64_t cells,
+                                             int64_t *first) {
+    if (n < 0 || cells < 0) return ERROR_ARGUMENTS;
+    const int64_t words = (cells + 63) / 64;
+    uint64_t *seen = calloc((size_t)(words ? words : 1), sizeof *seen);
+    if (!seen) return ERROR_MEMORY;
+    int64_t count = 0;
+    for (int64_t i = 0; i < n; i++) {
+        const int64_t cell = at[i];
+        if (cell < 0 || cell >= cells) {
+            free(seen);
+            return ERROR_OUTSIDE_GRID;
+        }
+        const uint64_t bit = 1ull << (cell & 63);
+        count += !(seen[cell >> 6] & bit);
+        seen[cell >> 6] |= bit;
+    }
+    for (int64_t c = 0; c < cells; c++) grid[c] = count;
+    int64_t number = 0;
+    for (int64_t i = 0; i < n; i++) {
+        const int64_t cell = at[i];
+        const uint64_t bit = 1ull << (cell & 63);
+        if (seen[cell >> 6] & bit) {  /* first time: clear it, so that later duplicates skip */
+            seen[cell >> 6] &= ~bit;
+            grid[cell] = number;
+            first[number++] = i;
+        }
+    }
+    free(seen);
+    return count;
+}
+
+/* The occupied cells of a coarser grid: row i lies in cell at[i]. Numbers the occupied cells in
+ * ascending cell order (lexicographic coordinates) in the grid (the count where empty), writes
+ * their cell indices to occupied[] and returns the count. */
+VECTOR_CLONES int64_t rise_coarse_cells(const int64_t *at, int64_t n, int64_t *grid, int64_t cells, int64_t *occupied) {
+    if (n < 0 || cells < 0) return ERROR_ARGUMENTS;
+    memset(grid, 0, (size_t)cells * sizeof *grid);
+    int64_t count = 0;
+    for (int64_t i = 0; i < n; i++) {
+        const int64_t cell = at[i];
+        if (cell < 0 || cell >= cells) return ERROR_OUTSIDE_GRID;
+        if (!grid[cell]) {
+            grid[cell] = 1;
+            count++;
+        }
+    }
+    int64_t rank = 0;
+    for (int64_t c = 0; c < cells; c++) {
+        if (grid[c]) {
+            occupied[rank] = c;
+            grid[c] = rank++;
+        } else {
+            grid[c] = count;
+        }
+    }
+    return count;
+}
+
 /* ---- gather convolution ---- */
 
 /* Helpers are always inlined: a call from a per-level clone into an out-of-line helper would
@@ -222,6 +288,32 @@ int64_t rise_gather_conv(const float *feats, int64_t num_in, int64_t c_in, const
         const int64_t part = team_part(num_out);
         gather_rows(feats, num_in, c_in, table, k, weights, c_out, out, part, part_end(num_out));
     }
+    return 0;
+}
+
+/* ---- sum pooling ---- */
+
+/* out[target[i]] += feats[i] for i in order (index_add_'s order), out zeroed here; the OpenMP
+ * team splits the output rows, each thread scanning every input for its own. c: a multiple of LANES. */
+VECTOR_CLONES static void pool_rows(const float *feats, const int64_t *target, int64_t n, int64_t c, float *out,
+                                    int64_t row_lo, int64_t row_hi) {
+    for (int64_t i = 0; i < n; i++) {
+        const int64_t u = target[i];
+        if (u < row_lo || u >= row_hi) continue;
+        const float *x = feats + i * c;
+        float *y = out + u * c;
+        for (int64_t q = 0; q < c; q += LANES) store(y + q, load(y + q) + load(x + q));
+    }
+}
+
+int64_t rise_sum_pool(const float *feats, const int64_t *target, int64_t n, int64_t c, float *out, int64_t num_out,
+                      int64_t threads) {
+    if (c % LANES || n < 0 || num_out < 0 || threads < 1) return ERROR_ARGUMENTS;
+    for (int64_t i = 0; i < n; i++)
+        if (target[i] < 0 || target[i] >= num_out) return ERROR_OUTSIDE_GRID;
+    memset(out, 0, (size_t)(num_out * c) * sizeof *out);
+#pragma omp parallel num_threads(threads)
+    pool_rows(feats, target, n, c, out, team_part(num_out), part_end(num_out));
     return 0;
 }
 

@@ -26,10 +26,13 @@ __all__ = [
     "NOT_BUILT",
     "PAIR_COLUMNS",
     "available",
+    "coarse_cells",
+    "first_occurrences",
     "gather_conv",
     "grid_pairs",
     "grid_table",
     "pair_conv",
+    "sum_pool",
     "symmetric_pairs",
     "takes",
 ]
@@ -57,8 +60,11 @@ def _library() -> ctypes.CDLL | None:
         *(pointer, count, pointer, pointer, pointer, pointer, pointer, count),
         *(pointer, count, pointer, count, count),
     ]
-    for name in ("rise_grid_pairs", "rise_symmetric_pairs", "rise_grid_table"):
+    for name in ("rise_grid_pairs", "rise_symmetric_pairs", "rise_grid_table", "rise_first_occurrences"):
         getattr(lib, name).restype = count
+    lib.rise_coarse_cells.restype = lib.rise_sum_pool.restype = count
+    lib.rise_first_occurrences.argtypes = lib.rise_coarse_cells.argtypes = [pointer, count, pointer, count, pointer]
+    lib.rise_sum_pool.argtypes = [pointer, pointer, count, count, pointer, count, count]
     lib.rise_grid_pairs.argtypes = [pointer, count, pointer, count, pointer, count, count, pointer, pointer, pointer]
     lib.rise_symmetric_pairs.argtypes = [pointer, count, pointer, count, pointer, count, pointer, pointer, pointer]
     lib.rise_grid_table.argtypes = [pointer, count, pointer, count, pointer, count, pointer]
@@ -121,6 +127,47 @@ def symmetric_pairs(
         )
     )
     return in_rows[:total], out_rows[:total], counts.tolist()
+
+
+def first_occurrences(at: torch.Tensor, cells: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(grid, first): keep-first duplicate removal of rows in cells at[i] of a `cells`-cell grid.
+    first: the row where each distinct cell first appears (ascending); grid: each cell's number
+    among them, len(first) where empty."""
+    (at,) = _int64(at)
+    grid, first = at.new_empty(cells), at.new_empty(len(at))
+    count = _checked(_loaded().rise_first_occurrences(at.data_ptr(), len(at), grid.data_ptr(), cells, first.data_ptr()))
+    return grid, first[:count]
+
+
+def coarse_cells(at: torch.Tensor, cells: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(grid, occupied): the cells at[i] of a `cells`-cell grid that hold a row, ascending, and the
+    grid numbering them (len(occupied) where empty)."""
+    (at,) = _int64(at)
+    grid, occupied = at.new_empty(cells), at.new_empty(len(at))
+    count = _checked(_loaded().rise_coarse_cells(at.data_ptr(), len(at), grid.data_ptr(), cells, occupied.data_ptr()))
+    return grid, occupied[:count]
+
+
+def sum_pool(feats: torch.Tensor, target: torch.Tensor, num_out: int) -> torch.Tensor:
+    """zeros(num_out, C).index_add_(0, target, feats), the same sums in the same order; C a multiple
+    of LANES, float32 on the CPU (`takes`)."""
+    (target,) = _int64(target)
+    feats = feats.contiguous()
+    if len(target) != len(feats) or feats.shape[1] % LANES:
+        raise ValueError(f"sum pooling takes one target per row and a multiple of {LANES} channels")
+    out = feats.new_empty(num_out, feats.shape[1])
+    _checked(
+        _loaded().rise_sum_pool(
+            feats.data_ptr(),
+            target.data_ptr(),
+            len(feats),
+            feats.shape[1],
+            out.data_ptr(),
+            num_out,
+            torch.get_num_threads(),
+        )
+    )
+    return out
 
 
 def grid_table(grid: torch.Tensor, at: torch.Tensor, deltas: torch.Tensor) -> torch.Tensor:
