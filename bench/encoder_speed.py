@@ -7,7 +7,10 @@ Engines, interleaved run by run on the same clouds and weights (golden checkpoin
   baseline  the encoder code of git ref --baseline-ref (dense 27-neighbour gather), loaded from git
   dense     today's kernel maps, dense gather + one GEMM per convolution (the CUDA default)
   pairs     today's kernel maps, gather-GEMM-scatter per kernel offset for every convolution
-  auto      the default on the CPU: pairs, except dense for the 6-channel stem
+  auto      the default on the CPU: pairs, except direct for the 6-channel stem
+  auto-torch  auto with the compiled sparse kernels off (model/sparse/sparse_kernel.c): kernel
+            maps, duplicate removal and pooling in torch, the stem a dense gather, every pairs
+            convolution torch's gather + per-offset products + scatter (the code before them)
 
 The floor of a convolution is the time torch.mm needs, in this run and at this thread count,
 for the multiply-adds of the kernel-map pairs actually present (`ConvWork.flops`): the faster
@@ -23,11 +26,13 @@ assembly, as the pipelines time it. Per-layer times include building that layer'
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import subprocess
 import time
 from collections.abc import Callable
 from pathlib import Path
+from unittest import mock
 
 import numpy as np
 import torch
@@ -38,10 +43,16 @@ from rise_serve.model.batching import collate
 from rise_serve.model.checkpoint import load_policy
 from rise_serve.model.encoder import Sparse3DEncoder
 from rise_serve.model.preprocess import Cloud
-from rise_serve.model.sparse import SparseConv3d, SparsePool3d
+from rise_serve.model.sparse import SparseConv3d, SparsePool3d, sparse_kernel
 from rise_serve.model.sparse.flops import ConvWork, conv_work, total_flops
 
 WORK = Path("/tmp/rise-bench")
+
+
+def no() -> bool:
+    return False
+
+
 CLOCKS = {"wall": time.perf_counter, "cpu": time.thread_time}
 clock = time.perf_counter  # set from --clock
 
@@ -78,14 +89,18 @@ def baseline_collate(cloud: Cloud, old):
 
 
 class Engine:
-    def __init__(self, name: str, encoder: Sparse3DEncoder, make_input: Callable[[Cloud], object]):
+    def __init__(
+        self, name: str, encoder: Sparse3DEncoder, make_input: Callable[[Cloud], object], compiled: bool = True
+    ):
         self.name, self.encoder, self.make_input = name, encoder, make_input
+        # the compiled kernels off: `available()` False everywhere the sparse package asks it
+        self.switch = contextlib.nullcontext if compiled else lambda: mock.patch.object(sparse_kernel, "available", no)
         # by class name: the baseline's layers are the old package's classes
         self.convs = [m for m in encoder.modules() if type(m).__name__ in ("SparseConv3d", "SparsePool3d")]
 
     def stage(self, cloud: Cloud) -> float:
         """Collate + encoder + tokens, ms."""
-        with torch.inference_mode():
+        with torch.inference_mode(), self.switch():
             start = clock()
             self.encoder(self.make_input(cloud), 1, [cloud.coords])
             return (clock() - start) * 1e3
@@ -99,7 +114,7 @@ class Engine:
             handles.append(module.register_forward_pre_hook(lambda *_: started.append(clock())))
             handles.append(module.register_forward_hook(lambda *_: times.append((clock() - started.pop()) * 1e3)))
         try:
-            with torch.inference_mode():
+            with torch.inference_mode(), self.switch():
                 self.encoder(self.make_input(cloud), 1, [cloud.coords])
         finally:
             for handle in handles:
@@ -229,12 +244,12 @@ def main() -> None:
         engines.append(
             Engine(f"baseline {args.baseline_ref}", baseline_encoder(encoder, old), lambda c: baseline_collate(c, old))
         )
-    for strategy in ("dense", "pairs", "auto"):
+    for strategy in ("dense", "pairs", "auto", "auto-torch"):
         clone = copy.deepcopy(encoder)
         for module in clone.modules():
             if isinstance(module, SparseConv3d):
-                module.strategy = strategy
-        engines.append(Engine(strategy, clone, lambda c: collate([c])))
+                module.strategy = strategy.removesuffix("-torch")
+        engines.append(Engine(strategy, clone, lambda c: collate([c]), compiled=not strategy.endswith("-torch")))
     clouds = frame_clouds(args.frames)
     first = next(iter(clouds.values()))
     work = {name: conv_work(encoder.cloud_encoder, collate([c])) for name, c in clouds.items()}
