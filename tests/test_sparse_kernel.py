@@ -256,3 +256,20 @@ def test_the_compiled_pair_convolution_runs_where_it_applies(monkeypatch, golden
     weights = torch.randn(27, 32, 64, requires_grad=True)
     conv.pair_conv(feats, kmap, weights).sum().backward()  # training: torch, with gradients
     assert calls == [1] and weights.grad is not None and weights.grad.abs().sum() > 0
+
+
+def test_rows_outside_the_features_are_refused_before_any_is_read():
+    # the maps come from our own coordinate sets; a wrong one must raise, not read past an array
+    feats, kernel = torch.randn(4, 8), torch.randn(27, 8, 64)
+    blocks = [(0, slice(0, 2))]
+    with pytest.raises(IndexError, match="outside"):
+        sparse_kernel.pair_conv(feats, torch.tensor([0, 4]), torch.tensor([0, 1]), blocks, [0], kernel, 2)
+    with pytest.raises(IndexError, match="outside"):
+        sparse_kernel.pair_conv(feats, torch.tensor([0, 1]), torch.tensor([0, 2]), blocks, [0], kernel, 2)
+    with pytest.raises(ValueError, match="refused"):
+        sparse_kernel.pair_conv(feats, torch.tensor([0, 1]), torch.tensor([0, 1]), [(27, slice(0, 2))], [0], kernel, 2)
+    with pytest.raises(IndexError, match="outside"):
+        sparse_kernel.gather_conv(feats, torch.tensor([[0, 5]]), torch.randn(2, 8, 16))
+    weights = torch.randn(2, 8, 16)
+    out = sparse_kernel.gather_conv(feats, torch.tensor([[0, 4]]), weights)  # 4 = len(feats): absent
+    torch.testing.assert_close(out, feats[:1] @ weights[0])

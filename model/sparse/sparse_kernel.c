@@ -46,7 +46,7 @@
 #define VECTOR_CLONES
 #endif
 
-enum { ERROR_ARGUMENTS = -1, ERROR_OUTSIDE_GRID = -2, ERROR_MEMORY = -3 };
+enum { ERROR_ARGUMENTS = -1, ERROR_OUTSIDE_GRID = -2, ERROR_MEMORY = -3, ERROR_ROWS = -4 };
 
 /* This thread's share [team_part(n), part_end(n)) of n items: contiguous, the same split for
  * the same team size. Without OpenMP, all of them. */
@@ -279,10 +279,13 @@ VECTOR_CLONES static void gather_rows(const float *feats, int64_t num_in, int64_
  * table[u, j] == absent (num_in) marks a missing neighbour. c_out: a multiple of LANES. Rows are
  * split among an OpenMP team of `threads` (torch's pool and thread count, see the docstring of
  * sparse_kernel.py), each row computed whole by one thread: the same sums at any thread count. Returns 0, or
- * ERROR_ARGUMENTS for arguments it does not take. */
+ * ERROR_ARGUMENTS for arguments it does not take, ERROR_ROWS for a table entry outside
+ * [0, num_in]. */
 int64_t rise_gather_conv(const float *feats, int64_t num_in, int64_t c_in, const int64_t *table, int64_t k,
                          const float *weights, int64_t c_out, float *out, int64_t num_out, int64_t threads) {
     if (c_out % LANES || c_in < 1 || k < 0 || num_out < 0 || threads < 1) return ERROR_ARGUMENTS;
+    for (int64_t e = 0; e < num_out * k; e++)  /* a row outside feats would read outside it */
+        if (table[e] < 0 || table[e] > num_in) return ERROR_ROWS;
 #pragma omp parallel num_threads(threads)
     {
         const int64_t part = team_part(num_out);
@@ -381,12 +384,20 @@ VECTOR_CLONES static void pair_span(const float *feats, int64_t c_in, const int6
  * otherwise the output rows (each thread copies out the pairs of its rows: the rows of a block
  * need not ascend, e.g. the mirrored half of a stride-1 map). Either way every output value is
  * computed whole by one thread, the same at any thread count. c_out: a multiple of 64. The team
- * has `threads` threads, as torch's own operators do (torch.get_num_threads()).
- * Returns 0, ERROR_ARGUMENTS or ERROR_MEMORY. */
+ * has `threads` threads, as torch's own operators do (torch.get_num_threads()). Every row,
+ * offset and block index is checked first (a pass over the pairs, ~1 % of the work). Returns 0,
+ * ERROR_ARGUMENTS, ERROR_ROWS (a row outside feats or out) or ERROR_MEMORY. */
 int64_t rise_pair_conv(const float *feats, int64_t c_in, const int64_t *in_rows, const int64_t *out_rows,
                        const int64_t *starts, const int64_t *offsets, const int64_t *order, int64_t blocks,
-                       const float *kernel, int64_t c_out, float *out, int64_t num_out, int64_t threads) {
+                       const float *kernel, int64_t volume, int64_t c_out, float *out, int64_t num_in,
+                       int64_t num_out, int64_t threads) {
     if (c_out % BLOCK || c_in < 1 || blocks < 0 || num_out < 0 || threads < 1) return ERROR_ARGUMENTS;
+    for (int64_t b = 0; b < blocks; b++) {  /* rows, offsets and the block order, before any is used */
+        if (order[b] < 0 || order[b] >= blocks || offsets[b] < 0 || offsets[b] >= volume) return ERROR_ARGUMENTS;
+        if (starts[b] < 0 || starts[b + 1] < starts[b]) return ERROR_ARGUMENTS;
+        for (int64_t p = starts[b]; p < starts[b + 1]; p++)
+            if (in_rows[p] < 0 || in_rows[p] >= num_in || out_rows[p] < 0 || out_rows[p] >= num_out) return ERROR_ROWS;
+    }
     memset(out, 0, (size_t)(num_out * c_out) * sizeof *out);
     const int64_t columns = c_out / BLOCK;
     int64_t largest = 0;

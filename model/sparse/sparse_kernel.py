@@ -58,7 +58,7 @@ def _library() -> ctypes.CDLL | None:
     lib.rise_pair_conv.restype = count
     lib.rise_pair_conv.argtypes = [
         *(pointer, count, pointer, pointer, pointer, pointer, pointer, count),
-        *(pointer, count, pointer, count, count),
+        *(pointer, count, count, pointer, count, count, count),
     ]
     for name in ("rise_grid_pairs", "rise_symmetric_pairs", "rise_grid_table", "rise_first_occurrences"):
         getattr(lib, name).restype = count
@@ -79,6 +79,8 @@ def _loaded() -> ctypes.CDLL:
 
 
 def _checked(status: int) -> int:
+    if status == -4:
+        raise IndexError("a kernel map or neighbour table names a row outside the features it indexes")
     if status == -3:
         raise MemoryError("the compiled sparse convolution ran out of memory")
     if status == -2:  # the callers' box check (`CoordinateSet._fits`) should have ruled it out
@@ -253,15 +255,15 @@ def pair_conv(
     feats, kernel = feats.contiguous(), kernel.contiguous()
     starts = torch.tensor([rows.start for _, rows in blocks] + [blocks[-1][1].stop if blocks else 0])
     offsets = torch.tensor([offset for offset, _ in blocks], dtype=torch.int64)
-    if len(offsets) and (offsets.min() < 0 or offsets.max() >= volume):
-        raise ValueError(f"block offsets must index the kernel's {volume} offsets")
     sequence = torch.tensor(order, dtype=torch.int64)
+    if len(sequence) != len(blocks) or int(starts[-1]) > min(len(in_rows), len(out_rows)):
+        raise ValueError("the block order must list every block once, and the blocks must lie in the pair lists")
     out = feats.new_empty(num_out, c_out)
     _checked(
         lib.rise_pair_conv(
             *(feats.data_ptr(), c_in, in_rows.data_ptr(), out_rows.data_ptr()),
             *(starts.data_ptr(), offsets.data_ptr(), sequence.data_ptr(), len(blocks)),
-            *(kernel.data_ptr(), c_out, out.data_ptr(), num_out, torch.get_num_threads()),
+            *(kernel.data_ptr(), volume, c_out, out.data_ptr(), len(feats), num_out, torch.get_num_threads()),
         )
     )
     return out
