@@ -52,8 +52,9 @@ def pair_conv(feats: torch.Tensor, kmap: KernelMap, kernel: torch.Tensor) -> tor
     """Per kernel offset: gather its input rows, multiply by its weights, add into its outputs.
 
     Through the compiled kernel where it applies (CPU float32 inference, C_out a multiple of 64):
-    the same products summed in the same order, without the gathered rows and the products
-    written out in between; in torch otherwise."""
+    the same products added into each output in the same block order, without the gathered rows
+    and the products written out in between (each product's dot over the input channels runs in
+    channel order; MKL's may split it, so the two agree to float32 rounding); in torch otherwise."""
     if kmap.num_pairs and sparse_kernel.takes(feats, kernel, sparse_kernel.PAIR_COLUMNS):
         blocks = kmap.blocks()
         order = list(range(len(blocks)))
@@ -86,7 +87,8 @@ STRATEGIES = ("auto", "dense", "direct", "pairs")
 # Below this many input channels the per-offset scatter of C_out-wide rows costs more than
 # the dense gather's extra multiply-adds (the 6-channel stem: measured in bench/encoder_speed.py),
 # and a row's sums fit in registers while its few inputs stream: the compiled kernel's case.
-# At 64 channels and more MKL's blocked products win (64->64: 1.0 ms pairs, 1.5 direct; scratch).
+# At 64 channels and more the pair tiles win (64->64 at stride 1 on the golden frame, maps cached:
+# 0.3 ms compiled pairs, 1.0 torch pairs, 1.5 direct; scratch).
 PAIRS_MIN_IN_CHANNELS = 32
 
 
