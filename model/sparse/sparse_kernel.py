@@ -19,6 +19,7 @@ from __future__ import annotations
 import ctypes
 from functools import cache
 
+import numpy as np
 import torch
 
 __all__ = [
@@ -253,16 +254,17 @@ def pair_conv(
         raise ValueError(f"kernel {tuple(kernel.shape)} must be [K, C_in={feats.shape[1]}, C_out % 64 == 0]")
     in_rows, out_rows = _int64(in_rows, out_rows)
     feats, kernel = feats.contiguous(), kernel.contiguous()
-    starts = torch.tensor([rows.start for _, rows in blocks] + [blocks[-1][1].stop if blocks else 0])
-    offsets = torch.tensor([offset for offset, _ in blocks], dtype=torch.int64)
-    sequence = torch.tensor(order, dtype=torch.int64)
-    if len(sequence) != len(blocks) or int(starts[-1]) > min(len(in_rows), len(out_rows)):
+    # the block tables as numpy arrays: a few microseconds less each than torch tensors, ~12 calls a frame
+    starts = np.array([rows.start for _, rows in blocks] + [blocks[-1][1].stop if blocks else 0], dtype=np.int64)
+    offsets = np.array([offset for offset, _ in blocks], dtype=np.int64)
+    sequence = np.array(order, dtype=np.int64)
+    if sorted(order) != list(range(len(blocks))) or starts[-1] > min(len(in_rows), len(out_rows)):
         raise ValueError("the block order must list every block once, and the blocks must lie in the pair lists")
     out = feats.new_empty(num_out, c_out)
     _checked(
         lib.rise_pair_conv(
             *(feats.data_ptr(), c_in, in_rows.data_ptr(), out_rows.data_ptr()),
-            *(starts.data_ptr(), offsets.data_ptr(), sequence.data_ptr(), len(blocks)),
+            *(starts.ctypes.data, offsets.ctypes.data, sequence.ctypes.data, len(blocks)),
             *(kernel.data_ptr(), volume, c_out, out.data_ptr(), len(feats), num_out, torch.get_num_threads()),
         )
     )
