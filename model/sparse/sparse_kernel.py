@@ -11,7 +11,9 @@ server's engine thread is not the one that set it). The shared object names libg
 torch has already loaded (it is imported first, here): the dynamic loader reuses a loaded
 library of that name, so the team comes from torch's own pool, whose workers, still spinning
 from torch's last parallel operator, take the work at once. A second OpenMP runtime would put a
-second set of threads on the same cores.
+second set of threads on the same cores: that is what happens where a torch wheel ships its
+libgomp under another name (some rename the libraries they bundle) and the system's is loaded
+beside it; the results are the same, only the threads are not shared.
 """
 
 from __future__ import annotations
