@@ -15,12 +15,12 @@ from __future__ import annotations
 
 import ctypes
 from concurrent.futures import Executor
-from functools import cache
 
 import numpy as np
 
 from ..protocol.frames import RGBD
 from .backproject import DepthExtremes, bounds_from_extremes, valid_depth_units
+from .native import COUNT, POINTER, NativeLibrary
 from .stl_hash_order import LIBSTDCXX_BUCKET_COUNTS, check_key_count
 from .voxel_grid import Grid, VoxelMeans
 
@@ -49,36 +49,23 @@ class _Geometry(ctypes.Structure):
     ]
 
 
-@cache
-def _library() -> ctypes.CDLL | None:
-    try:
-        from . import _voxel_kernel  # type: ignore[attr-defined]  # built by pip install, if it could be
-    except ImportError:
-        return None
-    lib = ctypes.CDLL(_voxel_kernel.__file__)
-    pointer, count = ctypes.c_void_p, ctypes.c_int64
-    lib.rise_depth_extremes.restype = count
-    lib.rise_depth_extremes.argtypes = [pointer, count, count, count, count, pointer, pointer, pointer, pointer]
-    lib.rise_open3d_order.restype = count
-    lib.rise_open3d_order.argtypes = [pointer, count, count, count, pointer, count, pointer]
-    lib.rise_frame_voxel_sums.restype = count
-    lib.rise_frame_voxel_sums.argtypes = [
-        *(pointer, pointer, count, count, count, count, ctypes.POINTER(_Geometry), ctypes.c_int, count),
-        *(pointer, pointer, pointer, pointer),
-    ]
-    return lib
+_LIBRARY = NativeLibrary(
+    "rise_serve.model._voxel_kernel",
+    {
+        "rise_depth_extremes": (POINTER, COUNT, COUNT, COUNT, COUNT, POINTER, POINTER, POINTER, POINTER),
+        "rise_open3d_order": (POINTER, COUNT, COUNT, COUNT, POINTER, COUNT, POINTER),
+        "rise_frame_voxel_sums": (
+            *(POINTER, POINTER, COUNT, COUNT, COUNT, COUNT, ctypes.POINTER(_Geometry), ctypes.c_int, COUNT),
+            *(POINTER, POINTER, POINTER, POINTER),
+        ),
+    },
+    NOT_BUILT,
+)
 
 
 def available() -> bool:
     """Whether the compiled voxel sums were built with this installation."""
-    return _library() is not None
-
-
-def _loaded() -> ctypes.CDLL:
-    lib = _library()
-    if lib is None:
-        raise RuntimeError(NOT_BUILT)
-    return lib
+    return _LIBRARY.library is not None
 
 
 def _checked(status: int, what: str) -> int:
@@ -107,7 +94,7 @@ def frame_voxel_means(
 ) -> VoxelMeans:
     """open3d's voxel means of the frame's points (0 < depth < depth_trunc), in open3d's row order
     (open3d_order=False: in order of each voxel's first pixel, `voxel_means_first_seen`'s order)."""
-    lib = _loaded()
+    lib = _LIBRARY.loaded()
     depth = np.ascontiguousarray(frame.depth, dtype=np.uint16)
     colour = np.ascontiguousarray(frame.color, dtype=np.uint8)
     height, width = depth.shape
@@ -175,7 +162,7 @@ def frame_voxel_means(
 
 def open3d_row_order(keys: np.ndarray, grid: Grid) -> np.ndarray:
     """`unordered_map_order(hash_eigen3(*grid.decode(keys)))` in C: the same ranks, one pass."""
-    lib = _loaded()
+    lib = _LIBRARY.loaded()
     check_key_count(len(keys))
     keys = np.ascontiguousarray(keys, dtype=np.int64)
     order = np.empty(len(keys), dtype=np.int64)

@@ -74,7 +74,7 @@ class SparsePool3d(nn.Module):
         if self.kernel_size == self.stride and self.mode == "sum":
             # Each input voxel falls in exactly one window: a plain scatter-add.
             out_set, inverse = x.manager.strided(x.stride, out_stride)
-            if sparse_kernel.takes(x.feats, x.feats):  # the same sums in the same order, in C
+            if sparse_kernel.takes(x.feats):  # the same sums in the same order, in C
                 return x.with_feats(sparse_kernel.sum_pool(x.feats, inverse, len(out_set)), out_stride)
             out = x.feats.new_zeros(len(out_set), x.feats.shape[1]).index_add_(0, inverse, x.feats)
             return x.with_feats(out, out_stride)

@@ -18,11 +18,10 @@ beside it; the results are the same, only the threads are not shared.
 
 from __future__ import annotations
 
-import ctypes
-from functools import cache
-
 import numpy as np
 import torch
+
+from ..native import COUNT, POINTER, NativeLibrary
 
 __all__ = [
     "LANES",
@@ -48,37 +47,23 @@ LANES = 16  # gather_conv: C_out a multiple of this (one AVX-512 register of flo
 PAIR_COLUMNS = 64  # pair_conv: C_out a multiple of this (its tiles are 64 columns wide)
 
 
-@cache
-def _library() -> ctypes.CDLL | None:
-    try:
-        from . import _sparse_kernel  # type: ignore[attr-defined]  # built by pip install, if it could be
-    except ImportError:
-        return None
-    lib = ctypes.CDLL(_sparse_kernel.__file__)
-    pointer, count = ctypes.c_void_p, ctypes.c_int64
-    lib.rise_gather_conv.restype = count
-    lib.rise_gather_conv.argtypes = [pointer, count, count, pointer, count, pointer, count, pointer, count, count]
-    lib.rise_pair_conv.restype = count
-    lib.rise_pair_conv.argtypes = [
-        *(pointer, count, pointer, pointer, pointer, pointer, pointer, count),
-        *(pointer, count, count, pointer, count, count, count),
-    ]
-    for name in ("rise_grid_pairs", "rise_symmetric_pairs", "rise_grid_table", "rise_first_occurrences"):
-        getattr(lib, name).restype = count
-    lib.rise_coarse_cells.restype = lib.rise_sum_pool.restype = count
-    lib.rise_first_occurrences.argtypes = lib.rise_coarse_cells.argtypes = [pointer, count, pointer, count, pointer]
-    lib.rise_sum_pool.argtypes = [pointer, pointer, count, count, pointer, count, count]
-    lib.rise_grid_pairs.argtypes = [pointer, count, pointer, count, pointer, count, count, pointer, pointer, pointer]
-    lib.rise_symmetric_pairs.argtypes = [pointer, count, pointer, count, pointer, count, pointer, pointer, pointer]
-    lib.rise_grid_table.argtypes = [pointer, count, pointer, count, pointer, count, pointer]
-    return lib
-
-
-def _loaded() -> ctypes.CDLL:
-    lib = _library()
-    if lib is None:
-        raise RuntimeError(NOT_BUILT)
-    return lib
+_LIBRARY = NativeLibrary(
+    "rise_serve.model.sparse._sparse_kernel",
+    {
+        "rise_gather_conv": (POINTER, COUNT, COUNT, POINTER, COUNT, POINTER, COUNT, POINTER, COUNT, COUNT),
+        "rise_pair_conv": (
+            *(POINTER, COUNT, POINTER, POINTER, POINTER, POINTER, POINTER, COUNT),
+            *(POINTER, COUNT, COUNT, POINTER, COUNT, COUNT, COUNT),
+        ),
+        "rise_grid_pairs": (POINTER, COUNT, POINTER, COUNT, POINTER, COUNT, COUNT, POINTER, POINTER, POINTER),
+        "rise_symmetric_pairs": (POINTER, COUNT, POINTER, COUNT, POINTER, COUNT, POINTER, POINTER, POINTER),
+        "rise_grid_table": (POINTER, COUNT, POINTER, COUNT, POINTER, COUNT, POINTER),
+        "rise_first_occurrences": (POINTER, COUNT, POINTER, COUNT, POINTER),
+        "rise_coarse_cells": (POINTER, COUNT, POINTER, COUNT, POINTER),
+        "rise_sum_pool": (POINTER, POINTER, COUNT, COUNT, POINTER, COUNT, COUNT),
+    },
+    NOT_BUILT,
+)
 
 
 def _checked(status: int) -> int:
@@ -95,7 +80,7 @@ def _checked(status: int) -> int:
 
 def _int64(*tensors: torch.Tensor) -> list[torch.Tensor]:
     if any(t.dtype != torch.int64 or t.device.type != "cpu" for t in tensors):
-        raise ValueError("the compiled kernel maps take int64 CPU tensors")
+        raise ValueError("the compiled sparse kernels take row indices as int64 CPU tensors")
     return [t.contiguous() for t in tensors]
 
 
@@ -108,7 +93,7 @@ def grid_pairs(
     in_rows, out_rows = (at.new_empty(len(deltas) * len(at)) for _ in range(2))
     counts = at.new_empty(len(deltas))
     total = _checked(
-        _loaded().rise_grid_pairs(
+        _LIBRARY.loaded().rise_grid_pairs(
             *(grid.data_ptr(), len(grid), at.data_ptr(), len(at), deltas.data_ptr(), len(deltas), num_in),
             *(in_rows.data_ptr(), out_rows.data_ptr(), counts.data_ptr()),
         )
@@ -126,7 +111,7 @@ def symmetric_pairs(
     in_rows, out_rows = (at.new_empty(capacity) for _ in range(2))
     counts = at.new_empty(len(upper_deltas))
     total = _checked(
-        _loaded().rise_symmetric_pairs(
+        _LIBRARY.loaded().rise_symmetric_pairs(
             *(grid.data_ptr(), len(grid), at.data_ptr(), len(at), upper_deltas.data_ptr(), len(upper_deltas)),
             *(in_rows.data_ptr(), out_rows.data_ptr(), counts.data_ptr()),
         )
@@ -138,19 +123,22 @@ def first_occurrences(at: torch.Tensor, cells: int) -> tuple[torch.Tensor, torch
     """(grid, first): keep-first duplicate removal of rows in cells at[i] of a `cells`-cell grid.
     first: the row where each distinct cell first appears (ascending); grid: each cell's number
     among them, len(first) where empty."""
-    (at,) = _int64(at)
-    grid, first = at.new_empty(cells), at.new_empty(len(at))
-    count = _checked(_loaded().rise_first_occurrences(at.data_ptr(), len(at), grid.data_ptr(), cells, first.data_ptr()))
-    return grid, first[:count]
+    return _numbered_cells("rise_first_occurrences", at, cells)
 
 
 def coarse_cells(at: torch.Tensor, cells: int) -> tuple[torch.Tensor, torch.Tensor]:
     """(grid, occupied): the cells at[i] of a `cells`-cell grid that hold a row, ascending, and the
     grid numbering them (len(occupied) where empty)."""
+    return _numbered_cells("rise_coarse_cells", at, cells)
+
+
+def _numbered_cells(function: str, at: torch.Tensor, cells: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """A grid numbering some of the cells at[i] (their count where empty), and one int64 per cell numbered."""
     (at,) = _int64(at)
-    grid, occupied = at.new_empty(cells), at.new_empty(len(at))
-    count = _checked(_loaded().rise_coarse_cells(at.data_ptr(), len(at), grid.data_ptr(), cells, occupied.data_ptr()))
-    return grid, occupied[:count]
+    grid, numbered = at.new_empty(cells), at.new_empty(len(at))
+    run = getattr(_LIBRARY.loaded(), function)
+    count = _checked(run(at.data_ptr(), len(at), grid.data_ptr(), cells, numbered.data_ptr()))
+    return grid, numbered[:count]
 
 
 def sum_pool(feats: torch.Tensor, target: torch.Tensor, num_out: int) -> torch.Tensor:
@@ -162,7 +150,7 @@ def sum_pool(feats: torch.Tensor, target: torch.Tensor, num_out: int) -> torch.T
         raise ValueError(f"sum pooling takes one target per row and a multiple of {LANES} channels")
     out = feats.new_empty(num_out, feats.shape[1])
     _checked(
-        _loaded().rise_sum_pool(
+        _LIBRARY.loaded().rise_sum_pool(
             feats.data_ptr(),
             target.data_ptr(),
             len(feats),
@@ -180,7 +168,7 @@ def grid_table(grid: torch.Tensor, at: torch.Tensor, deltas: torch.Tensor) -> to
     grid, at, deltas = _int64(grid, at, deltas)
     rows = at.new_empty(len(at), len(deltas))
     _checked(
-        _loaded().rise_grid_table(
+        _LIBRARY.loaded().rise_grid_table(
             grid.data_ptr(), len(grid), at.data_ptr(), len(at), deltas.data_ptr(), len(deltas), rows.data_ptr()
         )
     )
@@ -188,19 +176,21 @@ def grid_table(grid: torch.Tensor, at: torch.Tensor, deltas: torch.Tensor) -> to
 
 
 def available() -> bool:
-    """Whether the compiled sparse convolution was built with this installation."""
-    return _library() is not None
+    """Whether the compiled sparse kernels were built with this installation."""
+    return _LIBRARY.library is not None
 
 
-def takes(feats: torch.Tensor, kernel: torch.Tensor, columns: int = LANES) -> bool:
-    """Whether the compiled kernels run this convolution: built, CPU float32 inference, C_out a
-    multiple of `columns` (LANES for `gather_conv`, PAIR_COLUMNS for `pair_conv`)."""
+def takes(feats: torch.Tensor, kernel: torch.Tensor | None = None, columns: int = LANES) -> bool:
+    """Whether the compiled kernels run this operation: built, CPU float32 inference, its output
+    width (kernel's C_out, or feats' own for `sum_pool`) a multiple of `columns` (LANES, or
+    PAIR_COLUMNS for `pair_conv`)."""
+    weights = feats if kernel is None else kernel
     return (
         available()
         and feats.device.type == "cpu"
-        and feats.dtype == kernel.dtype == torch.float32
-        and kernel.shape[-1] % columns == 0
-        and not (torch.is_grad_enabled() and (feats.requires_grad or kernel.requires_grad))
+        and feats.dtype == weights.dtype == torch.float32
+        and weights.shape[-1] % columns == 0
+        and not (torch.is_grad_enabled() and (feats.requires_grad or weights.requires_grad))
     )
 
 
@@ -210,14 +200,12 @@ def gather_conv(feats: torch.Tensor, neighbours: torch.Tensor, kernel: torch.Ten
     feats [N_in, C_in] float32; neighbours [N_out, K] int64 with len(feats) where absent, as a
     `NeighbourTable` holds them; kernel [K, C_in, C_out]. No gradient: `takes` says when it applies.
     """
-    lib = _loaded()
+    lib = _LIBRARY.loaded()
+    (neighbours,) = _int64(neighbours)
     num_out, volume = neighbours.shape
-    if kernel.shape[:2] != (volume, feats.shape[1]) or neighbours.dtype != torch.int64:
-        raise ValueError(
-            f"kernel {tuple(kernel.shape)} must be [K={volume}, C_in={feats.shape[1]}, C_out] for an int64 "
-            f"[N_out, K] table, got a {neighbours.dtype} table"
-        )
-    feats, neighbours, kernel = feats.contiguous(), neighbours.contiguous(), kernel.contiguous()
+    if kernel.shape[:2] != (volume, feats.shape[1]):
+        raise ValueError(f"kernel {tuple(kernel.shape)} must be [K={volume}, C_in={feats.shape[1]}, C_out]")
+    feats, kernel = feats.contiguous(), kernel.contiguous()
     out = feats.new_empty(num_out, kernel.shape[2])
     status = lib.rise_gather_conv(
         feats.data_ptr(),
@@ -250,7 +238,7 @@ def pair_conv(
     feats [N_in, C_in] float32, kernel [K, C_in, C_out] with C_out a multiple of PAIR_COLUMNS;
     each output row at most once per block (as in every `KernelMap`). No gradient.
     """
-    lib = _loaded()
+    lib = _LIBRARY.loaded()
     volume, c_in, c_out = kernel.shape
     if feats.shape[1] != c_in or c_out % PAIR_COLUMNS:
         raise ValueError(f"kernel {tuple(kernel.shape)} must be [K, C_in={feats.shape[1]}, C_out % 64 == 0]")
