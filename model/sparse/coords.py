@@ -21,14 +21,12 @@ from . import sparse_kernel
 from .kernel_map import (
     KernelMap,
     NeighbourTable,
-    compiled_symmetric_map,
     map_from_blocks,
     pairs_from_rows,
+    symmetric_map,
     symmetric_pairs,
     table_from_rows,
 )
-from .sparse_kernel import grid_pairs, grid_table
-from .sparse_kernel import symmetric_pairs as compiled_symmetric_pairs
 
 _COORD_BITS = 18
 _COORD_OFFSET = 1 << (_COORD_BITS - 1)
@@ -341,7 +339,11 @@ class CoordinateManager:
             source, target = self._source_target(in_stride, out_stride)
             offsets = kernel_offsets(kernel_size).to(source.coords.device) * in_stride
             query = _compiled_query(source, target, offsets)
-            rows = source.lookup(target, offsets, offset_major=False) if query is None else grid_table(*query)
+            rows = (
+                source.lookup(target, offsets, offset_major=False)
+                if query is None
+                else sparse_kernel.grid_table(*query)
+            )
             self._tables[cache_key] = table_from_rows(rows, len(source))
         return self._tables[cache_key]
 
@@ -360,12 +362,13 @@ class CoordinateManager:
             upper = list(range(volume // 2 + 1, volume))
             query = _compiled_query(source, source, offsets[upper]) if upper else None
             if query is not None:
-                return compiled_symmetric_map(*compiled_symmetric_pairs(*query), upper, len(source), volume)
+                in_rows, out_rows, upper_counts = sparse_kernel.symmetric_pairs(*query)
+                return symmetric_map(in_rows, out_rows, upper, upper_counts, len(source), volume)
             half = source.lookup(source, offsets[upper]) if upper else offsets.new_zeros((0, len(source)))
             return symmetric_pairs(half, upper, len(source), volume)
         query = _compiled_query(source, target, offsets)
         if query is not None:
-            in_rows, out_rows, counts = grid_pairs(*query, len(source))
+            in_rows, out_rows, counts = sparse_kernel.grid_pairs(*query, len(source))
             return map_from_blocks(in_rows, out_rows, range(volume), counts, len(source), len(target), volume)
         return pairs_from_rows(source.lookup(target, offsets), list(range(volume)), len(source), volume)
 

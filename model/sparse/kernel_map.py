@@ -111,17 +111,8 @@ def pairs_from_rows(rows: torch.Tensor, offsets: list[int], num_in: int, kernel_
     edges = torch.searchsorted(hit, starts)
     counts_t = edges[1:] - edges[:-1]
     block_start = torch.repeat_interleave(starts[:-1], counts_t, output_size=len(hit))
-    counts = counts_t.tolist()
-    kept = [j for j, c in enumerate(counts) if c]
-    return KernelMap(
-        in_rows=flat.index_select(0, hit),
-        out_rows=hit - block_start,
-        offsets=tuple(offsets[j] for j in kept),
-        counts=tuple(counts[j] for j in kept),
-        num_in=num_in,
-        num_out=num_out,
-        kernel_volume=kernel_volume,
-    )
+    in_rows, out_rows = flat.index_select(0, hit), hit - block_start
+    return map_from_blocks(in_rows, out_rows, offsets, counts_t.tolist(), num_in, num_out, kernel_volume)
 
 
 def map_from_blocks(
@@ -149,10 +140,13 @@ def map_from_blocks(
     )
 
 
-def compiled_symmetric_map(
-    in_rows: torch.Tensor, out_rows: torch.Tensor, upper_counts: list[int], upper: list[int], num_rows: int, volume: int
+def symmetric_map(
+    in_rows: torch.Tensor, out_rows: torch.Tensor, upper: list[int], upper_counts: list[int], num_rows: int, volume: int
 ) -> KernelMap:
-    """`symmetric_pairs`' map from pair lists already in its layout (sparse_kernel.symmetric_pairs)."""
+    """The map of pair lists in `symmetric_pairs`' layout: the blocks of the offsets above the
+    centre (`upper`, `upper_counts` pairs each) mirrored in reverse, then those blocks, then the
+    centre, which pairs every row with itself (the torch and the compiled builders both lay
+    their pairs out so)."""
     offsets = [volume - 1 - k for k in reversed(upper)] + upper + [volume // 2]
     counts = [*reversed(upper_counts), *upper_counts, num_rows]
     identity = 2 * sum(1 for c in upper_counts if c)  # the centre, after the blocks kept
@@ -168,7 +162,6 @@ def symmetric_pairs(half_rows: torch.Tensor, half_offsets: list[int], num_rows: 
     half_rows[j, u]: the row at u + offset half_offsets[j] (all indices above the centre).
     """
     positive = pairs_from_rows(half_rows, half_offsets, num_rows, kernel_volume)
-    centre = kernel_volume // 2
     ident = torch.arange(num_rows, device=half_rows.device)
     blocks = positive.blocks()
     # Negative offsets first, in ascending kernel index (the positive half read backwards),
@@ -176,15 +169,5 @@ def symmetric_pairs(half_rows: torch.Tensor, half_offsets: list[int], num_rows: 
     # scatter are one contiguous range.
     in_parts = [positive.out_rows[rows] for _, rows in reversed(blocks)] + [positive.in_rows, ident]
     out_parts = [positive.in_rows[rows] for _, rows in reversed(blocks)] + [positive.out_rows, ident]
-    offsets = (*(kernel_volume - 1 - k for k, _ in reversed(blocks)), *positive.offsets, centre)
-    counts = (*reversed(positive.counts), *positive.counts, num_rows)
-    return KernelMap(
-        in_rows=torch.cat(in_parts),
-        out_rows=torch.cat(out_parts),
-        offsets=offsets,
-        counts=counts,
-        num_in=num_rows,
-        num_out=num_rows,
-        kernel_volume=kernel_volume,
-        identity_block=2 * len(blocks),
-    )
+    upper, upper_counts = list(positive.offsets), list(positive.counts)
+    return symmetric_map(torch.cat(in_parts), torch.cat(out_parts), upper, upper_counts, num_rows, kernel_volume)
