@@ -223,10 +223,11 @@ INLINE lanes load(const float *p) {
 
 INLINE void store(float *p, lanes v) { memcpy(p, &v, sizeof v); }
 
-/* Columns [column, column + 4 * LANES) of one output row: four independent accumulators. */
-INLINE void row_block(const float *feats, int64_t c_in, const int64_t *neighbours, int64_t k, int64_t absent,
-                             const float *weights, int64_t c_out, int64_t column, float *y) {
-    lanes a0 = {0}, a1 = {0}, a2 = {0}, a3 = {0};
+/* Columns [column, column + n * LANES) of one output row, n <= 4 independent accumulators (4 for
+ * the 64-wide blocks, 1 for a tail of 16; inlined with a constant n, so they stay in registers). */
+INLINE void row_columns(const float *feats, int64_t c_in, const int64_t *neighbours, int64_t k, int64_t absent,
+                        const float *weights, int64_t c_out, int64_t column, int n, float *y) {
+    lanes a[4] = {{0}};
     for (int64_t j = 0; j < k; j++) {
         const int64_t v = neighbours[j];
         if (v == absent) continue;
@@ -234,30 +235,10 @@ INLINE void row_block(const float *feats, int64_t c_in, const int64_t *neighbour
         const float *w = weights + j * c_in * c_out + column;
         for (int64_t c = 0; c < c_in; c++, w += c_out) {
             const float s = f[c];
-            a0 += s * load(w);
-            a1 += s * load(w + LANES);
-            a2 += s * load(w + 2 * LANES);
-            a3 += s * load(w + 3 * LANES);
+            _Pragma("GCC unroll 4") for (int q = 0; q < n; q++) a[q] += s * load(w + q * LANES);
         }
     }
-    store(y + column, a0);
-    store(y + column + LANES, a1);
-    store(y + column + 2 * LANES, a2);
-    store(y + column + 3 * LANES, a3);
-}
-
-/* Columns [column, column + LANES): the tail of a C_out that is not a multiple of 4 * LANES. */
-INLINE void row_lanes(const float *feats, int64_t c_in, const int64_t *neighbours, int64_t k, int64_t absent,
-                             const float *weights, int64_t c_out, int64_t column, float *y) {
-    lanes a = {0};
-    for (int64_t j = 0; j < k; j++) {
-        const int64_t v = neighbours[j];
-        if (v == absent) continue;
-        const float *f = feats + v * c_in;
-        const float *w = weights + j * c_in * c_out + column;
-        for (int64_t c = 0; c < c_in; c++, w += c_out) a += f[c] * load(w);
-    }
-    store(y + column, a);
+    _Pragma("GCC unroll 4") for (int q = 0; q < n; q++) store(y + column + q * LANES, a[q]);
 }
 
 /* Rows [start, stop) of the gather convolution below. */
@@ -269,18 +250,18 @@ VECTOR_CLONES static void gather_rows(const float *feats, int64_t num_in, int64_
         const int64_t *neighbours = table + u * k;
         float *y = out + u * c_out;
         for (int64_t column = 0; column < blocks; column += BLOCK)
-            row_block(feats, c_in, neighbours, k, num_in, weights, c_out, column, y);
+            row_columns(feats, c_in, neighbours, k, num_in, weights, c_out, column, 4, y);
         for (int64_t column = blocks; column < c_out; column += LANES)
-            row_lanes(feats, c_in, neighbours, k, num_in, weights, c_out, column, y);
+            row_columns(feats, c_in, neighbours, k, num_in, weights, c_out, column, 1, y);
     }
 }
 
 /* out[u, :] = sum_j sum_c feats[table[u, j], c] * weights[j, c, :] for the num_out rows u, where
  * table[u, j] == absent (num_in) marks a missing neighbour. c_out: a multiple of LANES. Rows are
  * split among an OpenMP team of `threads` (torch's pool and thread count, see the docstring of
- * sparse_kernel.py), each row computed whole by one thread: the same sums at any thread count. Returns 0, or
- * ERROR_ARGUMENTS for arguments it does not take, ERROR_ROWS for a table entry outside
- * [0, num_in]. */
+ * sparse_kernel.py), each row computed whole by one thread: the same sums at any thread count.
+ * Returns 0, or ERROR_ARGUMENTS for arguments it does not take, ERROR_ROWS for a table entry
+ * outside [0, num_in]. */
 int64_t rise_gather_conv(const float *feats, int64_t num_in, int64_t c_in, const int64_t *table, int64_t k,
                          const float *weights, int64_t c_out, float *out, int64_t num_out, int64_t threads) {
     if (c_out % LANES || c_in < 1 || k < 0 || num_out < 0 || threads < 1) return ERROR_ARGUMENTS;
@@ -328,8 +309,8 @@ int64_t rise_sum_pool(const float *feats, const int64_t *target, int64_t n, int6
 enum { PAIR_ROWS = 6 };
 
 #define PAIR_TILE(R)                                                                                           \
-    INLINE void pair_tile_##R(const float *feats, int64_t c_in, const int64_t *in_rows,                 \
-                                     const int64_t *out_rows, const float *weights, int64_t c_out, float *out) { \
+    INLINE void pair_tile_##R(const float *feats, int64_t c_in, const int64_t *in_rows,                       \
+                              const int64_t *out_rows, const float *weights, int64_t c_out, float *out) {     \
         lanes acc[R][4];                                                                                       \
         const float *x[R];                                                                                     \
         for (int r = 0; r < R; r++) {                                                                          \
