@@ -172,7 +172,12 @@ def test_direct_convolution_against_float64(c_in, c_out):
 
 
 def test_direct_falls_back_to_the_dense_gather_where_the_kernel_does_not_apply(monkeypatch):
-    # gradients, float64, widths that are not multiples of 16, an install without the kernel
+    # gradients, float64, widths that are not multiples of 16, an install without the kernel; the
+    # two agree bit for bit where both run, so only a refusing kernel shows which one ran
+    def refuse(*_):
+        raise AssertionError("the compiled kernel ran where it does not apply")
+
+    monkeypatch.setattr(sparse_kernel, "gather_conv", refuse)
     generator = torch.Generator().manual_seed(7)
     feats = torch.randn(30, 6, generator=generator)
     table = NeighbourTable(torch.randint(0, 31, (20, 27), generator=generator), tuple(range(27)), 30)
