@@ -69,9 +69,9 @@ def http_peer(address: str) -> None:
         return module if importlib.util.find_spec(module) else "auto"
 
     # Hosted as rise-serve hosts its app (server/frontends/http_frontend.py): uvicorn.Server on a
-    # thread over a socket bound beforehand. uvicorn.run on the main thread took 5.3 ms to receive
-    # the 4.4 MB body here against 1.6 ms on a thread (scratch, same app, 2026-12-24), so that
-    # floor would hide up to 4 ms of our own overhead.
+    # thread over a socket bound beforehand. uvicorn.run on the main thread took 5.1-5.3 ms to
+    # receive the 4.4 MB body here against 1.3-1.7 ms on a thread (scratch, same app, each in its
+    # own process, 2026-12-24), so that floor would hide up to 4 ms of our own overhead.
     sock = socket.create_server((host, int(port)), backlog=2048)
     server = uvicorn.Server(
         uvicorn.Config(app, log_level="warning", loop=best("uvloop"), http=best("httptools"), ws="none")

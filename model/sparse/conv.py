@@ -87,8 +87,9 @@ STRATEGIES = ("auto", "dense", "direct", "pairs")
 # Below this many input channels the per-offset scatter of C_out-wide rows costs more than
 # the dense gather's extra multiply-adds (the 6-channel stem: measured in bench/encoder_speed.py),
 # and a row's sums fit in registers while its few inputs stream: the compiled kernel's case.
-# At 64 channels and more the pair tiles win (64->64 at stride 1 on the golden frame, maps cached:
-# 0.3 ms compiled pairs, 1.0 torch pairs, 1.5 direct; scratch).
+# At 64 channels and more the pair tiles win (64->64 at stride 1 on the golden frame, maps cached,
+# scratch: torch's pairs 1.0 ms against direct's 1.5 in one run, compiled pairs 0.32 against
+# torch's 1.45 in another).
 PAIRS_MIN_IN_CHANNELS = 32
 
 
