@@ -8,6 +8,7 @@ from ..defaults import LOCAL_ZENOH_ENDPOINT
 from ..keys import infer_key, metadata_key
 from .base import RequestHints, TransportError
 from .discovery import discover, wrong_prefix_hint
+from .zenoh_shm import SharedMemoryPool, process_pool
 
 if TYPE_CHECKING:
     import zenoh
@@ -19,7 +20,8 @@ class ZenohTransport:
     """Thread-safe (a zenoh session is). The token rides as the query attachment.
 
     Pass `session` to share one session between several transports (e.g. one per replica of a
-    fleet); the transport then leaves closing it to the caller.
+    fleet); the transport then leaves closing it to the caller. Frame-sized payloads go from
+    zenoh shared memory unless `shared_memory` is False (docs/protocol.md).
     """
 
     def __init__(
@@ -29,6 +31,7 @@ class ZenohTransport:
         token: str | None = None,
         mode: str = "client",
         session: zenoh.Session | None = None,
+        shared_memory: bool = True,
     ):
         import zenoh
 
@@ -42,15 +45,18 @@ class ZenohTransport:
             raise TransportError(f"cannot open a zenoh session to {list(connect)}: {zenoh_error_text(exc)}") from exc
         self._token = token.encode() if token else None
         self._no_answer_hint: str | None = None  # found once per run of unanswered queries
+        # frames written once into shared memory (protocol/transport/zenoh_shm.py); False: as bytes
+        self._shared_memory: SharedMemoryPool | None = process_pool() if shared_memory else None
 
     def infer(self, payload: bytes, timeout: float, hints: RequestHints | None = None) -> bytes:
         # hints stay unused: a Zenoh server gets the whole query at once and parses it in place
-        return self._query(infer_key(self.prefix), payload, timeout)
+        sent = payload if self._shared_memory is None else self._shared_memory.payload(payload)
+        return self._query(infer_key(self.prefix), sent, timeout)
 
     def metadata(self, timeout: float) -> bytes:
         return self._query(metadata_key(self.prefix), b"", timeout)
 
-    def _query(self, key: str, payload: bytes, timeout: float) -> bytes:
+    def _query(self, key: str, payload: bytes | zenoh.ZBytes, timeout: float) -> bytes:
         import zenoh
 
         from ..zenoh_config import zenoh_error_text

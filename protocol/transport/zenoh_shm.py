@@ -1,0 +1,89 @@
+"""Frame-sized query payloads written once into zenoh shared memory instead of handed over as bytes.
+
+zenoh copies a `bytes` payload into a buffer of its own, and, to a peer on the same host, copies
+that again into shared memory (its transport optimisation, on by default). A payload written
+straight into a shared-memory buffer skips both: one copy instead of two on the robot's side
+(~0.3 ms of a 4.4 MB frame here; docs/benchmarks.md). To a peer on another host zenoh sends the
+buffer's bytes as it would any payload.
+
+One pool serves every transport of the process (a fleet has one transport per replica), made
+at the first large payload. Anything that goes wrong here (no shared memory in this zenoh
+build or on this host, the pool full of frames still in flight) falls back to the plain bytes
+payload: shared memory is a shortcut, never a reason for a request to fail.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    import zenoh
+
+log = logging.getLogger(__name__)
+
+MIN_PAYLOAD_BYTES = 1 << 20  # below this the copies cost less than the allocation
+POOL_BYTES = 32 << 20  # frames in flight at once: 7 raw 1280x720 frames
+IN_FLIGHT = 4  # a payload larger than POOL_BYTES / IN_FLIGHT goes as bytes
+
+
+class SharedMemoryPool:
+    """Allocates payload buffers from one zenoh shared-memory provider; thread-safe."""
+
+    def __init__(self, pool_bytes: int = POOL_BYTES) -> None:
+        self.pool_bytes = pool_bytes
+        self.written = 0  # payloads sent from shared memory
+        self.fell_back = 0  # large payloads sent as bytes: the pool was full
+        self._lock = threading.Lock()
+        self._provider: Any = None
+        self._shm: Any = None
+        self._unavailable = False
+
+    def payload(self, data: bytes) -> bytes | zenoh.ZBytes:
+        """`data` as a shared-memory payload, or `data` itself where that is not worth it or not possible."""
+        if len(data) < MIN_PAYLOAD_BYTES or len(data) > self.pool_bytes // IN_FLIGHT or self._unavailable:
+            return data
+        import zenoh
+
+        with self._lock:
+            try:
+                provider = self._provider or self._open()
+                if provider is None:
+                    return data
+                policy = self._shm.GarbageCollect(self._shm.JustAlloc(), self._shm.Defragment())
+                buffer = provider.alloc(len(data), policy)
+            except zenoh.ZError:  # every buffer is still held by a frame in flight
+                self.fell_back += 1
+                return data
+            self.written += 1
+        buffer[0 : len(data)] = data
+        return zenoh.ZBytes(buffer)
+
+    def _open(self) -> Any:
+        """The provider, made once; None (and never tried again) where shared memory is unavailable."""
+        import zenoh
+
+        try:
+            import zenoh.shm as shm
+
+            self._provider = shm.ShmProvider.default_backend(self.pool_bytes)
+        except (ImportError, AttributeError, zenoh.ZError) as exc:
+            self._unavailable = True
+            log.info("zenoh shared memory unavailable (%s); frames go as plain payloads", exc)
+            return None
+        self._shm = shm
+        return self._provider
+
+
+_pool: SharedMemoryPool | None = None
+_pool_lock = threading.Lock()
+
+
+def process_pool() -> SharedMemoryPool:
+    """The process's pool (its shared memory is only mapped at the first large payload)."""
+    global _pool
+    with _pool_lock:
+        if _pool is None:
+            _pool = SharedMemoryPool()
+        return _pool
