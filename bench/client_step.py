@@ -43,6 +43,7 @@ from rise_serve.client.safety import SafetyConfig
 from rise_serve.protocol import wire
 from rise_serve.protocol.calibration import Calibration
 from rise_serve.protocol.frames import RGBD, Intrinsics
+from rise_serve.protocol.request_body import RequestBody
 from rise_serve.protocol.rotation import matrix_to_rot6d, quaternion_to_matrix
 from rise_serve.protocol.wire import ActionChunk
 
@@ -155,13 +156,13 @@ def live(args: argparse.Namespace) -> None:
     ticks = round(args.seconds * 10)
     floor = measure("rise-act", ticks, 3, period_s=0.1)
     print(f"| none: chunks placed directly, 10 Hz | - | {ticks} | {step_summary(floor)} | - | - | - | - |", flush=True)
-    encoders = {"joined once (shipped)": wire.encode_request}
+    encoders = {"shipped (parts: HTTP streams them, Zenoh joins them)": wire.encode_request_body}
     if args.old_encoder:
-        encoders = {"copy + msgpack.packb (before)": encode_before, **encoders}
+        encoders = {"copy + msgpack.packb (before)": lambda *a: RequestBody((encode_before(*a),)), **encoders}
     try:
         for transport in ("zenoh", "http"):
             for name, encoder in encoders.items():
-                policy_client.encode_request = encoder
+                policy_client.encode_request_body = encoder
                 config = ClientConfig(
                     transport=transport,
                     endpoint=server.url if transport == "http" else server.zenoh_endpoint,
@@ -178,7 +179,7 @@ def live(args: argparse.Namespace) -> None:
                     flush=True,
                 )
     finally:
-        policy_client.encode_request = wire.encode_request
+        policy_client.encode_request_body = wire.encode_request_body
         server.stop()
 
 

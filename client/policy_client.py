@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..protocol.frames import RGBD
-from ..protocol.transport import RequestHints, Transport
+from ..protocol.transport import RequestHints, StreamingTransport, Transport
 from ..protocol.wire import (
     ErrorReply,
     InferReply,
@@ -18,7 +18,7 @@ from ..protocol.wire import (
     ModelMetadata,
     decode_metadata,
     decode_reply,
-    encode_request,
+    encode_request_body,
 )
 
 
@@ -62,9 +62,13 @@ class PolicyClient:
             deadline_ms=deadline_ms,
         )
         start = time.perf_counter()
-        payload = encode_request(request, self.color_encoding, self.depth_encoding)
+        body = encode_request_body(request, self.color_encoding, self.depth_encoding)
         hints = RequestHints(request.request_id, request.robot_id, deadline_ms)
-        reply = decode_reply(self.transport.infer(payload, self.timeout, hints))
+        if isinstance(self.transport, StreamingTransport):
+            answer = self.transport.infer_body(body, self.timeout, hints)
+        else:
+            answer = self.transport.infer(body.join(), self.timeout, hints)
+        reply = decode_reply(answer)
         return Result(reply=reply, round_trip_ms=(time.perf_counter() - start) * 1e3, request_id=request.request_id)
 
     def metadata(self) -> ModelMetadata:

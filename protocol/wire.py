@@ -12,7 +12,6 @@ type and shape without decoding a pixel (cheap: a server decides on admission wi
 
 from __future__ import annotations
 
-import struct
 from dataclasses import asdict, dataclass, field
 from enum import Enum
 from typing import Any
@@ -37,6 +36,7 @@ from .fields import (
 )
 from .frames import RGBD, Intrinsics
 from .images import COLOR_ENCODINGS, DEPTH_ENCODINGS, ImageDecodeError, check_header, decode_image, encode_image
+from .request_body import RequestBody, pack_message
 from .scene import WANTS, Scene
 
 PROTOCOL_VERSION = 1
@@ -195,7 +195,12 @@ class ModelMetadata:
 
 
 def encode_request(request: InferRequest, color_encoding: str = "raw", depth_encoding: str = "raw") -> bytes:
-    return _pack_with_views(request_message(request, color_encoding, depth_encoding))
+    return encode_request_body(request, color_encoding, depth_encoding).join()
+
+
+def encode_request_body(request: InferRequest, color_encoding: str = "raw", depth_encoding: str = "raw") -> RequestBody:
+    """The request as parts whose raw images are views of the frame's arrays (a transport sends or joins them)."""
+    return pack_message(request_message(request, color_encoding, depth_encoding))
 
 
 def request_message(request: InferRequest, color_encoding: str = "raw", depth_encoding: str = "raw") -> dict[str, Any]:
@@ -224,37 +229,6 @@ def _image_field(array: np.ndarray, encoding: str) -> dict[str, Any]:
     # raw images travel as views of the arrays: their bytes are copied once, into the message
     data = np.ascontiguousarray(array).data.cast("B") if encoding == "raw" else encode_image(array, encoding)
     return {"encoding": encoding, "dtype": array.dtype.str, "shape": list(array.shape), "data": data}
-
-
-def _pack_with_views(message: dict[str, Any]) -> bytes:
-    """Exactly msgpack.packb(message, use_bin_type=True), with one copy of the image bytes instead of three.
-
-    Copying each image to bytes and packing those made fresh multi-MiB buffers per request
-    and page-faulted them in (~2700 faults, 13-26 ms here), all under the GIL: the robot's
-    control loop waited for it. Here only the small fields go through msgpack; the image
-    bytes are joined in once, into memory the allocator reuses from the previous request.
-    """
-    packer = msgpack.Packer(use_bin_type=True)
-    parts: list[bytes | memoryview] = []
-
-    def pack(value: Any) -> None:
-        if isinstance(value, dict):
-            parts.append(packer.pack_map_header(len(value)))
-            for key, item in value.items():
-                parts.append(packer.pack(key))
-                pack(item)
-        elif isinstance(value, bytes | memoryview) and len(value) >= 1 << 16:
-            parts.append(_bin_header(len(value)))
-            parts.append(value)
-        else:
-            parts.append(packer.pack(value))
-
-    pack(message)
-    return b"".join(parts)
-
-
-def _bin_header(size: int) -> bytes:
-    return b"\xc6" + struct.pack(">I", size)  # msgpack bin 32: only values of 64 KiB and more come here
 
 
 def _unpack_map(payload: bytes | memoryview, views: bool = False) -> dict[str, Any]:

@@ -5,19 +5,22 @@ cycle, so a body the response still held would live until the next garbage colle
 from __future__ import annotations
 
 import gc
+import hashlib
 import socket
 import sys
 import threading
 import time
 from collections.abc import Iterator
 
+import numpy as np
 import pytest
 import uvicorn
 from fastapi import FastAPI, Request
 from fastapi.responses import Response
 
-from rise_serve.protocol.transport import HttpTransport, RequestHints
-from rise_serve.protocol.wire import CONTENT_TYPE
+from rise_serve.protocol.frames import RGBD, Intrinsics
+from rise_serve.protocol.transport import HttpTransport, RequestHints, StreamingTransport
+from rise_serve.protocol.wire import CONTENT_TYPE, InferRequest, encode_request_body
 
 BODY_BYTES = 3_000_000  # a frame-sized body: several reads on the server's side
 
@@ -37,6 +40,7 @@ def echo_url() -> Iterator[tuple[str, list[dict[str, object]]]]:
                 "chunked": "transfer-encoding" in request.headers,
                 "size": len(body),
                 "head": body[:16],
+                "digest": hashlib.sha256(body).digest(),
             }
         )
         return Response(b"\x81\xa2ok\xc3", media_type=CONTENT_TYPE)
@@ -64,7 +68,37 @@ def test_the_body_goes_out_with_its_length_and_whole(echo_url):
         assert transport.infer(payload, 10, RequestHints("r-1", "robot", None)) == b"\x81\xa2ok\xc3"
     finally:
         transport.close()
-    assert seen[-1] == {"length": str(len(payload)), "chunked": False, "size": len(payload), "head": payload[:16]}
+    digest = hashlib.sha256(payload).digest()
+    assert seen[-1] == {
+        "length": str(len(payload)),
+        "chunked": False,
+        "size": len(payload),
+        "head": payload[:16],
+        "digest": digest,
+    }
+
+
+def test_a_request_body_goes_out_in_pieces_as_one_framed_body(echo_url):
+    """infer_body streams the parts (copied 256 KiB at a time) under the declared length: the
+    server gets exactly the joined message, not a chunked one."""
+    url, seen = echo_url
+    rng = np.random.default_rng(3)
+    frame = RGBD(
+        color=rng.integers(0, 256, (720, 1280, 3), dtype=np.uint8),
+        depth=rng.integers(0, 4000, (720, 1280), dtype=np.uint16),
+        intrinsics=Intrinsics(900.0, 900.0, 640.0, 360.0),
+        depth_scale=0.001,
+    )
+    body = encode_request_body(InferRequest("r-2", "robot", frame, seed=2))
+    joined = body.join()
+    transport = HttpTransport(url)
+    try:
+        assert isinstance(transport, StreamingTransport)
+        assert transport.infer_body(body, 10, RequestHints("r-2", "robot", None)) == b"\x81\xa2ok\xc3"
+    finally:
+        transport.close()
+    assert seen[-1]["length"] == str(len(joined)) and seen[-1]["chunked"] is False
+    assert seen[-1]["digest"] == hashlib.sha256(joined).digest()
 
 
 def test_the_transport_lets_the_body_go_when_the_call_returns(echo_url):

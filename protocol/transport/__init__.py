@@ -7,8 +7,8 @@ They live in the kernel so that any tool can talk to a server without the robot 
 when a transport of theirs is made, not when this package is imported.
 """
 
-from .base import RequestHints, Transport, TransportError
+from .base import RequestHints, StreamingTransport, Transport, TransportError
 from .http_transport import HttpTransport
 from .zenoh_transport import ZenohTransport
 
-__all__ = ["HttpTransport", "RequestHints", "Transport", "TransportError", "ZenohTransport"]
+__all__ = ["HttpTransport", "RequestHints", "StreamingTransport", "Transport", "TransportError", "ZenohTransport"]

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Protocol, runtime_checkable
+
+from ..request_body import RequestBody
 
 
 class TransportError(ConnectionError):
@@ -33,3 +35,14 @@ class Transport(Protocol):
     def metadata(self, timeout: float) -> bytes: ...
 
     def close(self) -> None: ...
+
+
+@runtime_checkable
+class StreamingTransport(Protocol):
+    """A transport that can send a request's parts while the rest is still being copied (optional).
+
+    `PolicyClient` uses `infer_body` where a transport has it and `infer(body.join())` elsewhere,
+    so a transport written for bytes needs nothing new.
+    """
+
+    def infer_body(self, body: RequestBody, timeout: float, hints: RequestHints | None = None) -> bytes: ...

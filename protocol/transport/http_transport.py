@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 from typing import TYPE_CHECKING
 
+from ..request_body import RequestBody
 from ..wire import CONTENT_TYPE, DEADLINE_HEADER, NO_DEADLINE, REQUEST_ID_HEADER, ROBOT_ID_HEADER
 from .base import RequestHints, TransportError
 
@@ -27,16 +28,30 @@ class HttpTransport:
     def infer(self, payload: bytes, timeout: float, hints: RequestHints | None = None) -> bytes:
         return self._call("POST", "/v1/infer", payload, timeout, _hint_headers(hints))
 
+    def infer_body(self, body: RequestBody, timeout: float, hints: RequestHints | None = None) -> bytes:
+        """Sends the body in 256 KiB pieces copied as the socket takes them: the server reads the
+        first while the rest is copied (0.25-0.5 ms less per 4.4 MB frame here than joining it
+        first, docs/benchmarks.md)."""
+        return self._call("POST", "/v1/infer", body, timeout, _hint_headers(hints))
+
     def metadata(self, timeout: float) -> bytes:
         return self._call("GET", "/v1/metadata", None, timeout)
 
     def _call(
-        self, method: str, path: str, payload: bytes | None, timeout: float, headers: dict[str, str] | None = None
+        self,
+        method: str,
+        path: str,
+        payload: bytes | RequestBody | None,
+        timeout: float,
+        headers: dict[str, str] | None = None,
     ) -> bytes:
         import httpx
 
         content: Iterator[bytes] | None = None
-        if payload is not None:
+        if isinstance(payload, RequestBody):  # declared length: one plainly framed body, not chunked
+            content = payload.chunks()
+            headers = {**(headers or {}), "content-length": str(payload.size)}
+        elif payload is not None:
             # httpx's response and its stream refer to each other, so a response, and the request
             # body it keeps, lives until the next garbage collection: one 4.4 MB frame per request,
             # and each next one faulted into fresh pages (553 page faults per request against 48,
