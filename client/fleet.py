@@ -27,6 +27,7 @@ import zenoh
 
 from ..protocol.defaults import LOCAL_ZENOH_ENDPOINT
 from ..protocol.keys import replica_prefix
+from ..protocol.request_body import RequestBody
 from ..protocol.transport import RequestHints, TransportError, ZenohTransport
 from ..protocol.wire import ErrorCode, ErrorReply, ProtocolError, decode_reply
 from ..protocol.zenoh_config import zenoh_config, zenoh_error_text
@@ -86,6 +87,9 @@ class FleetZenohTransport:
     def infer(self, payload: bytes, timeout: float, hints: RequestHints | None = None) -> bytes:
         return self._call("infer", payload, timeout)  # over Zenoh the hints are not needed
 
+    def infer_body(self, body: RequestBody, timeout: float, hints: RequestHints | None = None) -> bytes:
+        return self._call("infer", body, timeout)  # each attempt writes the parts into its own payload
+
     def metadata(self, timeout: float) -> bytes:
         return self._call("metadata", b"", timeout)
 
@@ -122,7 +126,7 @@ class FleetZenohTransport:
                 route = self._routes[prefix] = ZenohTransport(prefix, token=self._token, session=self._session)
             return route
 
-    def _call(self, endpoint: str, payload: bytes, timeout: float) -> bytes:
+    def _call(self, endpoint: str, payload: bytes | RequestBody, timeout: float) -> bytes:
         deadline = time.monotonic() + timeout
         tried: list[str] = []
         failures: list[str] = []
@@ -159,8 +163,10 @@ class FleetZenohTransport:
         raise TransportError(f"robot {self.robot_id}: no replica under {self.prefix} answered ({detail})")
 
     @staticmethod
-    def _send(route: ZenohTransport, endpoint: str, payload: bytes, timeout: float) -> bytes:
-        return route.infer(payload, timeout) if endpoint == "infer" else route.metadata(timeout)
+    def _send(route: ZenohTransport, endpoint: str, payload: bytes | RequestBody, timeout: float) -> bytes:
+        if endpoint != "infer":
+            return route.metadata(timeout)
+        return route.infer_body(payload, timeout) if isinstance(payload, RequestBody) else route.infer(payload, timeout)
 
     def _answered(self, replica: str | None) -> None:
         with self._lock:

@@ -12,8 +12,12 @@ import pytest
 import zenoh
 from helpers import free_port
 
-from rise_serve.protocol.transport import ZenohTransport
+from rise_serve.client.fleet import FleetZenohTransport
+from rise_serve.protocol.frames import RGBD, Intrinsics
+from rise_serve.protocol.request_body import RequestBody
+from rise_serve.protocol.transport import StreamingTransport, ZenohTransport
 from rise_serve.protocol.transport.zenoh_shm import MIN_PAYLOAD_BYTES, SharedMemoryPool, process_pool
+from rise_serve.protocol.wire import InferRequest, encode_request_body
 from rise_serve.protocol.zenoh_config import zenoh_config
 
 PREFIX = "rise/shm-unit"
@@ -54,6 +58,44 @@ def test_frame_sized_payloads_go_from_shared_memory_and_arrive_intact(digest_pee
         assert pool.written == before  # small payloads go as bytes
     finally:
         transport.close()
+
+
+def request_body(height: int, width: int) -> RequestBody:
+    rng = np.random.default_rng(height)
+    frame = RGBD(
+        color=rng.integers(0, 256, (height, width, 3), dtype=np.uint8),
+        depth=rng.integers(0, 4000, (height, width), dtype=np.uint16),
+        intrinsics=Intrinsics(500.0, 500.0, width / 2, height / 2),
+        depth_scale=0.001,
+    )
+    return encode_request_body(InferRequest(f"r-{height}", "robot", frame, seed=1))
+
+
+@pytest.mark.parametrize("shared_memory", [True, False])
+def test_a_request_body_arrives_as_its_joined_bytes(digest_peer, shared_memory):
+    """Written piece by piece into shared memory (or joined without it): the server gets the message."""
+    pool = process_pool()
+    transport = ZenohTransport(PREFIX, (digest_peer,), shared_memory=shared_memory)
+    try:
+        assert isinstance(transport, StreamingTransport)
+        for height, width, large in ((720, 1280, True), (100, 160, False)):
+            body, before = request_body(height, width), pool.written
+            assert transport.infer_body(body, 10) == hashlib.sha256(body.join()).digest()
+            assert pool.written == before + (1 if large and shared_memory else 0)
+    finally:
+        transport.close()
+
+
+def test_a_fleet_sends_request_bodies_through_its_routes(digest_peer):
+    """No replica announced: the fleet asks the shared key, from shared memory, like ZenohTransport."""
+    pool = process_pool()
+    fleet = FleetZenohTransport(PREFIX, "arm-0", connect=(digest_peer,))
+    try:
+        body, before = request_body(720, 1280), pool.written
+        assert fleet.infer_body(body, 10) == hashlib.sha256(body.join()).digest()
+        assert pool.written == before + 1
+    finally:
+        fleet.close()
 
 
 def test_shared_memory_can_be_turned_off(digest_peer):
