@@ -55,23 +55,24 @@ def pack_message(message: dict[str, Any]) -> RequestBody:
     loop waited for it. Here only the small fields go through msgpack; binary values of 64 KiB
     and more stay views until the message is joined or sent.
     """
-    packer = msgpack.Packer(use_bin_type=True)
     parts: list[bytes | memoryview] = []
-
-    def pack(value: Any) -> None:
-        if isinstance(value, dict):
-            parts.append(packer.pack_map_header(len(value)))
-            for key, item in value.items():
-                parts.append(packer.pack(key))
-                pack(item)
-        elif isinstance(value, bytes | memoryview) and len(value) >= VIEW_BYTES:
-            parts.append(_bin32_header(len(value)))
-            parts.append(memoryview(value))
-        else:
-            parts.append(packer.pack(value))
-
-    pack(message)
+    _pack_into(message, msgpack.Packer(use_bin_type=True), parts)
     return RequestBody(tuple(parts))
+
+
+def _pack_into(value: Any, packer: msgpack.Packer, parts: list[bytes | memoryview]) -> None:
+    # a module function, not a recursive closure: that closure and its cell form a cycle which
+    # kept `parts`, and with it views of the frame, alive until the next garbage collection
+    if isinstance(value, dict):
+        parts.append(packer.pack_map_header(len(value)))
+        for key, item in value.items():
+            parts.append(packer.pack(key))
+            _pack_into(item, packer, parts)
+    elif isinstance(value, bytes | memoryview) and len(value) >= VIEW_BYTES:
+        parts.append(_bin32_header(len(value)))
+        parts.append(memoryview(value))
+    else:
+        parts.append(packer.pack(value))
 
 
 def _bin32_header(size: int) -> bytes:

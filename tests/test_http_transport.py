@@ -114,3 +114,22 @@ def test_the_transport_lets_the_body_go_when_the_call_returns(echo_url):
     finally:
         gc.enable()
         transport.close()
+
+
+def test_a_sent_request_body_keeps_no_hold_on_the_frame(echo_url):
+    """The pieces' generator ends with the body sent, so nothing but the caller holds the frame."""
+    url, _ = echo_url
+    transport = HttpTransport(url)
+    color = np.zeros((720, 1280, 3), np.uint8)
+    frame = RGBD(color, np.zeros((720, 1280), np.uint16), Intrinsics(900.0, 900.0, 640.0, 360.0), 0.001)
+    alone = sys.getrefcount(color)
+    gc.disable()
+    try:
+        body = encode_request_body(InferRequest("r-3", "robot", frame))
+        assert sys.getrefcount(color) > alone  # the body's view holds the colour image
+        transport.infer_body(body, 10)
+        del body
+        assert sys.getrefcount(color) == alone
+    finally:
+        gc.enable()
+        transport.close()

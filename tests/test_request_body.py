@@ -3,6 +3,9 @@ the images left as views of the frame until they are sent."""
 
 from __future__ import annotations
 
+import gc
+import sys
+
 import msgpack
 import numpy as np
 import pytest
@@ -52,3 +55,22 @@ def test_small_binary_values_are_packed_not_kept_as_views():
     body = pack_message({"a": b"x" * 100, "b": {"c": bytes(1 << 16)}})
     assert [isinstance(p, memoryview) for p in body.parts].count(True) == 1  # only the 64 KiB value
     assert body.join() == msgpack.packb({"a": b"x" * 100, "b": {"c": bytes(1 << 16)}}, use_bin_type=True)
+
+
+def test_an_encoded_request_keeps_no_hold_on_the_frame():
+    """Once the body (or the joined bytes) is gone, nothing waits for a garbage collection to let
+    the frame go (a recursive packing closure once kept its views in a reference cycle)."""
+    rgbd = frame()
+    color = rgbd.color
+    alone = sys.getrefcount(color)
+    gc.disable()
+    try:
+        encode_request(InferRequest("r-1", "robot", rgbd))
+        after_bytes = sys.getrefcount(color)
+        body = encode_request_body(InferRequest("r-1", "robot", rgbd))
+        while_held = sys.getrefcount(color)
+        del body
+        after_body = sys.getrefcount(color)
+    finally:
+        gc.enable()
+    assert (after_bytes, after_body) == (alone, alone) and while_held > alone
