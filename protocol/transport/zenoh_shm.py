@@ -2,9 +2,10 @@
 
 zenoh copies a `bytes` payload into a buffer of its own, and, to a peer on the same host, copies
 that again into shared memory (its transport optimisation, on by default). A payload written
-straight into a shared-memory buffer skips both: one copy instead of two on the robot's side
-(~0.3 ms of a 4.4 MB frame here; docs/benchmarks.md). To a peer on another host zenoh sends the
-buffer's bytes as it would any payload.
+into a shared-memory buffer here is sent as it is: a request's pieces go from the frame into the
+buffer (`body_payload`), so zenoh copies nothing (0.2-0.5 ms less per 4.4 MB frame on this
+machine, docs/benchmarks.md). To a peer on another host zenoh sends the buffer's bytes as it
+would any payload.
 
 One pool serves every transport of the process (a fleet has one transport per replica), made
 at the first large payload. Anything that goes wrong here (no shared memory in this zenoh
@@ -48,7 +49,7 @@ class SharedMemoryPool:
         if buffer is None:
             return data
         buffer[0 : len(data)] = data
-        return self._sent(buffer)
+        return self._zbytes(buffer)
 
     def body_payload(self, body: RequestBody) -> bytes | zenoh.ZBytes:
         """A request's parts written piece by piece into shared memory (each 256 KiB piece is copied
@@ -62,7 +63,7 @@ class SharedMemoryPool:
         for piece in body.chunks():
             buffer[offset : offset + len(piece)] = piece
             offset += len(piece)
-        return self._sent(buffer)
+        return self._zbytes(buffer)
 
     def _buffer(self, size: int) -> Any:
         """A shared-memory buffer of `size` bytes; None: send bytes instead."""
@@ -84,7 +85,7 @@ class SharedMemoryPool:
         return buffer
 
     @staticmethod
-    def _sent(buffer: Any) -> zenoh.ZBytes:
+    def _zbytes(buffer: Any) -> zenoh.ZBytes:
         import zenoh
 
         return zenoh.ZBytes(buffer)
