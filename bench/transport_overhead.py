@@ -31,6 +31,7 @@ from rise_serve.client.policy_client import PolicyClient
 from rise_serve.protocol.images import decode_image, encode_image
 from rise_serve.protocol.recordings.reader import RecordedFrames
 from rise_serve.protocol.transport import HttpTransport, ZenohTransport
+from rise_serve.protocol.transport.zenoh_shm import process_pool
 from rise_serve.protocol.wire import InferReply
 
 PREFIX = "rise/golden"
@@ -132,6 +133,8 @@ def overhead(server: Server, frame, requests: int) -> None:
         "http": PolicyClient(HttpTransport(server.url), "bench", timeout=60),
     }
     floors = {"zenoh": raw_zenoh, "http": bare_fastapi}
+    pool = process_pool()
+    from_shared_memory = pool.written
     ours: dict[str, list[tuple[float, float]]] = {name: [] for name in clients}
     floor: dict[str, list[float]] = {name: [] for name in clients}
     try:
@@ -148,6 +151,7 @@ def overhead(server: Server, frame, requests: int) -> None:
         raw_session.close()
         bare_http.close()
         peers.stop()
+    from_shared_memory = pool.written - from_shared_memory
     size = len(payload) / (1 << 20)
     print(f"\n### Protocol overhead, raw 1280x720 frame ({size:.1f} MiB), {requests} requests each, interleaved\n")
     print("| path | round trip median ms | server stages median ms | overhead min ms | overhead median ms "
@@ -169,6 +173,8 @@ def overhead(server: Server, frame, requests: int) -> None:
     print("|---|---|---|")
     print(f"| zenoh | {deltas['zenoh']:.2f} | <= 1 |")
     print(f"| http | {deltas['http']:.2f} | <= 2 |")
+    # the robot's payloads go from zenoh shared memory where it works (docs/protocol.md); say whether it did
+    print(f"\nrise-serve's Zenoh requests sent from shared memory: {from_shared_memory} of {requests + 2}")
 
 
 def throughput(server: Server, frames: list, robots: int, seconds: float) -> float:
