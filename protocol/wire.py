@@ -13,6 +13,7 @@ type and shape without decoding a pixel (cheap: a server decides on admission wi
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
+from dataclasses import fields as dataclass_fields
 from enum import Enum
 from typing import Any
 
@@ -449,10 +450,13 @@ def chunk_fields(chunk: ActionChunk) -> dict[str, Any]:
     }
 
 
+_TIMING_FIELDS = tuple(f.name for f in dataclass_fields(ServerTimings))
+
+
 def encode_reply(reply: InferReply, fields: dict[str, Any] | None = None) -> bytes:
     """Pack a reply; `fields` may carry `chunk_fields(reply.chunk)` computed earlier."""
     message = dict(fields if fields is not None else chunk_fields(reply.chunk))
-    message["timings"] = asdict(reply.timings)
+    message["timings"] = {name: getattr(reply.timings, name) for name in _TIMING_FIELDS}  # asdict: 10x slower
     message["server_receive_time"] = reply.server_receive_time
     message["server_send_time"] = reply.server_send_time
     if reply.diagnostics is not None:
