@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from concurrent.futures import TimeoutError as FutureTimeout
 
 import numpy as np
@@ -72,9 +73,12 @@ def test_the_reply_is_out_before_its_accounting(held_accounting):
     try:
         done = service.infer(_request(), None, "zenoh")
         outcome = done.result(10)  # with the accounting first, this waits on the held log line
-        assert held_accounting.seen.wait(10)
         reply = decode_reply(outcome.body)
         assert isinstance(reply, InferReply) and reply.chunk.request_id == "req-7"
+        assert held_accounting.seen.wait(10)
+        deadline = time.monotonic() + 10
+        while held_accounting.gate.waiting != 1 and time.monotonic() < deadline:
+            time.sleep(0.005)  # the handler flags the line, then waits at the gate
         assert held_accounting.gate.waiting == 1  # the accounting is still held in its log line
         held_accounting.gate.open()
         ok = {"transport": "zenoh", "outcome": "ok"}
