@@ -30,8 +30,8 @@ class HttpTransport:
 
     def infer_body(self, body: RequestBody, timeout: float, hints: RequestHints | None = None) -> bytes:
         """Sends the body in 256 KiB pieces copied as the socket takes them: the server reads the
-        first while the rest is copied (0.25-0.5 ms less per 4.4 MB frame here than joining it
-        first, docs/benchmarks.md)."""
+        first while the rest is copied (0.25-0.5 ms less per 4.4 MB frame than joining it first in
+        scratch runs and one A/B here; within HTTP's run-to-run noise in another, docs/benchmarks.md)."""
         return self._call("POST", "/v1/infer", body, timeout, _hint_headers(hints))
 
     def metadata(self, timeout: float) -> bytes:
