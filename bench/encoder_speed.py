@@ -47,12 +47,6 @@ from rise_serve.model.sparse import SparseConv3d, SparsePool3d, sparse_kernel
 from rise_serve.model.sparse.flops import ConvWork, conv_work, total_flops
 
 WORK = Path("/tmp/rise-bench")
-
-
-def no() -> bool:
-    return False
-
-
 CLOCKS = {"wall": time.perf_counter, "cpu": time.thread_time}
 clock = time.perf_counter  # set from --clock
 
@@ -88,13 +82,17 @@ def baseline_collate(cloud: Cloud, old):
     return old.SparseTensor.from_unique(coords[keep], torch.from_numpy(cloud.feats)[keep])
 
 
+def compiled_kernels_off() -> contextlib.AbstractContextManager:
+    """`available()` False everywhere the sparse package asks it: its torch code runs."""
+    return mock.patch.object(sparse_kernel, "available", lambda: False)
+
+
 class Engine:
     def __init__(
         self, name: str, encoder: Sparse3DEncoder, make_input: Callable[[Cloud], object], compiled: bool = True
     ):
         self.name, self.encoder, self.make_input = name, encoder, make_input
-        # the compiled kernels off: `available()` False everywhere the sparse package asks it
-        self.switch = contextlib.nullcontext if compiled else lambda: mock.patch.object(sparse_kernel, "available", no)
+        self.switch = contextlib.nullcontext if compiled else compiled_kernels_off
         # by class name: the baseline's layers are the old package's classes
         self.convs = [m for m in encoder.modules() if type(m).__name__ in ("SparseConv3d", "SparsePool3d")]
 

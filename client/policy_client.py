@@ -6,6 +6,7 @@ import itertools
 import os
 import time
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 
@@ -43,6 +44,8 @@ class PolicyClient:
         timeout: float = 5.0,
     ):
         self.transport, self.robot_id, self.timeout = transport, robot_id, timeout
+        # a Protocol isinstance costs ~3 us; the transport does not change per request
+        self._streams = isinstance(transport, StreamingTransport)
         self.color_encoding, self.depth_encoding = color_encoding, depth_encoding
         self._ids = itertools.count()
         self._prefix = f"{robot_id}-{os.getpid()}-{int(time.time() * 1e3) % 100000}"
@@ -64,8 +67,8 @@ class PolicyClient:
         start = time.perf_counter()
         body = encode_request_body(request, self.color_encoding, self.depth_encoding)
         hints = RequestHints(request.request_id, request.robot_id, deadline_ms)
-        if isinstance(self.transport, StreamingTransport):
-            answer = self.transport.infer_body(body, self.timeout, hints)
+        if self._streams:
+            answer = cast(StreamingTransport, self.transport).infer_body(body, self.timeout, hints)
         else:
             answer = self.transport.infer(body.join(), self.timeout, hints)
         reply = decode_reply(answer)

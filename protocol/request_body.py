@@ -47,6 +47,11 @@ class RequestBody:
             yield b"".join(small)
 
 
+def as_bytes(message: bytes | RequestBody) -> bytes:
+    """The message's bytes: `message` itself, or a body's parts joined."""
+    return message if isinstance(message, bytes) else message.join()
+
+
 def pack_message(message: dict[str, Any]) -> RequestBody:
     """`message` packed as msgpack.packb(message, use_bin_type=True) would, with no copy of its images.
 

@@ -78,7 +78,7 @@ def test_the_body_goes_out_with_its_length_and_whole(echo_url):
     }
 
 
-def test_a_request_body_goes_out_in_pieces_as_one_framed_body(echo_url):
+def test_a_request_body_arrives_whole_under_its_declared_length(echo_url):
     """infer_body streams the parts (copied 256 KiB at a time) under the declared length: the
     server gets exactly the joined message, not a chunked one."""
     url, seen = echo_url

@@ -3,7 +3,7 @@
 zenoh copies a `bytes` payload into a buffer of its own, and, to a peer on the same host, copies
 that again into shared memory (its transport optimisation, on by default). A payload written
 into a shared-memory buffer here is sent as it is: a request's pieces go from the frame into the
-buffer (`body_payload`), so zenoh copies nothing (0.2-0.5 ms less per 4.4 MB frame on this
+buffer (`payload`), so zenoh copies nothing (0.2-0.5 ms less per 4.4 MB frame on this
 machine, docs/benchmarks.md). To a peer on another host zenoh sends the buffer's bytes as it
 would any payload.
 
@@ -19,7 +19,7 @@ import logging
 import threading
 from typing import TYPE_CHECKING, Any
 
-from ..request_body import RequestBody
+from ..request_body import RequestBody, as_bytes
 
 if TYPE_CHECKING:
     import zenoh
@@ -40,30 +40,25 @@ class SharedMemoryPool:
         self.fell_back = 0  # large payloads sent as bytes: the pool was full
         self._lock = threading.Lock()
         self._provider: Any = None
-        self._shm: Any = None
+        self._policy: Any = None  # try, else collect released buffers, else defragment
         self._unavailable = False
 
-    def payload(self, data: bytes) -> bytes | zenoh.ZBytes:
-        """`data` as a shared-memory payload, or `data` itself where that is not worth it or not possible."""
-        buffer = self._buffer(len(data))
-        if buffer is None:
-            return data
-        buffer[0 : len(data)] = data
-        return self._zbytes(buffer)
+    def payload(self, message: bytes | RequestBody) -> bytes | zenoh.ZBytes:
+        """The message as a shared-memory payload, or as bytes (`message` itself, or its parts
+        joined) where that is not worth it or not possible. A body's parts go in as 256 KiB pieces,
+        each copied from the frame and then into the buffer while still in cache (0.12-0.25 ms less
+        per 4.4 MB frame here than joining the message first)."""
+        import zenoh
 
-    def body_payload(self, body: RequestBody) -> bytes | zenoh.ZBytes:
-        """A request's parts written piece by piece into shared memory (each 256 KiB piece is copied
-        from the frame and then into the buffer while it is still in cache: 0.12-0.25 ms less per
-        4.4 MB frame here than joining the message first); `body.join()` where that is not possible."""
-        size = body.size
-        buffer = self._buffer(size)
+        body = message if isinstance(message, RequestBody) else RequestBody((message,))
+        buffer = self._buffer(body.size)
         if buffer is None:
-            return body.join()
+            return as_bytes(message)
         offset = 0
-        for piece in body.chunks():
+        for piece in body.chunks():  # a bytes message is one piece
             buffer[offset : offset + len(piece)] = piece
             offset += len(piece)
-        return self._zbytes(buffer)
+        return zenoh.ZBytes(buffer)
 
     def _buffer(self, size: int) -> Any:
         """A shared-memory buffer of `size` bytes; None: send bytes instead."""
@@ -76,19 +71,12 @@ class SharedMemoryPool:
                 provider = self._provider or self._open()
                 if provider is None:
                     return None
-                policy = self._shm.GarbageCollect(self._shm.JustAlloc(), self._shm.Defragment())
-                buffer = provider.alloc(size, policy)
+                buffer = provider.alloc(size, self._policy)
             except zenoh.ZError:  # every buffer is still held by a frame in flight
                 self.fell_back += 1
                 return None
             self.written += 1
         return buffer
-
-    @staticmethod
-    def _zbytes(buffer: Any) -> zenoh.ZBytes:
-        import zenoh
-
-        return zenoh.ZBytes(buffer)
 
     def _open(self) -> Any:
         """The provider, made once; None (and never tried again) where shared memory is unavailable."""
@@ -102,7 +90,7 @@ class SharedMemoryPool:
             self._unavailable = True
             log.info("zenoh shared memory unavailable (%s); frames go as plain payloads", exc)
             return None
-        self._shm = shm
+        self._policy = shm.GarbageCollect(shm.JustAlloc(), shm.Defragment())
         return self._provider
 
 

@@ -6,7 +6,7 @@ from typing import TYPE_CHECKING
 
 from ..defaults import LOCAL_ZENOH_ENDPOINT
 from ..keys import infer_key, metadata_key
-from ..request_body import RequestBody
+from ..request_body import RequestBody, as_bytes
 from .base import RequestHints, TransportError
 from .discovery import discover, wrong_prefix_hint
 from .zenoh_shm import SharedMemoryPool, process_pool
@@ -51,12 +51,14 @@ class ZenohTransport:
 
     def infer(self, payload: bytes, timeout: float, hints: RequestHints | None = None) -> bytes:
         # hints stay unused: a Zenoh server gets the whole query at once and parses it in place
-        sent = payload if self._shared_memory is None else self._shared_memory.payload(payload)
-        return self._query(infer_key(self.prefix), sent, timeout)
+        return self._infer(payload, timeout)
 
     def infer_body(self, body: RequestBody, timeout: float, hints: RequestHints | None = None) -> bytes:
         """A request's parts, written straight into the shared-memory payload (no joined copy first)."""
-        sent = body.join() if self._shared_memory is None else self._shared_memory.body_payload(body)
+        return self._infer(body, timeout)
+
+    def _infer(self, message: bytes | RequestBody, timeout: float) -> bytes:
+        sent = as_bytes(message) if self._shared_memory is None else self._shared_memory.payload(message)
         return self._query(infer_key(self.prefix), sent, timeout)
 
     def metadata(self, timeout: float) -> bytes:
