@@ -86,7 +86,12 @@ def test_compiled_duplicate_removal_and_coarsening_are_torchs(monkeypatch, seed,
     rng = np.random.default_rng(seed)
     coords = np.concatenate([rng.integers(0, batches, (n, 1)), rng.integers(-span, span, (n, 3))], axis=1)
     coords = torch.from_numpy(coords).long()  # with duplicates: the first of each must survive
+    calls: list[str] = []
+    for name in ("first_occurrences", "coarse_cells"):  # both paths agree, so show which one ran
+        original = getattr(sparse_kernel, name)
+        monkeypatch.setattr(sparse_kernel, name, lambda *a, _f=original, _n=name: calls.append(_n) or _f(*a))
     compiled = set_structures(coords)
+    assert calls == ["first_occurrences", "coarse_cells", "coarse_cells", "coarse_cells"]
     monkeypatch.setattr(sparse_kernel, "available", lambda: False)
     for a, b in zip(compiled, set_structures(coords), strict=True):
         assert torch.equal(a, b)
