@@ -27,7 +27,6 @@ from ..protocol.wire import (
     ModelMetadata,
     ProtocolError,
     RequestEnvelope,
-    ServerTimings,
     chunk_fields,
     encode_error,
     encode_metadata,
@@ -49,17 +48,6 @@ class Outcome:
     body: bytes
     error: ErrorCode | None = None  # None: a chunk
     retry_after_ms: int | None = None
-
-
-@dataclass(frozen=True)
-class _Answered:
-    """A chunk's reply and what its accounting needs once the reply is out."""
-
-    body: bytes
-    total_s: float  # receipt to reply
-    timings: ServerTimings
-    outcome: EngineResult
-    chunk: ActionChunk
 
 
 class InferenceService:
@@ -156,7 +144,9 @@ class InferenceService:
             reply = self.error(err.code, err.message, err.request_id or request_id, transport, None, err.retry_after_ms)
             done.set_result(reply)
             return done
-        pending.add_done_callback(lambda f: self._answer(f, done, envelope, received, received_wall, transport))
+        pending.add_done_callback(
+            lambda f: done.set_result(self._finish(f, envelope, received, received_wall, transport))
+        )
         return done
 
     def refuse_early(
@@ -191,48 +181,35 @@ class InferenceService:
             retry_after_ms=STARTING_RETRY_MS,
         )
 
-    def _answer(
-        self,
-        result: Future,
-        done: Future,
-        envelope: RequestEnvelope,
-        received: float,
-        received_wall: float,
-        transport: str,
-    ) -> None:
-        """Completes `done` with the reply, then accounts for a chunk: a future runs its callbacks
-        inside set_result, so the transport sends the reply first, and the metrics, the robot log
-        and the log line are not part of the robot's wait (they took ~0.1 ms, cold, per reply)."""
+    def _finish(
+        self, result: Future, envelope: RequestEnvelope, received: float, received_wall: float, transport: str
+    ) -> Outcome:
+        request_id, robot_id = envelope.request_id, envelope.robot_id
         error = result.exception()
         if error is not None:
-            done.set_result(self._failure(error, envelope, transport))
-            return
-        answered = self._chunk_reply(result.result(), envelope, received, received_wall)
-        done.set_result(Outcome(answered.body))
-        self._account(envelope, transport, answered)
-
-    def _failure(self, error: BaseException, envelope: RequestEnvelope, transport: str) -> Outcome:
-        request_id, robot_id = envelope.request_id, envelope.robot_id
-        if isinstance(error, ProtocolError):
+            if isinstance(error, ProtocolError):
+                return self.error(
+                    error.code,
+                    error.message,
+                    request_id,
+                    transport,
+                    robot_id,
+                    error.retry_after_ms,
+                    error.diagnostics,
+                )
+            log.error("request_id=%s robot=%s unexpected failure: %r", request_id, robot_id, error)
             return self.error(
-                error.code, error.message, request_id, transport, robot_id, error.retry_after_ms, error.diagnostics
+                ErrorCode.INTERNAL,
+                f"the server failed; its log has the details under request_id={request_id}",
+                request_id,
+                transport,
+                robot_id,
             )
-        log.error("request_id=%s robot=%s unexpected failure: %r", request_id, robot_id, error)
-        return self.error(
-            ErrorCode.INTERNAL,
-            f"the server failed; its log has the details under request_id={request_id}",
-            request_id,
-            transport,
-            robot_id,
-        )
-
-    def _chunk_reply(
-        self, outcome: EngineResult, envelope: RequestEnvelope, received: float, received_wall: float
-    ) -> _Answered:
+        outcome: EngineResult = result.result()
         assert self.metadata is not None  # an engine result implies an attached model
         encode_start = time.monotonic()
         chunk = ActionChunk(
-            request_id=envelope.request_id,
+            request_id=request_id,
             model_id=self.metadata.model_id,
             actions=outcome.chunk.actions,
             layout=ACTION_LAYOUT,
@@ -253,11 +230,7 @@ class InferenceService:
             ),
             fields,
         )
-        return _Answered(body, time.monotonic() - received, timings, outcome, chunk)
-
-    def _account(self, envelope: RequestEnvelope, transport: str, answered: _Answered) -> None:
-        request_id, robot_id = envelope.request_id, envelope.robot_id
-        timings, outcome, chunk, total = answered.timings, answered.outcome, answered.chunk, answered.total_s
+        total = time.monotonic() - received
         self._observe(timings, total)
         self.metrics.requests.labels(transport, "ok").inc()
         warnings = self.metrics.count_warnings(robot_id, outcome.diagnostics)
@@ -276,6 +249,7 @@ class InferenceService:
             total * 1e3,
             f" warnings={','.join(warnings)}" if warnings else "",
         )
+        return Outcome(body)
 
     def _observe(self, timings, total_s: float) -> None:
         for stage in STAGES:
