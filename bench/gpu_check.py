@@ -13,14 +13,14 @@ this process. Targets on one H100: p50 <= 15 ms at batch 1 with fast preprocessi
 
 Needs only this repository, torch (CUDA build for --device cuda), numpy, onnxruntime (the CPU
 build is enough: the PyTorch backend then serves CUDA), msgpack and the server's small pure-Python
-dependencies; no open3d once a preprocessing mode without it is installed, no network. The
+dependencies; no open3d (the exact and fast preprocessing need none), no network. On the
+device machine: bench/gpu_box.sh, which needs no install. The
 golden weights and frames come from $RISE_SHARED_DIR (data/official-golden, data/rgbd).
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import tempfile
 import time
 from pathlib import Path
@@ -35,21 +35,18 @@ from rise_serve.export.devices import require_device
 from rise_serve.export.runtime_options import BACKENDS, RuntimeOptions
 from rise_serve.model.checkpoint import load_policy
 from rise_serve.model.inference import EagerPipeline, Pipeline, noise_from_seed
-from rise_serve.model.preprocess import Cloud
+from rise_serve.model.preprocess import DEFAULT_PREPROCESS, PREPROCESSORS, Cloud
 from rise_serve.protocol.recordings.reader import RecordedFrames
 from rise_serve.protocol.wire import InferReply, InferRequest, decode_reply, encode_request
 
 STAGES = ("preprocess", "encoder", "transformer", "diffusion", "total")
+# End to end against the CPU eager model with exact preprocessing: exact keeps open3d's rows
+# (parity); fast reorders them, bounded on the CPU by tests/test_preprocess_fast.py (ACTION_BOUND).
+END_TO_END_BOUND = {"exact": "1e-4", "fast": "4e-3"}
 
 
 def runtime_options(args: argparse.Namespace) -> RuntimeOptions:
-    values = {"device": args.device, "backend": args.backend, "threads": args.threads}
-    names = {f.name for f in dataclasses.fields(RuntimeOptions)}
-    if args.preprocess:
-        if "preprocess" not in names:
-            raise SystemExit(f"--preprocess {args.preprocess}: this checkout has no preprocessing modes yet")
-        values["preprocess"] = args.preprocess
-    return RuntimeOptions(**values)
+    return RuntimeOptions(device=args.device, backend=args.backend, threads=args.threads, preprocess=args.preprocess)
 
 
 def header(args: argparse.Namespace, pipeline: Pipeline) -> None:
@@ -57,10 +54,12 @@ def header(args: argparse.Namespace, pipeline: Pipeline) -> None:
     print(f"- device: {args.device}" + (f" ({torch.cuda.get_device_name()})" if args.device == "cuda" else ""))
     print(f"- torch {torch.__version__}, CUDA {torch.version.cuda}, pipeline {type(pipeline).__name__}")
     print(f"- CPU: {cpu_flags()}")
-    print(f"- preprocessing: {getattr(pipeline.options, 'preprocess', 'default (the only mode in this checkout)')}")
+    print(f"- preprocessing: {args.preprocess}")
 
 
-def parity(pipeline: Pipeline, eager: EagerPipeline, frames: RecordedFrames, indices: list[int], golden) -> None:
+def parity(
+    pipeline: Pipeline, eager: EagerPipeline, frames: RecordedFrames, indices: list[int], golden, preprocess: str
+) -> None:
     noise = np.stack([noise_from_seed(i, 20, 10) for i in indices])
     reference_clouds = [eager.prepare(frames.frame(i)) for i in indices]
     reference = eager.run(reference_clouds, noise)
@@ -79,7 +78,8 @@ def parity(pipeline: Pipeline, eager: EagerPipeline, frames: RecordedFrames, ind
     print("| comparison | max abs diff | bound |")
     print("|---|---|---|")
     print(f"| same clouds (the eager model's preprocessing) | {worst(same_clouds):.2e} | 1e-4 |")
-    print(f"| end to end, this pipeline's preprocessing | {worst(own_clouds):.2e} | preprocessing-dependent |")
+    bound = END_TO_END_BOUND.get(preprocess, "-")
+    print(f"| end to end, {preprocess} preprocessing on this device | {worst(own_clouds):.2e} | {bound} |")
     gap = float(np.abs(official - golden["actions_normalized"][0]).max())
     print(f"| golden cloud vs the official outputs | {gap:.2e} | 1e-4 |")
 
@@ -115,9 +115,10 @@ def server_latency(bundle, pipeline: Pipeline, frame, requests: int, max_delay_m
     config = EngineConfig(max_batch=8, max_delay_ms=max_delay_ms)
     metrics = ServerMetrics.create(config.max_batch)
     engine = Engine(pipeline, config, metrics)
-    service = InferenceService(engine, build_metadata(bundle, "gpu-check", False, 64 << 20), metrics)
+    service = InferenceService(metrics)  # as rise-serve assembles it (server/app.py), without front-ends
     engine.start()
     engine.warm_up([frame])
+    service.attach(engine, build_metadata(bundle, "gpu-check", False, service.max_payload_bytes))
     try:
         served, queued = [], []
         for i in range(requests + 3):
@@ -148,7 +149,12 @@ def main() -> None:
         help="pipeline backend (default torch, the path a CUDA machine without onnxruntime-gpu serves with; "
         "auto picks what rise-serve would)",
     )
-    p.add_argument("--preprocess", help="preprocessing mode, e.g. fast (once this checkout has modes)")
+    p.add_argument(
+        "--preprocess",
+        choices=sorted(PREPROCESSORS),
+        default=DEFAULT_PREPROCESS,
+        help=f"preprocessing (default {DEFAULT_PREPROCESS}; fast runs on the GPU, the server-latency target is for it)",
+    )
     p.add_argument("--runs", type=int, default=20, help="timed runs per batch size (default 20)")
     p.add_argument("--frames", type=int, default=30, help="shared frames for the parity check (default all 30)")
     p.add_argument("--requests", type=int, default=50, help="requests for the server latency (default 50)")
@@ -171,7 +177,7 @@ def main() -> None:
     recorded = RecordedFrames(default_frames())
     header(args, pipeline)
     indices = recorded.indices[:: max(1, len(recorded) // args.frames)][: args.frames]
-    parity(pipeline, eager, recorded, indices, golden)
+    parity(pipeline, eager, recorded, indices, golden, args.preprocess)
     eight = [recorded.frame(i) for i in recorded.indices[:8]]
     latency(pipeline, eight, args.runs)
     server_latency(bundle, pipeline, eight[0], args.requests, args.max_delay_ms)

@@ -88,7 +88,7 @@ PREPROCESS_HELP = (
     "(default; open3d not needed; in numpy, 3-4x slower, where no C compiler was found at install); "
     "open3d = open3d itself (for checking; must be installed); "
     "fast = torch on the inference device (meant for CUDA), the same voxels in key order instead of "
-    "open3d's (normalised actions move by up to ~1.5e-3); workspace = exact's cloud in pixel order "
+    "open3d's (normalised actions move by up to ~3e-3); workspace = exact's cloud in pixel order "
     "instead of open3d's, the same rows after the workspace crop (what rise-train uses; without the C "
     "build it averages only the voxels near the box)"
 )

@@ -12,9 +12,11 @@ from rise_serve.model.preprocess import make_preprocessor
 from rise_serve.protocol.recordings.reader import RecordedFrames
 
 CONFIG = ProcessingConfig()
-# max |fast - exact| of the normalised actions measured on all 30 shared frames (golden weights,
-# noise seed 1000 + frame; bench/preprocess_speed.py): 1.48e-3 on frame 0, median 3.4e-4.
-ACTION_BOUND = 2e-3
+# max |fast - exact| of the normalised actions, golden weights, eager model: 3.25e-3 over 600
+# (frame, noise) pairs (all 30 shared frames x 20 noise draws; p99 2.3e-3, median 3.4e-4), the
+# largest on frame 0 (median over its draws 2.0e-3); docs/model.md. Not rounding: which of the rows
+# that share a voxel coordinate survives follows the row order (a 1e-7 perturbation moves 1.5e-5).
+ACTION_BOUND = 4e-3
 
 
 @pytest.fixture(scope="module")
@@ -70,7 +72,10 @@ def test_actions_stay_within_the_measured_bound(golden_policy, frames):
     exact = EagerPipeline(golden_policy, CONFIG, preprocess="exact")
     fast = EagerPipeline(golden_policy, CONFIG, preprocess="fast")
     frame = frames.frame(0)  # the frame with the largest deviation
-    noise = noise_from_seed(1000, 20, 10)[None]
-    a = exact.run([exact.prepare(frame)], noise).chunks[0].actions_normalized
-    b = fast.run([fast.prepare(frame)], noise).chunks[0].actions_normalized
-    assert 0 < np.abs(a - b).max() <= ACTION_BOUND
+    draws = 4
+    noise = np.stack([noise_from_seed(1000 + k, 20, 10) for k in range(draws)])
+    a = exact.run([exact.prepare(frame)] * draws, noise).chunks
+    b = fast.run([fast.prepare(frame)] * draws, noise).chunks
+    moved = [float(np.abs(x.actions_normalized - y.actions_normalized).max()) for x, y in zip(a, b, strict=True)]
+    # above parity's 1e-4 (the rows' order does change the actions) and within the measured bound
+    assert all(1e-4 < m <= ACTION_BOUND for m in moved), moved
