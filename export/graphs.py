@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from ..model.diffusion import DDIMSampler
+from ..model.diffusion import DDIMSampler, FilmTableSampler
 from ..model.policy import RISE
 
 
@@ -38,12 +38,17 @@ class UnetStepGraph(nn.Module):
 
 
 class SamplerGraph(nn.Module):
-    """(readout [B, C], noise [B, T, A]) -> normalised actions [B, T, A]: the model's sampler as traced."""
+    """(readout [B, C], noise [B, T, A]) -> normalised actions [B, T, A]: the model's sampler as traced.
 
-    def __init__(self, policy: RISE):
+    film_table: each block's FiLM from a table made here and one product per request
+    (`FilmTableSampler`, what the PyTorch pipeline runs) instead of recomputed in every step.
+    """
+
+    def __init__(self, policy: RISE, film_table: bool = False):
         super().__init__()
         decoder = policy.action_decoder
-        self.sampler = DDIMSampler(decoder.model, decoder.schedule)
+        sampler = FilmTableSampler if film_table else DDIMSampler
+        self.sampler = sampler(decoder.model, decoder.schedule)
 
     def forward(self, readout: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         return self.sampler(readout, noise)

@@ -30,7 +30,7 @@ import torch
 from torch import nn
 
 from ..model.ddim import DDIMSchedule
-from ..model.unet import ConditionalResidualBlock1D, ConditionalUnet1D, Conv1dBlock
+from ..model.unet import ConditionalResidualBlock1D, ConditionalUnet1D, Conv1dBlock, film_split, residual_blocks
 from .onnx_builder import GraphBuilder
 
 # Above this Mish(x) = x in float32; clipping the exponent keeps e^x (e^x + 2) finite.
@@ -68,7 +68,7 @@ class _Writer:
 
     def __init__(self, g: GraphBuilder, unet: ConditionalUnet1D, schedule: DDIMSchedule, horizon: int):
         self.g, self.unet, self.schedule = g, unet, schedule
-        self.blocks = _residual_blocks(unet)
+        self.blocks = residual_blocks(unet)
         length = horizon
         self.down = []
         for resnet, resnet2, downsample in unet.down_modules:
@@ -208,32 +208,16 @@ class _Writer:
 
     def films(self, readout: str) -> list[str]:
         """Every block's FiLM (scale, shift) for every step: [B, 1, C] each, step-major."""
-        g, unet = self.g, self.unet
-        step_dim = unet.diffusion_step_encoder[1].in_features
-        linears = [b.cond_encoder[1] for b in self.blocks]
-        with torch.no_grad():
-            steps = torch.tensor(self.schedule.timesteps, dtype=torch.int64)
-            step_features = nn.functional.mish(unet.diffusion_step_encoder(steps))  # [S, E]
-            table = torch.cat([step_features @ lin.weight[:, :step_dim].T + lin.bias for lin in linears], 1)
-            readout_weight = torch.cat([lin.weight[:, step_dim:] for lin in linears], 0).T  # [C, F]
-        per_request = g.op("MatMul", self.mish(readout), g.weight(_array(readout_weight)))  # [B, F]
+        g = self.g
+        split = film_split(self.unet, self.schedule.timesteps)
+        per_request = g.op("MatMul", self.mish(readout), g.weight(_array(split.readout_weight)))  # [B, F]
         per_request = g.op("Unsqueeze", per_request, g.const([1], np.int64))  # [B, 1, F]
-        width = table.shape[1]
-        films = g.op("Add", per_request, g.weight(_array(table).reshape(1, len(self.schedule), width)))  # [B, S, F]
+        width = split.table.shape[1]
+        table = _array(split.table).reshape(1, len(self.schedule), width)
+        films = g.op("Add", per_request, g.weight(table))  # [B, S, F]
         films = g.op("Reshape", films, g.const([0, 1, len(self.schedule) * width], np.int64))
-        sizes = [size for lin in linears for size in (lin.out_features // 2,) * 2] * len(self.schedule)
+        sizes = [size for both in split.widths for size in (both // 2,) * 2] * len(self.schedule)
         return g.op_n("Split", [films, g.const(sizes, np.int64)], len(sizes), axis=2)
-
-
-def _residual_blocks(unet: ConditionalUnet1D) -> list[ConditionalResidualBlock1D]:
-    """Residual blocks in the order the forward pass visits them."""
-    blocks = []
-    for resnet, resnet2, _ in unet.down_modules:
-        blocks += [resnet, resnet2]
-    blocks += list(unet.mid_modules)
-    for resnet, resnet2, _ in unet.up_modules:
-        blocks += [resnet, resnet2]
-    return blocks
 
 
 def sampler_graph(unet: ConditionalUnet1D, schedule: DDIMSchedule, horizon: int, opset: int) -> onnx.ModelProto:

@@ -1,8 +1,8 @@
 """The PyTorch pipeline: sparse encoder, transformer and fused DDIM sampler in torch on one device.
 
-This is the CUDA path for machines without onnxruntime-gpu. It runs the very modules the
-bundle's ONNX graphs were exported from (`graphs.TransformerGraph`, `graphs.SamplerGraph` with
-the fused sampler), with the weights the bundle stores for it (torch.pt). On CUDA the
+This is the CUDA path for machines without onnxruntime-gpu. It runs the model's own modules
+(`graphs.TransformerGraph`, and `graphs.SamplerGraph` with each block's FiLM from a table, as
+the ONNX sampler has it) with the weights the bundle stores for it (torch.pt). On CUDA the
 transformer and the 20-step sampler are each replayed from a CUDA graph captured once per
 batch size, with the tokens padded to the model's maximum so the graph's shapes stay fixed;
 on the CPU the same code runs eagerly on the used tokens only.
@@ -61,11 +61,11 @@ class TorchPipeline:
             self.options.preprocess, self.options.device, self.options.resolved_frame_threads()
         )
         torch.set_num_threads(self.options.resolved_threads())
-        # Built on the CPU, then moved: the fused sampler precomputes its tables from CPU timesteps.
+        # Built on the CPU, then moved: the sampler makes its FiLM table there, once.
         policy = load_bundle_policy(bundle)
         self.encoder = policy.sparse_encoder.to(self.device)
         self.transformer = TransformerGraph(policy).eval().to(self.device)
-        self.sampler = SamplerGraph(policy).eval().to(self.device)
+        self.sampler = SamplerGraph(policy, film_table=True).eval().to(self.device)
         # On CUDA, graphs fix the token count at the maximum; on the CPU only the used slots run.
         self.pad_tokens = self.device.type == "cuda"
         self._calls: dict[tuple[str, tuple[int, ...]], StaticCall] = {}

@@ -6,7 +6,7 @@ import torch
 from torch import nn
 
 from .ddim import DDIMSchedule
-from .unet import ConditionalUnet1D
+from .unet import ConditionalUnet1D, film_split
 
 
 class LowdimMaskGenerator(nn.Module):
@@ -37,6 +37,35 @@ class DDIMSampler(nn.Module):
         for index, t in enumerate(self.schedule.timesteps):
             timestep = torch.full((1,), t, dtype=torch.int64, device=noise.device)
             eps = self.unet(sample, timestep, readout)
+            sample = self.schedule.step(index, sample, eps)
+        return sample
+
+
+class FilmTableSampler(nn.Module):
+    """DDIMSampler's result with every block's FiLM computed once per request, not once per step.
+
+    The timesteps are fixed, so each step's conditioning is a table row plus one product of the
+    readout (`unet.film_split`), as in the ONNX sampler (export/sampler_graph.py): the step MLP
+    and the blocks' conditioning Linears leave the 20-step loop. Only rounding changes. On CUDA
+    that is ~28 fewer kernels in each step's ~120 of the captured graph; on the CPU it skips
+    re-reading the conditioning weights (~19 MB) in every step.
+    """
+
+    def __init__(self, unet: ConditionalUnet1D, schedule: DDIMSchedule):
+        super().__init__()
+        self.unet = unet
+        self.schedule = schedule
+        split = film_split(unet, schedule.timesteps)
+        self.register_buffer("table", split.table)  # [S, F]
+        self.register_buffer("readout_weight", split.readout_weight)  # [G, F]
+        self.widths = split.widths
+
+    def forward(self, readout: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        per_request = nn.functional.mish(readout) @ self.readout_weight  # [B, F]
+        films = per_request[:, None] + self.table  # [B, S, F]
+        sample = noise
+        for index in range(len(self.schedule)):
+            eps = self.unet.predict(sample, films[:, index].split(self.widths, dim=1))
             sample = self.schedule.step(index, sample, eps)
         return sample
 

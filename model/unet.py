@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Sequence
+from dataclasses import dataclass
 
 import torch
 from torch import nn
@@ -79,8 +81,15 @@ class ConditionalResidualBlock1D(nn.Module):
         )
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        return self.modulated(x, self.film(cond))
+
+    def film(self, cond: torch.Tensor) -> torch.Tensor:
+        """[B, 2 * C]: the scale, then the shift, that `cond` gives this block."""
+        return self.cond_encoder(cond)
+
+    def modulated(self, x: torch.Tensor, film: torch.Tensor) -> torch.Tensor:
         out = self.blocks[0](x)
-        film = self.cond_encoder(cond).reshape(cond.shape[0], 2, self.out_channels, 1)
+        film = film.reshape(film.shape[0], 2, self.out_channels, 1)
         out = film[:, 0] * out + film[:, 1]
         out = self.blocks[1](out)
         return out + self.residual_conv(x)
@@ -143,16 +152,59 @@ class ConditionalUnet1D(nn.Module):
         )
 
     def forward(self, sample: torch.Tensor, timestep: torch.Tensor, global_cond: torch.Tensor) -> torch.Tensor:
-        x = sample.transpose(1, 2)
         cond = torch.cat((self.diffusion_step_encoder(timestep.expand(sample.shape[0])), global_cond), dim=-1)
+        return self.predict(sample, [block.film(cond) for block in residual_blocks(self)])
+
+    def predict(self, sample: torch.Tensor, films: Sequence[torch.Tensor]) -> torch.Tensor:
+        """eps [B, T, A] from each residual block's FiLM [B, 2 * C], in `residual_blocks` order."""
+        film = iter(films)
+        x = sample.transpose(1, 2)
         skips = []
         for resnet, resnet2, downsample in self.down_modules:
-            x = resnet2(resnet(x, cond), cond)
+            x = resnet2.modulated(resnet.modulated(x, next(film)), next(film))
             skips.append(x)
             x = downsample(x)
         for mid in self.mid_modules:
-            x = mid(x, cond)
+            x = mid.modulated(x, next(film))
         for resnet, resnet2, upsample in self.up_modules:
             x = torch.cat((x, skips.pop()), dim=1)
-            x = upsample(resnet2(resnet(x, cond), cond))
+            x = upsample(resnet2.modulated(resnet.modulated(x, next(film)), next(film)))
         return self.final_conv(x).transpose(1, 2)
+
+
+def residual_blocks(unet: ConditionalUnet1D) -> list[ConditionalResidualBlock1D]:
+    """The residual blocks in the order the forward pass visits them."""
+    blocks = []
+    for resnet, resnet2, _ in unet.down_modules:
+        blocks += [resnet, resnet2]
+    blocks += list(unet.mid_modules)
+    for resnet, resnet2, _ in unet.up_modules:
+        blocks += [resnet, resnet2]
+    return blocks
+
+
+@dataclass(frozen=True)
+class FilmSplit:
+    """Every block's FiLM for a fixed list of timesteps, split into a table and one product.
+
+    A block's FiLM is Linear(Mish(cat(step_embedding(t), readout))); Mish is elementwise and the
+    Linear splits over the concatenation, so for the timesteps of a schedule it is
+    `table[step] + Mish(readout) @ readout_weight`: the step MLP and the blocks' conditioning
+    leave the sampler's loop (only rounding changes). Columns: the blocks in `residual_blocks`
+    order, each its scale then its shift (`widths`: 2 * C per block).
+    """
+
+    table: torch.Tensor  # [S, F]
+    readout_weight: torch.Tensor  # [G, F]
+    widths: tuple[int, ...]
+
+
+@torch.no_grad()
+def film_split(unet: ConditionalUnet1D, timesteps: Sequence[int]) -> FilmSplit:
+    linears = [block.cond_encoder[1] for block in residual_blocks(unet)]
+    step_dim = unet.diffusion_step_encoder[1].in_features
+    steps = torch.tensor(list(timesteps), dtype=torch.int64, device=linears[0].weight.device)
+    step_features = nn.functional.mish(unet.diffusion_step_encoder(steps))  # [S, E]
+    table = torch.cat([step_features @ lin.weight[:, :step_dim].T + lin.bias for lin in linears], 1)
+    readout_weight = torch.cat([lin.weight[:, step_dim:] for lin in linears], 0).T
+    return FilmSplit(table, readout_weight.contiguous(), tuple(lin.out_features for lin in linears))

@@ -15,9 +15,9 @@ import torch
 from rise_serve.export.sampler_graph import sampler_graph
 from rise_serve.export.transformer_graph import is_writable, transformer_graph
 from rise_serve.model.ddim import DDIMSchedule
-from rise_serve.model.diffusion import DDIMSampler
+from rise_serve.model.diffusion import DDIMSampler, FilmTableSampler
 from rise_serve.model.transformer import Transformer
-from rise_serve.model.unet import ConditionalUnet1D
+from rise_serve.model.unet import ConditionalUnet1D, residual_blocks
 
 
 def session(model) -> ort.InferenceSession:
@@ -70,6 +70,31 @@ def test_sampler_graph_matches_the_model_sampler(down_dims, kernel, groups, hori
     np.testing.assert_allclose(got, expected, atol=2e-5, rtol=0)
     single = session(model).run(None, {"readout": readout[:1].numpy(), "noise": noise[:1].numpy()})[0]
     np.testing.assert_allclose(single, expected[:1], atol=2e-5, rtol=0)
+
+
+@pytest.mark.parametrize(
+    ("down_dims", "kernel", "groups", "horizon", "steps"), [((32, 64, 128), 3, 4, 16, 4), ((48, 96), 5, 8, 12, 3)]
+)
+def test_film_table_sampler_matches_the_model_sampler_without_per_step_conditioning(
+    down_dims, kernel, groups, horizon, steps
+):
+    unet = ConditionalUnet1D(7, 24, 16, down_dims, kernel, groups).eval()
+    randomise(unet, 2)
+    schedule = DDIMSchedule.official(100, steps)
+    readout, noise = torch.randn(3, 24), torch.randn(3, horizon, 7)
+    with torch.no_grad():
+        expected = DDIMSampler(unet, schedule)(readout, noise)
+        sampler = FilmTableSampler(unet, schedule)
+        calls = []  # the step MLP and every block's conditioning must stay out of the loop
+        conditioning = [unet.diffusion_step_encoder] + [b.cond_encoder for b in residual_blocks(unet)]
+        hooks = [m.register_forward_hook(lambda *_: calls.append(1)) for m in conditioning]
+        got = sampler(readout, noise)
+        for hook in hooks:
+            hook.remove()
+    assert calls == []
+    assert len(sampler.widths) == len(residual_blocks(unet)) == 4 * len(down_dims)  # down, mid, up
+    np.testing.assert_allclose(got.numpy(), expected.numpy(), atol=2e-5, rtol=0)
+    assert not torch.equal(got, DDIMSampler(unet, schedule)(readout, torch.randn_like(noise)))  # noise matters
 
 
 def test_sampler_graph_refuses_an_odd_horizon():
