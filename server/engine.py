@@ -72,6 +72,10 @@ class _Arrival:
     due: float
     has_deadline: bool  # its own deadline_ms, rather than the server's --max-wait-ms
 
+    @property
+    def budget(self) -> float:
+        return self.due - self.received
+
 
 @dataclass
 class _Job:
@@ -236,9 +240,12 @@ class Engine:
         """
         arrival = self._arrival(request_id, received, deadline_ms)
         with self._cond:
+            if self._state is State.READY and self._pending == 0 and self.times.fastest_answer() <= arrival.budget:
+                return None  # an idle engine admits whatever it could answer in time on a good run
             try:
-                self._admit(arrival)
+                self._judge(arrival)
             except ProtocolError as refused:
+                self._arrivals += 1  # it reached admission; `submit` counts the requests this lets through
                 return refused
         return None
 
@@ -262,6 +269,14 @@ class Engine:
     def _admit(self, arrival: _Arrival) -> float:
         """When `arrival` would be answered; ProtocolError(overloaded) unless by its due time. Holds the lock."""
         self._arrivals += 1
+        predicted, idle = self._judge(arrival)
+        if idle:
+            self.metrics.idle_admissions.inc()
+        return predicted
+
+    def _judge(self, arrival: _Arrival) -> tuple[float, bool]:
+        """(when `arrival` would be answered, whether only because the engine is idle), or
+        ProtocolError(overloaded), counted as a refusal. Holds the lock."""
         if self._state is not State.READY:
             reason = "starting: the model is loading" if self._state is State.STARTING else "shutting down"
             self._refuse(arrival, self._state.value, f"the server is {reason}; retry shortly or elsewhere",
@@ -275,15 +290,14 @@ class Engine:
                 retry_after_ms(retry),
             )
         predicted = self._predict(arrival)
-        wait, budget = predicted - arrival.received, arrival.due - arrival.received
+        wait, budget = predicted - arrival.received, arrival.budget
         if wait * (1 + WAIT_HEADROOM) <= budget:
-            return predicted
+            return predicted, False
         if self._pending == 0 and self.times.fastest_answer() <= budget:
             # An idle server admits what it could still answer in time on a good run: refusing would only
             # leave it idle, and estimates learnt in a slow spell (or from the warm-up) would then never be
             # re-measured, so that the server refused everything for good.
-            self.metrics.idle_admissions.inc()
-            return predicted
+            return predicted, True
         whose = "its deadline_ms" if arrival.has_deadline else "the server's --max-wait-ms"
         self._refuse(
             arrival,

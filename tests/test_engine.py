@@ -162,6 +162,18 @@ def test_a_budget_known_before_the_body_is_judged_as_submit_would_judge_it(pipel
     assert engine.metrics.refusals.labels("predicted_wait")._value.get() == 4
 
 
+def test_a_request_judged_by_its_hints_then_submitted_is_one_idle_admission(pipeline, engines):
+    """HTTP judges a request by its headers, then submits its body: one request, counted once."""
+    engines.append(engine := make_engine(pipeline, max_wait_ms=1500))
+    engine.times = times(b1=0.5)
+    for _ in range(30):  # a slow spell: predictions say ~10 s, past the budget; only idleness admits
+        engine.times.observe_batch(1, 10.0)
+    assert engine.refusal(1500, time.monotonic(), "h-1") is None
+    assert isinstance(engine.submit(envelope(1, deadline_ms=1500), time.monotonic()).result(5), EngineResult)
+    assert engine.metrics.idle_admissions._value.get() == 1
+    assert engine.metrics.refusals.labels("predicted_wait")._value.get() == 0
+
+
 def test_an_idle_engine_admits_despite_stale_estimates_and_relearns_them(pipeline, engines):
     engines.append(engine := make_engine(pipeline, max_wait_ms=1500))
     engine.times = times(b1=0.5)  # as warmed up
