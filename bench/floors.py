@@ -1,10 +1,11 @@
 """Each stage's arithmetic as a list of matrix products, and the time sgemm alone needs for it.
 
-A stage's floor is the time the faster of two sgemm implementations (torch.matmul, i.e. MKL,
-and ONNX Runtime's MLAS MatMul with pre-packed weights) takes for exactly the stage's
-products, run back to back with a separate weight matrix per layer as the stage has them, so
-the weights stream through the caches as they must in the real stage (the U-Net reads its
-56 MB of convolution weights once per DDIM step). The "hot" floor shares one weight matrix
+A stage's floor is the time the fastest of three sgemm runs (torch.matmul, i.e. MKL, and
+ONNX Runtime's MLAS MatMul with pre-packed weights, its workers sleeping or busy-waiting
+between products as the bundle's runs do) takes for exactly the stage's products, run back
+to back with a separate weight matrix per layer as the stage has them, so the weights stream
+through the caches as they must in the real stage (the U-Net reads its 56 MB of convolution
+weights once per DDIM step). The "hot" floor shares one weight matrix
 per shape, far fewer distinct bytes: the rate these shapes reach when the weights stay in
 cache, which no fp32 implementation of the stage can have at batch 1.
 
@@ -169,9 +170,11 @@ def torch_runner(operands: Operands, threads: int) -> Callable[[], None]:
     return once
 
 
-def ort_runner(operands: Operands, threads: int) -> Callable[[], None]:
+def ort_runner(operands: Operands, threads: int, spin: bool = False) -> Callable[[], None]:
     """The same products as one ONNX Runtime graph of independent MatMuls: parameters are
-    initializers (pre-packed, as the bundle's weights are); session options as the bundle's."""
+    initializers (pre-packed, as the bundle's weights are); session options as the bundle's.
+    spin: workers busy-wait between products, as in the bundle's exclusive runs (`--spin alone`),
+    and stop when the run returns, so they take no core from what runs next."""
     import onnxruntime as ort
     from onnx import TensorProto, helper, numpy_helper
 
@@ -195,12 +198,21 @@ def ort_runner(operands: Operands, threads: int) -> Callable[[], None]:
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads
     options.inter_op_num_threads = 1
-    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    options.add_session_config_entry("session.intra_op.allow_spinning", "1" if spin else "0")
+    options.add_session_config_entry("session.force_spinning_stop", "1")
     session = ort.InferenceSession(model.SerializeToString(), options, providers=["CPUExecutionProvider"])
     return lambda: session.run(None, feed)
 
 
-ENGINES: dict[str, Callable[[Operands, int], Callable[[], None]]] = {"torch": torch_runner, "onnxruntime": ort_runner}
+def spinning_ort_runner(operands: Operands, threads: int) -> Callable[[], None]:
+    return ort_runner(operands, threads, spin=True)
+
+
+ENGINES: dict[str, Callable[[Operands, int], Callable[[], None]]] = {
+    "torch": torch_runner,
+    "onnxruntime": ort_runner,
+    "onnxruntime-spinning": spinning_ort_runner,
+}
 
 
 @dataclass(frozen=True)

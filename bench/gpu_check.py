@@ -8,8 +8,9 @@ shared frames (normalised actions, max |diff|), on identical clouds and end to e
 chosen preprocessing; (2) per-stage latency at batch 1 and 8 (medians); (3) batch-8
 throughput over batch 1; (4) the server-side receipt-to-reply p50 at batch 1, measured through
 the real request path (msgpack request -> InferenceService -> Engine -> pipeline -> reply) in
-this process. Targets on one H100: p50 <= 15 ms at batch 1 with fast preprocessing, batch 8
->= 4x batch-1 throughput.
+this process; (5) one batch-1 request under torch's profiler: ops dispatched, kernels launched
+outside CUDA graphs, graph replays, waits, and the busiest ops. Targets on one H100: p50 <= 15
+ms at batch 1 with fast preprocessing, batch 8 >= 4x batch-1 throughput.
 
 Needs only this repository, torch (CUDA build for --device cuda), numpy, onnxruntime (the CPU
 build is enough: the PyTorch backend then serves CUDA), msgpack and the server's small pure-Python
@@ -106,6 +107,35 @@ def latency(pipeline: Pipeline, frames: list, runs: int) -> None:
     )
 
 
+# CUDA runtime calls that start device work one kernel at a time, replay a captured graph, or wait.
+KERNEL_LAUNCHES = ("cudaLaunchKernel", "cudaLaunchKernelExC", "cuLaunchKernel", "cuLaunchKernelEx")
+GRAPH_LAUNCHES = ("cudaGraphLaunch",)
+WAITS = ("cudaStreamSynchronize", "cudaDeviceSynchronize", "cudaEventSynchronize", "cudaMemcpy", "cudaMemcpyAsync")
+
+
+def launches(pipeline: Pipeline, frame, device: str) -> None:
+    """What one batch-1 request asks of the device: dispatches, launches, waits, busiest ops."""
+    from torch.profiler import ProfilerActivity, profile
+
+    noise = noise_from_seed(0, 20, 10)[None]
+    end_to_end(pipeline, [frame], noise)  # its graphs are captured already (latency); this warms the rest
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device == "cuda" else [])
+    with profile(activities=activities) as prof:
+        end_to_end(pipeline, [frame], noise)
+    events = prof.key_averages()
+
+    def count(names: tuple[str, ...]) -> int:
+        return sum(e.count for e in events if e.key in names)
+
+    aten = sum(e.count for e in events if e.key.startswith("aten::"))
+    print("\n## One batch-1 request under the profiler (RGB-D in, chunk out)\n")
+    print(f"- aten ops dispatched: {aten}")
+    print(f"- kernels launched one by one (outside CUDA graphs): {count(KERNEL_LAUNCHES)}")
+    print(f"- CUDA graph replays: {count(GRAPH_LAUNCHES)}; waits and copies: {count(WAITS)}")
+    sort = "self_cuda_time_total" if device == "cuda" else "self_cpu_time_total"
+    print(f"\nBusiest ops by {sort}:\n\n```\n{events.table(sort_by=sort, row_limit=12, max_name_column_width=48)}\n```")
+
+
 def server_latency(bundle, pipeline: Pipeline, frame, requests: int, max_delay_ms: float) -> None:
     from rise_serve.server.engine import Engine, EngineConfig
     from rise_serve.server.metadata import build_metadata
@@ -180,6 +210,7 @@ def main() -> None:
     parity(pipeline, eager, recorded, indices, golden, args.preprocess)
     eight = [recorded.frame(i) for i in recorded.indices[:8]]
     latency(pipeline, eight, args.runs)
+    launches(pipeline, eight[0], args.device)
     server_latency(bundle, pipeline, eight[0], args.requests, args.max_delay_ms)
     print(f"\n(whole check: {time.perf_counter() - start:.0f} s)")
 

@@ -188,8 +188,9 @@ def stage_gemms(engine: Engine, policy, clouds, noise) -> tuple[dict[str, list[G
     }, fill
 
 
-def floor_table(engine: Engine, policy, frames, noise, runs: int) -> dict[str, Floor]:
-    """The model stages at batch 1, run interleaved with their products run alone."""
+def floor_table(engine: Engine, policy, frames, noise, runs: int, pause_s: float) -> dict[str, Floor]:
+    """The model stages at batch 1, run interleaved with their products run alone, `pause_s`
+    apart (as table 1's runs are), so that no worker still spinning after one runs beside the other."""
     clouds = [engine.pipeline.prepare(frames[0])]
     gemms, fill = stage_gemms(engine, policy, clouds, noise[:1])
     timers = {name: FloorTimer(g, engine.threads) for name, g in gemms.items()}
@@ -197,9 +198,11 @@ def floor_table(engine: Engine, policy, frames, noise, runs: int) -> dict[str, F
     for run in range(runs + 1):
         row = engine.model(clouds, noise[:1])
         for name, timer in timers.items():
+            time.sleep(pause_s)
             timer.once()
             if run:
                 stage_ms[name].append(row[name])
+        time.sleep(pause_s)
     floors = {name: timer.result() for name, timer in timers.items()}
     print(f"\n### 2. Model stages against their floors, batch 1, {engine.threads} thread(s), {runs} interleaved runs\n")
     print(
@@ -365,7 +368,7 @@ def main() -> None:
 
     policy = best["eager"].pipeline.policy
     bundle_engine = best["bundle"]
-    floor_table(bundle_engine, policy, frames, noise, args.runs)
+    floor_table(bundle_engine, policy, frames, noise, args.runs, args.pause_s)
     batching_table(bundle_engine, policy, frames, noise, args.batch, max(3, args.runs // 2))
 
     print(f"\n### 4. Bundle load (hashes + sessions + encoder): {load_ms:.0f} ms")
