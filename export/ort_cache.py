@@ -6,19 +6,29 @@ into the export cache and later loaded with optimisation off, which gives the sa
 the same numbers. ORT's optimised graphs can be specific to the CPU (its NCHWc layouts), so the
 cache key holds the CPU's model and flags with the graph file's identity and ORT's version.
 Only CPU-provider sessions are cached. Set RISE_SERVE_ORT_CACHE=off to bypass the cache.
+
+A new key comes with every new bundle, every copy of one elsewhere and every ONNX Runtime
+upgrade, and an entry is as large as its graph (~70 MB for the sampler), so each graph name
+keeps only its KEEP_PER_GRAPH most recently used entries: using an entry marks it used, and
+writing one drops the oldest beyond that. A dropped entry that is still wanted is optimised
+again on the next start (a slower start, the same graph).
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import logging
 import os
 import platform
+import time
 from pathlib import Path
 from typing import Any
 
 log = logging.getLogger(__name__)
 ENV = "RISE_SERVE_ORT_CACHE"
+KEEP_PER_GRAPH = 4  # entries per graph name (diffusion, transformer): a few models served side by side
+PARTIAL_MAX_AGE_S = 3600  # an unfinished write this old belongs to a process that died
 
 
 def cpu_signature() -> str:
@@ -49,7 +59,9 @@ def session(path: Path, options: Any, providers: list[str], cache: Path) -> Any:
     if optimised.exists():
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
         try:
-            return ort.InferenceSession(str(optimised), options, providers=providers)
+            session = ort.InferenceSession(str(optimised), options, providers=providers)
+            _mark_used(optimised)
+            return session
         except Exception as exc:  # a damaged cache entry: drop it and optimise again
             log.warning("optimised graph %s unusable (%s); optimising %s again", optimised, exc, path.name)
             optimised.unlink(missing_ok=True)
@@ -60,4 +72,37 @@ def session(path: Path, options: Any, providers: list[str], cache: Path) -> Any:
     made = ort.InferenceSession(str(path), options, providers=providers)
     if partial.exists():
         partial.replace(optimised)
+        prune(cache, path.stem)
     return made
+
+
+def _entries(cache: Path, stem: str, suffix: str) -> list[Path]:
+    key = "?" * 24  # cache_key's length: "diffusion" does not take "diffusion_step" entries
+    return list(cache.glob(f"{stem}-{key}{suffix}"))
+
+
+def prune(cache: Path, stem: str, keep: int = KEEP_PER_GRAPH) -> None:
+    """Drop all but the `keep` most recently used entries for graph `stem`, and dead partial writes."""
+    entries = sorted(_last_used(_entries(cache, stem, ".onnx")), reverse=True)
+    for _, old in entries[keep:]:
+        old.unlink(missing_ok=True)
+        log.info("dropped the optimised graph %s (unused the longest; %d are kept per graph)", old.name, keep)
+    now = time.time()
+    for used, partial in _last_used(_entries(cache, stem, ".*.partial")):
+        if now - used > PARTIAL_MAX_AGE_S:
+            partial.unlink(missing_ok=True)
+
+
+def _last_used(paths: list[Path]) -> list[tuple[float, Path]]:
+    """(mtime, path) of those still there: a replica starting beside this one may prune too."""
+    found = []
+    for path in paths:
+        with contextlib.suppress(FileNotFoundError):
+            found.append((path.stat().st_mtime, path))
+    return found
+
+
+def _mark_used(entry: Path) -> None:
+    # a read-only cache (a baked container image) still serves from its entries; it is never pruned
+    with contextlib.suppress(OSError):
+        os.utime(entry)

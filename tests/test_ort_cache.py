@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import time
+
 import numpy as np
 import onnxruntime as ort
 import pytest
@@ -42,9 +45,10 @@ def test_the_optimised_graph_is_written_once_and_gives_the_same_outputs(graph, t
     expected = plain.run(None, inputs)[0]
     first = ort_cache.session(graph, options(), CPU, tmp_path)
     (written,) = tmp_path.glob("*.onnx")
-    stamp = written.stat().st_mtime_ns
+    inode, size = written.stat().st_ino, written.stat().st_size  # a rewrite would move a new file in
     second = ort_cache.session(graph, options(), CPU, tmp_path)
-    assert list(tmp_path.glob("*.onnx")) == [written] and written.stat().st_mtime_ns == stamp, "loaded, not rewritten"
+    assert list(tmp_path.glob("*.onnx")) == [written], "loaded, not rewritten"
+    assert (written.stat().st_ino, written.stat().st_size) == (inode, size)
     for session in (first, second):
         np.testing.assert_array_equal(session.run(None, inputs)[0], expected)
 
@@ -62,3 +66,38 @@ def test_the_cache_can_be_bypassed(graph, tmp_path, monkeypatch):
     monkeypatch.setenv(ort_cache.ENV, "off")
     ort_cache.session(graph, options(), CPU, tmp_path)
     assert list(tmp_path.iterdir()) == []
+
+
+def fake_entries(cache, stem: str, count: int, first_mtime: float) -> list:
+    """`count` entries named like the cache's, each a minute newer than the one before."""
+    entries = []
+    for i in range(count):
+        entry = cache / f"{stem}-{i:024x}.onnx"
+        entry.write_bytes(b"x")
+        os.utime(entry, (first_mtime + 60 * i, first_mtime + 60 * i))
+        entries.append(entry)
+    return entries
+
+
+def test_each_graph_keeps_only_its_most_recently_used_entries(graph, tmp_path):
+    now = time.time()
+    old = fake_entries(tmp_path, graph.stem, ort_cache.KEEP_PER_GRAPH + 2, now - 86_400)
+    others = fake_entries(tmp_path, "diffusion", 6, now - 86_400)  # another graph name: not this one's to drop
+    dead = tmp_path / f"{graph.stem}-{0:024x}.123.partial"
+    dead.write_bytes(b"x")
+    os.utime(dead, (now - 7200, now - 7200))
+    os.utime(old[0], (now - 60, now - 60))  # the oldest written, but used a minute ago
+    ort_cache.session(graph, options(), CPU, tmp_path)  # writes a new entry, then prunes
+    (new,) = set(tmp_path.glob(f"{graph.stem}-*.onnx")) - set(old)
+    kept = set(tmp_path.glob(f"{graph.stem}-*.onnx"))
+    assert kept == {new, old[0], *old[-(ort_cache.KEEP_PER_GRAPH - 2) :]}
+    assert len(kept) == ort_cache.KEEP_PER_GRAPH
+    assert all(e.exists() for e in others) and not dead.exists()
+
+
+def test_using_an_entry_marks_it_used(graph, tmp_path):
+    ort_cache.session(graph, options(), CPU, tmp_path)
+    (written,) = tmp_path.glob("*.onnx")
+    os.utime(written, (1_000_000, 1_000_000))
+    ort_cache.session(graph, options(), CPU, tmp_path)
+    assert written.stat().st_mtime > time.time() - 600
