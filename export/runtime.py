@@ -115,6 +115,9 @@ class OnnxPipeline:
     def exclusive_differs(self) -> bool:
         return self.spinning_diffusion is not None
 
+    # ONNX Runtime plans each new shape within the run (batch 3 first: 122 ms, then 137, 138; scratch)
+    setup_per_batch_size = False
+
     def diffusion_session(self, exclusive: bool):
         """The session that runs the diffusion head: the spinning twin for an exclusive batch, if any."""
         return self.spinning_diffusion if exclusive and self.spinning_diffusion is not None else self.diffusion

@@ -70,6 +70,10 @@ class TorchPipeline:
         self.pad_tokens = self.device.type == "cuda"
         self._calls: dict[tuple[str, tuple[int, ...]], StaticCall] = {}
 
+    @property
+    def setup_per_batch_size(self) -> bool:
+        return self.pad_tokens  # CUDA: each batch size captures its own graphs on its first run
+
     def prepare(self, frame: RGBD | np.ndarray) -> Cloud:
         return prepare_checked(frame, self.processing, self.preprocessor)
 

@@ -63,6 +63,12 @@ class Pipeline(Protocol):
         learns its time apart from the shared runs that admission plans the batches ahead with."""
         ...
 
+    @property
+    def setup_per_batch_size(self) -> bool:
+        """True when the first run of each batch size pays a one-off setup (a CUDA graph capture,
+        hundreds of ms), so that warm-up runs every size the engine may batch before serving."""
+        ...
+
     def prepare(self, frame: RGBD | np.ndarray) -> Cloud: ...
 
     def run(self, clouds: Sequence[Cloud], noise: np.ndarray, exclusive: bool = False) -> BatchOutput:
@@ -141,6 +147,7 @@ class EagerPipeline:
     """The RISE model in eager PyTorch; the reference the exported pipeline is checked against."""
 
     exclusive_differs = False
+    setup_per_batch_size = False
 
     def __init__(
         self,

@@ -153,7 +153,8 @@ class Engine:
     def warm_up(self, frames: list[np.ndarray]) -> None:
         """Run the pipeline before serving, so the first robot does not pay for lazy setup, and
         measure batch 1 and 2 after that first run, so admission has service times from the
-        first request on."""
+        first request on. Where each batch size has a setup of its own (CUDA graphs), every size
+        up to max_batch runs once too, so no batch pays it while robots wait."""
         config = self.pipeline.config
         clouds = [self.pipeline.prepare(points) for points in frames]
         measured = [1] + ([2] if self.config.max_batch >= 2 and len(clouds) >= 2 else [])
@@ -162,10 +163,14 @@ class Engine:
         # Admission then learns from the shared kind, which is what the batches ahead of a waiting
         # request are.
         kinds = [True, False] if self.pipeline.exclusive_differs else [False]
-        for batch, exclusive, observe in [(1, k, False) for k in kinds] + [(b, False, True) for b in measured]:
+        runs = [(1, k, False) for k in kinds] + [(b, False, True) for b in measured]
+        if self.pipeline.setup_per_batch_size:  # the larger batches' one-off setup too, unmeasured
+            runs += [(b, False, False) for b in range(max(measured) + 1, self.config.max_batch + 1)]
+        for batch, exclusive, observe in runs:
             noise = np.stack([noise_from_seed(k, config.num_action, config.action_dim) for k in range(batch)])
+            batch_clouds = [clouds[i % len(clouds)] for i in range(batch)]
             start = self.clock()
-            self.pipeline.run(clouds[:batch], noise, exclusive=exclusive)
+            self.pipeline.run(batch_clouds, noise, exclusive=exclusive)
             if observe:
                 self.times.observe_batch(batch, self.clock() - start)
         with self._cond:

@@ -54,6 +54,7 @@ class FakePipeline:
     """Implements the engine's Pipeline interface; records every batch it runs."""
 
     exclusive_differs = False
+    setup_per_batch_size = False
 
     def __init__(self) -> None:
         self.config = RiseConfig()

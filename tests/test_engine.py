@@ -289,6 +289,15 @@ def test_warm_up_pays_the_first_run_of_each_kind_and_learns_from_the_shared_one(
     assert pipeline.exclusive == ([True] if differs else []) + [False, False]
 
 
+@pytest.mark.parametrize("per_size", [True, False])
+def test_warm_up_runs_every_batch_size_where_each_has_its_own_setup(pipeline, engines, per_size):
+    pipeline.setup_per_batch_size = per_size  # CUDA graphs: captured on each size's first run
+    engines.append(engine := make_engine(pipeline, warm=False, max_batch=4))
+    engine.warm_up([np.zeros((4, 6), np.float32)] * 2)
+    assert [len(b) for b in pipeline.batches] == ([1, 1, 2, 3, 4] if per_size else [1, 1, 2])
+    assert engine.accepting, "ready once warmed up"
+
+
 @pytest.mark.parametrize("differs", [True, False])
 def test_an_exclusive_run_is_learnt_apart_only_where_the_pipeline_runs_it_faster(pipeline, engines, differs):
     # mixed into the shared estimate, faster exclusive runs widen the deviation admission plans with;
