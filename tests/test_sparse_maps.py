@@ -103,7 +103,7 @@ def torch_maps(monkeypatch):
 
 
 @pytest.mark.parametrize("path", ["compiled", "torch", "sorted keys"])
-@pytest.mark.parametrize(("kernel_size", "ratio"), [(3, 1), (3, 2), (2, 2), (1, 2), (1, 1)])
+@pytest.mark.parametrize(("kernel_size", "ratio"), [(3, 1), (3, 2), (2, 2), (1, 2), (1, 1), (3, 3)])
 def test_kernel_maps_hold_exactly_the_present_pairs(path, kernel_size, ratio, request):
     request.getfixturevalue({"compiled": "compiled_maps", "torch": "torch_maps", "sorted keys": "no_grid"}[path])
     coords = random_coords(2)

@@ -12,6 +12,7 @@ a million cells. Larger or much sparser sets fall back to sorted keys and binary
 
 from __future__ import annotations
 
+import functools
 import itertools
 
 import numpy as np
@@ -105,6 +106,13 @@ def kernel_offsets(kernel_size: int) -> torch.Tensor:
     return torch.tensor(rows, dtype=torch.int64)
 
 
+@functools.cache
+def _kernel_offsets_on(kernel_size: int, device: torch.device) -> torch.Tensor:
+    """kernel_offsets on `device`, made once: on CUDA each new one is a copy that waits for the GPU.
+    Shared, so read only."""
+    return kernel_offsets(kernel_size).to(device)
+
+
 class CoordinateSet:
     """The coordinates of one tensor stride and a structure to find rows by coordinate.
 
@@ -118,6 +126,7 @@ class CoordinateSet:
         self._grid: torch.Tensor | None = None
         self._sorted: tuple[torch.Tensor, torch.Tensor] | None = None
         self._own_linear: torch.Tensor | None = None
+        self._terms: tuple[torch.Tensor | None, torch.Tensor] | None = None
         if len(coords):
             cells = floor_div(coords[:, 1:], stride)
             bounds = torch.cat((cells.min(0).values, cells.max(0).values, coords[:1, 0].new_tensor([0])))
@@ -167,7 +176,7 @@ class CoordinateSet:
         self = cls.__new__(cls)
         self.coords, self.stride = coords, stride
         self._low, self._extent, self._batches = low, extent, batches
-        self._grid, self._sorted, self._own_linear = grid, None, None
+        self._grid, self._sorted, self._own_linear, self._terms = grid, None, None, None
         return self
 
     def __len__(self) -> int:
@@ -177,10 +186,30 @@ class CoordinateSet:
         return self._batches * self._extent[0] * self._extent[1] * self._extent[2]
 
     def _linear(self, coords: torch.Tensor) -> torch.Tensor:
-        rel = floor_div(coords[:, 1:], self.stride)
-        e0, e1, e2 = self._extent
+        """Grid index of each of `coords`' rows, in a few whole-array operations (on CUDA each is a
+        kernel launch, so one sum of products beats per-column arithmetic)."""
+        _, e1, e2 = self._extent
         x0, y0, z0 = self._low
-        return ((coords[:, 0] * e0 + (rel[:, 0] - x0)) * e1 + (rel[:, 1] - y0)) * e2 + (rel[:, 2] - z0)
+        shifts, weights = self._linear_terms(coords.device)
+        if shifts is not None:
+            cells = torch.bitwise_right_shift(coords, shifts)  # x, y, z floor-divided by the stride
+        elif self.stride == 1:
+            cells = coords
+        else:
+            cells = torch.cat((coords[:, :1], floor_div(coords[:, 1:], self.stride)), dim=1)
+        return (cells * weights).sum(1) - ((x0 * e1 + y0) * e2 + z0)
+
+    def _linear_terms(self, device: torch.device) -> tuple[torch.Tensor | None, torch.Tensor]:
+        """(per-column shifts for a power-of-two stride above 1, else None; per-column weights), made once."""
+        if self._terms is None or self._terms[1].device != device:
+            e0, e1, e2 = self._extent
+            weights = torch.tensor([e0 * e1 * e2, e1 * e2, e2, 1], dtype=torch.int64, device=device)
+            shifts = None
+            if self.stride > 1 and self.stride & (self.stride - 1) == 0:
+                shift = self.stride.bit_length() - 1
+                shifts = torch.tensor([0, shift, shift, shift], dtype=torch.int64, device=device)
+            self._terms = (shifts, weights)
+        return self._terms
 
     def linear(self) -> torch.Tensor:
         """Grid index of every row (cached)."""
@@ -337,7 +366,7 @@ class CoordinateManager:
         cache_key = (in_stride, out_stride, kernel_size)
         if cache_key not in self._tables:
             source, target = self._source_target(in_stride, out_stride)
-            offsets = kernel_offsets(kernel_size).to(source.coords.device) * in_stride
+            offsets = _kernel_offsets_on(kernel_size, source.coords.device) * in_stride
             query = _compiled_query(source, target, offsets)
             rows = (
                 source.lookup(target, offsets, offset_major=False)
@@ -357,7 +386,7 @@ class CoordinateManager:
         wider = self._maps.get((in_stride, out_stride, 3))
         if kernel_size == 1 and wider is not None:
             return wider.restricted_to(wider.kernel_volume // 2, volume)
-        offsets = kernel_offsets(kernel_size).to(source.coords.device) * in_stride
+        offsets = _kernel_offsets_on(kernel_size, source.coords.device) * in_stride
         if target is source and kernel_size % 2 and len(source):
             upper = list(range(volume // 2 + 1, volume))
             query = _compiled_query(source, source, offsets[upper]) if upper else None
