@@ -2,6 +2,7 @@
 
     python bench/preprocess_speed.py [--runs 3] [--rounds 3] [--every 1] [--threads 1] [--no-actions]
     python bench/preprocess_speed.py --threads 2 --baseline-ref 3980dfa --no-actions   # exact then and now
+    python bench/preprocess_speed.py --actions-only --draws 20 --threads 2   # fast mode's deviation, 600 pairs
 
 Timing runs each strategy in its own process (open3d's OpenMP workers, which keep spinning
 after a call, would otherwise slow whatever runs next), the processes alternating for
@@ -154,20 +155,38 @@ def synthetic(runs: int) -> list[tuple[str, dict[str, float]]]:
     return out
 
 
-def fast_deviation(frames: RecordedFrames, indices: list[int], ckpt: Path) -> list[tuple[int, float, int, int]]:
-    """Per frame: max |fast - exact| of the normalised actions (same weights, same noise), tokens."""
+def fast_deviation(
+    frames: RecordedFrames, indices: list[int], ckpt: Path, draws: int
+) -> list[tuple[int, list[float], int, int]]:
+    """Per frame: max |fast - exact| of the normalised actions (same weights, same noise) for each
+    of `draws` noise draws (seed 1000 + frame, then + 1000 per draw), and both token counts."""
     exact = EagerPipeline(load_policy(ckpt), CONFIG, preprocess="exact")
     fast = EagerPipeline(exact.policy, CONFIG, preprocess="fast")
     out = []
     for index in indices:
         frame = frames.frame(index)
-        noise = noise_from_seed(1000 + index, 20, 10)[None]
-        a = exact.run([exact.prepare(frame)], noise).chunks[0]
-        b = fast.run([fast.prepare(frame)], noise).chunks[0]
-        out.append(
-            (index, float(np.abs(a.actions_normalized - b.actions_normalized).max()), a.num_tokens, b.num_tokens)
-        )
+        noise = np.stack([noise_from_seed(1000 + index + 1000 * k, 20, 10) for k in range(draws)])
+        a = exact.run([exact.prepare(frame)] * draws, noise).chunks
+        b = fast.run([fast.prepare(frame)] * draws, noise).chunks
+        moved = [float(np.abs(x.actions_normalized - y.actions_normalized).max()) for x, y in zip(a, b, strict=True)]
+        out.append((index, moved, a[0].num_tokens, b[0].num_tokens))
     return out
+
+
+def print_fast_deviation(rows: list[tuple[int, list[float], int, int]]) -> None:
+    draws = len(rows[0][1])
+    worst = max(rows, key=lambda r: max(r[1]))
+    pairs = [m for _, moved, _, _ in rows for m in moved]
+    print(
+        f"\n### fast vs exact: max |difference| of the normalised actions, {len(rows)} frames x {draws} noise "
+        "draws (golden weights, the same noise for both)\n"
+    )
+    print("per frame, worst draw: " + ", ".join(f"{i}: {max(m):.2e}" for i, m, _, _ in rows))
+    print(
+        f"\nover the {len(pairs)} (frame, draw) pairs: max {max(pairs):.3e} (frame {worst[0]}), "
+        f"p99 {np.percentile(pairs, 99):.3e}, median {median(pairs):.3e}; "
+        f"token counts equal on {sum(a == b for _, _, a, b in rows)}/{len(rows)} frames"
+    )
 
 
 def main() -> None:
@@ -179,6 +198,10 @@ def main() -> None:
     p.add_argument("--frames", type=Path, default=None, help="recorded-frame folder (default: the shared set)")
     p.add_argument("--ckpt", type=Path, default=Path("/tmp/rise-bench/golden.ckpt"))
     p.add_argument("--no-actions", action="store_true", help="skip fast mode's action deviation")
+    p.add_argument(
+        "--draws", type=int, default=1, help="noise draws per frame for fast mode's action deviation (default 1)"
+    )
+    p.add_argument("--actions-only", action="store_true", help="only fast mode's action deviation, no timing")
     p.add_argument("--baseline-ref", help="also time the exact replay of this git commit (e.g. 3980dfa)")
     p.add_argument("--time-child", help=argparse.SUPPRESS)
     p.add_argument("--indices", help=argparse.SUPPRESS)
@@ -192,6 +215,9 @@ def main() -> None:
     indices = frames.indices[:: args.every]
     print(f"CPU: {cpu_flags()}; torch threads and exact's frame threads {args.threads}")
     print(f"load average at start (1/5/15 min): {load_average()}")
+    if args.actions_only:
+        print_fast_deviation(fast_deviation(frames, indices, golden_checkpoint(args.ckpt), args.draws))
+        return
 
     baseline = f"exact@{args.baseline_ref}" if args.baseline_ref else None
     strategies = FRAME_STRATEGIES + ((baseline,) if baseline else ())
@@ -232,14 +258,7 @@ def main() -> None:
         print(f"| {label} | {cells} | {ms['open3d'] / ms['exact']:.2f}x |")
 
     if not args.no_actions:
-        rows = fast_deviation(frames, indices, golden_checkpoint(args.ckpt))
-        worst = max(rows, key=lambda r: r[1])
-        print(
-            "\n### fast vs exact: max |difference| of the normalised actions, per frame (golden weights, same noise)\n"
-        )
-        print("frames: " + ", ".join(f"{i}: {d:.2e}" for i, d, _, _ in rows))
-        print(f"\nmax {worst[1]:.3e} (frame {worst[0]}), median {median([r[1] for r in rows]):.3e}; ", end="")
-        print(f"token counts equal on {sum(a == b for _, _, a, b in rows)}/{len(rows)} frames")
+        print_fast_deviation(fast_deviation(frames, indices, golden_checkpoint(args.ckpt), args.draws))
     print(f"\nload average at end: {load_average()}")
 
 
