@@ -47,17 +47,18 @@ def golden_checkpoint(path: Path) -> Path:
     return path
 
 
-def package_at(ref: str, paths: list[str], name: str) -> ModuleType:
+def package_at(ref: str, paths: list[str], name: str, parent: str = "rise_serve") -> ModuleType:
     """Files `paths` (repository-relative) of git commit `ref`, imported as a fresh package `name`.
 
-    Imports between those files resolve inside the package; `from ..protocol.` imports point at
-    today's rise_serve.protocol. Raises CalledProcessError when git cannot give a file.
+    Imports between those files resolve inside the package; `from ..x` imports point at today's
+    `parent`.x (files of model/sparse/ name rise_serve.model: their `..native` is today's, and so
+    is the compiled library it loads). Raises CalledProcessError when git cannot give a file.
     """
     folder = Path(tempfile.mkdtemp(prefix=f"{name}-")) / name
     folder.mkdir()
     for path in paths:
         source = subprocess.run(["git", "-C", str(REPO), "show", f"{ref}:{path}"], capture_output=True, check=True)
-        text = source.stdout.decode().replace("from ..protocol.", "from rise_serve.protocol.")
+        text = source.stdout.decode().replace("from ..", f"from {parent}.")
         (folder / Path(path).name).write_text(text)
     if not (folder / "__init__.py").exists():
         (folder / "__init__.py").write_text("")

@@ -60,7 +60,7 @@ def load_baseline(ref: str):
             text=True,
             check=True,
         ).stdout.split()
-        return package_at(ref, names, "baseline_sparse")
+        return package_at(ref, names, "baseline_sparse", parent="rise_serve.model")
     except (subprocess.CalledProcessError, FileNotFoundError):
         return None
 
