@@ -132,7 +132,7 @@ def launches(pipeline: Pipeline, frame, device: str) -> None:
     print(f"- aten ops dispatched: {aten}")
     print(f"- kernels launched one by one (outside CUDA graphs): {count(KERNEL_LAUNCHES)}")
     print(f"- CUDA graph replays: {count(GRAPH_LAUNCHES)}; waits and copies: {count(WAITS)}")
-    sort = "self_cuda_time_total" if device == "cuda" else "self_cpu_time_total"
+    sort = "self_device_time_total" if device == "cuda" else "self_cpu_time_total"
     print(f"\nBusiest ops by {sort}:\n\n```\n{events.table(sort_by=sort, row_limit=12, max_name_column_width=48)}\n```")
 
 
