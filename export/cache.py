@@ -6,18 +6,30 @@ a start that dies mid-export leaves no half-written entry for the next start to 
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import logging
+import os
 from dataclasses import asdict
 from pathlib import Path
 
 from ..model.checkpoint import sidecar_path
 from ..protocol.defaults import cache_root
-from .bundle import BUNDLE_FORMAT_VERSION, GRAPH_REVISION, Bundle, BundleError, is_bundle, load_bundle, sha256_file
+from .bundle import (
+    BUNDLE_FORMAT_VERSION,
+    GRAPH_REVISION,
+    MANIFEST,
+    Bundle,
+    BundleError,
+    is_bundle,
+    load_bundle,
+    sha256_file,
+)
 from .settings import ExportSettings
 
 log = logging.getLogger(__name__)
+CACHE_WARN_BYTES = 5 << 30  # about 15 bundles of the official size
 
 
 def cache_key(checkpoint_sha256: str, settings: ExportSettings, sidecar_sha256: str | None = None) -> str:
@@ -52,6 +64,8 @@ def resolve_bundle(
         try:
             bundle = load_bundle(target, expect_checkpoint_sha256=checkpoint_sha256)
             log.info("using cached bundle %s for %s", target, path.name)
+            with contextlib.suppress(OSError):  # when it was last used, for report_cache_size; a read-only cache serves
+                os.utime(target / MANIFEST)
             return bundle
         except BundleError as exc:
             log.warning("cached bundle unusable (%s); exporting again", exc)
@@ -63,4 +77,24 @@ def resolve_bundle(
     )
     from .exporter import export_bundle  # torch and the exporter only when there is something to export
 
-    return export_bundle(path, target, settings, progress=progress)
+    bundle = export_bundle(path, target, settings, progress=progress)
+    report_cache_size(target.parent, bundle.root)
+    return bundle
+
+
+def report_cache_size(root: Path, new: Path, warn_bytes: int = CACHE_WARN_BYTES) -> None:
+    """Warn when the other cached bundles add up to more than `warn_bytes`. Nothing is deleted:
+    a bundle in the cache may be what a server is pointed at."""
+    others = [p for p in root.iterdir() if p != new and is_bundle(p)]
+    total = sum(f.stat().st_size for p in others for f in p.iterdir() if f.is_file())
+    if total <= warn_bytes:
+        return
+    oldest = sorted(others, key=lambda p: (p / MANIFEST).stat().st_mtime)[:3]
+    log.warning(
+        "the export cache %s holds %d other bundles (%.1f GB), one per checkpoint exported; nothing is deleted "
+        "by itself: remove the folders of checkpoints you no longer serve (the longest unused: %s)",
+        root,
+        len(others),
+        total / 1e9,
+        ", ".join(p.name for p in oldest),
+    )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -240,6 +241,23 @@ def test_a_bundle_of_an_older_graph_revision_loads_with_a_warning(golden_bundle,
     with caplog.at_level("WARNING", logger="rise_serve.export.runtime"):
         OnnxPipeline(old)
     assert "export the checkpoint again" in caplog.text
+
+
+def test_a_large_export_cache_is_reported_and_nothing_is_deleted(tmp_path, caplog):
+    for i in range(3):
+        entry = tmp_path / f"bundle-{i}"
+        entry.mkdir()
+        (entry / "manifest.json").write_text("{}")
+        (entry / "diffusion.onnx").write_bytes(b"x" * 1000)
+        os.utime(entry / "manifest.json", (1e9 + i, 1e9 + i))  # bundle-0 unused the longest
+    (tmp_path / "ort-optimised").mkdir()  # not a bundle
+    new = tmp_path / "bundle-2"
+    with caplog.at_level("WARNING", logger="rise_serve.export.cache"):
+        cache.report_cache_size(tmp_path, new, warn_bytes=10_000)
+        assert caplog.text == ""
+        cache.report_cache_size(tmp_path, new, warn_bytes=1500)  # the two others hold ~2 kB
+    assert "holds 2 other bundles" in caplog.text and "(the longest unused: bundle-0, bundle-1)" in caplog.text
+    assert all((tmp_path / f"bundle-{i}" / "diffusion.onnx").exists() for i in range(3))
 
 
 def test_a_damaged_cache_entry_is_exported_again(golden_ckpt, golden_bundle, tmp_path):
