@@ -245,8 +245,8 @@ class Engine:
         """
         arrival = self._arrival(request_id, received, deadline_ms)
         with self._cond:
-            if self._state is State.READY and self._pending == 0 and self.times.fastest_answer() <= arrival.budget:
-                return None  # an idle engine admits whatever it could answer in time on a good run
+            if self._state is State.READY and self._idle_admits(arrival):
+                return None  # so `submit` will admit it: no need to predict its wait
             try:
                 self._judge(arrival)
             except ProtocolError as refused:
@@ -298,10 +298,7 @@ class Engine:
         wait, budget = predicted - arrival.received, arrival.budget
         if wait * (1 + WAIT_HEADROOM) <= budget:
             return predicted, False
-        if self._pending == 0 and self.times.fastest_answer() <= budget:
-            # An idle server admits what it could still answer in time on a good run: refusing would only
-            # leave it idle, and estimates learnt in a slow spell (or from the warm-up) would then never be
-            # re-measured, so that the server refused everything for good.
+        if self._idle_admits(arrival):
             return predicted, True
         whose = "its deadline_ms" if arrival.has_deadline else "the server's --max-wait-ms"
         self._refuse(
@@ -311,6 +308,12 @@ class Engine:
             f"({budget * 1e3:.0f} ms); retry after the hinted delay or send to another replica",
             retry_after_ms(wait - budget / (1 + WAIT_HEADROOM)),  # when the queue will have drained enough
         )
+
+    def _idle_admits(self, arrival: _Arrival) -> bool:
+        """An idle server admits what it could still answer in time on a good run: refusing would only
+        leave it idle, and estimates learnt in a slow spell (or from the warm-up) would then never be
+        re-measured, so that the server refused everything for good. Holds the lock."""
+        return self._pending == 0 and self.times.fastest_answer() <= arrival.budget
 
     def _refuse(self, arrival: _Arrival, reason: str, message: str, retry_after_ms: int) -> NoReturn:
         self.metrics.refusals.labels(reason).inc()
