@@ -85,13 +85,13 @@ class FleetZenohTransport:
 
     # ------------------------------------------------------------ Transport protocol
     def infer(self, payload: bytes, timeout: float, hints: RequestHints | None = None) -> bytes:
-        return self._call("infer", payload, timeout)  # over Zenoh the hints are not needed
+        return self._call("infer", RequestBody((payload,)), timeout)  # over Zenoh the hints are not needed
 
     def infer_body(self, body: RequestBody, timeout: float, hints: RequestHints | None = None) -> bytes:
         return self._call("infer", body, timeout)  # each attempt writes the parts into its own payload
 
     def metadata(self, timeout: float) -> bytes:
-        return self._call("metadata", b"", timeout)
+        return self._call("metadata", None, timeout)
 
     def close(self) -> None:
         if self._owns_tracker:
@@ -126,7 +126,7 @@ class FleetZenohTransport:
                 route = self._routes[prefix] = ZenohTransport(prefix, token=self._token, session=self._session)
             return route
 
-    def _call(self, endpoint: str, payload: bytes | RequestBody, timeout: float) -> bytes:
+    def _call(self, endpoint: str, payload: RequestBody | None, timeout: float) -> bytes:
         deadline = time.monotonic() + timeout
         tried: list[str] = []
         failures: list[str] = []
@@ -135,7 +135,7 @@ class FleetZenohTransport:
             candidates = [r for r in self.tracker.ranking(self.robot_id) if r not in tried]
             if not candidates and not tried:
                 # no replica has announced itself (yet): any replica on the shared key
-                body = self._send(self._route(None), endpoint, payload, remaining)
+                body = self._send(self._route(None), payload, remaining)
                 self._answered(None)
                 return body
             if not candidates:
@@ -143,9 +143,7 @@ class FleetZenohTransport:
             replica = candidates[0]
             tried.append(replica)
             try:
-                body = self._send(
-                    self._route(replica), endpoint, payload, min(remaining, self.config.attempt_timeout_s)
-                )
+                body = self._send(self._route(replica), payload, min(remaining, self.config.attempt_timeout_s))
             except TransportError as exc:
                 self.tracker.suspect(replica)
                 failures.append(f"{replica}: {exc}")
@@ -163,10 +161,9 @@ class FleetZenohTransport:
         raise TransportError(f"robot {self.robot_id}: no replica under {self.prefix} answered ({detail})")
 
     @staticmethod
-    def _send(route: ZenohTransport, endpoint: str, payload: bytes | RequestBody, timeout: float) -> bytes:
-        if endpoint != "infer":
-            return route.metadata(timeout)
-        return route.infer_body(payload, timeout) if isinstance(payload, RequestBody) else route.infer(payload, timeout)
+    def _send(route: ZenohTransport, payload: RequestBody | None, timeout: float) -> bytes:
+        """An inference request (a bytes message is a one-part body), or None: the metadata."""
+        return route.metadata(timeout) if payload is None else route.infer_body(payload, timeout)
 
     def _answered(self, replica: str | None) -> None:
         with self._lock:
