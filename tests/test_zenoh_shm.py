@@ -15,7 +15,7 @@ from helpers import free_port
 from rise_serve.client.fleet import FleetZenohTransport
 from rise_serve.protocol.frames import RGBD, Intrinsics
 from rise_serve.protocol.request_body import RequestBody
-from rise_serve.protocol.transport import StreamingTransport, ZenohTransport
+from rise_serve.protocol.transport import StreamingTransport, ZenohTransport, zenoh_shm
 from rise_serve.protocol.transport.zenoh_shm import MIN_PAYLOAD_BYTES, SharedMemoryPool, process_pool
 from rise_serve.protocol.wire import InferRequest, encode_request_body
 from rise_serve.protocol.zenoh_config import zenoh_config
@@ -41,12 +41,21 @@ def digest_peer():
     session.close()
 
 
+@pytest.fixture
+def pool(monkeypatch) -> SharedMemoryPool:
+    """The process's pool, fresh for this test: the one earlier tests used may still hold frames
+    they sent to servers they have since stopped (a full pool rightly sends bytes instead)."""
+    fresh = SharedMemoryPool()
+    monkeypatch.setattr(zenoh_shm, "_pool", fresh)
+    assert process_pool() is fresh
+    return fresh
+
+
 def frame_sized(size: int, seed: int) -> bytes:
     return np.random.default_rng(seed).integers(0, 256, size, dtype=np.uint8).tobytes()
 
 
-def test_frame_sized_payloads_go_from_shared_memory_and_arrive_intact(digest_peer):
-    pool = process_pool()
+def test_frame_sized_payloads_go_from_shared_memory_and_arrive_intact(digest_peer, pool):
     transport = ZenohTransport(PREFIX, (digest_peer,))
     try:
         for i, size in enumerate((4_608_123, MIN_PAYLOAD_BYTES, 2_000_001)):
@@ -72,9 +81,8 @@ def request_body(height: int, width: int) -> RequestBody:
 
 
 @pytest.mark.parametrize("shared_memory", [True, False])
-def test_a_request_body_arrives_as_its_joined_bytes(digest_peer, shared_memory):
+def test_a_request_body_arrives_as_its_joined_bytes(digest_peer, pool, shared_memory):
     """Written piece by piece into shared memory (or joined without it): the server gets the message."""
-    pool = process_pool()
     transport = ZenohTransport(PREFIX, (digest_peer,), shared_memory=shared_memory)
     try:
         assert isinstance(transport, StreamingTransport)
@@ -86,9 +94,8 @@ def test_a_request_body_arrives_as_its_joined_bytes(digest_peer, shared_memory):
         transport.close()
 
 
-def test_a_fleet_sends_request_bodies_through_its_routes(digest_peer):
+def test_a_fleet_sends_request_bodies_through_its_routes(digest_peer, pool):
     """No replica announced: the fleet asks the shared key, from shared memory, like ZenohTransport."""
-    pool = process_pool()
     fleet = FleetZenohTransport(PREFIX, "arm-0", connect=(digest_peer,))
     try:
         body, before = request_body(720, 1280), pool.written
@@ -98,8 +105,7 @@ def test_a_fleet_sends_request_bodies_through_its_routes(digest_peer):
         fleet.close()
 
 
-def test_shared_memory_can_be_turned_off(digest_peer):
-    pool = process_pool()
+def test_shared_memory_can_be_turned_off(digest_peer, pool):
     transport = ZenohTransport(PREFIX, (digest_peer,), shared_memory=False)
     try:
         payload, before = frame_sized(3_000_000, 4), pool.written
