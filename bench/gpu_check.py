@@ -33,17 +33,19 @@ from common import cpu_flags, default_frames, end_to_end, golden_checkpoint, med
 from rise_serve.export.backends import create_pipeline
 from rise_serve.export.cache import resolve_bundle
 from rise_serve.export.devices import require_device
+from rise_serve.export.parity import PARITY_TOLERANCE
 from rise_serve.export.runtime_options import BACKENDS, RuntimeOptions
 from rise_serve.model.checkpoint import load_policy
 from rise_serve.model.inference import EagerPipeline, Pipeline, noise_from_seed
 from rise_serve.model.preprocess import DEFAULT_PREPROCESS, PREPROCESSORS, Cloud
+from rise_serve.model.preprocess_fast import ACTION_BOUND as FAST_ACTION_BOUND
 from rise_serve.protocol.recordings.reader import RecordedFrames
 from rise_serve.protocol.wire import InferReply, InferRequest, decode_reply, encode_request
 
 STAGES = ("preprocess", "encoder", "transformer", "diffusion", "total")
-# End to end against the CPU eager model with exact preprocessing: exact keeps open3d's rows
-# (parity); fast reorders them, bounded on the CPU by tests/test_preprocess_fast.py (ACTION_BOUND).
-END_TO_END_BOUND = {"exact": "1e-4", "fast": "4e-3"}
+# End to end against the CPU eager model with exact preprocessing: exact and open3d keep open3d's
+# rows (parity); fast reorders them, as bounded on the CPU (tests/test_preprocess_fast.py).
+END_TO_END_BOUND = {"exact": PARITY_TOLERANCE, "open3d": PARITY_TOLERANCE, "fast": FAST_ACTION_BOUND}
 
 
 def runtime_options(args: argparse.Namespace) -> RuntimeOptions:
@@ -78,11 +80,11 @@ def parity(
     print(f"\n## Parity with the CPU eager model, {len(indices)} shared frames (max |diff|, normalised actions)\n")
     print("| comparison | max abs diff | bound |")
     print("|---|---|---|")
-    print(f"| same clouds (the eager model's preprocessing) | {worst(same_clouds):.2e} | 1e-4 |")
-    bound = END_TO_END_BOUND.get(preprocess, "-")
+    print(f"| same clouds (the eager model's preprocessing) | {worst(same_clouds):.2e} | {PARITY_TOLERANCE:.0e} |")
+    bound = f"{END_TO_END_BOUND[preprocess]:.0e}" if preprocess in END_TO_END_BOUND else "-"
     print(f"| end to end, {preprocess} preprocessing on this device | {worst(own_clouds):.2e} | {bound} |")
     gap = float(np.abs(official - golden["actions_normalized"][0]).max())
-    print(f"| golden cloud vs the official outputs | {gap:.2e} | 1e-4 |")
+    print(f"| golden cloud vs the official outputs | {gap:.2e} | {PARITY_TOLERANCE:.0e} |")
 
 
 def latency(pipeline: Pipeline, frames: list, runs: int) -> None:

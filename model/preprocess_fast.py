@@ -19,6 +19,13 @@ from ..protocol.frames import RGBD
 from .cloud import Cloud, check_point_array, finish_cloud
 from .config import ProcessingConfig
 
+# How far fast mode may move the normalised actions from exact's, for tests and checks: max |fast -
+# exact| was 2.83e-3 over 600 (frame, noise) pairs (the 30 shared frames x 20 draws, golden weights,
+# eager model, bench/preprocess_speed.py --actions-only --draws 20; p99 2.2e-3, median 3.3e-4, the
+# largest on frame 0) and 3.25e-3 over another 600 draws (docs/model.md). Not rounding: which of the
+# rows that share a voxel coordinate survives follows the row order (a 1e-7 perturbation: 1.5e-5).
+ACTION_BOUND = 4e-3
+
 # Every float32 depth of at least 2^-7 m is a whole number of 2^-30 m, and the sums stay
 # far below 2^53 of them, so float64 adds these integers exactly.
 _Z_UNITS = 2.0**30

@@ -9,15 +9,10 @@ import torch
 from rise_serve.model.config import ProcessingConfig
 from rise_serve.model.inference import EagerPipeline, noise_from_seed
 from rise_serve.model.preprocess import make_preprocessor
+from rise_serve.model.preprocess_fast import ACTION_BOUND
 from rise_serve.protocol.recordings.reader import RecordedFrames
 
 CONFIG = ProcessingConfig()
-# max |fast - exact| of the normalised actions, golden weights, eager model, 600 (frame, noise)
-# pairs (30 shared frames x 20 draws, bench/preprocess_speed.py --actions-only --draws 20): 2.83e-3,
-# p99 2.2e-3, median 3.3e-4, the largest on frame 0; 3.25e-3 over another 600 draws; docs/model.md.
-# Not rounding: which of the rows that share a voxel coordinate survives follows the row order
-# (a 1e-7 perturbation moves 1.5e-5).
-ACTION_BOUND = 4e-3
 
 
 @pytest.fixture(scope="module")
