@@ -6,11 +6,9 @@ a start that dies mid-export leaves no half-written entry for the next start to 
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import logging
-import os
 from dataclasses import asdict
 from pathlib import Path
 
@@ -26,6 +24,7 @@ from .bundle import (
     load_bundle,
     sha256_file,
 )
+from .ort_cache import mark_used
 from .settings import ExportSettings
 
 log = logging.getLogger(__name__)
@@ -64,8 +63,7 @@ def resolve_bundle(
         try:
             bundle = load_bundle(target, expect_checkpoint_sha256=checkpoint_sha256)
             log.info("using cached bundle %s for %s", target, path.name)
-            with contextlib.suppress(OSError):  # when it was last used, for report_cache_size; a read-only cache serves
-                os.utime(target / MANIFEST)
+            mark_used(target / MANIFEST)  # for report_cache_size's "longest unused"
             return bundle
         except BundleError as exc:
             log.warning("cached bundle unusable (%s); exporting again", exc)

@@ -60,7 +60,7 @@ def session(path: Path, options: Any, providers: list[str], cache: Path) -> Any:
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
         try:
             session = ort.InferenceSession(str(optimised), options, providers=providers)
-            _mark_used(optimised)
+            mark_used(optimised)
             return session
         except Exception as exc:  # a damaged cache entry: drop it and optimise again
             log.warning("optimised graph %s unusable (%s); optimising %s again", optimised, exc, path.name)
@@ -102,7 +102,8 @@ def _last_used(paths: list[Path]) -> list[tuple[float, Path]]:
     return found
 
 
-def _mark_used(entry: Path) -> None:
-    # a read-only cache (a baked container image) still serves from its entries; it is never pruned
+def mark_used(entry: Path) -> None:
+    """Stamp a cache entry's last use (its mtime). A read-only cache (a baked container image) still
+    serves from its entries; it is just never pruned."""
     with contextlib.suppress(OSError):
         os.utime(entry)

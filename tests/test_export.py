@@ -204,7 +204,9 @@ def test_second_start_uses_the_cache(golden_ckpt, golden_bundle, isolated_export
     # golden_bundle came from resolve_bundle on this cache: asking again must not export again
     created = golden_bundle.manifest["export"]["created"]
     mtime = (golden_bundle.root / "diffusion.onnx").stat().st_mtime_ns
+    os.utime(golden_bundle.root / "manifest.json", (1e9, 1e9))
     second = resolve_bundle(golden_ckpt, cache=isolated_export_cache)
+    assert (second.root / "manifest.json").stat().st_mtime > 1e9 + 3600, "a cache hit marks the bundle used"
     assert second.root == golden_bundle.root
     assert second.root.parent == isolated_export_cache
     assert second.manifest["export"]["created"] == created
