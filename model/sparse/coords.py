@@ -190,7 +190,7 @@ class CoordinateSet:
         kernel launch, so one sum of products beats per-column arithmetic)."""
         _, e1, e2 = self._extent
         x0, y0, z0 = self._low
-        shifts, weights = self._linear_terms(coords.device)
+        shifts, weights = self._linear_terms()
         if shifts is not None:
             cells = torch.bitwise_right_shift(coords, shifts)  # x, y, z floor-divided by the stride
         elif self.stride == 1:
@@ -199,9 +199,11 @@ class CoordinateSet:
             cells = torch.cat((coords[:, :1], floor_div(coords[:, 1:], self.stride)), dim=1)
         return (cells * weights).sum(1) - ((x0 * e1 + y0) * e2 + z0)
 
-    def _linear_terms(self, device: torch.device) -> tuple[torch.Tensor | None, torch.Tensor]:
-        """(per-column shifts for a power-of-two stride above 1, else None; per-column weights), made once."""
-        if self._terms is None or self._terms[1].device != device:
+    def _linear_terms(self) -> tuple[torch.Tensor | None, torch.Tensor]:
+        """(per-column shifts for a power-of-two stride above 1, else None; per-column weights), made once
+        on the set's device (every set of a manager shares it)."""
+        if self._terms is None:
+            device = self.coords.device
             e0, e1, e2 = self._extent
             weights = torch.tensor([e0 * e1 * e2, e1 * e2, e2, 1], dtype=torch.int64, device=device)
             shifts = None
