@@ -5,9 +5,9 @@ ONNX Runtime's MLAS MatMul with pre-packed weights, its workers sleeping or busy
 between products as the bundle's runs do) takes for exactly the stage's products, run back
 to back with a separate weight matrix per layer as the stage has them, so the weights stream
 through the caches as they must in the real stage (the U-Net reads its 56 MB of convolution
-weights once per DDIM step). The "hot" floor shares one weight matrix
-per shape, far fewer distinct bytes: the rate these shapes reach when the weights stay in
-cache, which no fp32 implementation of the stage can have at batch 1.
+weights once per DDIM step). The "hot" floor shares one weight matrix per shape, far fewer
+distinct bytes: the rate these shapes reach when the weights stay in cache, which no fp32
+implementation of the stage can have at batch 1.
 
 - diffusion: every Conv1d / ConvTranspose1d call of the U-Net over all DDIM steps, taken
   from the eager model with forward hooks, plus the once-per-request FiLM product of the

@@ -35,6 +35,7 @@ from rise_serve.protocol.transport.zenoh_shm import process_pool
 from rise_serve.protocol.wire import InferReply
 
 PREFIX = "rise/golden"
+WARM_UP = 2  # requests per path before the measured ones
 
 
 def compression(frames: list) -> None:
@@ -138,11 +139,11 @@ def overhead(server: Server, frame, requests: int) -> None:
     ours: dict[str, list[tuple[float, float]]] = {name: [] for name in clients}
     floor: dict[str, list[float]] = {name: [] for name in clients}
     try:
-        for i in range(requests + 2):
+        for i in range(WARM_UP + requests):
             for name, client in clients.items():
                 result = client.infer(frame, seed=i)
                 measured = floors[name]()
-                if i >= 2:  # warm-up
+                if i >= WARM_UP:
                     ours[name].append((result.round_trip_ms, server_ms(result.reply)))
                     floor[name].append(measured)
     finally:
@@ -174,7 +175,7 @@ def overhead(server: Server, frame, requests: int) -> None:
     print(f"| zenoh | {deltas['zenoh']:.2f} | <= 1 |")
     print(f"| http | {deltas['http']:.2f} | <= 2 |")
     # the robot's payloads go from zenoh shared memory where it works (docs/protocol.md); say whether it did
-    print(f"\nrise-serve's Zenoh requests sent from shared memory: {from_shared_memory} of {requests + 2}")
+    print(f"\nrise-serve's Zenoh requests sent from shared memory: {from_shared_memory} of {WARM_UP + requests}")
 
 
 def throughput(server: Server, frames: list, robots: int, seconds: float) -> float:
