@@ -94,7 +94,9 @@ def test_film_table_sampler_matches_the_model_sampler_without_per_step_condition
     assert calls == []
     assert len(sampler.widths) == len(residual_blocks(unet)) == 4 * len(down_dims)  # down, mid, up
     np.testing.assert_allclose(got.numpy(), expected.numpy(), atol=2e-5, rtol=0)
-    assert not torch.equal(got, DDIMSampler(unet, schedule)(readout, torch.randn_like(noise)))  # noise matters
+    with torch.no_grad():  # both inputs matter, so the agreement above is not that of a constant
+        assert not torch.allclose(got, DDIMSampler(unet, schedule)(readout, torch.randn_like(noise)), atol=1e-3)
+        assert not torch.allclose(got, sampler(torch.randn_like(readout), noise), atol=1e-3)  # the FiLM product
 
 
 def test_sampler_graph_refuses_an_odd_horizon():
