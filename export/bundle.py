@@ -91,6 +91,10 @@ class Bundle:
     def path(self, name: str) -> Path:
         return self.root / name
 
+    def file_sha256(self, name: str) -> str:
+        """The manifest's hash of one of the bundle's files (checked when the bundle was loaded)."""
+        return str(self.manifest["files"][name]["sha256"])
+
 
 def model_id_for(file_hashes: dict[str, str]) -> str:
     joined = "".join(f"{name}:{digest}\n" for name, digest in sorted(file_hashes.items()))

@@ -4,10 +4,11 @@ ONNX Runtime optimises a graph each time a session is created; for the unrolled 
 13 k nodes) that is most of the session's creation time. The optimised graph is written once
 into the export cache and later loaded with optimisation off, which gives the same graph and
 the same numbers. ORT's optimised graphs can be specific to the CPU (its NCHWc layouts), so the
-cache key holds the CPU's model and flags with the graph file's identity and ORT's version.
-Only CPU-provider sessions are cached. Set RISE_SERVE_ORT_CACHE=off to bypass the cache.
+cache key holds the CPU's model and flags with the graph's identity (a bundle's graphs: their
+verified content hash) and ORT's version. Only CPU-provider sessions are cached. Set
+RISE_SERVE_ORT_CACHE=off to bypass the cache.
 
-A new key comes with every new bundle, every copy of one elsewhere and every ONNX Runtime
+A new key comes with every new graph (a new checkpoint or exporter) and every ONNX Runtime
 upgrade, and an entry is as large as its graph (~70 MB for the sampler), so each graph name
 keeps only its KEEP_PER_GRAPH most recently used entries: using an entry marks it used, and
 writing one drops the oldest beyond that. A dropped entry that is still wanted is optimised
@@ -41,21 +42,32 @@ def cpu_signature() -> str:
     return "|".join(sorted({line for line in lines if line.split(":")[0].strip() in wanted}))
 
 
-def cache_key(path: Path, providers: list[str]) -> str:
+def cache_key(path: Path, providers: list[str], content_sha256: str | None = None) -> str:
+    """Names the graph by its content where that is known (a bundle's verified hash), else by the
+    file's place, size and time; with ONNX Runtime's version, the providers and the CPU."""
     import onnxruntime as ort
 
-    stat = path.stat()
-    described = f"{path.resolve()}|{stat.st_size}|{stat.st_mtime_ns}|{ort.__version__}|{providers}|{cpu_signature()}"
+    if content_sha256 is None:
+        stat = path.stat()
+        graph = f"{path.resolve()}|{stat.st_size}|{stat.st_mtime_ns}"
+    else:
+        graph = f"sha256:{content_sha256}"
+    described = f"{graph}|{ort.__version__}|{providers}|{cpu_signature()}"
     return hashlib.sha256(described.encode()).hexdigest()[:24]
 
 
-def session(path: Path, options: Any, providers: list[str], cache: Path) -> Any:
-    """An InferenceSession for `path`, its optimised graph taken from (or written to) `cache`."""
+def session(path: Path, options: Any, providers: list[str], cache: Path, content_sha256: str | None = None) -> Any:
+    """An InferenceSession for `path`, its optimised graph taken from (or written to) `cache`.
+
+    `content_sha256` (the file's verified hash) keys the entry by content, so the entry that
+    rise-export's parity check writes in its work folder is the one the server loads after the
+    bundle moves into place, and a copy of the bundle elsewhere finds it too.
+    """
     import onnxruntime as ort
 
     if os.environ.get(ENV, "").lower() in ("off", "0", "no") or providers != ["CPUExecutionProvider"]:
         return ort.InferenceSession(str(path), options, providers=providers)
-    optimised = cache / f"{path.stem}-{cache_key(path, providers)}.onnx"
+    optimised = cache / f"{path.stem}-{cache_key(path, providers, content_sha256)}.onnx"
     if optimised.exists():
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
         try:
@@ -69,6 +81,8 @@ def session(path: Path, options: Any, providers: list[str], cache: Path) -> Any:
     cache.mkdir(parents=True, exist_ok=True)
     partial = optimised.with_suffix(f".{os.getpid()}.partial")  # replicas starting together write apart
     options.optimized_model_filepath = str(partial)
+    # ONNX Runtime warns that the written graph may be specific to this CPU: the key holds the CPU
+    options.log_severity_level = max(options.log_severity_level, 3)
     made = ort.InferenceSession(str(path), options, providers=providers)
     if partial.exists():
         partial.replace(optimised)
@@ -84,9 +98,12 @@ def _entries(cache: Path, stem: str, suffix: str) -> list[Path]:
 def prune(cache: Path, stem: str, keep: int = KEEP_PER_GRAPH) -> None:
     """Drop all but the `keep` most recently used entries for graph `stem`, and dead partial writes."""
     entries = sorted(_last_used(_entries(cache, stem, ".onnx")), reverse=True)
-    for _, old in entries[keep:]:
+    dropped = [old for _, old in entries[keep:]]
+    for old in dropped:
         old.unlink(missing_ok=True)
-        log.info("dropped the optimised graph %s (unused the longest; %d are kept per graph)", old.name, keep)
+    if dropped:
+        names = ", ".join(old.name for old in dropped)
+        log.info("dropped %d optimised %s graphs unused the longest (%d are kept): %s", len(dropped), stem, keep, names)
     now = time.time()
     for used, partial in _last_used(_entries(cache, stem, ".*.partial")):
         if now - used > PARTIAL_MAX_AGE_S:

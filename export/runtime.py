@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -26,7 +25,7 @@ from .runtime_options import RuntimeOptions
 log = logging.getLogger(__name__)
 
 
-def _session(path, options: RuntimeOptions, spin: bool):
+def _session(bundle: Bundle, name: str, options: RuntimeOptions, spin: bool):
     import onnxruntime as ort
 
     so = ort.SessionOptions()
@@ -39,7 +38,8 @@ def _session(path, options: RuntimeOptions, spin: bool):
     so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spin else "0")
     so.add_session_config_entry("session.force_spinning_stop", "1")
     # a restart loads the graph ONNX Runtime optimised the first time (the same graph, much faster)
-    return ort_cache.session(Path(path), so, options.ort_providers(), cache_root() / "ort-optimised")
+    cache = cache_root() / "ort-optimised"
+    return ort_cache.session(bundle.path(name), so, options.ort_providers(), cache, bundle.file_sha256(name))
 
 
 class OnnxPipeline:
@@ -62,17 +62,17 @@ class OnnxPipeline:
         torch.set_num_threads(self.options.resolved_encoder_threads())  # torch runs only the encoder here
         self.encoder = self._load_encoder()
         always = self.options.spin == "always"
-        self.transformer = _session(bundle.path(TRANSFORMER_FILE), self.options, spin=always)
+        self.transformer = _session(bundle, TRANSFORMER_FILE, self.options, spin=always)
         self.design = bundle.diffusion_design
-        diffusion_path = bundle.path(DIFFUSION_FILES[self.design])
-        self.diffusion = _session(diffusion_path, self.options, spin=always)
+        diffusion_file = DIFFUSION_FILES[self.design]
+        self.diffusion = _session(bundle, diffusion_file, self.options, spin=always)
         # Waking a sleeping worker for each of the sampler's ~7 500 operators costs a lone request
         # ~7 ms on 2 cores; a spinning worker avoids that but takes the core that the next frame's
         # preprocessing needs in a busy server. So a spinning twin (~120 MB) runs only the batches
         # the engine calls exclusive; how the workers wait is all it changes, not the actions.
         workers = self.options.resolved_threads() > 1  # one thread has no workers to wake
         alone = self.options.spin == "alone" and self.options.device == "cpu" and workers
-        self.spinning_diffusion = _session(diffusion_path, self.options, spin=True) if alone else None
+        self.spinning_diffusion = _session(bundle, diffusion_file, self.options, spin=True) if alone else None
         self.schedule = DDIMSchedule.official(self.config.num_train_timesteps, self.config.num_inference_steps)
         self.preprocessor = make_preprocessor(
             self.options.preprocess, self.options.device, self.options.resolved_frame_threads()

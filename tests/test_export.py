@@ -272,6 +272,20 @@ def test_a_damaged_cache_entry_is_exported_again(golden_ckpt, golden_bundle, tmp
     assert sha256_file(entry / "encoder.pt") == golden_bundle.manifest["files"]["encoder.pt"]["sha256"]
 
 
+def test_the_first_start_after_an_export_loads_the_graphs_the_export_optimised(tmp_path, monkeypatch):
+    # The parity check ran the graphs in the export's work folder: the server's first start, on
+    # the bundle moved into place, loads those optimised graphs instead of writing its own.
+    from rise_serve.server.demo import trained_demo_checkpoint
+
+    monkeypatch.setenv("RISE_SERVE_CACHE", str(tmp_path / "cache"))
+    bundle = export_bundle(trained_demo_checkpoint(), tmp_path / "demo.rise")
+    optimised = tmp_path / "cache" / "ort-optimised"
+    written = {entry.name: entry.stat().st_ino for entry in optimised.glob("*.onnx")}
+    assert sorted(name.split("-")[0] for name in written) == ["diffusion", "transformer"]
+    OnnxPipeline(bundle, RuntimeOptions(threads=2))
+    assert {entry.name: entry.stat().st_ino for entry in optimised.glob("*.onnx")} == written
+
+
 def test_export_cli(golden_ckpt, tmp_path):
     out = tmp_path / "cli.rise"
     result = subprocess.run(

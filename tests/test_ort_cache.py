@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import time
 
 import numpy as np
@@ -10,7 +11,7 @@ import onnxruntime as ort
 import pytest
 
 from rise_serve.export import ort_cache
-from rise_serve.export.bundle import TRANSFORMER_FILE
+from rise_serve.export.bundle import TRANSFORMER_FILE, sha256_file
 
 CPU = ["CPUExecutionProvider"]
 
@@ -101,3 +102,29 @@ def test_using_an_entry_marks_it_used(graph, tmp_path):
     os.utime(written, (1_000_000, 1_000_000))
     ort_cache.session(graph, options(), CPU, tmp_path)
     assert written.stat().st_mtime > time.time() - 600
+
+
+def test_a_graph_named_by_its_content_finds_its_entry_after_it_moves(graph, tmp_path):
+    # rise-export checks parity in a work folder and then moves the bundle into place: keyed by
+    # content, the entry written during the check is the one the server loads afterwards
+    cache, digest = tmp_path / "cache", sha256_file(graph)
+    work = tmp_path / "work"
+    work.mkdir()
+    shutil.copy(graph, work / graph.name)
+    ort_cache.session(work / graph.name, options(), CPU, cache, digest)
+    (written,) = cache.glob("*.onnx")
+    inode = written.stat().st_ino
+    placed = tmp_path / "placed"
+    work.rename(placed)
+    session = ort_cache.session(placed / graph.name, options(), CPU, cache, digest)
+    assert list(cache.glob("*.onnx")) == [written] and written.stat().st_ino == inode, "loaded, not rewritten"
+    assert session.run(None, feed(session))[0].size > 0
+    ort_cache.session(placed / graph.name, options(), CPU, cache)  # by place: another entry
+    assert len(list(cache.glob("*.onnx"))) == 2
+
+
+def test_a_new_entry_is_written_without_onnx_runtimes_cpu_warning(graph, tmp_path, capfd):
+    # the warning says the graph may be specific to this CPU; the cache key already holds the CPU
+    ort_cache.session(graph, options(), CPU, tmp_path)
+    assert list(tmp_path.glob("*.onnx")), "an entry was written"
+    assert "hardware specific" not in capfd.readouterr().err
