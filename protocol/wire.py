@@ -12,9 +12,8 @@ type and shape without decoding a pixel (cheap: a server decides on admission wi
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from dataclasses import fields as dataclass_fields
-from enum import Enum
 from typing import Any
 
 import msgpack
@@ -24,6 +23,8 @@ from . import msgpack_views
 from .arrays import pack_array as pack_array  # the wire's array maps, re-exported
 from .arrays import unpack_array as unpack_array
 from .diagnostics import Diagnostics
+from .errors import ErrorCode as ErrorCode  # the wire's errors and values, re-exported: one import for codec users
+from .errors import ProtocolError as ProtocolError
 from .fields import MAX_ID_LENGTH as MAX_ID_LENGTH  # the wire's limits, re-exported
 from .fields import (
     MAX_IMAGE_SIDE,
@@ -37,10 +38,16 @@ from .fields import (
 )
 from .frames import RGBD, Intrinsics
 from .images import COLOR_ENCODINGS, DEPTH_ENCODINGS, ImageDecodeError, check_header, decode_image, encode_image
+from .messages import PROTOCOL_VERSION as PROTOCOL_VERSION
+from .messages import ActionChunk as ActionChunk
+from .messages import ErrorReply as ErrorReply
+from .messages import InferReply as InferReply
+from .messages import InferRequest as InferRequest
+from .messages import ModelMetadata as ModelMetadata
+from .messages import ServerTimings as ServerTimings
 from .request_body import RequestBody, pack_message
 from .scene import WANTS, Scene
 
-PROTOCOL_VERSION = 1
 CONTENT_TYPE = "application/msgpack"
 # HTTP headers that repeat an infer request's fields ahead of its body (transport.RequestHints):
 # with the deadline known from the headers, an overloaded server refuses before reading the body.
@@ -54,142 +61,6 @@ MAX_NOISE = 100.0  # |initial noise|: N(0, 1) draws never come near; 3e38 would 
 # the body is parsed.
 MAX_TOKEN_LENGTH = 4096
 MAX_WANTS = 8  # entries of a request's `want` list
-
-
-class ErrorCode(str, Enum):
-    BAD_REQUEST = "bad_request"
-    UNAUTHORIZED = "unauthorized"
-    PAYLOAD_TOO_LARGE = "payload_too_large"
-    EMPTY_WORKSPACE = "empty_workspace"
-    OVERLOADED = "overloaded"
-    DEADLINE_EXCEEDED = "deadline_exceeded"
-    UNSUPPORTED_VERSION = "unsupported_version"
-    INTERNAL = "internal"
-
-    @property
-    def http_status(self) -> int:
-        return _HTTP_STATUS[self]
-
-    @property
-    def retryable(self) -> bool:
-        """Whether sending the same request again later can succeed."""
-        return self in (ErrorCode.OVERLOADED, ErrorCode.DEADLINE_EXCEEDED, ErrorCode.INTERNAL)
-
-
-_HTTP_STATUS = {
-    ErrorCode.BAD_REQUEST: 400,
-    ErrorCode.UNAUTHORIZED: 401,
-    ErrorCode.PAYLOAD_TOO_LARGE: 413,
-    ErrorCode.EMPTY_WORKSPACE: 422,
-    ErrorCode.OVERLOADED: 503,
-    ErrorCode.DEADLINE_EXCEEDED: 504,
-    ErrorCode.UNSUPPORTED_VERSION: 400,
-    ErrorCode.INTERNAL: 500,
-}
-
-
-class ProtocolError(Exception):
-    """A request or reply that cannot be used, with the code the peer should see.
-
-    retry_after_ms: for retryable refusals, when trying again is worth it (a hint, not a promise).
-    diagnostics: what the server measured in the frame, for errors about it (empty_workspace).
-    """
-
-    def __init__(
-        self,
-        code: ErrorCode,
-        message: str,
-        request_id: str | None = None,
-        retry_after_ms: int | None = None,
-        diagnostics: Diagnostics | None = None,
-    ):
-        super().__init__(message)
-        self.code, self.message, self.request_id = code, message, request_id
-        self.retry_after_ms = retry_after_ms
-        self.diagnostics = diagnostics
-
-
-@dataclass(frozen=True)
-class InferRequest:
-    """One frame from one robot. `deadline_ms` is a budget from the server's receipt (no
-    cross-machine clock comparison); a request still queued past it is answered, not computed."""
-
-    request_id: str
-    robot_id: str
-    frame: RGBD
-    seed: int | None = None
-    noise: np.ndarray | None = None  # float32 [T, A]
-    deadline_ms: float | None = None
-    want: tuple[str, ...] = ()  # extras the reply should carry, from `scene.WANTS` (e.g. "scene")
-
-
-@dataclass(frozen=True)
-class ServerTimings:
-    """Milliseconds per server stage, kept apart from the actions."""
-
-    queue_wait: float = 0.0
-    decode: float = 0.0
-    preprocess: float = 0.0
-    encoder: float = 0.0
-    transformer: float = 0.0
-    diffusion: float = 0.0
-    encode: float = 0.0
-    batch_size: int = 1
-
-    @property
-    def compute_ms(self) -> float:
-        """How long the server worked on the request: every stage but the queue wait."""
-        return self.decode + self.preprocess + self.encoder + self.transformer + self.diffusion + self.encode
-
-
-@dataclass(frozen=True)
-class ActionChunk:
-    """The policy's answer: actions [T, 10] float32 in the camera frame, layout named."""
-
-    request_id: str
-    model_id: str
-    actions: np.ndarray
-    layout: tuple[str, ...]
-    frame: str = "camera"
-    num_tokens: int = 0
-
-
-@dataclass(frozen=True)
-class InferReply:
-    chunk: ActionChunk
-    timings: ServerTimings = field(default_factory=ServerTimings)
-    server_receive_time: float = 0.0  # server wall clock (unix seconds), for logs only
-    server_send_time: float = 0.0
-    diagnostics: Diagnostics | None = None  # telemetry about the input frame, beside timings
-    scene: Scene | None = None  # only when the request asked for it (want: ["scene"])
-
-
-@dataclass(frozen=True)
-class ErrorReply:
-    code: ErrorCode
-    message: str
-    request_id: str | None = None
-    retry_after_ms: int | None = None  # overloaded / deadline_exceeded: when a retry may be admitted
-    diagnostics: Diagnostics | None = None
-
-
-@dataclass(frozen=True)
-class ModelMetadata:
-    """What a client needs to know about the served model."""
-
-    model_id: str
-    model_name: str
-    untrained: bool
-    horizon: int
-    action_dim: int
-    action_layout: tuple[str, ...]
-    action_frame: str
-    config: dict[str, Any]
-    processing: dict[str, Any]
-    diffusion: dict[str, Any]
-    inputs: dict[str, Any]
-    protocol_version: int = PROTOCOL_VERSION
-    training: dict[str, Any] = field(default_factory=dict)  # what the model was trained on (rise-config.json)
 
 
 # ---------------------------------------------------------------- requests

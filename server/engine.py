@@ -18,23 +18,20 @@ import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass
-from enum import Enum
 from typing import NoReturn
 
 import numpy as np
 
 from ..export.view_scene import encoder_scene
 from ..model.diagnostics import FEW_TOKENS, add_model_counts, measure_input
-from ..model.inference import Chunk, Pipeline, noise_from_seed
+from ..model.inference import Pipeline, noise_from_seed
 from ..model.policy import EmptyCloudError
-from ..model.preprocess import Cloud
 from ..protocol.diagnostics import Diagnostics
-from ..protocol.frames import RGBD
-from ..protocol.scene import SCENE, Scene
-from ..protocol.wire import ErrorCode, InferRequest, ProtocolError, RequestEnvelope, ServerTimings
+from ..protocol.scene import SCENE
+from ..protocol.wire import ErrorCode, ProtocolError, RequestEnvelope, ServerTimings
 from .config import EngineConfig
 from .frame_checks import check_projection
+from .jobs import Arrival, EngineResult, Job, State, batched_cloud, expired_message, internal_message, lateness
 from .metrics import ServerMetrics
 from .planner import STARTING_RETRY_MS, Planned, finish_time, ready_times, retry_after_ms, take_batch
 from .priority import lower_this_thread
@@ -46,76 +43,6 @@ log = logging.getLogger(__name__)
 # request adds its own error, and a machine that slows down slows all of them at once.
 WAIT_HEADROOM = 0.1
 _MIN_WAIT_S = 0.0005  # a request due to be ready "now" is late: poll for it gently
-
-
-class State(str, Enum):
-    STARTING = "starting"
-    READY = "ready"
-    DRAINING = "draining"
-
-
-@dataclass(frozen=True)
-class EngineResult:
-    chunk: Chunk
-    timings: ServerTimings
-    diagnostics: Diagnostics | None = None
-    frame: RGBD | None = None  # the decoded frame, for the /debug page's views
-    scene: Scene | None = None  # what the encoder got, only for a request that asked (want: ["scene"])
-
-
-@dataclass(frozen=True)
-class _Arrival:
-    """What admission looks at: a request's receipt and due time."""
-
-    request_id: str | None
-    received: float  # clock() at receipt
-    due: float
-    has_deadline: bool  # its own deadline_ms, rather than the server's --max-wait-ms
-
-    @property
-    def budget(self) -> float:
-        return self.due - self.received
-
-
-@dataclass
-class _Job:
-    envelope: RequestEnvelope
-    received: float  # clock() at receipt
-    due: float  # the reply is promised by this time (deadline_ms or max_wait_ms after receipt)
-    future: Future
-    request: InferRequest | None = None  # once decoded
-    cloud: Cloud | None = None  # once preprocessed
-    admitted: float = 0.0  # clock() once parsed and admitted
-    predicted: float = 0.0  # clock() when admission expected to answer it
-    started: float | None = None  # preparation began
-    ready_at: float | None = None  # preparation ended
-    decode_ms: float = 0.0
-    preprocess_ms: float = 0.0
-    diagnostics: Diagnostics | None = None  # the input's numbers, measured with preprocessing
-    scene: Scene | None = None  # what the encoder gets, for a request that asked (want: ["scene"])
-
-    @property
-    def request_id(self) -> str:
-        return self.envelope.request_id
-
-    @property
-    def deadline(self) -> float | None:
-        """The client's own deadline: past it, the request is answered without being computed."""
-        ms = self.envelope.deadline_ms
-        return None if ms is None else self.received + ms / 1e3
-
-    def expired(self, now: float) -> bool:
-        return self.deadline is not None and now > self.deadline
-
-    def fail(
-        self,
-        code: ErrorCode,
-        message: str,
-        retry_after_ms: int | None = None,
-        diagnostics: Diagnostics | None = None,
-    ) -> None:
-        if not self.future.done():
-            self.future.set_exception(ProtocolError(code, message, self.request_id, retry_after_ms, diagnostics))
 
 
 class Engine:
@@ -133,7 +60,7 @@ class Engine:
         self.few_tokens = few_tokens  # fewer tokens than this warn (the model's, few_tokens_below)
         self.times = ServiceTimes()
         self._cond = threading.Condition(threading.Lock())
-        self._waiting: list[_Job] = []  # admitted, not yet in a batch, in arrival order
+        self._waiting: list[Job] = []  # admitted, not yet in a batch, in arrival order
         self._pending = 0  # admitted, not yet answered
         self._state = State.STARTING
         self._stopping = False
@@ -226,7 +153,7 @@ class Engine:
         """
         self._check(envelope)
         arrival = self._arrival(envelope.request_id, received, envelope.deadline_ms)
-        job = _Job(envelope=envelope, received=received, due=arrival.due, future=Future())
+        job = Job(envelope=envelope, received=received, due=arrival.due, future=Future())
         with self._cond:
             job.predicted = self._admit(arrival)
             job.admitted = self.clock()
@@ -254,10 +181,10 @@ class Engine:
                 return refused
         return None
 
-    def _arrival(self, request_id: str | None, received: float, deadline_ms: float | None) -> _Arrival:
+    def _arrival(self, request_id: str | None, received: float, deadline_ms: float | None) -> Arrival:
         """Its own deadline_ms is a request's budget, the server's --max-wait-ms when it has none."""
         budget_ms = deadline_ms if deadline_ms is not None else self.config.max_wait_ms
-        return _Arrival(request_id, received, received + budget_ms / 1e3, deadline_ms is not None)
+        return Arrival(request_id, received, received + budget_ms / 1e3, deadline_ms is not None)
 
     def _check(self, envelope: RequestEnvelope) -> None:
         config = self.pipeline.config
@@ -271,7 +198,7 @@ class Engine:
             )
         check_projection(envelope.width, envelope.height, envelope.intrinsics, self.pipeline.processing)
 
-    def _admit(self, arrival: _Arrival) -> float:
+    def _admit(self, arrival: Arrival) -> float:
         """When `arrival` would be answered; ProtocolError(overloaded) unless by its due time. Holds the lock."""
         self._arrivals += 1
         predicted, idle = self._judge(arrival)
@@ -279,7 +206,7 @@ class Engine:
             self.metrics.idle_admissions.inc()
         return predicted
 
-    def _judge(self, arrival: _Arrival) -> tuple[float, bool]:
+    def _judge(self, arrival: Arrival) -> tuple[float, bool]:
         """(when `arrival` would be answered, whether only because the engine is idle), or
         ProtocolError(overloaded), counted as a refusal. Holds the lock."""
         if self._state is not State.READY:
@@ -309,17 +236,17 @@ class Engine:
             retry_after_ms(wait - budget / (1 + WAIT_HEADROOM)),  # when the queue will have drained enough
         )
 
-    def _idle_admits(self, arrival: _Arrival) -> bool:
+    def _idle_admits(self, arrival: Arrival) -> bool:
         """An idle server admits what it could still answer in time on a good run: refusing would only
         leave it idle, and estimates learnt in a slow spell (or from the warm-up) would then never be
         re-measured, so that the server refused everything for good. Holds the lock."""
         return self._pending == 0 and self.times.fastest_answer() <= arrival.budget
 
-    def _refuse(self, arrival: _Arrival, reason: str, message: str, retry_after_ms: int) -> NoReturn:
+    def _refuse(self, arrival: Arrival, reason: str, message: str, retry_after_ms: int) -> NoReturn:
         self.metrics.refusals.labels(reason).inc()
         raise ProtocolError(ErrorCode.OVERLOADED, message, arrival.request_id, retry_after_ms)
 
-    def _predict(self, arrival: _Arrival) -> float:
+    def _predict(self, arrival: Arrival) -> float:
         """When `arrival` would be answered, were it admitted now. Holds the lock."""
         now = self.clock()
         preparing = [j for j in self._waiting if j.ready_at is None]
@@ -342,13 +269,13 @@ class Engine:
             self._cond.notify_all()
 
     # ------------------------------------------------------------ preparation (decode + preprocess)
-    def _prepare(self, job: _Job) -> None:
+    def _prepare(self, job: Job) -> None:
         start = self.clock()
         with self._cond:
             job.started = start
         try:
             if job.expired(start):
-                raise ProtocolError(ErrorCode.DEADLINE_EXCEEDED, _expired_message(job), job.request_id)
+                raise ProtocolError(ErrorCode.DEADLINE_EXCEEDED, expired_message(job), job.request_id)
             job.request = job.envelope.decode()
             decoded = self.clock()
             job.decode_ms = (job.admitted - job.received + decoded - start) * 1e3  # parsing counts too
@@ -366,14 +293,14 @@ class Engine:
             return
         except Exception:
             log.exception("request_id=%s preprocessing failed", job.request_id)
-            self._drop(job, ErrorCode.INTERNAL, _internal_message("preprocessing", job))
+            self._drop(job, ErrorCode.INTERNAL, internal_message("preprocessing", job))
             return
         self.times.observe_prepare(self.clock() - start)
         with self._cond:
             job.ready_at = self.clock()
             self._cond.notify_all()
 
-    def _drop(self, job: _Job, code: ErrorCode, message: str, diagnostics: Diagnostics | None = None) -> None:
+    def _drop(self, job: Job, code: ErrorCode, message: str, diagnostics: Diagnostics | None = None) -> None:
         with self._cond:
             if job in self._waiting:
                 self._waiting.remove(job)
@@ -385,7 +312,7 @@ class Engine:
         while True:
             batch, expired = self._next_batch()
             for job in expired:  # answered outside the lock: replies go out from future callbacks
-                job.fail(ErrorCode.DEADLINE_EXCEEDED, _expired_message(job))
+                job.fail(ErrorCode.DEADLINE_EXCEEDED, expired_message(job))
             if batch is None:
                 return
             if batch:
@@ -393,7 +320,7 @@ class Engine:
                 with self._cond:
                     self._running = 0
 
-    def _next_batch(self) -> tuple[list[_Job] | None, list[_Job]]:
+    def _next_batch(self) -> tuple[list[Job] | None, list[Job]]:
         """The next batch to run (None: stop), and the requests found past their deadline."""
         window_end: float | None = None
         with self._cond:
@@ -422,7 +349,7 @@ class Engine:
                 self._running = len(chosen)
                 return chosen, []
 
-    def _joining_soon(self, chosen: list[_Job], now: float, window_end: float, batch_s: list[float]) -> float | None:
+    def _joining_soon(self, chosen: list[Job], now: float, window_end: float, batch_s: list[float]) -> float | None:
         """When a request still being prepared should be ready to join `chosen`, if that is within
         the batch window and it would fit; None: run now. Holds the lock."""
         if len(chosen) >= self.config.max_batch or now >= window_end:
@@ -436,7 +363,7 @@ class Engine:
                     return min(expected, window_end)
         return None
 
-    def _infer(self, batch: list[_Job]) -> None:
+    def _infer(self, batch: list[Job]) -> None:
         config = self.pipeline.config
         start = self.clock()
         noise = np.stack([self._noise(job, config.num_action, config.action_dim) for job in batch])
@@ -451,11 +378,11 @@ class Engine:
         if exclusive:
             self.metrics.exclusive_batches.inc()
         try:
-            out = self.pipeline.run([_cloud(job) for job in batch], noise, exclusive=exclusive)
+            out = self.pipeline.run([batched_cloud(job) for job in batch], noise, exclusive=exclusive)
         except Exception:
             log.exception("batch of %d failed: %s", len(batch), [job.request_id for job in batch])
             for job in batch:
-                job.fail(ErrorCode.INTERNAL, _internal_message("inference", job))
+                job.fail(ErrorCode.INTERNAL, internal_message("inference", job))
             return
         with self._cond:  # before the replies go out: a robot's next request comes after its answer
             self._last_run_undisturbed = self._arrivals == arrivals
@@ -468,7 +395,7 @@ class Engine:
         for job, chunk in zip(batch, out.chunks, strict=True):
             if end > job.due:
                 self.metrics.late_answers.inc()
-                log.debug("request_id=%s %s", job.request_id, _lateness(job, start, end, len(batch)))
+                log.debug("request_id=%s %s", job.request_id, lateness(job, start, end, len(batch)))
             if not np.isfinite(chunk.actions).all():
                 job.fail(ErrorCode.INTERNAL, "the model produced non-finite actions; check the initial noise")
                 continue
@@ -487,7 +414,7 @@ class Engine:
                 encode=max(0.0, (self.clock() - start) * 1e3 - model_ms),
                 batch_size=len(batch),
             )
-            voxels = len(_cloud(job))
+            voxels = len(batched_cloud(job))
             measured = job.diagnostics and add_model_counts(job.diagnostics, voxels, chunk.num_tokens, self.few_tokens)
             frame = job.request.frame if job.request is not None else None
             job.future.set_result(
@@ -495,37 +422,10 @@ class Engine:
             )
 
     @staticmethod
-    def _noise(job: _Job, horizon: int, action_dim: int) -> np.ndarray:
+    def _noise(job: Job, horizon: int, action_dim: int) -> np.ndarray:
         request = job.envelope
         if request.noise is not None:
             return request.noise
         if request.seed is not None:
             return noise_from_seed(request.seed, horizon, action_dim)
         return np.random.default_rng().standard_normal((horizon, action_dim)).astype(np.float32)
-
-
-def _cloud(job: _Job) -> Cloud:
-    if job.cloud is None:
-        raise RuntimeError(f"request {job.request_id} was batched before it was preprocessed")
-    return job.cloud
-
-
-def _lateness(job: _Job, start: float, end: float, size: int) -> str:
-    """Where a late answer's time went, against what admission predicted (ms after receipt)."""
-    began = job.started if job.started is not None else start
-    ready = job.ready_at if job.ready_at is not None else start
-    return (
-        f"answered {(end - job.due) * 1e3:.0f} ms late: predicted {(job.predicted - job.received) * 1e3:.0f} ms, "
-        f"took {(end - job.received) * 1e3:.0f} ms (to preparation {(began - job.received) * 1e3:.0f}, "
-        f"preparation {(ready - began) * 1e3:.0f}, to batch {(start - ready) * 1e3:.0f}, "
-        f"batch of {size} {(end - start) * 1e3:.0f})"
-    )
-
-
-def _expired_message(job: _Job) -> str:
-    return f"deadline of {job.envelope.deadline_ms:g} ms passed while queued; the frame was not computed"
-
-
-def _internal_message(stage: str, job: _Job) -> str:
-    # The exception stays in the server log: its text (library messages, paths) is not for clients.
-    return f"{stage} failed on the server; its log has the details under request_id={job.request_id}"

@@ -38,7 +38,8 @@ from .planner import STARTING_RETRY_MS
 from .robot_log import RobotLog
 
 if TYPE_CHECKING:  # the engine (and torch) load with the model, after the transports are up
-    from .engine import Engine, EngineResult
+    from .engine import Engine
+    from .jobs import EngineResult
 
 log = logging.getLogger("rise_serve.server")
 
