@@ -15,7 +15,8 @@
 #
 # It runs the check with fast preprocessing (the latency target's mode), then with exact
 # preprocessing, each under its own time limit, and leaves machine.txt, gpu_check_fast.md and
-# gpu_check_exact.md in $OUT. Rehearse it here on the CPU, with an interpreter that lacks what the
+# gpu_check_exact.md in $OUT. If the fast check fails other than by its time limit, the second
+# run is the fast check again with --no-cuda-graphs (gpu_check_fast-no-graphs.md) instead. Rehearse it here on the CPU, with an interpreter that lacks what the
 # GPU machine lacks:  DEVICE=cpu PYTHON=/path/to/python bash bench/gpu_box.sh --runs 2 --frames 3
 # Extra arguments go to both gpu_check runs.
 set -uo pipefail
@@ -63,20 +64,28 @@ build "model/sparse/_sparse_kernel$suffix" model/sparse/sparse_kernel.c -O3 -ffp
 cat "$out/machine.txt"
 
 status=0
-check() {  # check <limit_s> <preprocess> <extra args...>
-  local limit=$1 mode=$2
-  shift 2
-  echo "== gpu_check --preprocess $mode (limit ${limit}s)"
+check() {  # check <limit_s> <report name> <preprocess> <extra args...>; returns gpu_check's status
+  local limit=$1 name=$2 mode=$3
+  shift 3
+  echo "== gpu_check --preprocess $mode $* (limit ${limit}s)"
   timeout "$limit" "$python" bench/gpu_check.py --device "$device" --preprocess "$mode" --work "$work" "$@" \
-    >"$out/gpu_check_$mode.md" 2>"$out/gpu_check_$mode.log"
+    >"$out/gpu_check_$name.md" 2>"$out/gpu_check_$name.log"
   local rc=$?
-  cat "$out/gpu_check_$mode.md"
+  cat "$out/gpu_check_$name.md"
   if [ "$rc" -ne 0 ]; then
     echo "gpu_check --preprocess $mode: exit $rc$([ "$rc" -eq 124 ] && echo ' (time limit)'); its log ends:"
-    tail -25 "$out/gpu_check_$mode.log"
+    tail -25 "$out/gpu_check_$name.log"
     status=1
   fi
+  return "$rc"
 }
-check "$fast_limit_s" fast "$@"
-check "$exact_limit_s" exact "$@"
+check "$fast_limit_s" fast fast "$@"
+rc=$?
+if [ "$rc" -ne 0 ] && [ "$rc" -ne 124 ]; then
+  # Broken rather than slow (a CUDA graph that fails to capture, say): the same check with the
+  # kernels launched one by one still gives this session its numbers, in place of the exact one.
+  check "$exact_limit_s" fast-no-graphs fast --no-cuda-graphs "$@"
+else
+  check "$exact_limit_s" exact exact "$@"
+fi
 exit "$status"

@@ -10,7 +10,9 @@ throughput over batch 1; (4) the server-side receipt-to-reply p50 at batch 1, me
 the real request path (msgpack request -> InferenceService -> Engine -> pipeline -> reply) in
 this process; (5) one batch-1 request under torch's profiler: ops dispatched, kernels launched
 outside CUDA graphs, graph replays, waits, and the busiest ops. Targets on one H100: p50 <= 15
-ms at batch 1 with fast preprocessing, batch 8 >= 4x batch-1 throughput.
+ms at batch 1 with fast preprocessing, batch 8 >= 4x batch-1 throughput. A part that fails is
+reported with its traceback and the next part still runs (exit status 1 at the end);
+--no-cuda-graphs runs the same check with the kernels launched one by one.
 
 Needs only this repository, torch (CUDA build for --device cuda), numpy, onnxruntime (the CPU
 build is enough: the PyTorch backend then serves CUDA), msgpack and the server's small pure-Python
@@ -22,8 +24,11 @@ golden weights and frames come from $RISE_SHARED_DIR (data/official-golden, data
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 import time
+import traceback
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -49,7 +54,24 @@ END_TO_END_BOUND = {"exact": PARITY_TOLERANCE, "open3d": PARITY_TOLERANCE, "fast
 
 
 def runtime_options(args: argparse.Namespace) -> RuntimeOptions:
-    return RuntimeOptions(device=args.device, backend=args.backend, threads=args.threads, preprocess=args.preprocess)
+    return RuntimeOptions(
+        device=args.device,
+        backend=args.backend,
+        threads=args.threads,
+        preprocess=args.preprocess,
+        cuda_graphs=args.cuda_graphs,
+    )
+
+
+def section(name: str, run: Callable[[], None]) -> bool:
+    """Run one part of the check; a failure goes into the report and the next part still runs."""
+    try:
+        run()
+    except Exception:  # reported in full, and main() exits non-zero: a failed part is not hidden
+        print(f"\n## {name}: FAILED\n\n```\n{traceback.format_exc()}```")
+        sys.stdout.flush()
+        return False
+    return True
 
 
 def header(args: argparse.Namespace, pipeline: Pipeline) -> None:
@@ -58,6 +80,7 @@ def header(args: argparse.Namespace, pipeline: Pipeline) -> None:
     print(f"- torch {torch.__version__}, CUDA {torch.version.cuda}, pipeline {type(pipeline).__name__}")
     print(f"- CPU: {cpu_flags()}")
     print(f"- preprocessing: {args.preprocess}")
+    print(f"- CUDA graphs: {'on' if args.cuda_graphs else 'off (--no-cuda-graphs)'}")
 
 
 def parity(
@@ -193,6 +216,12 @@ def main() -> None:
     p.add_argument("--max-delay-ms", type=float, default=5.0, help="the engine's batch window (server default 5)")
     p.add_argument("--threads", type=int, default=0, help="CPU threads (0 = all cores)")
     p.add_argument(
+        "--no-cuda-graphs",
+        dest="cuda_graphs",
+        action="store_false",
+        help="launch the transformer's and the sampler's kernels one by one (rise-serve --no-cuda-graphs)",
+    )
+    p.add_argument(
         "--work",
         type=Path,
         default=Path(tempfile.gettempdir()) / "rise-gpu-check",
@@ -209,12 +238,18 @@ def main() -> None:
     recorded = RecordedFrames(default_frames())
     header(args, pipeline)
     indices = recorded.indices[:: max(1, len(recorded) // args.frames)][: args.frames]
-    parity(pipeline, eager, recorded, indices, golden, args.preprocess)
     eight = [recorded.frame(i) for i in recorded.indices[:8]]
-    latency(pipeline, eight, args.runs)
-    launches(pipeline, eight[0], args.device)
-    server_latency(bundle, pipeline, eight[0], args.requests, args.max_delay_ms)
+    # the targets' numbers before the profiler's diagnosis, in case something runs out of time
+    parts = {
+        "Parity": lambda: parity(pipeline, eager, recorded, indices, golden, args.preprocess),
+        "Stage latency": lambda: latency(pipeline, eight, args.runs),
+        "Server-side latency": lambda: server_latency(bundle, pipeline, eight[0], args.requests, args.max_delay_ms),
+        "Profiler": lambda: launches(pipeline, eight[0], args.device),
+    }
+    failed = [name for name, run in parts.items() if not section(name, run)]
     print(f"\n(whole check: {time.perf_counter() - start:.0f} s)")
+    if failed:
+        raise SystemExit(f"failed: {', '.join(failed)} (tracebacks in the report)")
 
 
 if __name__ == "__main__":

@@ -63,6 +63,12 @@ class RuntimeOptions:
         "(its batch-8 gain over batch 1 went from ~1.07x to ~1.68x); resident memory stays at its peak",
         True,
     )
+    cuda_graphs: bool = option(
+        "replay the transformer and the 20-step sampler from CUDA graphs (torch backend on cuda), captured "
+        "once per batch size: thousands of kernel launches become one each. Off launches them one by one "
+        "(slower at small batches): for a driver or torch build whose graph capture fails",
+        True,
+    )
 
     def __post_init__(self) -> None:
         if self.device not in DEVICES:

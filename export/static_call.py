@@ -27,14 +27,16 @@ class StaticCall:
         examples: Sequence[torch.Tensor],
         device: torch.device,
         pool: tuple[int, int] | None = None,
+        capture: bool = True,
     ):
+        """capture: on CUDA, record a graph to replay (False: call `fn` on the static buffers)."""
         self.fn = fn
         self.inputs = [torch.zeros_like(e, device=device) for e in examples]
         for buffer, example in zip(self.inputs, examples, strict=True):
             buffer.copy_(example)
         self.graph: torch.cuda.CUDAGraph | None = None
         self.output: torch.Tensor | None = None
-        if device.type == "cuda":
+        if device.type == "cuda" and capture:
             self._capture(pool)
 
     def _capture(self, pool: tuple[int, int] | None) -> None:

@@ -4,8 +4,8 @@ This is the CUDA path for machines without onnxruntime-gpu. It runs the model's 
 (`graphs.TransformerGraph`, and `graphs.SamplerGraph` with each block's FiLM from a table, as
 the ONNX sampler has it) with the weights the bundle stores for it (torch.pt). On CUDA the
 transformer and the 20-step sampler are each replayed from a CUDA graph captured once per
-batch size, with the tokens padded to the model's maximum so the graph's shapes stay fixed;
-on the CPU the same code runs eagerly on the used tokens only.
+batch size (unless --no-cuda-graphs), with the tokens padded to the model's maximum so the
+graph's shapes stay fixed; on the CPU the same code runs eagerly on the used tokens only.
 """
 
 from __future__ import annotations
@@ -66,8 +66,8 @@ class TorchPipeline:
         self.encoder = policy.sparse_encoder.to(self.device)
         self.transformer = TransformerGraph(policy).eval().to(self.device)
         self.sampler = SamplerGraph(policy, film_table=True).eval().to(self.device)
-        # On CUDA, graphs fix the token count at the maximum; on the CPU only the used slots run.
-        self.pad_tokens = self.device.type == "cuda"
+        # CUDA graphs fix the token count at the maximum; without them only the used slots run.
+        self.pad_tokens = self.device.type == "cuda" and self.options.cuda_graphs
         self._calls: dict[tuple[str, tuple[int, ...]], StaticCall] = {}
 
     @property
@@ -82,7 +82,7 @@ class TorchPipeline:
         key = (name, tuple(d for x in inputs for d in x.shape))
         call = self._calls.get(key)
         if call is None:
-            call = self._calls[key] = StaticCall(fn, inputs, self.device)
+            call = self._calls[key] = StaticCall(fn, inputs, self.device, capture=self.options.cuda_graphs)
         return call(*inputs)
 
     def _sync(self) -> None:

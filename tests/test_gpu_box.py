@@ -14,6 +14,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 REPO = Path(__file__).resolve().parents[1]
 
 # Runs first in every Python the script starts (sitecustomize, found through PYTHONPATH).
@@ -31,17 +33,54 @@ def parity_rows(report: str) -> dict[str, tuple[float, str]]:
     return {name: (float(diff), bound) for name, diff, bound in rows}
 
 
-def test_the_gpu_machine_command_runs_both_checks_without_an_install(tmp_path, shared):
+# A CUDA graph that fails to capture, as a driver or torch build might: on the CPU nothing is
+# captured, so the capture step itself is made to fail (loaded after the module, through a finder).
+CAPTURE_FAILS = """
+import importlib.abc, importlib.util, sys
+
+class _AfterLoad(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path, target=None):
+        if name != "rise_serve.export.static_call":
+            return None
+        sys.meta_path.remove(self)
+        spec = importlib.util.find_spec(name)
+        run = spec.loader.exec_module
+
+        def exec_module(module):
+            run(module)
+            real = module.StaticCall.__init__
+
+            def init(self, fn, examples, device, pool=None, capture=True):
+                if capture:
+                    raise RuntimeError("operation not permitted when stream is capturing (rehearsed)")
+                real(self, fn, examples, device, pool, capture)
+
+            module.StaticCall.__init__ = init
+
+        spec.loader.exec_module = exec_module
+        return spec
+
+sys.meta_path.insert(0, _AfterLoad())
+"""
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory):
+    """The golden checkpoint and its bundle, exported by the first run and reused by the next."""
+    return tmp_path_factory.mktemp("gpu-box-work")
+
+
+def gpu_box(tmp_path, shared, work, site_code: str) -> tuple[subprocess.CompletedProcess, Path]:
     site = tmp_path / "site"
     site.mkdir()
-    (site / "sitecustomize.py").write_text(AS_ON_THE_GPU_MACHINE)
+    (site / "sitecustomize.py").write_text(site_code)
     out = tmp_path / "out"
     env = {
         **os.environ,
         "DEVICE": "cpu",
         "PYTHON": sys.executable,
         "OUT": str(out),
-        "WORK": str(tmp_path / "work"),
+        "WORK": str(work),
         "PYTHONPATH": str(site),
         "RISE_SHARED_DIR": str(shared),
     }
@@ -49,6 +88,11 @@ def test_the_gpu_machine_command_runs_both_checks_without_an_install(tmp_path, s
     run = subprocess.run(
         ["bash", "bench/gpu_box.sh", *args], cwd=REPO, env=env, capture_output=True, text=True, timeout=500
     )
+    return run, out
+
+
+def test_the_gpu_machine_command_runs_both_checks_without_an_install(tmp_path, shared, work):
+    run, out = gpu_box(tmp_path, shared, work, AS_ON_THE_GPU_MACHINE)
     assert run.returncode == 0, run.stdout[-4000:] + run.stderr[-2000:]
     machine = (out / "machine.txt").read_text()
     assert re.search(r"rise_serve\.model from \S+/src/rise_serve/model$", machine, re.MULTILINE), machine
@@ -61,3 +105,19 @@ def test_the_gpu_machine_command_runs_both_checks_without_an_install(tmp_path, s
         assert diff <= end_to_end_bound and float(bound) == end_to_end_bound, report
         assert re.search(r"Batch 8 throughput over batch 1: [0-9.]+x", report), report
         assert re.search(r"^- p50 [0-9.]+ ms", report, re.MULTILINE), report
+
+
+def test_a_failed_capture_is_reported_and_the_check_reruns_without_cuda_graphs(tmp_path, shared, work):
+    run, out = gpu_box(tmp_path, shared, work, AS_ON_THE_GPU_MACHINE + CAPTURE_FAILS)
+    assert run.returncode == 1, "a failed check is not a passed one"
+    failed = (out / "gpu_check_fast.md").read_text()
+    # every part was tried and reported with the error, none silently skipped
+    for part in ("Parity", "Stage latency", "Server-side latency", "Profiler"):
+        assert f"## {part}: FAILED" in failed, failed
+    assert "operation not permitted when stream is capturing (rehearsed)" in failed
+    assert not (out / "gpu_check_exact.md").exists()
+    rerun = (out / "gpu_check_fast-no-graphs.md").read_text()
+    assert "- CUDA graphs: off (--no-cuda-graphs)" in rerun and "FAILED" not in rerun, rerun
+    rows = parity_rows(rerun)
+    assert rows["same clouds (the eager model's preprocessing)"][0] <= 1e-4, rerun
+    assert re.search(r"^- p50 [0-9.]+ ms", rerun, re.MULTILINE), rerun

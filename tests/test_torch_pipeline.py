@@ -7,6 +7,7 @@ import json
 import shutil
 import subprocess
 import sys
+from typing import ClassVar
 
 import numpy as np
 import pytest
@@ -121,3 +122,31 @@ def test_cli_device_cuda_without_cuda_fails_fast_in_one_line(cli, tmp_path, fram
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and "error: device 'cuda' needs a CUDA build of PyTorch" in lines[0], result.stderr
     assert "Traceback" not in result.stderr
+
+
+class RecordingStaticCall(StaticCall):
+    """The real StaticCall, remembering whether the pipeline asked it to capture a CUDA graph."""
+
+    asked: ClassVar[list[bool]] = []
+
+    def __init__(self, fn, examples, device, pool=None, capture=True):
+        RecordingStaticCall.asked.append(capture)
+        super().__init__(fn, examples, device, pool, capture)
+
+
+@pytest.mark.parametrize("flags, capture", [((), True), (("--no-cuda-graphs",), False)])
+def test_no_cuda_graphs_reaches_the_pipelines_static_calls(flags, capture, golden_bundle, golden, monkeypatch):
+    # on the CPU nothing is captured either way; what can be checked here is that the flag gets
+    # from the command line to each static call, and that the actions do not depend on it
+    from rise_serve.export import torch_pipeline as module
+    from rise_serve.server.cli import build_parser, config_from_args
+
+    monkeypatch.setattr(module, "StaticCall", RecordingStaticCall)
+    RecordingStaticCall.asked = []
+    options = config_from_args(build_parser().parse_args(["--backend", "torch", *flags])).runtime
+    assert options.cuda_graphs is capture
+    pipeline = TorchPipeline(golden_bundle, options)
+    cloud = Cloud(feats=golden["cloud"], coords=golden["coords"])
+    chunk = pipeline.run([cloud], golden["noise"]).chunks[0]
+    assert RecordingStaticCall.asked == [capture, capture]  # the transformer's and the sampler's
+    np.testing.assert_allclose(chunk.actions_normalized, golden["actions_normalized"][0], atol=1e-4, rtol=0)
