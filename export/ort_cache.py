@@ -76,17 +76,32 @@ def session(path: Path, options: Any, providers: list[str], cache: Path, content
             return session
         except Exception as exc:  # a damaged cache entry: drop it and optimise again
             log.warning("optimised graph %s unusable (%s); optimising %s again", optimised, exc, path.name)
-            optimised.unlink(missing_ok=True)
+            with contextlib.suppress(OSError):  # a read-only cache keeps it; the graph is optimised anyway
+                optimised.unlink(missing_ok=True)
             options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    cache.mkdir(parents=True, exist_ok=True)
     partial = optimised.with_suffix(f".{os.getpid()}.partial")  # replicas starting together write apart
+    try:  # ONNX Runtime fails with a bare "SystemError : 13" where it cannot write: find out first
+        cache.mkdir(parents=True, exist_ok=True)
+        partial.touch()
+    except OSError as exc:
+        log.warning(
+            "cannot write ONNX Runtime's optimised-graph cache %s (%s): %s is optimised in memory at every start "
+            "(the same graph, a slower start); make the folder writable, or set %s=off to skip the cache",
+            cache,
+            exc,
+            path.name,
+            ENV,
+        )
+        return ort.InferenceSession(str(path), options, providers=providers)
     options.optimized_model_filepath = str(partial)
     # ONNX Runtime warns that the written graph may be specific to this CPU: the key holds the CPU
     options.log_severity_level = max(options.log_severity_level, 3)
     made = ort.InferenceSession(str(path), options, providers=providers)
-    if partial.exists():
+    if partial.stat().st_size:  # written by ONNX Runtime, not only our probe
         partial.replace(optimised)
         prune(cache, path.stem)
+    else:
+        partial.unlink()
     return made
 
 

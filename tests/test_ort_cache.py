@@ -128,3 +128,23 @@ def test_a_new_entry_is_written_without_onnx_runtimes_cpu_warning(graph, tmp_pat
     ort_cache.session(graph, options(), CPU, tmp_path)
     assert list(tmp_path.glob("*.onnx")), "an entry was written"
     assert "hardware specific" not in capfd.readouterr().err
+
+
+def test_a_cache_that_cannot_be_written_still_gives_a_session_and_says_why(graph, tmp_path, caplog):
+    # A non-root user's read-only cache made ONNX Runtime fail with a bare "SystemError : 13"; as
+    # root nothing is read-only, so here the cache's place is taken by a file, which no one can
+    # make a folder of.
+    plain = ort.InferenceSession(str(graph), options(), providers=CPU)
+    inputs = feed(plain)
+    blocked = tmp_path / "not-a-folder"
+    blocked.write_text("x")
+    with caplog.at_level("WARNING", logger="rise_serve.export.ort_cache"):
+        session = ort_cache.session(graph, options(), CPU, blocked / "cache")
+    np.testing.assert_array_equal(session.run(None, inputs)[0], plain.run(None, inputs)[0])
+    assert "cannot write ONNX Runtime's optimised-graph cache" in caplog.text and ort_cache.ENV in caplog.text
+
+
+def test_a_written_entry_is_never_an_empty_probe(graph, tmp_path):
+    ort_cache.session(graph, options(), CPU, tmp_path)
+    (written,) = tmp_path.glob("*.onnx")
+    assert written.stat().st_size > 1000 and not list(tmp_path.glob("*.partial"))
