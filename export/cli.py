@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 
 from ..protocol.arguments import add_options, build_config
-from ..protocol.command_line import EXIT_USAGE, configure_logging
+from ..protocol.command_line import EXIT_USAGE, configure_logging, onnxruntime_telemetry_off
 from .bundle import BundleError
 from .settings import ExportSettings
 
@@ -40,6 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     configure_logging("WARNING" if args.quiet else "INFO")  # progress lines when stderr is not a terminal
+    onnxruntime_telemetry_off()
     start = time.perf_counter()
     try:
         settings = build_config(ExportSettings, args)

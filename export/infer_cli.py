@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from ..protocol.arguments import add_options, build_config
-from ..protocol.command_line import EXIT_USAGE, configure_logging
+from ..protocol.command_line import EXIT_USAGE, configure_logging, onnxruntime_telemetry_off
 from ..protocol.options import OneOf, option, section
 from .bundle import BundleError, is_bundle
 from .runtime_options import RuntimeOptions
@@ -170,6 +170,7 @@ def build_pipeline(config: InferConfig) -> Pipeline:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     configure_logging("INFO")  # a first use of a checkpoint exports it: say so
+    onnxruntime_telemetry_off()
     try:
         config = build_config(InferConfig, args)
         source, noise = read_input(config)

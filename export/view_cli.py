@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from ..protocol.arguments import add_options, build_config
-from ..protocol.command_line import EXIT_USAGE, configure_logging
+from ..protocol.command_line import EXIT_USAGE, configure_logging, onnxruntime_telemetry_off
 from ..protocol.options import OneOf, option
 from .bundle import BundleError
 from .infer_cli import InferConfig, build_pipeline, check_noise_shape, read_input
@@ -171,6 +171,7 @@ def read_calibration(config: ViewConfig) -> Calibration | None:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     configure_logging("INFO")
+    onnxruntime_telemetry_off()
     from ..protocol.calibration import CalibrationError
 
     try:

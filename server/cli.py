@@ -7,7 +7,7 @@ import sys
 
 from ..export.bundle import BundleError
 from ..protocol.arguments import add_options, build_config
-from ..protocol.command_line import EXIT_USAGE, add_log_level, configure_logging
+from ..protocol.command_line import EXIT_USAGE, add_log_level, configure_logging, onnxruntime_telemetry_off
 from ..protocol.defaults import LOCAL_HTTP_ADDRESS, LOCAL_ZENOH_ENDPOINT
 from .config import ServeConfig
 from .listeners import ListenError
@@ -63,6 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     """Every mistake ends the same way: one line on stderr, exit status 2, and as early as it can be known."""
     args = build_parser().parse_args(argv)
     configure_logging(args.log_level)
+    onnxruntime_telemetry_off()
     try:
         config = config_from_args(args)
         config.check_files()
