@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import tempfile
 from dataclasses import asdict
 from pathlib import Path
 
@@ -29,6 +30,25 @@ from .settings import ExportSettings
 
 log = logging.getLogger(__name__)
 CACHE_WARN_BYTES = 5 << 30  # about 15 bundles of the official size
+
+
+class CacheNotWritable(ValueError):
+    """The cache folder a first start must write into cannot be written (a user can fix it)."""
+
+
+def require_writable(folder: Path, what: str) -> None:
+    """CacheNotWritable, saying what to do, unless `folder` can be made and written (a container
+    user without a home folder, a read-only volume: found before the slow part, in one line)."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as exc:
+        raise CacheNotWritable(
+            f"cannot write the cache folder {folder} for {what} ({exc.strerror or exc}): set RISE_SERVE_CACHE to a "
+            "folder this user can write, or export once where you can (rise-export --ckpt CKPT --out DIR) and "
+            "pass the bundle DIR as --ckpt"
+        ) from exc
 
 
 def cache_key(checkpoint_sha256: str, settings: ExportSettings, sidecar_sha256: str | None = None) -> str:
@@ -67,6 +87,7 @@ def resolve_bundle(
             return bundle
         except BundleError as exc:
             log.warning("cached bundle unusable (%s); exporting again", exc)
+    require_writable(target.parent, f"the export of {path.name}")
     log.info(
         "exporting %s to %s: the first start from this checkpoint exports it to ONNX and checks parity "
         "(about a minute on a CPU); later starts load the cached bundle",

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import torch
 
+from ..export.cache import require_writable
 from ..model.checkpoint import save_checkpoint
 from ..model.policy import RISE
 from ..protocol.defaults import DEMO_MODEL_NAME, UNTRAINED_DEMO_NAME
@@ -37,7 +38,7 @@ def demo_checkpoint(folder: Path) -> Path:
     """Write the demo weights once (the same bytes on every machine with this torch version)."""
     path = folder / f"{UNTRAINED_DEMO_NAME}.ckpt"
     if not path.exists():
-        folder.mkdir(parents=True, exist_ok=True)
+        require_writable(folder, "the untrained demo model's weights")
         generator_state = torch.random.get_rng_state()
         try:
             torch.manual_seed(DEMO_SEED)

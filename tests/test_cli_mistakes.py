@@ -115,6 +115,18 @@ def test_cuda_without_a_cuda_torch_is_one_line(tmp_path):
     assert not any(tmp_path.iterdir()), "the device is checked before the demo model is written or exported"
 
 
+@pytest.mark.parametrize("model", ["checkpoint", "untrained-demo"])
+def test_a_cache_that_cannot_be_written_is_one_line_that_says_what_to_do(tmp_path, golden_ckpt, model):
+    # A container user without a home folder, a read-only volume: the first start must write the
+    # export (or the demo weights) there. Root can write anywhere, so a file stands where the
+    # cache's parent folder should be.
+    (tmp_path / "not-a-folder").write_text("x")
+    chosen = ["--ckpt", str(golden_ckpt)] if model == "checkpoint" else ["--untrained-demo"]
+    command = [*SERVE, "--no-zenoh", "--http", f"127.0.0.1:{free_port()}", *chosen]
+    line = one_clear_line(run(command, tmp_path / "not-a-folder" / "cache"), "rise-serve")
+    assert "cannot write the cache folder" in line and "set RISE_SERVE_CACHE" in line, line
+
+
 def test_rise_router_names_the_flag(tmp_path):
     result = run([sys.executable, "-m", "rise_serve.server.router", "--listen", "0.0.0.0:7447"], tmp_path)
     assert "--listen '0.0.0.0:7447' names no protocol" in one_clear_line(result, "rise-router")
