@@ -187,6 +187,18 @@ def test_the_frame_cache_is_found_again_under_a_relative_path(sim_data, dataset,
     assert np.array_equal(again.observation(5).xyz, first.observation(5).xyz)
 
 
+def test_a_frame_cache_that_cannot_be_written_costs_only_the_cache(sim_data, dataset, tmp_path, caplog):
+    # minutes of preprocessing were lost to a traceback where the cache could not be written (a
+    # user without a home folder); root can write anywhere, so a file stands in the folder's place
+    blocked = tmp_path / "not-a-folder"
+    blocked.write_text("x")
+    with caplog.at_level("WARNING", logger="rise_serve.model.train.dataset"):
+        frames = DemoDataset(sim_data, dataset.processing, cache_dir=blocked / "cache")
+    assert "could not keep the preprocessed frames" in caplog.text and "RISE_SERVE_CACHE" in caplog.text
+    assert len(frames.samples) == len(dataset.samples)
+    assert np.array_equal(frames.observation(5).xyz, dataset.observation(5).xyz)
+
+
 def test_training_pads_tokens_only_to_the_longest_sample(sim_data, dataset, tmp_path):
     """Training trims the padding to the batch's longest sample (sim frames give a handful of the
     100 token slots). Padded keys are masked and padded queries are never read, so the readout

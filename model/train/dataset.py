@@ -166,7 +166,16 @@ class DemoDataset:
         else:
             self._load(jobs, threads, progress)
             if cache is not None:
-                self._write_cache(cache)
+                try:
+                    self._write_cache(cache)
+                except OSError as exc:  # the frames are in memory: losing only the cache loses nothing now
+                    log.warning(
+                        "could not keep the preprocessed frames in %s (%s): training goes on, and the next run "
+                        "preprocesses them again; set RISE_SERVE_CACHE to a folder this user can write, or pass "
+                        "--no-cache-frames",
+                        cache.parent,
+                        exc.strerror or exc,
+                    )
         self.samples = [(d, cur) for d, demo in enumerate(self.demos) for cur in range(len(demo.timestamps) - 1)]
 
     def _load(self, jobs: list[tuple[int, int, Intrinsics]], threads: int, progress: bool) -> None:
@@ -198,14 +207,17 @@ class DemoDataset:
         flat = [f for frames in self.frames for f in frames if f is not None]  # all loaded by now
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(path.name + ".tmp.npz")
-        np.savez(
-            tmp,
-            xyz=np.concatenate([f.xyz for f in flat]),
-            rgb=np.concatenate([f.rgb for f in flat]),
-            counts=np.array([len(f.xyz) for f in flat]),
-            grey=np.array([f.grey_mean for f in flat]),
-        )
-        tmp.replace(path)
+        try:
+            np.savez(
+                tmp,
+                xyz=np.concatenate([f.xyz for f in flat]),
+                rgb=np.concatenate([f.rgb for f in flat]),
+                counts=np.array([len(f.xyz) for f in flat]),
+                grey=np.array([f.grey_mean for f in flat]),
+            )
+            tmp.replace(path)
+        finally:
+            tmp.unlink(missing_ok=True)  # a write that failed half-way (a full disk) leaves nothing behind
 
     def _read_cache(self, path: Path) -> None:
         with np.load(path, allow_pickle=False) as data:
