@@ -9,7 +9,6 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import tempfile
 from dataclasses import asdict
 from pathlib import Path
 
@@ -25,7 +24,7 @@ from .bundle import (
     load_bundle,
     sha256_file,
 )
-from .ort_cache import mark_used
+from .ort_cache import check_writable, mark_used
 from .settings import ExportSettings
 
 log = logging.getLogger(__name__)
@@ -40,9 +39,7 @@ def require_writable(folder: Path, what: str) -> None:
     """CacheNotWritable, saying what to do, unless `folder` can be made and written (a container
     user without a home folder, a read-only volume: found before the slow part, in one line)."""
     try:
-        folder.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=folder):
-            pass
+        check_writable(folder)
     except OSError as exc:
         raise CacheNotWritable(
             f"cannot write the cache folder {folder} for {what} ({exc.strerror or exc}): set RISE_SERVE_CACHE to a "

@@ -22,6 +22,7 @@ import hashlib
 import logging
 import os
 import platform
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -79,10 +80,8 @@ def session(path: Path, options: Any, providers: list[str], cache: Path, content
             with contextlib.suppress(OSError):  # a read-only cache keeps it; the graph is optimised anyway
                 optimised.unlink(missing_ok=True)
             options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    partial = optimised.with_suffix(f".{os.getpid()}.partial")  # replicas starting together write apart
     try:  # ONNX Runtime fails with a bare "SystemError : 13" where it cannot write: find out first
-        cache.mkdir(parents=True, exist_ok=True)
-        partial.touch()
+        check_writable(cache)
     except OSError as exc:
         log.warning(
             "cannot write ONNX Runtime's optimised-graph cache %s (%s): %s is optimised in memory at every start "
@@ -93,15 +92,14 @@ def session(path: Path, options: Any, providers: list[str], cache: Path, content
             ENV,
         )
         return ort.InferenceSession(str(path), options, providers=providers)
+    partial = optimised.with_suffix(f".{os.getpid()}.partial")  # replicas starting together write apart
     options.optimized_model_filepath = str(partial)
     # ONNX Runtime warns that the written graph may be specific to this CPU: the key holds the CPU
     options.log_severity_level = max(options.log_severity_level, 3)
     made = ort.InferenceSession(str(path), options, providers=providers)
-    if partial.stat().st_size:  # written by ONNX Runtime, not only our probe
+    if partial.exists():
         partial.replace(optimised)
         prune(cache, path.stem)
-    else:
-        partial.unlink()
     return made
 
 
@@ -132,6 +130,14 @@ def _last_used(paths: list[Path]) -> list[tuple[float, Path]]:
         with contextlib.suppress(FileNotFoundError):
             found.append((path.stat().st_mtime, path))
     return found
+
+
+def check_writable(folder: Path) -> None:
+    """Make `folder` if needed and write a file in it: OSError where this user cannot (a read-only
+    volume, no home folder), before slow work that would write there fails half-way."""
+    folder.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryFile(dir=folder):
+        pass
 
 
 def mark_used(entry: Path) -> None:

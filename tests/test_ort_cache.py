@@ -144,7 +144,7 @@ def test_a_cache_that_cannot_be_written_still_gives_a_session_and_says_why(graph
     assert "cannot write ONNX Runtime's optimised-graph cache" in caplog.text and ort_cache.ENV in caplog.text
 
 
-def test_a_written_entry_is_never_an_empty_probe(graph, tmp_path):
+def test_a_written_entry_is_a_whole_graph_and_leaves_no_partial_file(graph, tmp_path):
     ort_cache.session(graph, options(), CPU, tmp_path)
     (written,) = tmp_path.glob("*.onnx")
     assert written.stat().st_size > 1000 and not list(tmp_path.glob("*.partial"))
