@@ -84,12 +84,7 @@ def _affine_only(self, norm, x: str, length: int) -> str:
 
 
 def _norm_without_affine(self, norm, x: str, length: int) -> str:
-    g, groups = self.g, norm.groups
-    view = g.op("Reshape", x, g.const([-1, length, groups, norm.channels // groups], np.int64))
-    view = g.op("Transpose", view, perm=[0, 2, 1, 3])
-    view = g.op("InstanceNormalization", view, g.const(np.ones(groups)), g.const(np.zeros(groups)), epsilon=norm.eps)
-    view = g.op("Transpose", view, perm=[0, 2, 1, 3])
-    return g.op("Reshape", view, g.const([-1, length, norm.channels], np.int64))
+    return self.normalise(norm, x, length)
 
 
 VARIANTS: dict[str, dict[str, Callable]] = {

@@ -154,14 +154,17 @@ class _Writer:
         return g.op("Add", g.op("MatMul", x, layer.weight), layer.bias)
 
     def group_norm(self, norm: _Norm, x: str, length: int) -> str:
+        return self.g.op("Add", self.g.op("Mul", self.normalise(norm, x, length), norm.gamma), norm.beta)
+
+    def normalise(self, norm: _Norm, x: str, length: int) -> str:
+        """GroupNorm without its affine part: InstanceNormalization over a [B, G, T, C/G] view."""
         g, groups = self.g, norm.groups
         view = g.op("Reshape", x, g.const([-1, length, groups, norm.channels // groups], np.int64))
         view = g.op("Transpose", view, perm=[0, 2, 1, 3])
         ones, zeros = g.const(np.ones(groups)), g.const(np.zeros(groups))
         view = g.op("InstanceNormalization", view, ones, zeros, epsilon=norm.eps)
         view = g.op("Transpose", view, perm=[0, 2, 1, 3])
-        x = g.op("Reshape", view, g.const([-1, length, norm.channels], np.int64))
-        return g.op("Add", g.op("Mul", x, norm.gamma), norm.beta)
+        return g.op("Reshape", view, g.const([-1, length, norm.channels], np.int64))
 
     def mish(self, x: str) -> str:
         g, two = self.g, self.g.const(2.0)
