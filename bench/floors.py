@@ -178,6 +178,8 @@ def ort_runner(operands: Operands, threads: int, spin: bool = False) -> Callable
     import onnxruntime as ort
     from onnx import TensorProto, helper, numpy_helper
 
+    from rise_serve.export.onnx_builder import ir_version
+
     nodes, inputs, outputs, inits, feed = [], [], [], [], {}
     names: dict[int, str] = {}
     for i, (a, b, parameter) in enumerate(operands):
@@ -193,7 +195,9 @@ def ort_runner(operands: Operands, threads: int, spin: bool = False) -> Callable
         nodes.append(helper.make_node("MatMul", [names[id(a)], names[id(b)]], [f"y{i}"]))
         outputs.append(helper.make_tensor_value_info(f"y{i}", TensorProto.FLOAT, None))
     model = helper.make_model(
-        helper.make_graph(nodes, "gemms", inputs, outputs, inits), opset_imports=[helper.make_opsetid("", 17)]
+        helper.make_graph(nodes, "gemms", inputs, outputs, inits),
+        opset_imports=[helper.make_opsetid("", 17)],
+        ir_version=ir_version(17),  # as the bundle's graphs: an older onnxruntime reads it too
     )
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads

@@ -18,6 +18,8 @@
 # gpu_check_exact.md in $OUT. If the fast check fails other than by its time limit, the second
 # run is the fast check again with --no-cuda-graphs (gpu_check_fast-no-graphs.md) instead. Rehearse it here on the CPU, with an interpreter that lacks what the
 # GPU machine lacks:  DEVICE=cpu PYTHON=/path/to/python bash bench/gpu_box.sh --runs 2 --frames 3
+# Best with that machine's own versions too (Python 3.12, torch 2.11, onnxruntime 1.30, onnx 1.23.1
+# when last seen): docs/benchmarks.md, "GPU check", says how, and what it found.
 # Extra arguments go to both gpu_check runs.
 set -uo pipefail
 

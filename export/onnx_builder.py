@@ -20,6 +20,17 @@ _DTYPES = {
 }
 
 
+def ir_version(opset: int) -> int:
+    """The lowest ONNX IR version that carries `opset`, the one a graph of ours declares.
+
+    `helper.make_model` writes the installed onnx library's newest IR version, which an older
+    onnxruntime refuses (onnx 1.23 writes 14, onnxruntime 1.30 reads up to 13: a common GPU image),
+    although the graph needs nothing newer than its opset; every runtime that implements the
+    opset reads this one.
+    """
+    return helper.find_min_ir_version_for([helper.make_opsetid("", opset)])
+
+
 class GraphBuilder:
     """Accumulates nodes and initializers; `op` returns the name of the new node's output."""
 
@@ -72,6 +83,7 @@ class GraphBuilder:
 
     def model(self, opset: int, doc: str = "") -> onnx.ModelProto:
         graph = helper.make_graph(self.nodes, self.name, self.inputs, self.outputs, self.initializers, doc_string=doc)
-        model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", opset)], producer_name="rise-serve")
+        opsets = [helper.make_opsetid("", opset)]
+        model = helper.make_model(graph, opset_imports=opsets, producer_name="rise-serve", ir_version=ir_version(opset))
         onnx.checker.check_model(model, full_check=True)
         return model

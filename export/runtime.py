@@ -6,6 +6,7 @@ A batch of B frames is one encoder call and one call per ONNX model.
 from __future__ import annotations
 
 import logging
+import re
 from collections.abc import Sequence
 
 import numpy as np
@@ -39,7 +40,18 @@ def _session(bundle: Bundle, name: str, options: RuntimeOptions, spin: bool):
     so.add_session_config_entry("session.force_spinning_stop", "1")
     # a restart loads the graph ONNX Runtime optimised the first time (the same graph, much faster)
     cache = cache_root() / "ort-optimised"
-    return ort_cache.session(bundle.path(name), so, options.ort_providers(), cache, bundle.file_sha256(name))
+    try:
+        return ort_cache.session(bundle.path(name), so, options.ort_providers(), cache, bundle.file_sha256(name))
+    except ort.capi.onnxruntime_pybind11_state.Fail as exc:
+        # bundles exported before 2026-12-24 declare the onnx library's newest IR version (14 from onnx 1.23 on)
+        found = re.search(r"Unsupported model IR version: (\d+), max supported IR version: (\d+)", str(exc))
+        if found is None:
+            raise
+        raise BundleError(
+            f"{bundle.root}: {name} declares ONNX IR version {found[1]}, onnxruntime {ort.__version__} reads up to "
+            f"{found[2]}; export the checkpoint again with this rise-serve (it writes the lowest IR version the "
+            "graphs need; for a cached bundle, remove that folder and start again), or install a newer onnxruntime"
+        ) from exc
 
 
 class OnnxPipeline:

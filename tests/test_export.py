@@ -195,6 +195,36 @@ def test_other_format_version_is_refused(golden_bundle, tmp_path):
         load_bundle(target)
 
 
+def test_every_graph_declares_the_lowest_ir_version_its_opset_needs(golden_bundle):
+    # ONNX's docs/Versioning.md pairs opset 17 with IR version 8. The onnx library's default is
+    # its own newest (14 from onnx 1.23), which onnxruntime 1.30, on a common GPU image, refuses.
+    import onnx
+
+    for name in ("transformer.onnx", "diffusion.onnx"):
+        model = onnx.load(golden_bundle.path(name), load_external_data=False)
+        assert [(o.domain, o.version) for o in model.opset_import] == [("", 17)], name
+        assert model.ir_version == 8, name
+
+
+def test_a_graph_this_onnxruntime_cannot_read_says_to_export_again(golden_bundle, tmp_path):
+    import onnx
+
+    from rise_serve.export.bundle import model_id_for
+
+    target = copy_bundle(golden_bundle, tmp_path)
+    graph = onnx.load(target / "transformer.onnx")
+    graph.ir_version = 99  # newer than any onnxruntime reads, as a bundle of a future onnx would be
+    onnx.save(graph, target / "transformer.onnx")
+    manifest = json.loads((target / "manifest.json").read_text())
+    entry = manifest["files"]["transformer.onnx"]
+    entry.update(sha256=sha256_file(target / "transformer.onnx"), bytes=(target / "transformer.onnx").stat().st_size)
+    manifest["model_id"] = model_id_for({name: e["sha256"] for name, e in manifest["files"].items()})
+    (target / "manifest.json").write_text(json.dumps(manifest))
+    bundle = load_bundle(target)  # intact: only the runtime cannot read it
+    with pytest.raises(BundleError, match=r"transformer\.onnx declares ONNX IR version 99, onnxruntime .* reads up to"):
+        OnnxPipeline(bundle)
+
+
 def test_bundle_from_another_checkpoint_is_refused(golden_bundle):
     with pytest.raises(BundleError, match="exported from checkpoint"):
         load_bundle(golden_bundle.root, expect_checkpoint_sha256="0" * 64)
