@@ -51,7 +51,8 @@ def resolve_device(name: str) -> torch.device:
 
 
 def _step_seed(seed: int, step: int) -> int:
-    return int(np.random.SeedSequence([seed, step]).generate_state(1, dtype=np.uint64)[0] >> 1)
+    # shifted as a Python int: numpy 1.x has no right_shift for uint64 and a Python int
+    return int(np.random.SeedSequence([seed, step]).generate_state(1, dtype=np.uint64)[0]) >> 1
 
 
 class Trainer:
