@@ -83,10 +83,14 @@ def gpu_box(tmp_path, shared, work, site_code: str) -> tuple[subprocess.Complete
         "WORK": str(work),
         "PYTHONPATH": str(site),
         "RISE_SHARED_DIR": str(shared),
+        # the script's limits (180 s and 120 s) are sized for a GPU; on a slow CPU the second check
+        # ran out of its 120 s once (CI, 2026-12-24), which is not what these tests are about
+        "FAST_LIMIT_S": "450",
+        "EXACT_LIMIT_S": "450",
     }
     args = ["--runs", "1", "--frames", "2", "--requests", "2"]
     run = subprocess.run(
-        ["bash", "bench/gpu_box.sh", *args], cwd=REPO, env=env, capture_output=True, text=True, timeout=500
+        ["bash", "bench/gpu_box.sh", *args], cwd=REPO, env=env, capture_output=True, text=True, timeout=1000
     )
     return run, out
 
