@@ -89,3 +89,17 @@ def downscaled(frame, step: int):
         intrinsics=Intrinsics(k.fx / step, k.fy / step, k.cx / step, k.cy / step),
         depth_scale=frame.depth_scale,
     )
+
+
+def reseal_manifest(root: Path) -> None:
+    """After a test changed a bundle's files on purpose: the manifest's hashes, sizes and model_id
+    for the files it lists now, so that the bundle verifies and only the change itself is tested."""
+    import json
+
+    from rise_serve.export.bundle import MANIFEST, model_id_for, sha256_file
+
+    manifest = json.loads((root / MANIFEST).read_text())
+    for name, entry in manifest["files"].items():
+        entry.update(sha256=sha256_file(root / name), bytes=(root / name).stat().st_size)
+    manifest["model_id"] = model_id_for({name: entry["sha256"] for name, entry in manifest["files"].items()})
+    (root / MANIFEST).write_text(json.dumps(manifest))

@@ -11,6 +11,7 @@ import time
 
 import numpy as np
 import pytest
+from helpers import reseal_manifest
 
 from rise_serve.export import cache
 from rise_serve.export import publish as publish_module
@@ -209,17 +210,11 @@ def test_every_graph_declares_the_lowest_ir_version_its_opset_needs(golden_bundl
 def test_a_graph_this_onnxruntime_cannot_read_says_to_export_again(golden_bundle, tmp_path):
     import onnx
 
-    from rise_serve.export.bundle import model_id_for
-
     target = copy_bundle(golden_bundle, tmp_path)
     graph = onnx.load(target / "transformer.onnx")
     graph.ir_version = 99  # newer than any onnxruntime reads, as a bundle of a future onnx would be
     onnx.save(graph, target / "transformer.onnx")
-    manifest = json.loads((target / "manifest.json").read_text())
-    entry = manifest["files"]["transformer.onnx"]
-    entry.update(sha256=sha256_file(target / "transformer.onnx"), bytes=(target / "transformer.onnx").stat().st_size)
-    manifest["model_id"] = model_id_for({name: e["sha256"] for name, e in manifest["files"].items()})
-    (target / "manifest.json").write_text(json.dumps(manifest))
+    reseal_manifest(target)
     bundle = load_bundle(target)  # intact: only the runtime cannot read it
     with pytest.raises(BundleError, match=r"transformer\.onnx declares ONNX IR version 99, onnxruntime .* reads up to"):
         OnnxPipeline(bundle)

@@ -12,9 +12,10 @@ from typing import ClassVar
 import numpy as np
 import pytest
 import torch
+from helpers import reseal_manifest
 
 from rise_serve.export.backends import PIPELINES, create_pipeline
-from rise_serve.export.bundle import TORCH_FILE, BundleError, load_bundle, model_id_for
+from rise_serve.export.bundle import TORCH_FILE, BundleError, load_bundle
 from rise_serve.export.devices import DeviceError, require_device
 from rise_serve.export.runtime import OnnxPipeline
 from rise_serve.export.runtime_options import BACKENDS, RuntimeOptions
@@ -89,8 +90,8 @@ def test_bundle_without_torch_weights_is_refused_clearly(golden_bundle, tmp_path
     (target / TORCH_FILE).unlink()
     manifest = json.loads((target / "manifest.json").read_text())
     del manifest["files"][TORCH_FILE]
-    manifest["model_id"] = model_id_for({name: entry["sha256"] for name, entry in manifest["files"].items()})
     (target / "manifest.json").write_text(json.dumps(manifest))
+    reseal_manifest(target)
     old = load_bundle(target)  # still a valid bundle for ONNX Runtime
     with pytest.raises(BundleError, match="export the checkpoint again, or install onnxruntime-gpu"):
         load_bundle_policy(old)
