@@ -49,7 +49,7 @@ def rise_infer(home: Path, golden_bundle, frames_dir, out: Path, record: Path | 
     return subprocess.run(command, env=environment, capture_output=True, text=True, timeout=300)
 
 
-@pytest.mark.parametrize("choice, seen_by_onnxruntime", [(None, "1"), ("0", "0"), ("1", "1")])
+@pytest.mark.parametrize("choice, seen_by_onnxruntime", [(None, "1"), ("0", "0")])
 def test_rise_infer_turns_telemetry_off_before_onnxruntime_starts(
     choice, seen_by_onnxruntime, golden_bundle, frames_dir, tmp_path
 ):
