@@ -65,6 +65,10 @@ def marked(**fields) -> bytes:
     return msgpack.packb({"x": array}, use_bin_type=True)
 
 
+def scalar(data, dtype: str) -> bytes:
+    return msgpack.packb({"x": {b"__npgeneric__": True, b"data": data, b"dtype": dtype}}, use_bin_type=True)
+
+
 @pytest.mark.parametrize(
     ("frame", "says"),
     [
@@ -76,6 +80,10 @@ def marked(**fields) -> bytes:
         (marked(shape=[-2]), "non-negative"),
         (marked(data="text"), "does not make"),
         (b"\xc1", "not openpi msgpack"),
+        (scalar(1000, "|i1"), "does not fit"),
+        (scalar(-1, "<u2"), "does not fit"),
+        (scalar([1, 2], "<f4"), "must be a number"),
+        (scalar(1.5, "|O"), "not accepted"),
     ],
 )
 def test_bad_frames_are_bad_requests(frame, says):

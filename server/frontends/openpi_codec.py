@@ -50,8 +50,18 @@ def _unmark(value: dict) -> Any:
     if _ARRAY in value:
         return _array(value)
     if _SCALAR in value:
-        return _dtype(value).type(value.get(b"data"))
+        return _scalar(value)
     return value
+
+
+def _scalar(value: dict) -> np.generic:
+    dtype, data = _dtype(value), value.get(b"data")
+    if not isinstance(data, bool | int | float):
+        raise ProtocolError(ErrorCode.BAD_REQUEST, f"a numpy scalar's data must be a number, got {type(data).__name__}")
+    try:
+        return dtype.type(data)
+    except OverflowError:
+        raise ProtocolError(ErrorCode.BAD_REQUEST, f"scalar {data!r} does not fit dtype {dtype}") from None
 
 
 def _dtype(value: dict) -> np.dtype:
