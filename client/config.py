@@ -7,12 +7,16 @@ from dataclasses import dataclass, field
 
 from ..protocol.calibration import Calibration
 from ..protocol.defaults import DEMO_PREFIX, LOCAL_ZENOH_ENDPOINT
+from ..protocol.fields import MAX_ID_LENGTH
 from ..protocol.images import COLOR_ENCODINGS, DEPTH_ENCODINGS
 from ..protocol.options import option, section
-from .ensemble import available_modes
+from .ensemble import available_modes, ensembler
 from .fleet_config import FleetConfig
 from .safety import SafetyConfig
 from .transports import available_transports, check_transport
+
+# request ids are the robot id plus "-<pid>-<5 digits>-<count>" (policy_client.py), and must fit the wire's limit
+MAX_ROBOT_ID_LENGTH = MAX_ID_LENGTH - 32
 
 
 @dataclass(frozen=True)
@@ -58,8 +62,11 @@ class ClientConfig:
 
     def __post_init__(self) -> None:
         check_transport(self)
-        if self.ensemble not in available_modes():
-            raise ValueError(f"unknown ensembling mode {self.ensemble!r}; choose one of {available_modes()}")
+        if not all(isinstance(p, tuple) and len(p) == 2 and isinstance(p[0], str) for p in self.ensemble_params):
+            raise ValueError(
+                f"ensemble_params must be (name, value) pairs, e.g. (('k', 0.01),); got {self.ensemble_params!r}"
+            )
+        ensembler(self.ensemble, **dict(self.ensemble_params))  # an unknown mode, parameter or value stops here
         for name in (
             "control_rate_hz",
             "action_dt_s",
@@ -85,5 +92,15 @@ class ClientConfig:
             raise ValueError("backoff_max_s must be at least backoff_min_s")
         if self.color_encoding not in COLOR_ENCODINGS or self.depth_encoding not in DEPTH_ENCODINGS:
             raise ValueError(f"encodings: colour {COLOR_ENCODINGS}, depth {DEPTH_ENCODINGS}")
-        if not self.robot_id:
-            raise ValueError("robot_id must not be empty")
+        if self.deadline_ms is not None and not (math.isfinite(self.deadline_ms) and self.deadline_ms > 0):
+            raise ValueError(f"ClientConfig.deadline_ms must be positive or None, got {self.deadline_ms}")
+        # it travels in HTTP headers (ASCII only) and inside every request id
+        if not (
+            isinstance(self.robot_id, str)
+            and 0 < len(self.robot_id) <= MAX_ROBOT_ID_LENGTH
+            and self.robot_id.isascii()
+            and self.robot_id.isprintable()
+        ):
+            raise ValueError(
+                f"robot_id must be 1-{MAX_ROBOT_ID_LENGTH} printable ASCII characters, got {self.robot_id!r}"
+            )

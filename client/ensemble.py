@@ -16,6 +16,7 @@ steps: age = (t - capture time of the chunk's frame) / dt, so an older chunk has
 
 from __future__ import annotations
 
+import inspect
 import math
 from collections.abc import Callable, Sequence
 
@@ -46,7 +47,11 @@ def ensembler(mode: str, **params: float) -> WeightFn:
         factory = _REGISTRY[mode]
     except KeyError:
         raise ValueError(f"unknown ensembling mode {mode!r}; choose one of {available_modes()}") from None
-    return factory(**params)
+    try:
+        return factory(**params)
+    except TypeError:  # a parameter this mode does not take
+        taken = list(inspect.signature(factory).parameters)
+        raise ValueError(f"ensembling mode {mode!r} takes {taken or 'no parameters'}, got {sorted(params)}") from None
 
 
 def _one_hot(n: int, index: int) -> list[float]:
@@ -87,13 +92,29 @@ def _normalised(w: list[float]) -> list[float]:
     return [x / total for x in w]
 
 
+def _check_k(k: float) -> None:
+    # a negative k would favour the chunks the mode is meant to weigh less
+    if not (isinstance(k, int | float) and math.isfinite(k) and k >= 0):
+        raise ValueError(f"ensembling parameter k must be a finite number >= 0, got {k!r}")
+
+
+def _from_newest(ages: list[float]) -> list[float]:
+    """Ages relative to the newest prediction's: the same normalised weights, and the newest weighs
+    exactly 1 before normalising, so no k or tau can underflow every weight to 0."""
+    newest = min(ages)
+    return [a - newest for a in ages]
+
+
 @register("rise-act")
 def _rise_act(k: float = 0.01) -> WeightFn:
-    return lambda predictions, t: _normalised([math.exp(-k * a) for a in _ages(predictions)])
+    _check_k(k)
+    return lambda predictions, t: _normalised([math.exp(-k * a) for a in _from_newest(_ages(predictions))])
 
 
 @register("act")
 def _act(k: float = 0.01) -> WeightFn:
+    _check_k(k)
+
     def weights(predictions: Sequence[Prediction], t: float) -> list[float]:
         ages = _ages(predictions)
         oldest = max(ages)
@@ -104,7 +125,10 @@ def _act(k: float = 0.01) -> WeightFn:
 
 @register("hato")
 def _hato(tau: float = 0.5) -> WeightFn:
-    return lambda predictions, t: _normalised([tau**a for a in _ages(predictions)])
+    # tau ** age: 0 would zero every weight, above 1 would favour old chunks, below 0 is not real
+    if not (isinstance(tau, int | float) and 0 < tau <= 1):
+        raise ValueError(f"ensembling parameter tau must be a number in (0, 1], got {tau!r}")
+    return lambda predictions, t: _normalised([tau**a for a in _from_newest(_ages(predictions))])
 
 
 @register("blend")

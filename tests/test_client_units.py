@@ -11,6 +11,7 @@ import pytest
 
 from rise_serve.client.actions import Command, Pose, Prediction, TimedAction, TimedChunk
 from rise_serve.client.arm import FlexivArm, SimulatedArm
+from rise_serve.client.config import ClientConfig
 from rise_serve.client.connections import SharedConnection
 from rise_serve.client.ensemble import available_modes, combine, ensembler
 from rise_serve.client.execution import ChunkBuffer, timed_chunk
@@ -82,6 +83,64 @@ def test_weight_directions():
     assert weights("rise-act")[2] > weights("rise-act")[0], "rise-act favours the newest chunk"
     assert weights("act")[0] > weights("act")[2], "original ACT favours the oldest chunk"
     assert weights("hato")[2] > 0.9
+
+
+@pytest.mark.parametrize(
+    ("mode", "params", "says"),
+    [
+        ("rise-act", {"k": -0.5}, "k must be"),
+        ("act", {"k": math.inf}, "k must be"),
+        ("rise-act", {"k": "0.01"}, "k must be"),
+        ("hato", {"tau": 0.0}, "tau must be"),  # every weight 0: a division by zero every tick
+        ("hato", {"tau": -0.5}, "tau must be"),  # (-0.5) ** 1.5 is complex
+        ("hato", {"tau": 2.0}, "tau must be"),
+        ("rise-act", {"tau": 0.5}, "takes \\['k'\\]"),
+        ("avg", {"k": 0.1}, "takes no parameters"),
+    ],
+)
+def test_bad_ensembling_parameters_are_refused_when_configured(mode, params, says):
+    with pytest.raises(ValueError, match=says):
+        ensembler(mode, **params)
+    with pytest.raises(ValueError, match=says):
+        ClientConfig(ensemble=mode, ensemble_params=tuple(params.items()))
+
+
+def test_strong_weighting_never_zeroes_every_weight():
+    # old chunks only (ages 900-1000 steps, e.g. after a long stall): exp(-k * age) underflows to 0 for each
+    old = [prediction(a) for a in (1000.0, 950.0, 900.0)]
+    for mode, params in (("rise-act", {"k": 1.0}), ("hato", {"tau": 0.1}), ("act", {"k": 1.0})):
+        w = ensembler(mode, **params)(old, 0.0)
+        assert all(math.isfinite(x) for x in w) and sum(w) == pytest.approx(1.0), (mode, w)
+    assert ensembler("rise-act", k=1.0)(old, 0.0)[2] == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "says"),
+    [
+        ("deadline_ms", 0.0, "deadline_ms must be positive"),
+        ("deadline_ms", -5.0, "deadline_ms must be positive"),
+        ("robot_id", "", "robot_id must be"),
+        ("robot_id", "bras-gauche-\u00e9", "robot_id must be"),  # not ASCII: HTTP headers would refuse it
+        ("robot_id", "arm\n1", "robot_id must be"),
+        ("robot_id", "r" * 97, "robot_id must be"),  # with the request id's suffix it would pass the wire's 128
+        ("ensemble_params", (("k",),), "ensemble_params must be"),
+    ],
+)
+def test_client_config_refuses_values_that_would_fail_every_request(field, value, says):
+    with pytest.raises(ValueError, match=says):
+        ClientConfig(**{field: value})
+
+
+def test_the_longest_robot_id_still_makes_valid_request_ids():
+    from rise_serve.client.config import MAX_ROBOT_ID_LENGTH
+    from rise_serve.client.policy_client import PolicyClient
+    from rise_serve.protocol.wire import MAX_ID_LENGTH
+
+    robot_id = "r" * MAX_ROBOT_ID_LENGTH
+    ClientConfig(robot_id=robot_id)
+    client = PolicyClient(transport=None, robot_id=robot_id)  # type: ignore[arg-type]
+    for _ in range(3):
+        assert len(client.next_request_id()) <= MAX_ID_LENGTH
 
 
 def test_blend_cross_fades_over_the_overlap():
