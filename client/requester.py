@@ -188,7 +188,7 @@ class Requester:
             try:
                 self._exchange(frame, request)
             except Exception as exc:  # any bug or bad frame: reported, logged, retried; never a dead thread
-                self._client_failure(exc)
+                self._client_failure(exc, request)
             finally:
                 with self._lock:
                     del self._in_flight[token]
@@ -205,13 +205,14 @@ class Requester:
                     self._connection.retire(policy)
                     raise
         except (TransportError, ProtocolError, OSError) as exc:
-            self._failed(f"server unreachable: {exc}", unreachable=True, kind="unreachable")
+            self._failed(request, f"server unreachable: {exc}", unreachable=True, kind="unreachable")
             return
         arrival = self.clock()
         self._log_new_warnings(result.reply.diagnostics)
         if isinstance(result.reply, ErrorReply):
             error = result.reply
             self._failed(
+                request,
                 f"server error {error.code.value}: {error.message}",
                 diagnostics=error.diagnostics,
                 kind=error.code.value,
@@ -260,7 +261,7 @@ class Requester:
             self._make_transport(c), c.robot_id, c.color_encoding, c.depth_encoding, timeout=c.request_timeout_s
         )
 
-    def _client_failure(self, exc: Exception) -> None:
+    def _client_failure(self, exc: Exception, request: _Request) -> None:
         reason = f"client-side failure while sending a frame: {type(exc).__name__}: {exc}"
         key = f"{type(exc).__name__}: {exc}"
         with self._lock:
@@ -269,10 +270,11 @@ class Requester:
                 self._logged.add(key)
         if first:
             log.error("robot %s: %s", self.config.robot_id, reason, exc_info=exc)
-        self._failed(reason, client_side=True, quiet=first)
+        self._failed(request, reason, client_side=True, quiet=first)
 
     def _failed(
         self,
+        request: _Request,
         reason: str,
         unreachable: bool = False,
         client_side: bool = False,
@@ -282,10 +284,13 @@ class Requester:
         retry_after_s: float | None = None,
     ) -> None:
         """Hold on `reason` and retry: after the server's hint when it gave one (it knows when it
-        will have room), else after an exponential backoff."""
+        will have room), else after an exponential backoff. A request sent before reset() says
+        nothing about the link since: its failure is dropped, as its chunk would be."""
         with self._lock:
             if self._closed:
                 return  # close() cut the transport under a request still out
+            if request.generation != self._generation:
+                return
             failures = self._status.consecutive_failures + 1
             self._status = replace(
                 self._status,

@@ -40,6 +40,17 @@ POSE_UNKNOWN = (
 )
 
 
+_MAX_LOGGED_POSE_ERRORS = 16
+
+
+class ArmPoseError(Exception):
+    """The arm's pose could not be read, or what it reported is not a pose."""
+
+    def __init__(self, reason: str, cause: BaseException | None):
+        super().__init__(reason)
+        self.reason, self.cause = reason, cause
+
+
 def clock_mismatch(skew_s: float, tolerance_s: float) -> str:
     where = "ahead of" if skew_s > 0 else "behind"
     return (
@@ -72,6 +83,7 @@ class RiseClient:
         self._ticks_since_move = 0
         self._start_pose = _as_pose(start_pose)
         self._clock_warned = False
+        self._pose_errors_logged: set[str] = set()
 
     # ------------------------------------------------------------ control loop side
     def step(self, rgbd: RGBD) -> Command:
@@ -89,15 +101,18 @@ class RiseClient:
         if not predictions:
             reason = "waiting for the first chunk" if self._last_move is None else "no fresh action for this tick"
             return self._hold(now, reason)
-        reference = self._reference()
+        try:
+            reference = self._reference()
+        except ArmPoseError as err:
+            return self._hold(now, self._report_pose_error(err))
         if reference is None:
             return self._hold(now, POSE_UNKNOWN)
         command = self._safety.apply(combine(self._weights, predictions, now), reference)
         if not command.is_move:
             return self._hold(now, command.reason)
-        self._last_move, self._ticks_since_move = command, 0
         if self.arm is not None:
-            self.arm.send(command)
+            self.arm.send(command)  # first: if it raises, the next tick is not limited from a command never sent
+        self._last_move, self._ticks_since_move = command, 0
         return command
 
     def _hold(self, now: float, reason: str) -> Command:
@@ -115,10 +130,34 @@ class RiseClient:
         last = self._last_move
         if last is not None and self._ticks_since_move <= 1:
             return last
-        measured = self.arm.current_pose() if self.arm is not None else None
+        measured = self._measured_pose(width=None if last is None else last.width)
         if measured is not None:
-            return Pose(measured[0], measured[1], width=None if last is None else last.width)
+            return measured
         return last if last is not None else self._start_pose
+
+    def _measured_pose(self, width: float | None) -> Pose | None:
+        """The arm's pose now (None: it cannot report one); ArmPoseError when the reading fails or is no pose."""
+        if self.arm is None:
+            return None
+        try:
+            measured = self.arm.current_pose()
+        except Exception as exc:  # the arm driver's fault, of any type: never move from a guess
+            raise ArmPoseError(f"reading the arm's pose failed ({type(exc).__name__}: {exc})", exc) from exc
+        if measured is None:
+            return None
+        try:
+            position, rotation = measured
+            return Pose(position, rotation, width=width)
+        except (ValueError, TypeError) as exc:  # NaN, a wrong shape, not a rotation
+            raise ArmPoseError(f"the arm reported an invalid pose ({exc})", None) from exc
+
+    def _report_pose_error(self, err: ArmPoseError) -> str:
+        """The hold reason; logged once per distinct reason, with the driver's traceback if it raised."""
+        reason = f"{err.reason}; holding until the arm reports a valid (position [3], rotation [3, 3]) pose"
+        if err.reason not in self._pose_errors_logged and len(self._pose_errors_logged) < _MAX_LOGGED_POSE_ERRORS:
+            self._pose_errors_logged.add(err.reason)
+            log.error("robot %s: %s", self.config.robot_id, reason, exc_info=err.cause)
+        return reason
 
     def _refuse_clock(self, skew: float) -> str:
         reason = clock_mismatch(skew, self.config.clock_tolerance_s)

@@ -194,8 +194,12 @@ def test_defaults_keep_moving_once_the_first_chunk_arrived(sims, latency, allowe
     moving = after_first_move(sim.run(300))
     holds = [c.reason for c in moving if not c.is_move]
     assert len(moving) > 250 and len(holds) <= allowed_holds, holds
-    # 1.2 s is more than half a chunk (1.9 s): only overlapping requests keep up
-    assert sim.server.most_concurrent == (1 if latency < 0.8 else sim.server.most_concurrent) <= 3
+    # one request at a time while a round trip is well under half a chunk (1.9 s of actions); 1.2 s is
+    # more than half of it: only overlapping requests keep up, within max_in_flight (3)
+    if latency < 0.8:
+        assert sim.server.most_concurrent == 1
+    else:
+        assert (2 if latency >= 1.0 else 1) <= sim.server.most_concurrent <= 3
 
 
 def test_the_old_fixed_horizon_and_age_limit_stutter(sims):
@@ -321,6 +325,81 @@ def test_an_arm_that_cannot_report_its_pose_waits_for_a_start_pose(sims):
     sim.client.reset(start_pose=(start, READY))
     first = next(c for c in sim.run(20) if c.is_move)
     assert np.linalg.norm(first.position - start) <= 0.03 + 1e-12
+
+
+class FaultyArm(SimulatedArm):
+    """A SimulatedArm whose pose readings and sends fail as the test says."""
+
+    def __init__(self, position, read=None, fail_sends=()):
+        super().__init__(position=position)
+        self.read = read  # None: the true pose; else a callable returning the reading (or raising)
+        self.fail_sends, self.sends = set(fail_sends), 0
+
+    def current_pose(self):
+        return super().current_pose() if self.read is None else self.read()
+
+    def send(self, command: Command) -> None:
+        self.sends += 1
+        if self.sends in self.fail_sends:
+            raise ConnectionError("arm controller did not acknowledge")
+        super().send(command)
+
+
+def broken_driver():
+    raise TimeoutError("no pose from the controller")
+
+
+@pytest.mark.parametrize(
+    ("read", "says"),
+    [
+        (broken_driver, "reading the arm's pose failed (TimeoutError: no pose from the controller)"),
+        (lambda: (np.array([0.5, np.nan, 0.2]), READY), "invalid pose (a pose must be finite)"),
+        (lambda: (TARGET, np.eye(3) * 2), "not a rotation matrix"),
+        (lambda: (TARGET,), "invalid pose"),
+    ],
+)
+def test_a_failing_or_invalid_pose_reading_holds_and_says_why(sims, caplog, read, says):
+    arm = FaultyArm(TARGET, read=read)
+    sim = sims(lambda i: 0.3, arm=arm)
+    with caplog.at_level(logging.ERROR, logger="rise_serve.client.rise_client"):
+        held = sim.run(20)  # step() returns holds; it does not raise into the control loop
+    assert all(not c.is_move for c in held) and not arm.commands
+    assert says in held[-1].reason and "holding until the arm reports a valid" in held[-1].reason
+    assert len([r for r in caplog.records if says in r.getMessage()]) == 1, "logged once, not every tick"
+    arm.read = None  # the driver recovers
+    assert any(c.is_move for c in sim.run(5))
+
+
+def test_a_command_the_arm_refused_is_not_where_the_next_one_is_limited_from(sims):
+    start = TARGET + np.array([0.0, 0.5, 0.0])  # far from the target: every move is clipped to the step limit
+    arm = FaultyArm(start, fail_sends={3})
+    sim = sims(lambda i: 0.3, arm=arm)
+    raised = 0
+    for _ in range(40):
+        try:
+            sim.run(1)
+        except ConnectionError:
+            raised += 1
+            sim.tick += 1
+    assert raised == 1 and len(arm.commands) >= 5
+    steps = np.linalg.norm(np.diff([start] + [c.position for c in arm.commands], axis=0), axis=1)
+    assert steps.max() <= 0.03 + 1e-12, steps  # measured between the commands the arm accepted
+
+
+# ------------------------------------------------------------------------- reset
+
+
+def test_a_failure_of_a_request_sent_before_reset_is_not_held_on_after_it(sims):
+    # request 0 is refused with a 5 s hint after 0.5 s; request 1, sent after the reset, takes 1.2 s
+    sim = sims(lambda i: 0.5 if i == 0 else 1.2, refuse=lambda i: 5000 if i == 0 else None)
+    sim.run(2)
+    assert sim.client.requests_in_flight == 1
+    sim.client.reset()
+    sim.run(8)  # t = 0.9 s: request 0's refusal came at 0.5 s, after the reset
+    assert len(sim.server.sent_at) == 2, "the reset sent a fresh request at once"
+    assert sim.client.status.error is None and sim.client.status.consecutive_failures == 0
+    moves = [c for c in sim.run(30) if c.is_move]  # request 1's chunk at 1.4 s
+    assert moves, "the stale refusal's 5 s hint did not hold the fresh chunk back"
 
 
 # ------------------------------------------------------------------------- clocks
