@@ -214,7 +214,9 @@ class Engine:
             self._refuse(arrival, self._state.value, f"the server is {reason}; retry shortly or elsewhere",
                          STARTING_RETRY_MS)  # fmt: skip
         if self._pending >= self.config.queue_size:
-            retry = self._worker_free - self.clock()
+            # a place frees when the running batch ends, or, with none running, after the next one
+            now = self.clock()
+            retry = self._free_at(now) - now if self._running else self.times.table(1)[1]
             self._refuse(
                 arrival,
                 "queue_full",
@@ -257,10 +259,15 @@ class Engine:
         planned = [Planned(j.ready_at if j.ready_at is not None else ready[id(j)], j.due) for j in self._waiting]
         planned.append(Planned(arrival_ready, arrival.due))
         batch_s = self.times.table(self.config.max_batch)
-        free = self._worker_free
-        if self._running and free < now:  # the running batch overran its plan: it is slow, not over
-            free = now + self.times.spread(self._running)
-        return finish_time(max(now, free), planned, batch_s, self.config.max_batch, len(planned) - 1)
+        return finish_time(self._free_at(now), planned, batch_s, self.config.max_batch, len(planned) - 1)
+
+    def _free_at(self, now: float) -> float:
+        """When the worker will be free for the next batch. Holds the lock."""
+        if not self._running:
+            return now
+        if self._worker_free < now:  # the running batch overran its plan: it is slow, not over
+            return now + self.times.spread(self._running)
+        return self._worker_free
 
     def _release(self, _: Future) -> None:
         with self._cond:
@@ -316,9 +323,16 @@ class Engine:
             if batch is None:
                 return
             if batch:
-                self._infer(batch)
-                with self._cond:
-                    self._running = 0
+                try:
+                    self._infer(batch)
+                except Exception:  # a fault around the model run: answer what is still open, keep serving
+                    log.exception("batch of %d failed: %s", len(batch), [job.request_id for job in batch])
+                    for job in batch:
+                        job.fail(ErrorCode.INTERNAL, internal_message("inference", job))
+                finally:
+                    with self._cond:
+                        self._running = 0
+                        self._worker_free = self.clock()  # free now, not at the planned end: it may have run faster
 
     def _next_batch(self) -> tuple[list[Job] | None, list[Job]]:
         """The next batch to run (None: stop), and the requests found past their deadline."""
@@ -397,7 +411,12 @@ class Engine:
                 self.metrics.late_answers.inc()
                 log.debug("request_id=%s %s", job.request_id, lateness(job, start, end, len(batch)))
             if not np.isfinite(chunk.actions).all():
-                job.fail(ErrorCode.INTERNAL, "the model produced non-finite actions; check the initial noise")
+                log.error("request_id=%s the model produced non-finite actions", job.request_id)
+                job.fail(
+                    ErrorCode.INTERNAL,
+                    "the model produced non-finite actions (a fault of the model or its runtime, not of the "
+                    f"request); its log has the details under request_id={job.request_id}",
+                )
                 continue
             ready_at = job.ready_at if job.ready_at is not None else start
             timings = ServerTimings(

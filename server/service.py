@@ -146,9 +146,25 @@ class InferenceService:
             done.set_result(reply)
             return done
         pending.add_done_callback(
-            lambda f: done.set_result(self._finish(f, envelope, received, received_wall, transport))
+            lambda f: done.set_result(self._reply(f, envelope, received, received_wall, transport))
         )
         return done
+
+    def _reply(
+        self, result: Future, envelope: RequestEnvelope, received: float, received_wall: float, transport: str
+    ) -> Outcome:
+        """`_finish`, or `internal` if it fails: the future must complete, else the front-end waits forever."""
+        try:
+            return self._finish(result, envelope, received, received_wall, transport)
+        except Exception:  # a server bug while replying: logged with its traceback, answered, never lost
+            log.exception("request_id=%s robot=%s replying failed", envelope.request_id, envelope.robot_id)
+            return self.error(
+                ErrorCode.INTERNAL,
+                f"the server failed; its log has the details under request_id={envelope.request_id}",
+                envelope.request_id,
+                transport,
+                envelope.robot_id,
+            )
 
     def refuse_early(
         self, deadline_ms: float | None, request_id: str | None, robot_id: str | None, transport: str

@@ -234,6 +234,56 @@ def test_a_full_queue_refuses_with_a_retry_hint(pipeline, engines):
     assert engine.metrics.refusals.labels("queue_full")._value.get() == 1
 
 
+def test_a_full_queue_with_no_batch_running_hints_the_next_batchs_time(pipeline, engines):
+    # both admitted requests are still being prepared: a place frees once the next batch has run (1 s)
+    engines.append(engine := make_engine(pipeline, queue_size=2, preprocess_threads=2))
+    engine.times = times(b1=1.0)
+    pipeline.prepare_gate.close()
+    admitted = [engine.submit(envelope(tag), time.monotonic()) for tag in (1, 2)]
+    refused = refusal(lambda: engine.submit(envelope(3), time.monotonic()))
+    assert refused.code is ErrorCode.OVERLOADED and "limit 2" in refused.message
+    assert refused.retry_after_ms is not None and 1000 <= refused.retry_after_ms <= 2000
+    pipeline.prepare_gate.open()
+    assert all(isinstance(f.result(10), EngineResult) for f in admitted)
+
+
+def test_a_batch_that_ended_early_frees_the_worker_for_admission(pipeline, engines):
+    # planned at 1 s, the first batch is over at once; what comes next is judged from now, not from 1 s on
+    engines.append(engine := make_engine(pipeline, max_batch=1, max_wait_ms=2500, preprocess_threads=2))
+    engine.times = times(b1=1.0)
+    assert isinstance(engine.submit(envelope(1), time.monotonic()).result(10), EngineResult)
+    engine.times = times(b1=1.0)  # forget the fake's instant run: admission plans with 1 s batches
+    pipeline.prepare_gate.close()
+    waiting = engine.submit(envelope(2), time.monotonic())  # not idle from here on: no idle admission
+    wait_until(lambda: pipeline.prepare_gate.waiting == 1, "request 2 in preparation")
+    # two 1 s batches from now: 2.0 s x 1.1 headroom fits 2.5 s; from the first batch's planned end it would not
+    behind = engine.submit(envelope(3), time.monotonic())
+    pipeline.prepare_gate.open()
+    assert isinstance(waiting.result(10), EngineResult) and isinstance(behind.result(10), EngineResult)
+
+
+class _FailsAfterTheRun(FakePipeline):
+    """The model runs, then the batch's bookkeeping fails (a bug after the pipeline returned)."""
+
+    drop_a_chunk = False
+
+    def run(self, clouds, noise, exclusive=False):
+        out = super().run(clouds, noise, exclusive)
+        return replace(out, chunks=out.chunks[:-1]) if self.drop_a_chunk else out
+
+
+def test_a_fault_after_the_model_ran_answers_internal_and_the_engine_keeps_serving(engines, caplog):
+    pipeline = _FailsAfterTheRun()
+    engines.append(engine := make_engine(pipeline))
+    pipeline.drop_a_chunk = True  # one chunk too few: the reply loop fails on it
+    with caplog.at_level(logging.ERROR, logger="rise_serve.server.engine"):
+        error = failure(engine.submit(envelope(1), time.monotonic()))
+    assert error.code is ErrorCode.INTERNAL and "request_id=req-1" in error.message
+    assert any("batch of 1 failed" in r.getMessage() for r in caplog.records)
+    pipeline.drop_a_chunk = False
+    assert isinstance(engine.submit(envelope(2), time.monotonic()).result(10), EngineResult), "the worker lives"
+
+
 def test_waiting_requests_run_together_when_their_promises_allow(pipeline, engines):
     engines.append(engine := make_engine(pipeline, max_batch=8))
     engine.times = times(b1=1, b2=0.002)
@@ -394,3 +444,30 @@ def test_noise_of_the_wrong_shape_is_refused(pipeline, engines):
     engines.append(engine := make_engine(pipeline))
     bad = replace(envelope(1), noise=np.zeros((3, 10), np.float32))
     assert refusal(lambda: engine.submit(bad, time.monotonic())).code is ErrorCode.BAD_REQUEST
+
+
+class _BrokenRobotLog:
+    """A robot log whose bookkeeping fails: a server bug while a reply is being made."""
+
+    def record(self, *args, **kwargs) -> None:
+        raise KeyError("robot table corrupted")
+
+
+def test_a_fault_while_replying_still_answers_internal(pipeline, engines, caplog):
+    from rise_serve.protocol.messages import ModelMetadata
+    from rise_serve.protocol.wire import decode_reply, encode_request
+    from rise_serve.server.metrics import ServerMetrics
+    from rise_serve.server.service import InferenceService
+
+    engines.append(engine := make_engine(pipeline))
+    service = InferenceService(ServerMetrics.create(8), robots=_BrokenRobotLog())  # type: ignore[arg-type]
+    layout = tuple(f"a{i}" for i in range(10))
+    metadata = ModelMetadata("m" * 64, "fake", True, 20, 10, layout, "camera", {}, {}, {}, {})
+    service.attach(engine, metadata)
+    request = encode_request(envelope(1).decode())
+    with caplog.at_level(logging.ERROR, logger="rise_serve.server.service"):
+        outcome = service.infer(request, None, "http").result(10)  # before: never completed, a hung reply
+    reply = decode_reply(outcome.body)
+    assert outcome.error is ErrorCode.INTERNAL and reply.code is ErrorCode.INTERNAL
+    assert "request_id=req-1" in reply.message and "robot table" not in reply.message
+    assert any("replying failed" in r.getMessage() and r.exc_info for r in caplog.records)
