@@ -362,15 +362,20 @@ def _diagnostics(message: dict[str, Any]) -> Diagnostics | None:
         raise ProtocolError(ErrorCode.BAD_REQUEST, f"malformed reply diagnostics ({exc})") from None
 
 
+def _error_code(value: object) -> ErrorCode:
+    """A peer's error code; one this version does not know (a newer server's) reads as internal."""
+    try:
+        return ErrorCode(value)
+    except ValueError:
+        return ErrorCode.INTERNAL
+
+
 def decode_reply(payload: bytes | memoryview) -> InferReply | ErrorReply:
     """A server's answer to an infer request: a chunk or a structured error."""
     message = _unpack_map(payload)
     kind = message.get("type")
     if kind == "error":
-        try:
-            code = ErrorCode(message.get("code"))
-        except ValueError:
-            code = ErrorCode.INTERNAL
+        code = _error_code(message.get("code"))
         retry = message.get("retry_after_ms")
         return ErrorReply(
             code=code,
@@ -415,12 +420,13 @@ def encode_metadata(metadata: ModelMetadata) -> bytes:
 def decode_metadata(payload: bytes) -> ModelMetadata:
     message = _unpack_map(payload)
     if message.get("type") == "error":
-        raise ProtocolError(ErrorCode(message.get("code", "internal")), str(message.get("message", "")))
+        raise ProtocolError(_error_code(message.get("code")), str(message.get("message", "")))
     if message.get("type") != "metadata":
         raise ProtocolError(
             ErrorCode.BAD_REQUEST, f"expected a 'metadata' message, got type {describe(message.get('type'))}"
         )
-    fields_ = {k: v for k, v in message.items() if k not in ("v", "type")}
+    known = {f.name for f in dataclass_fields(ModelMetadata)}
+    fields_ = {k: v for k, v in message.items() if k in known}  # a newer server's fields are ignored
     try:
         fields_["action_layout"] = tuple(fields_["action_layout"])
         return ModelMetadata(**fields_)

@@ -7,6 +7,7 @@ import math
 
 import msgpack
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
@@ -191,3 +192,31 @@ def test_any_bytes_are_refused_with_a_protocol_error(data):
 def test_describe_names_numbers_without_reprs():
     assert describe(True) == "true" and describe(1.0) == "the float 1" and describe(math.nan) == "the float nan"
     assert describe("ab\x1b[31m") == 'the string "ab?[31m"' and describe(b"\0" * 3) == "binary data (3 bytes)"
+
+
+def _metadata_body(**extra) -> bytes:
+    from rise_serve.protocol.messages import ModelMetadata
+    from rise_serve.protocol.wire import encode_metadata
+
+    layout = tuple(f"a{i}" for i in range(10))
+    body = msgpack.unpackb(
+        encode_metadata(ModelMetadata("m" * 64, "demo", False, 20, 10, layout, "camera", {}, {}, {}, {}))
+    )
+    return msgpack.packb({**body, **extra}, use_bin_type=True)
+
+
+def test_metadata_from_a_newer_server_decodes_without_its_new_fields():
+    from rise_serve.protocol.wire import decode_metadata
+
+    # protocol.md: decoders ignore fields they do not know (fields are added within version 1)
+    metadata = decode_metadata(_metadata_body(fleet_zone="eu-1", max_batch=8))
+    assert metadata.model_name == "demo" and metadata.horizon == 20 and len(metadata.action_layout) == 10
+
+
+def test_a_metadata_error_with_a_code_this_version_does_not_know_reads_as_internal():
+    from rise_serve.protocol.wire import decode_metadata
+
+    newer = msgpack.packb({"v": 1, "type": "error", "code": "quota_exceeded", "message": "ask later"})
+    with pytest.raises(ProtocolError) as caught:  # not a bare ValueError from the enum
+        decode_metadata(newer)
+    assert caught.value.code is ErrorCode.INTERNAL and caught.value.message == "ask later"
