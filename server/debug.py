@@ -19,6 +19,7 @@ from fastapi import APIRouter, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import HTMLResponse, RedirectResponse, Response
 
+from .authorization import header_token
 from .robot_log import LastRequest, RobotLog
 from .service import InferenceService
 
@@ -36,10 +37,10 @@ def debug_router(service: InferenceService, robots: RobotLog) -> APIRouter:
     router = APIRouter(include_in_schema=False)
 
     def token_of(request: Request) -> str | None:
-        header = request.headers.get("authorization", "")
-        if header.lower().startswith("bearer "):
-            return header[7:].strip()
-        return request.query_params.get("token") or request.cookies.get(COOKIE)
+        # a page opened in a browser has no bearer header: the link's token, then the cookie it set
+        return header_token(request.headers.get("authorization")) or (
+            request.query_params.get("token") or request.cookies.get(COOKIE)
+        )
 
     def refused(request: Request) -> Response | None:
         token = token_of(request)

@@ -29,6 +29,7 @@ from ..protocol.wire import (
     ROBOT_ID_HEADER,
     ErrorCode,
 )
+from .authorization import header_token
 from .service import InferenceService, Outcome
 
 _MSGPACK_BODY = {"content": {CONTENT_TYPE: {"schema": {"type": "string", "format": "binary"}}}}
@@ -45,11 +46,7 @@ are in docs/protocol.md. When the server has a token, send `Authorization: Beare
 
 
 def _bearer(request: Request) -> str | None:
-    header = request.headers.get("authorization")
-    if header is None:
-        return None
-    scheme, _, value = header.partition(" ")
-    return value.strip() if scheme.lower() == "bearer" else ""
+    return header_token(request.headers.get("authorization"))
 
 
 def _response(outcome: Outcome, status: int | None = None, close: bool = False) -> Response:

@@ -36,6 +36,7 @@ from websockets.datastructures import Headers
 from websockets.exceptions import ConnectionClosed
 
 from ...protocol.wire import ErrorCode, ErrorReply, ProtocolError, decode_reply, encode_request
+from ..authorization import header_token
 from ..config import ServeConfig
 from ..listeners import bind_tcp
 from ..service import InferenceService, Outcome
@@ -50,11 +51,7 @@ T = TypeVar("T")
 
 def token_of(headers: Headers) -> str | None:
     """`Api-Key <token>` (openpi's client) or `Bearer <token>`; None without an Authorization header."""
-    header = headers.get("Authorization")
-    if header is None:
-        return None
-    scheme, _, value = header.partition(" ")
-    return value.strip() if scheme.lower() in ("api-key", "bearer") else ""
+    return header_token(headers.get("Authorization"), ("api-key", "bearer"))
 
 
 class WebSocketFrontEnd:
