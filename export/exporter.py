@@ -84,10 +84,17 @@ class Progress:
         return time.monotonic() - self.started
 
     def close(self) -> None:
-        if self.logged and self.done == self.total:
+        finished = self.done == self.total
+        if self.logged and finished:
             log.info("export finished in %.0f s", self.elapsed())
-        self.bar.set_description_str("done")
-        self.bar.close()
+        self.bar.set_description_str("done" if finished else "failed")
+        self.bar.close()  # ends the bar's line, so that an error printed next starts on its own
+
+    def __enter__(self) -> Progress:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 def _export_onnx(
@@ -149,69 +156,67 @@ def export_bundle(
     if not checkpoint.is_file():
         raise CheckpointError(f"checkpoint {checkpoint} does not exist")
     check_destination(out)  # before the slow part: refuse a folder that is not ours to replace
-    bar = Progress(stages=5, enabled=progress)
-    with bar.stage("loading checkpoint"):
-        checkpoint_sha256 = sha256_file(checkpoint)
-        sidecar = read_sidecar(checkpoint)
-        trained = sidecar.model if sidecar is not None else {}
-        processing = checkpoint_processing(checkpoint, settings.processing)
-        policy = build_policy(read_state_dict(checkpoint), **{**trained, **settings.model_overrides()})
-    work = work_folder(out)
-    try:
-        with torch.no_grad():
-            with bar.stage("writing encoder weights"):
-                encoder_state = {k: v.detach().clone() for k, v in policy.sparse_encoder.state_dict().items()}
-                torch.save(encoder_state, work / ENCODER_FILE)
-                rest = {
-                    k: v.detach().clone() for k, v in policy.state_dict().items() if not k.startswith(ENCODER_PREFIX)
+    with Progress(stages=5, enabled=progress) as bar:
+        with bar.stage("loading checkpoint"):
+            checkpoint_sha256 = sha256_file(checkpoint)
+            sidecar = read_sidecar(checkpoint)
+            trained = sidecar.model if sidecar is not None else {}
+            processing = checkpoint_processing(checkpoint, settings.processing)
+            policy = build_policy(read_state_dict(checkpoint), **{**trained, **settings.model_overrides()})
+        work = work_folder(out)
+        try:
+            with torch.no_grad():
+                with bar.stage("writing encoder weights"):
+                    encoder_state = {k: v.detach().clone() for k, v in policy.sparse_encoder.state_dict().items()}
+                    torch.save(encoder_state, work / ENCODER_FILE)
+                    state = policy.state_dict().items()
+                    rest = {k: v.detach().clone() for k, v in state if not k.startswith(ENCODER_PREFIX)}
+                    torch.save(rest, work / TORCH_FILE)
+                config = policy.config
+                with bar.stage("exporting transformer"):
+                    if is_writable(policy.transformer):
+                        graph = transformer_graph(policy.transformer, policy.readout_embed.weight, settings.opset)
+                        onnx.save(graph, work / TRANSFORMER_FILE)
+                    else:
+                        _export_transformer(policy, work / TRANSFORMER_FILE, settings.opset)
+                with bar.stage(f"exporting diffusion ({settings.design})"):
+                    diffusion_file = DIFFUSION_FILES[settings.design]
+                    if settings.design == "unrolled":
+                        decoder = policy.action_decoder
+                        graph = sampler_graph(decoder.model, decoder.schedule, config.num_action, settings.opset)
+                        onnx.save(graph, work / diffusion_file)
+                    else:
+                        batch = 2  # > 1 so that the trace specialises nothing on size 1
+                        sample = torch.randn(batch, config.num_action, config.action_dim)
+                        _export_onnx(
+                            UnetStepGraph(policy),
+                            (sample, torch.tensor([0]), torch.randn(batch, config.hidden_dim)),
+                            work / diffusion_file,
+                            ["sample", "timestep", "readout"],
+                            ["eps"],
+                            {"sample": {0: "batch"}, "readout": {0: "batch"}, "eps": {0: "batch"}},
+                            settings.opset,
+                        )
+            with bar.stage("verifying parity"):
+                files = {
+                    name: {"sha256": sha256_file(work / name), "bytes": (work / name).stat().st_size}
+                    for name in (ENCODER_FILE, TORCH_FILE, TRANSFORMER_FILE, diffusion_file)
                 }
-                torch.save(rest, work / TORCH_FILE)
-            config = policy.config
-            with bar.stage("exporting transformer"):
-                if is_writable(policy.transformer):
-                    graph = transformer_graph(policy.transformer, policy.readout_embed.weight, settings.opset)
-                    onnx.save(graph, work / TRANSFORMER_FILE)
-                else:
-                    _export_transformer(policy, work / TRANSFORMER_FILE, settings.opset)
-            with bar.stage(f"exporting diffusion ({settings.design})"):
-                diffusion_file = DIFFUSION_FILES[settings.design]
-                if settings.design == "unrolled":
-                    decoder = policy.action_decoder
-                    graph = sampler_graph(decoder.model, decoder.schedule, config.num_action, settings.opset)
-                    onnx.save(graph, work / diffusion_file)
-                else:
-                    batch = 2  # > 1 so that the trace specialises nothing on size 1
-                    sample = torch.randn(batch, config.num_action, config.action_dim)
-                    _export_onnx(
-                        UnetStepGraph(policy),
-                        (sample, torch.tensor([0]), torch.randn(batch, config.hidden_dim)),
-                        work / diffusion_file,
-                        ["sample", "timestep", "readout"],
-                        ["eps"],
-                        {"sample": {0: "batch"}, "readout": {0: "batch"}, "eps": {0: "batch"}},
-                        settings.opset,
+                training = sidecar.info if sidecar is not None else {}
+                manifest = _manifest(policy, settings, processing, training, checkpoint, checkpoint_sha256, files)
+                write_manifest(work, manifest)
+                report = parity_report(policy, load_bundle(work), processing)
+                manifest["parity"] = report
+                write_manifest(work, manifest)
+                if report["max_abs_diff_normalized"] > PARITY_TOLERANCE:
+                    raise ExportError(
+                        f"exported bundle departs from the eager model by {report['max_abs_diff_normalized']:.2e} "
+                        f"(tolerance {PARITY_TOLERANCE:.0e}) in normalised actions; try another --opset or --diffusion"
                     )
-        with bar.stage("verifying parity"):
-            files = {
-                name: {"sha256": sha256_file(work / name), "bytes": (work / name).stat().st_size}
-                for name in (ENCODER_FILE, TORCH_FILE, TRANSFORMER_FILE, diffusion_file)
-            }
-            training = sidecar.info if sidecar is not None else {}
-            manifest = _manifest(policy, settings, processing, training, checkpoint, checkpoint_sha256, files)
-            write_manifest(work, manifest)
-            report = parity_report(policy, load_bundle(work), processing)
-            manifest["parity"] = report
-            write_manifest(work, manifest)
-            if report["max_abs_diff_normalized"] > PARITY_TOLERANCE:
-                raise ExportError(
-                    f"exported bundle departs from the eager model by {report['max_abs_diff_normalized']:.2e} "
-                    f"(tolerance {PARITY_TOLERANCE:.0e}) in normalised actions; try another --opset or --diffusion"
-                )
-        publish(work, out)
-    finally:
-        if work.exists():
-            shutil.rmtree(work)
-        bar.close()
+            publish(work, out)
+        finally:
+            if work.exists():
+                shutil.rmtree(work)
     return load_bundle(out)
 
 

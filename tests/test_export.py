@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import shutil
@@ -14,6 +15,7 @@ import pytest
 from helpers import reseal_manifest
 
 from rise_serve.export import cache
+from rise_serve.export import exporter as exporter_module
 from rise_serve.export import publish as publish_module
 from rise_serve.export.bundle import BUNDLE_FORMAT_VERSION, GRAPH_REVISION, BundleError, load_bundle, sha256_file
 from rise_serve.export.cache import cache_key, resolve_bundle
@@ -21,6 +23,7 @@ from rise_serve.export.exporter import ExportSettings, export_bundle
 from rise_serve.export.publish import OutputInUse
 from rise_serve.export.runtime import OnnxPipeline
 from rise_serve.export.runtime_options import RuntimeOptions
+from rise_serve.model.checkpoint import CheckpointError
 from rise_serve.model.config import ProcessingConfig
 from rise_serve.model.inference import EagerPipeline, noise_from_seed
 from rise_serve.protocol.recordings.reader import RecordedFrames
@@ -441,3 +444,26 @@ def test_rise_infer_spins_both_models_under_the_default(golden_bundle, tmp_path,
     pipeline = build_pipeline(config)
     assert pipeline.options.spin == runs and pipeline.spinning_diffusion is None
     assert _spins(pipeline.transformer) == _spins(pipeline.diffusion) == (runs == "always")
+
+
+class _Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def test_an_export_that_fails_ends_its_progress_bar_as_failed(tmp_path, monkeypatch):
+    checkpoint = tmp_path / "policy.ckpt"
+    checkpoint.write_bytes(b"not a checkpoint")
+    terminal = _Terminal()
+    original = exporter_module.Progress
+
+    def on_terminal(stages: int, enabled: bool, stream=None):
+        return original(stages, enabled, terminal)
+
+    monkeypatch.setattr(exporter_module, "Progress", on_terminal)
+    with pytest.raises(CheckpointError):
+        export_bundle(checkpoint, tmp_path / "bundle", progress=True)
+    last = terminal.getvalue().rsplit("\r", 1)[-1]
+    assert "failed" in last and "done" not in last  # not left open, and not called done
+    assert terminal.getvalue().endswith("\n"), "the error printed next starts on a line of its own"
+    assert not (tmp_path / "bundle").exists()
