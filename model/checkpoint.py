@@ -14,6 +14,8 @@ from __future__ import annotations
 import json
 import pickle  # only for the exception type torch.load raises on refused content
 import re
+import struct
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -34,6 +36,23 @@ SIDECAR_FORMAT = "rise-config"
 _RUNTIME_FIELDS = ("num_inference_steps",)
 
 
+# What torch's weights-only unpickler raises on bytes that are no pickle it can read: besides its
+# own errors, a stray opcode in a text or binary file ends in a KeyError (an unknown memo) or an
+# IndexError (an empty stack), e.g. for text starting with 'h', 'r' or '.'
+_UNREADABLE = (
+    pickle.UnpicklingError,
+    RuntimeError,
+    EOFError,
+    ValueError,
+    OSError,
+    KeyError,
+    IndexError,
+    TypeError,
+    AttributeError,
+    struct.error,
+)
+
+
 class CheckpointError(ValueError):
     """The file is not a RISE checkpoint this model can load exactly."""
 
@@ -43,11 +62,16 @@ def read_state_dict(path: str | Path) -> StateDict:
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist")
-    try:
-        loaded = torch.load(path, map_location="cpu", weights_only=True)
-    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, OSError) as exc:
-        # from None: torch's message (and its weights_only=False advice) is not for our users
-        raise CheckpointError(describe_unreadable(path, exc)) from None
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            loaded = torch.load(path, map_location="cpu", weights_only=True)
+        except _UNREADABLE as exc:
+            # from None: torch's message (and its weights_only=False advice) is not for our users, nor
+            # its warnings about a file that is no checkpoint (e.g. "Detected pickle protocol 5")
+            raise CheckpointError(describe_unreadable(path, exc)) from None
+    for warning in caught:  # a checkpoint that loaded: what torch said about it still shows
+        warnings.showwarning(warning.message, warning.category, warning.filename, warning.lineno)
     if not isinstance(loaded, Mapping) or not all(isinstance(v, torch.Tensor) for v in loaded.values()):
         raise CheckpointError(describe_content(path, loaded))
     return strip_module_prefix(dict(loaded))

@@ -23,7 +23,9 @@ def describe_unreadable(path: Path, error: BaseException) -> str:
     head = path.read_bytes()[:512] if path.stat().st_size else b""
     size = path.stat().st_size
     pickled = _PICKLED_GLOBAL.search(str(error))
-    if pickled:
+    # torch writes a zip or a binary pickle (protocol 2+, first byte 0x80); text read as protocol 0
+    # can look like a global ('c' + a line), which would name a module the file never had
+    if pickled and (head.startswith(ZIP_MAGIC) or head[:1] == b"\x80"):
         return (
             f"{path} holds pickled Python objects (such as {pickled.group(1)}), not only tensors: rise-serve loads "
             "weights without running code from the file; save the weights alone with "

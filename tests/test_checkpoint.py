@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import random
 import re
+import string
+import warnings
 from collections import OrderedDict
 
 import pytest
@@ -161,6 +164,25 @@ def test_a_bad_file_is_described_not_passed_to_torch_advice(tmp_path, kind):
     assert "weights_only=False" not in message and "weights_only` set to `False" not in message
     shown_context = err.value.__context__ is not None and not err.value.__suppress_context__
     assert err.value.__cause__ is None and not shown_context, "torch's own advice is not chained either"
+
+
+@pytest.mark.parametrize("first", list(string.printable.strip() + " "))
+def test_a_text_file_is_described_whatever_its_first_character(tmp_path, first):
+    # the weights-only unpickler reads a stray opcode in 'h', 'r', '.', 'G', ... and fails in its own way
+    path = write(tmp_path / "notes.ckpt", f"{first}ello, this is no checkpoint\n".encode())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # nor does torch warn about its pickle protocol first
+        with pytest.raises(CheckpointError, match="is not a torch checkpoint"):
+            load_policy(path)
+
+
+def test_random_bytes_are_described_not_a_traceback(tmp_path):
+    rng = random.Random(7)
+    for i in range(200):
+        head = bytes([0x80, rng.randrange(1, 6)]) if i % 2 else b""  # half look like a pickle's start
+        path = write(tmp_path / f"{i}.ckpt", head + rng.randbytes(rng.randrange(1, 300)))
+        with pytest.raises(CheckpointError):
+            load_policy(path)
 
 
 def test_sizes_are_inferred_from_shapes():
