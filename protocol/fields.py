@@ -48,13 +48,19 @@ def is_int(value: Any) -> bool:
 
 
 def short_str(value: Any) -> str | None:
-    return value if isinstance(value, str) and len(value) <= MAX_ID_LENGTH else None
+    """An id as a peer gave it, where one may be missing: None unless short and printable."""
+    return value if isinstance(value, str) and len(value) <= MAX_ID_LENGTH and value.isprintable() else None
 
 
 def require_str(message: dict[str, Any], key: str, limit: int = MAX_ID_LENGTH) -> str:
+    """An id field: 1..limit printable characters. Ids go into log lines: a newline or a terminal
+    escape in one would let a peer write lines of its own into the server's log."""
     value = message.get(key)
-    if not isinstance(value, str) or not value or len(value) > limit:
-        raise FieldError(f"{key} must be a non-empty string of at most {limit} characters, got {describe(value)}")
+    if not isinstance(value, str) or not value or len(value) > limit or not value.isprintable():
+        raise FieldError(
+            f"{key} must be a non-empty string of at most {limit} printable characters (no control "
+            f"characters), got {describe(value)}"
+        )
     return value
 
 

@@ -138,6 +138,13 @@ def cases(frame: RGBD) -> dict[str, tuple[bytes, set[ErrorCode]]]:
             ),
             bad,
         ),
+        # a newline in an id would let a client write lines of its own into the server's log
+        "robot_id with a forged log line": (
+            with_fields(frame, robot_id="r\n2026-12-24 22:00:00,000 WARNING rise_serve.server: FORGED"),
+            bad,
+        ),
+        "request_id with a carriage return": (with_fields(frame, request_id="id\rX"), bad),
+        "robot_id with a terminal escape": (with_fields(frame, robot_id="\x1b[2Jr"), bad),
         "want is a string": (with_fields(frame, want="scene"), bad),
         "want names an unknown extra": (with_fields(frame, want=["scene", "weights"]), bad),
         "type is a map": (with_fields(frame, type={"x": 1}), bad),
