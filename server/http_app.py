@@ -98,9 +98,9 @@ class BodyStalled(Exception):
         self.received = received
 
 
-def declares_too_much(request: Request, limit: int) -> bool:
+def declared_length(request: Request) -> int | None:
     declared = request.headers.get("content-length")
-    return declared is not None and declared.isdigit() and int(declared) > limit
+    return int(declared) if declared is not None and declared.isdigit() else None
 
 
 async def read_body(request: Request, limit: int, pause_s: float) -> bytes:
@@ -190,8 +190,9 @@ def create_app(
         if not service.authorized(token):  # before reading a body nobody may send
             reason = service.unauthorized_reason(token)
             return _response(service.error(ErrorCode.UNAUTHORIZED, reason, None, "http"), close=True)
-        if declares_too_much(request, service.max_payload_bytes):  # a retry would not help it
-            return _response(service.too_large("http"), close=True)
+        declared = declared_length(request)
+        if declared is not None and declared > service.max_payload_bytes:  # a retry would not help it
+            return _response(service.too_large("http", declared), close=True)
         refused = refused_from_headers(request, service)
         if refused is not None:
             return refused

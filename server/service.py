@@ -95,7 +95,8 @@ class InferenceService:
         # the Python fix first: most callers are RiseClient or rise-load, not hand-written requests
         fix = (
             "pass the server's token: ClientConfig(token=...) in Python, --token (or $RISE_SERVE_TOKEN) for "
-            "rise-load; on the wire, 'Authorization: Bearer <token>' (HTTP) or the query attachment (Zenoh)"
+            "rise-load and rise-view; on the wire, 'Authorization: Bearer <token>' (HTTP) or the query "
+            "attachment (Zenoh)"
         )
         return f"missing access token: {fix}" if token is None else f"wrong access token: {fix}"
 
@@ -107,10 +108,10 @@ class InferenceService:
         return Outcome(self._metadata_body)
 
     def too_large(self, transport: str, size: int | None = None) -> Outcome:
-        got = f"{size} bytes" if size is not None else "larger than that"
+        got = f"request is {size} bytes" if size is not None else "request is over the limit"
         return self.error(
             ErrorCode.PAYLOAD_TOO_LARGE,
-            f"request is {got}, the limit is {self.max_payload_bytes} bytes; send PNG/JPEG-encoded "
+            f"{got}, the limit is {self.max_payload_bytes} bytes; send PNG/JPEG-encoded "
             "images or raise the server's --max-payload-mb",
             None,
             transport,

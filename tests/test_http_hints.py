@@ -138,6 +138,7 @@ def test_a_body_declared_too_large_is_refused_as_such_before_any_overload(golden
         raw.close()
     reply = decode_reply(body)
     assert status == 413 and isinstance(reply, ErrorReply) and reply.code is ErrorCode.PAYLOAD_TOO_LARGE, reply
+    assert f"request is {7 << 20} bytes" in reply.message, "the declared size is named"
     assert headers.get("connection") == "close"
 
 
