@@ -74,6 +74,9 @@ class InferConfig:
     runtime: RuntimeOptions = section("how the pipeline uses the hardware", RuntimeOptions, group="hardware")
 
     def __post_init__(self) -> None:
+        # numpy appends .npz to any other name, so the file would not be where the run says it is
+        if Path(self.out).suffix != ".npz" or Path(self.out).is_dir():
+            raise ValueError(f"--out must name a .npz file to write, e.g. chunk.npz; got {self.out}")
         if self.engine not in ENGINES:
             raise ValueError(f"engine must be one of {ENGINES}, got {self.engine!r}")
         if (self.frames is None) == (self.cloud is None):

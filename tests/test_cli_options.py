@@ -209,6 +209,9 @@ def test_bad_values_are_refused_with_the_dataclass_reason(tmp_path, capsys):
     out = tmp_path / "o.npz"
     assert infer_cli.main(["--ckpt", "a", "--out", str(out), "--frames", "f", "--opset", "3"]) == 2
     assert "opset must be between 17 and 20" in capsys.readouterr().err
+    for wrong in (tmp_path, tmp_path / "chunk.npy"):  # numpy would write chunk.npy.npz or <dir>.npz
+        assert infer_cli.main(["--ckpt", "a", "--out", str(wrong), "--frames", "f"]) == 2
+        assert "--out must name a .npz file" in capsys.readouterr().err
     with pytest.raises(SystemExit) as stop:
         infer_cli.build_parser().parse_args(["--ckpt", "a", "--out", str(out)])
     assert stop.value.code == 2 and "--frames" in capsys.readouterr().err
