@@ -16,12 +16,15 @@ LOG_FORMAT = "%(asctime)s %(levelname)-7s %(name)s: %(message)s"
 ORT_TELEMETRY_ENV = "ORT_DISABLE_TELEMETRY"
 
 
-def add_log_level(parser: argparse.ArgumentParser, default: str = "INFO") -> None:
+def add_log_level(
+    parser: argparse.ArgumentParser, default: str = "INFO", info_has: str = "every request (or connection)"
+) -> None:
+    """`info_has`: what this command logs at INFO, for the flag's help."""
     parser.add_argument(
         "--log-level",
         default=default,
         choices=LOG_LEVELS,
-        help=f"how much to log: INFO has every request (or connection), WARNING only problems (default: {default})",
+        help=f"how much to log: INFO has {info_has}, WARNING only problems (default: {default})",
     )
 
 

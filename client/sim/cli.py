@@ -47,7 +47,7 @@ def build_parser() -> argparse.ArgumentParser:
     ren.add_argument("--seed", type=int, default=0, help="layout seed (default %(default)s)")
     ren.add_argument("--out", type=Path, default=Path("frame.png"), help="colour PNG; depth goes to <out>-depth.png")
     add_options(ren, SimConfig)
-    add_log_level(p, "WARNING")
+    add_log_level(p, "WARNING", info_has="each recording run's summary")
     return p
 
 

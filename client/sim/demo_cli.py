@@ -40,7 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="rise-demo", description=DESCRIPTION, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     add_options(parser, DemoConfig)
-    add_log_level(parser, "WARNING")
+    add_log_level(parser, "WARNING", info_has="progress notes (the recording summary, with --train)")
     return parser
 
 

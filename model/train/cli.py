@@ -45,7 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     add_options(parser, TrainConfig)
-    add_log_level(parser)
+    add_log_level(parser, info_has="where a run resumes and which frame cache it reads")
     return parser
 
 
