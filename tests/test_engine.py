@@ -9,6 +9,7 @@ pipeline holds batches at a gate, so "while a batch runs" is a state the test co
 from __future__ import annotations
 
 import logging
+import math
 import time
 from concurrent.futures import Future
 from dataclasses import replace
@@ -38,6 +39,13 @@ def wait_until(condition, what: str, timeout: float = 10.0) -> None:
         if time.monotonic() > end:
             raise AssertionError(f"not within {timeout} s: {what}")
         time.sleep(0.002)
+
+
+def queued_and_prepared(engine: Engine) -> int:
+    """Requests waiting for a batch whose preparation is over: what the next batch can take. Read
+    under the engine's lock, so that a test waits for exactly this state rather than sleeping."""
+    with engine._cond:
+        return sum(job.ready_at is not None for job in engine._waiting)
 
 
 def refusal(call) -> ProtocolError:
@@ -117,13 +125,18 @@ def test_predicted_wait_beyond_max_wait_is_refused_at_arrival_before_decoding(pi
     engines.append(engine := make_engine(pipeline, max_wait_ms=1500))
     engine.times = times(b1=1.0)
     pipeline.run_gate.close()
+    before = time.monotonic()
     first = engine.submit(envelope(1), time.monotonic())  # predicted 1.0 s: admitted
     running(pipeline)
     # behind 1.0 s of running batch plus its own 1.0 s: refused, and never decoded (it would fail)
     refused = refusal(lambda: engine.submit(envelope(2, damaged=True), time.monotonic()))
+    since_the_batch_began = time.monotonic() - before  # at most: the batch began after `before`
     assert refused.code is ErrorCode.OVERLOADED and "--max-wait-ms" in refused.message
-    # ~0.64 s: until the 2 s predicted wait, with its headroom, fits the 1.5 s budget
-    assert refused.retry_after_ms is not None and 500 < refused.retry_after_ms <= 700
+    # until the 2 s predicted wait, with its 10 % headroom, fits the 1.5 s budget: 2 - 1.5 / 1.1 =
+    # 0.636 s after the batch began, less the time since (whatever this machine's speed)
+    latest = 2.0 - 1.5 / 1.1
+    assert refused.retry_after_ms is not None
+    assert max(1, math.floor((latest - since_the_batch_began) * 1e3)) <= refused.retry_after_ms <= 637
     # its own deadline_ms is its budget: one that allows 10 s is admitted behind the same batch
     patient = engine.submit(envelope(3, deadline_ms=10_000), time.monotonic())
     hurried = refusal(lambda: engine.submit(envelope(4, deadline_ms=100), time.monotonic()))
@@ -291,8 +304,7 @@ def test_waiting_requests_run_together_when_their_promises_allow(pipeline, engin
     first = engine.submit(envelope(1), time.monotonic())
     running(pipeline)
     rest = [engine.submit(envelope(tag), time.monotonic()) for tag in (2, 3, 4, 5)]
-    wait_until(lambda: engine.pending == 5 and pipeline.prepare_gate.waiting == 0, "all prepared")
-    time.sleep(0.05)  # let the last preparation finish
+    wait_until(lambda: queued_and_prepared(engine) == 4, "all four prepared and queued")
     pipeline.run_gate.open()
     assert first.result(10).timings.batch_size == 1
     assert [f.result(10).timings.batch_size for f in rest] == [4, 4, 4, 4]
@@ -369,8 +381,7 @@ def test_a_batch_does_not_grow_past_a_members_deadline(pipeline, engines):
     running(pipeline)
     tight = engine.submit(envelope(2, deadline_ms=3000), time.monotonic())
     loose = engine.submit(envelope(3), time.monotonic())
-    wait_until(lambda: pipeline.prepare_gate.waiting == 0 and engine.pending == 3, "both prepared")
-    time.sleep(0.05)
+    wait_until(lambda: queued_and_prepared(engine) == 2, "both prepared and queued")
     pipeline.run_gate.open()
     for future in (first, tight, loose):
         assert isinstance(future.result(10), EngineResult)

@@ -238,11 +238,9 @@ def test_a_silent_replica_costs_one_attempt_timeout_then_is_avoided(stubs, clien
     try:
         start = time.monotonic()
         assert served_by(transport.infer(b"frame", 10)) == b.zid
-        assert 0.9 <= time.monotonic() - start < 6
-        start = time.monotonic()
+        assert time.monotonic() - start >= 0.9, "the silent replica had its attempt_timeout_s first"
         assert served_by(transport.infer(b"frame", 10)) == b.zid
-        assert time.monotonic() - start < 0.9, "the quarantined replica is not tried first again"
-        assert a.calls == 1 and transport.failovers == 1
+        assert a.calls == 1 and transport.failovers == 1, "the quarantined replica is not tried first again"
     finally:
         transport.close()
 

@@ -261,10 +261,11 @@ def test_a_wrong_prefix_is_told_which_prefixes_answer(server, frames):
 def test_zenoh_queries_never_hang(server):
     session = zenoh.open(zenoh_config("client", connect=[server.zenoh_endpoint]))
     try:
-        start = time.monotonic()
         replies = list(session.get(f"{PREFIX}/infer", payload=b"garbage", attachment=TOKEN.encode(), timeout=30))
-        assert time.monotonic() - start < 10
+        # a query nobody answers ends in one err reply too (zenoh's timeout): the server's own error says it answered
         assert len(replies) == 1 and replies[0].err is not None
+        reply = decode_reply(replies[0].err.payload.to_bytes())
+        assert isinstance(reply, ErrorReply) and reply.code is ErrorCode.BAD_REQUEST, reply
     finally:
         session.close()
 
