@@ -90,3 +90,25 @@ def test_bad_frames_are_bad_requests(frame, says):
     with pytest.raises(ProtocolError) as caught:
         unpackb(frame)
     assert caught.value.code is ErrorCode.BAD_REQUEST and says in caught.value.message
+
+
+def test_a_websocket_front_end_that_cannot_listen_holds_nothing():
+    """open_frontends never stops a front-end whose listen() failed: it must not have made its event loop yet."""
+    import gc
+    import socket
+    import warnings
+
+    from rise_serve.server.frontends.websocket_frontend import WebSocketFrontEnd
+    from rise_serve.server.listeners import ListenError
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        frontend = WebSocketFrontEnd(f"127.0.0.1:{busy.getsockname()[1]}", 1 << 20)
+        with pytest.raises(ListenError):
+            frontend.listen()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        del frontend
+        gc.collect()
+    assert not [w for w in caught if issubclass(w.category, ResourceWarning)], [str(w.message) for w in caught]

@@ -60,8 +60,9 @@ class WebSocketFrontEnd:
     def __init__(self, address: str, max_payload_bytes: int):
         self.address, self.max_payload_bytes = address, max_payload_bytes
         self.service: InferenceService  # from start()
-        self._loop = asyncio.new_event_loop()
-        self._thread = threading.Thread(target=self._loop.run_forever, name="rise-websocket", daemon=True)
+        # made in start(): a front-end whose listen() failed is never stopped, and must hold nothing
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._thread: threading.Thread | None = None
         self._sock: socket.socket | None = None
         self._server: Server | None = None
         self._ready = threading.Event()
@@ -77,6 +78,8 @@ class WebSocketFrontEnd:
     def start(self, service: InferenceService) -> None:
         assert self._sock is not None, "listen() first"
         self.service = service
+        self._loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self._loop.run_forever, name="rise-websocket", daemon=True)
         self._thread.start()
         self._server = self._run(self._open(self._sock))
         host, port = self._sock.getsockname()[:2]
@@ -94,15 +97,17 @@ class WebSocketFrontEnd:
     def stop(self) -> None:
         if self._server is not None:
             self._run(self._close(self._server))
-        if self._thread.is_alive():
-            self._loop.call_soon_threadsafe(self._loop.stop)
-            self._thread.join(5)
-        if not self._thread.is_alive():
-            self._loop.close()
+        if self._loop is not None and self._thread is not None:
+            if self._thread.is_alive():
+                self._loop.call_soon_threadsafe(self._loop.stop)
+                self._thread.join(5)
+            if not self._thread.is_alive():
+                self._loop.close()
         if self._sock is not None:
             self._sock.close()  # already closed with the server when it started; a no-op then
 
     def _run(self, coroutine: Coroutine[Any, Any, T]) -> T:
+        assert self._loop is not None, "start() first"
         return asyncio.run_coroutine_threadsafe(coroutine, self._loop).result()
 
     async def _open(self, sock: Any) -> Server:
