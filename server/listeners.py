@@ -51,9 +51,13 @@ def bind_tcp(address: str, what: str, flag: str, listening: bool = True) -> sock
             sock.close()
             raise
         return sock
-    except socket.gaierror as exc:
-        raise ListenError(f"cannot listen for {what} on {address}: unknown host {host!r} ({exc.strerror})") from exc
     except OSError as exc:
+        # a name lookup failure: socket.gaierror, or (from create_server) an OSError with its negative EAI code
+        if isinstance(exc, socket.gaierror) or (exc.errno or 0) < 0:
+            raise ListenError(
+                f"cannot listen for {what} on {address}: the host name {host!r} does not resolve on this machine; "
+                "use one of its addresses (127.0.0.1, 0.0.0.0 for every interface) or a name it resolves"
+            ) from exc
         advice = _ADVICE.get(exc.errno or 0, f"check {flag}")
         reason = os.strerror(exc.errno) if exc.errno else str(exc)
         raise ListenError(f"cannot listen for {what} on {address}: {reason}; {advice}") from exc

@@ -64,8 +64,9 @@ def busy_port():
         (["--zenoh-connect", "tcp/router"], "expected tcp/HOST:PORT"),
         (["--zenoh-listen", "tpc/0.0.0.0:7447"], "unknown Zenoh protocol 'tpc'"),
         (["--ckpt", "no/such/policy.ckpt"], "--ckpt no/such/policy.ckpt: no such checkpoint file"),
+        (["--http", "nosuchhost.invalid:18003"], "the host name 'nosuchhost.invalid' does not resolve"),
     ],
-    ids=["http-url", "http-port-only", "zenoh-no-protocol", "zenoh-no-port", "zenoh-typo", "missing-ckpt"],
+    ids=["http-url", "http-port-only", "zenoh-no-protocol", "zenoh-no-port", "zenoh-typo", "missing-ckpt", "http-host"],
 )
 def test_rise_serve_refuses_a_wrong_address_at_once(tmp_path, args, says):
     line = one_clear_line(run([*SERVE, *args], tmp_path), "rise-serve")
