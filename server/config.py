@@ -6,6 +6,7 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
+from ..export.bundle import MANIFEST, is_bundle
 from ..export.runtime_options import RuntimeOptions
 from ..export.settings import LEGACY_RANGES_HELP
 from ..protocol.addresses import check_zenoh_endpoint, parse_host_port
@@ -179,6 +180,11 @@ class ServeConfig:
         """The files it names exist here (apart from __post_init__: a container's config names its own paths)."""
         if self.ckpt is not None and not self.ckpt.exists():
             raise ValueError(f"--ckpt {self.ckpt}: no such checkpoint file or bundle directory")
+        if self.ckpt is not None and self.ckpt.is_dir() and not is_bundle(self.ckpt):
+            raise ValueError(
+                f"--ckpt {self.ckpt} is a folder without a bundle's {MANIFEST}: give the checkpoint file "
+                "(e.g. policy_last.ckpt) or a folder rise-export wrote"
+            )
         if self.zenoh_config is not None and not self.zenoh_config.is_file():
             raise ValueError(f"--zenoh-config {self.zenoh_config}: no such file")
 

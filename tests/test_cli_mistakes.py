@@ -74,6 +74,16 @@ def test_rise_serve_refuses_a_wrong_address_at_once(tmp_path, args, says):
     assert not any(tmp_path.iterdir()), "nothing may load before the arguments are checked"
 
 
+def test_a_folder_that_is_no_bundle_is_refused_before_any_port_is_taken(tmp_path):
+    folder = tmp_path / "checkpoints"
+    folder.mkdir()
+    (folder / "policy_last.ckpt").write_bytes(b"")  # the folder holding it, not the file, was given
+    result = run([*SERVE, "--ckpt", str(folder), "--no-zenoh", "--http", "127.0.0.1:0"], tmp_path / "cache")
+    line = one_clear_line(result, "rise-serve")
+    assert "is a folder without a bundle's manifest.json: give the checkpoint file" in line, line
+    assert not LOG_LINE.search(result.stderr), "refused before the front-ends start (no log lines first)"
+
+
 def test_a_busy_http_port_is_one_line_before_the_model_loads(tmp_path, busy_port):
     line = one_clear_line(run([*SERVE, "--no-zenoh", "--http", f"127.0.0.1:{busy_port}"], tmp_path), "rise-serve")
     assert f"cannot listen for HTTP on 127.0.0.1:{busy_port}: Address already in use" in line, line
