@@ -28,8 +28,15 @@ def add_log_level(
     )
 
 
+# libraries that log each HTTP exchange at INFO: a command's own INFO lines would drown in them
+_CHATTY_AT_INFO = ("httpx", "httpcore")
+
+
 def configure_logging(level: str) -> None:
     logging.basicConfig(level=level, format=LOG_FORMAT)
+    if level != "DEBUG":
+        for name in _CHATTY_AT_INFO:
+            logging.getLogger(name).setLevel(logging.WARNING)
 
 
 def onnxruntime_telemetry_off() -> None:

@@ -235,3 +235,19 @@ def test_every_cli_is_covered():
     scripts = Path(__file__).resolve().parents[1].joinpath("pyproject.toml").read_text()
     listed = {line.split("=")[0].strip() for line in scripts.splitlines() if line.startswith("rise-")}
     assert listed == set(IDS)
+
+
+@pytest.mark.parametrize(("level", "shown"), [("INFO", False), ("DEBUG", True)])
+def test_commands_do_not_log_every_http_exchange_at_info(level, shown):
+    """rise-view --server printed httpx's 'HTTP Request: GET ...' lines among its own."""
+    script = (
+        "import logging, httpx\n"
+        "from rise_serve.protocol.command_line import configure_logging\n"
+        f"configure_logging({level!r})\n"
+        "logging.getLogger('rise_serve.test').info('own line')\n"
+        "client = httpx.Client(transport=httpx.MockTransport(lambda request: httpx.Response(200)))\n"
+        "client.get('http://server.test/v1/metadata')\n"
+    )
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60, check=True)
+    assert "own line" in result.stderr
+    assert ("HTTP Request: GET http://server.test/v1/metadata" in result.stderr) is shown, result.stderr
