@@ -90,8 +90,11 @@ def decode_image(data: bytes | memoryview, encoding: str, dtype: np.dtype, shape
         _check_opened(image, encoding, shape[1], shape[0])
         try:
             image.load()  # bounded: the header's size equals the declared shape
-        except (OSError, ValueError, EOFError, SyntaxError) as exc:
-            raise ImageDecodeError(f"the {encoding} data is damaged ({type(exc).__name__})") from None
+        except (OSError, ValueError, EOFError, SyntaxError):
+            # the library's exception says nothing a sender can act on (and is not protocol wording)
+            raise ImageDecodeError(
+                f"the {encoding} data is damaged or cut short: send the whole encoded image"
+            ) from None
         array = np.asarray(image)
     array = as_uint16(array) if dtype == np.uint16 else array
     if array.shape != tuple(shape) or array.dtype != dtype:

@@ -107,8 +107,10 @@ def _unpack_map(payload: bytes | memoryview, views: bool = False) -> dict[str, A
     """The message as a map; views: big binary values (pixels) as memoryviews of `payload`, not copies."""
     try:
         message = msgpack_views.unpack(payload) if views else msgpack.unpackb(payload, raw=False, strict_map_key=True)
-    except (msgpack.UnpackException, ValueError, TypeError):
+    except (msgpack.UnpackException, ValueError, TypeError) as exc:
         # msgpack's own wording (offsets, internal names) does not help the sender
+        if "map key" in str(exc):  # a complete message whose maps have other keys than strings
+            raise ProtocolError(ErrorCode.BAD_REQUEST, "every msgpack map key must be a string") from None
         raise ProtocolError(ErrorCode.BAD_REQUEST, "the body is not one complete msgpack message") from None
     if not isinstance(message, dict):
         raise ProtocolError(ErrorCode.BAD_REQUEST, f"the body must be a msgpack map, got {describe(message)}")

@@ -32,6 +32,7 @@ from rise_serve.protocol.wire import (
 
 SETTINGS = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
+ids = st.text(min_size=1, max_size=128).filter(str.isprintable)  # the wire's ids: no control characters
 
 
 @st.composite
@@ -52,8 +53,8 @@ def requests(draw) -> tuple[InferRequest, str, str]:
         st.none() | hnp.arrays(np.float32, (20, 10), elements=st.floats(-100, 100, width=32, allow_subnormal=False))
     )
     request = InferRequest(
-        request_id=draw(st.text(min_size=1, max_size=128)),
-        robot_id=draw(st.text(min_size=1, max_size=128)),
+        request_id=draw(ids),
+        robot_id=draw(ids),
         frame=frame,
         seed=draw(st.none() | st.integers(0, 2**63 - 1)),
         noise=noise,
@@ -139,7 +140,7 @@ def test_a_scene_decodes_to_what_was_encoded(n, cells, size, data):
     code=st.sampled_from(list(ErrorCode)),
     message=st.text(max_size=300),
     retry=st.none() | st.integers(0, 10**9),
-    request_id=st.none() | st.text(min_size=1, max_size=128),
+    request_id=st.none() | ids,
 )
 def test_an_error_decodes_to_what_was_encoded(code, message, retry, request_id):
     error = ErrorReply(code=code, message=message, request_id=request_id, retry_after_ms=retry)
@@ -220,3 +221,14 @@ def test_a_metadata_error_with_a_code_this_version_does_not_know_reads_as_intern
     with pytest.raises(ProtocolError) as caught:  # not a bare ValueError from the enum
         decode_metadata(newer)
     assert caught.value.code is ErrorCode.INTERNAL and caught.value.message == "ask later"
+
+
+def test_a_complete_message_with_a_number_as_map_key_is_named_as_such():
+    body = msgpack.packb({"v": 1, "type": "infer", 7: "seven"})
+    with pytest.raises(ProtocolError) as caught:
+        parse_request(body)
+    assert caught.value.code is ErrorCode.BAD_REQUEST
+    assert caught.value.message == "every msgpack map key must be a string"
+    with pytest.raises(ProtocolError) as cut:  # a message cut short is what the other wording is for
+        parse_request(msgpack.packb({"v": 1, "type": "infer", "x": "seven"})[:-3])
+    assert cut.value.message == "the body is not one complete msgpack message"
