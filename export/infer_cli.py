@@ -7,7 +7,7 @@ import sys
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, ClassVar
 
 from ..protocol.arguments import add_options, build_config
 from ..protocol.command_line import EXIT_USAGE, configure_logging, onnxruntime_telemetry_off
@@ -51,6 +51,8 @@ NOISE = OneOf("noise")
 class InferConfig:
     """One rise-infer run: which model, which input, which noise, where the chunk goes."""
 
+    out_suffix: ClassVar[str | None] = ".npz"  # what --out must end with (None: any file name)
+
     ckpt: Path = option("official RISE checkpoint, or a bundle directory")
     out: Path = option("output .npz", metavar="FILE")
     engine: str = option(
@@ -75,8 +77,8 @@ class InferConfig:
 
     def __post_init__(self) -> None:
         # numpy appends .npz to any other name, so the file would not be where the run says it is
-        if Path(self.out).suffix != ".npz" or Path(self.out).is_dir():
-            raise ValueError(f"--out must name a .npz file to write, e.g. chunk.npz; got {self.out}")
+        if self.out_suffix is not None and (Path(self.out).suffix != self.out_suffix or Path(self.out).is_dir()):
+            raise ValueError(f"--out must name a {self.out_suffix} file to write, e.g. chunk.npz; got {self.out}")
         if self.engine not in ENGINES:
             raise ValueError(f"engine must be one of {ENGINES}, got {self.engine!r}")
         if (self.frames is None) == (self.cloud is None):

@@ -6,7 +6,7 @@ import argparse
 import sys
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, ClassVar
 
 from ..protocol.arguments import add_options, build_config
 from ..protocol.command_line import EXIT_USAGE, configure_logging, onnxruntime_telemetry_off
@@ -63,6 +63,8 @@ MODEL = OneOf("model", required=True)  # run a checkpoint here, or ask a server
 @dataclass(frozen=True, kw_only=True)
 class ViewConfig(InferConfig):
     """One rise-view run: rise-infer's model and input options (or a live server), and what to draw."""
+
+    out_suffix: ClassVar[str | None] = None  # matplotlib writes the format the name says (.png, .svg, .pdf)
 
     ckpt: Path | None = option(  # type: ignore[assignment]  # rise-infer's, optional here: or --server
         "official RISE checkpoint, or a bundle directory, run here (or give --server instead)",

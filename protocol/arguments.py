@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
+import re
 import types
 import typing
 from collections.abc import Iterator
@@ -206,9 +207,27 @@ def _add(container: Any, spec: FlagSpec) -> None:
 def build_config(cls: type, args: argparse.Namespace, **overrides: Any) -> Any:
     """The config dataclass `cls` from parsed flags; `overrides` (field name -> value) win over them.
 
-    Validation is the dataclass's own (__post_init__), so a bad value raises its ValueError.
+    Validation is the dataclass's own (__post_init__), so a bad value raises its ValueError, its
+    message in flag terms: the field names it mentions become the flags that set them.
     """
-    return _build(cls, args, overrides)
+    try:
+        return _build(cls, args, overrides)
+    except ValueError as exc:
+        if exc.args and isinstance(exc.args[0], str):
+            exc.args = (in_flag_terms(exc.args[0], cls), *exc.args[1:])
+        raise
+
+
+def in_flag_terms(message: str, cls: type) -> str:
+    """`message` (written for Python users, naming fields) with each field of `cls` named by its flag:
+    "max_batch must be at least 1" -> "--max-batch must be at least 1". Names inside quotes (values)
+    or already part of a flag are left alone; switches (bool fields) too: their flag may be --no-name."""
+    flags = {spec.name: spec.flag for spec in _specs(cls, ()) if spec.kind is not bool}
+    if not flags:
+        return message
+    names = "|".join(re.escape(name) for name in sorted(flags, key=len, reverse=True))
+    pattern = re.compile(rf"(?<![-\w.'\"])({names})(?![\w'\"-])")
+    return pattern.sub(lambda match: flags[match.group(1)], message)
 
 
 def _build(cls: type, args: argparse.Namespace, overrides: dict[str, Any]) -> Any:

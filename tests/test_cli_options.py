@@ -21,9 +21,11 @@ from rise_serve.client.sim.demo import DemoConfig
 from rise_serve.client.sim.record import RecordConfig as SimRecordConfig
 from rise_serve.export import cli as export_cli
 from rise_serve.export import infer_cli, view_cli
+from rise_serve.export.runtime_options import RuntimeOptions
 from rise_serve.export.settings import ExportSettings
 from rise_serve.model.train import cli as train_cli
 from rise_serve.model.train.config import TrainConfig
+from rise_serve.protocol.arguments import in_flag_terms
 from rise_serve.protocol.recordings import cli as record_cli
 from rise_serve.server import cli as serve_cli
 from rise_serve.server import router
@@ -251,3 +253,13 @@ def test_commands_do_not_log_every_http_exchange_at_info(level, shown):
     result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60, check=True)
     assert "own line" in result.stderr
     assert ("HTTP Request: GET http://server.test/v1/metadata" in result.stderr) is shown, result.stderr
+
+
+def test_a_refused_value_is_named_by_its_flag_on_the_command_line(capsys):
+    assert serve_cli.main(["--max-batch", "0"]) == 2
+    assert "--max-batch, --queue and --preprocess-threads must be at least 1" in capsys.readouterr().err
+    # written for Python users, the message names fields; values in quotes and flags are left alone
+    text = "device must be 'cpu' or 'cuda', got 'threads'; --threads and frame_threads too"
+    assert in_flag_terms(text, RuntimeOptions) == (
+        "--device must be 'cpu' or 'cuda', got 'threads'; --threads and --frame-threads too"
+    )
