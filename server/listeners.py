@@ -12,6 +12,7 @@ from __future__ import annotations
 import errno
 import os
 import socket
+from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
 from ..protocol.addresses import parse_host_port
@@ -63,6 +64,14 @@ def bind_tcp(address: str, what: str, flag: str, listening: bool = True) -> sock
         raise ListenError(f"cannot listen for {what} on {address}: {reason}; {advice}") from exc
 
 
+def busy_zenoh_port(text: str, endpoints: Sequence[str]) -> str | None:
+    """One line for a Zenoh error `text` that says a listen endpoint's port is taken; None for any other."""
+    if "Address already in use" not in text:
+        return None
+    where = ", ".join(endpoints) or "its listen endpoints"
+    return f"cannot listen for Zenoh on {where}: {os.strerror(errno.EADDRINUSE)}; {_ADVICE[errno.EADDRINUSE]}"
+
+
 def open_zenoh(config: ServeConfig) -> zenoh.Session:
     import zenoh
 
@@ -80,10 +89,9 @@ def open_zenoh(config: ServeConfig) -> zenoh.Session:
         )
     except zenoh.ZError as exc:
         text = zenoh_error_text(exc)
-        if "Address already in use" in text:
-            where = ", ".join(c.zenoh_listen)
-            reason = os.strerror(errno.EADDRINUSE)
-            raise ListenError(f"cannot listen for Zenoh on {where}: {reason}; {_ADVICE[errno.EADDRINUSE]}") from exc
+        busy = busy_zenoh_port(text, c.zenoh_listen)
+        if busy is not None:
+            raise ListenError(busy) from exc
         if c.zenoh_mode == "client":
             raise ListenError(
                 f"cannot reach the Zenoh router at {', '.join(c.zenoh_connect)} ({text}): is rise-router "

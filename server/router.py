@@ -18,6 +18,7 @@ from ..protocol.arguments import add_options, build_config
 from ..protocol.command_line import EXIT_USAGE, add_log_level, configure_logging
 from ..protocol.options import option
 from ..protocol.zenoh_config import zenoh_config, zenoh_error_text
+from .listeners import busy_zenoh_port
 
 log = logging.getLogger("rise_serve.router")
 
@@ -113,7 +114,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"rise-router: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except zenoh.ZError as exc:
-        print(f"rise-router: error: cannot start the router: {zenoh_error_text(exc)}", file=sys.stderr)
+        text = zenoh_error_text(exc)
+        busy = busy_zenoh_port(text, config.listen)
+        print(f"rise-router: error: {busy or f'cannot start the router: {text}'}", file=sys.stderr)
         return EXIT_USAGE
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):

@@ -143,6 +143,12 @@ def test_rise_router_names_the_flag(tmp_path):
     assert "--listen '0.0.0.0:7447' names no protocol" in one_clear_line(result, "rise-router")
 
 
+def test_a_busy_router_port_is_said_as_rise_serve_says_it(tmp_path, busy_port):
+    result = run([sys.executable, "-m", "rise_serve.server.router", "--listen", f"tcp/127.0.0.1:{busy_port}"], tmp_path)
+    line = one_clear_line(result, "rise-router")
+    assert f"cannot listen for Zenoh on tcp/127.0.0.1:{busy_port}: Address already in use; something else" in line
+
+
 @pytest.fixture
 def junk_ckpt(tmp_path) -> Path:
     """A checkpoint that fails to load: if rise-infer loaded it first, its error would come instead."""
