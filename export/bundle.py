@@ -29,7 +29,10 @@ BUNDLE_FORMAT_VERSION = 1
 # directory of an older revision still loads and gives the same actions, only more slowly.
 #   1: transformer and diffusion traced from torch
 #   2: transformer and unrolled diffusion written directly (transformer_graph, sampler_graph)
-GRAPH_REVISION = 2
+#   3: the written graphs declare the lowest ONNX IR version their opset needs (8 for opset 17);
+#      revision 2 declared the onnx library's newest (14 from onnx 1.23), which onnxruntime
+#      older than the onnx library cannot read: cached bundles of it are exported again
+GRAPH_REVISION = 3
 MANIFEST = "manifest.json"
 ENCODER_FILE = "encoder.pt"
 TORCH_FILE = "torch.pt"

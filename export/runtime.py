@@ -62,8 +62,8 @@ class OnnxPipeline:
         self.bundle = bundle
         if bundle.graph_revision < GRAPH_REVISION:
             log.warning(
-                "%s holds graphs of exporter revision %d (current: %d); they give the same actions but run "
-                "slower: export the checkpoint again with rise-export",
+                "%s holds graphs of exporter revision %d (current: %d); they give the same actions but may run "
+                "slower or need a newer onnxruntime: export the checkpoint again with rise-export",
                 bundle.root,
                 bundle.graph_revision,
                 GRAPH_REVISION,
