@@ -112,3 +112,12 @@ def test_a_websocket_front_end_that_cannot_listen_holds_nothing():
         del frontend
         gc.collect()
     assert not [w for w in caught if issubclass(w.category, ResourceWarning)], [str(w.message) for w in caught]
+
+
+def test_a_peers_value_is_described_not_echoed_whole():
+    # a 100 000-entry shape or a 1 MB dtype string came back in full (their Python repr)
+    for frame in (marked(shape=[-1] * 100_000), marked(dtype="x" * (1 << 20))):
+        with pytest.raises(ProtocolError) as caught:
+            unpackb(frame)
+        message = caught.value.message
+        assert caught.value.code is ErrorCode.BAD_REQUEST and len(message) < 200, message[:300]

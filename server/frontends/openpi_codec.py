@@ -16,6 +16,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from ...protocol.fields import describe
 from ...protocol.wire import ErrorCode, ProtocolError
 
 _ARRAY, _SCALAR = b"__ndarray__", b"__npgeneric__"
@@ -61,7 +62,7 @@ def _scalar(value: dict) -> np.generic:
     try:
         return dtype.type(data)
     except OverflowError:
-        raise ProtocolError(ErrorCode.BAD_REQUEST, f"scalar {data!r} does not fit dtype {dtype}") from None
+        raise ProtocolError(ErrorCode.BAD_REQUEST, f"scalar {describe(data)} does not fit dtype {dtype}") from None
 
 
 def _dtype(value: dict) -> np.dtype:
@@ -71,7 +72,8 @@ def _dtype(value: dict) -> np.dtype:
             raise TypeError(name)
         dtype = np.dtype(name)
     except TypeError:
-        raise ProtocolError(ErrorCode.BAD_REQUEST, f"array dtype {name!r} is not a numpy dtype string") from None
+        message = f"array dtype {describe(name)} is not a numpy dtype string"
+        raise ProtocolError(ErrorCode.BAD_REQUEST, message) from None
     if dtype.kind not in _KINDS:
         raise ProtocolError(ErrorCode.BAD_REQUEST, f"arrays of dtype {dtype} are not accepted: send numbers")
     return dtype
@@ -80,7 +82,7 @@ def _dtype(value: dict) -> np.dtype:
 def _array(value: dict) -> np.ndarray:
     dtype, shape, data = _dtype(value), value.get(b"shape"), value.get(b"data")
     if not isinstance(shape, list) or not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape):
-        raise ProtocolError(ErrorCode.BAD_REQUEST, f"array shape must be non-negative integers, got {shape!r}")
+        raise ProtocolError(ErrorCode.BAD_REQUEST, f"array shape must be non-negative integers, got {describe(shape)}")
     if not isinstance(data, bytes) or len(data) != math.prod(shape) * dtype.itemsize:
         size = len(data) if isinstance(data, bytes) else type(data).__name__
         raise ProtocolError(ErrorCode.BAD_REQUEST, f"array data ({size} bytes) does not make {shape} {dtype}")

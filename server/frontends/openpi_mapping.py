@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from ...protocol.fields import describe
 from ...protocol.frames import RGBD, Intrinsics
 from ...protocol.wire import PROTOCOL_VERSION, ErrorCode, ErrorReply, InferReply, InferRequest, ProtocolError
 
@@ -112,7 +113,7 @@ def _intrinsics(value: Any) -> Intrinsics:
         return Intrinsics(float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2]))
     if k is not None and k.shape == (4,):
         return Intrinsics(*(float(v) for v in k))
-    raise ValueError(f"{INTRINSICS} must be [fx, fy, cx, cy] or the 3x3 camera matrix, got {value!r:.80}")
+    raise ValueError(f"{INTRINSICS} must be [fx, fy, cx, cy] or the 3x3 camera matrix, got {_shown(value)}")
 
 
 def _number(observation: Mapping[str, Any], key: str, default: float | None) -> Any:
@@ -131,3 +132,10 @@ def _integer(observation: Mapping[str, Any], key: str) -> int | None:
     if isinstance(value, bool) or not isinstance(value, int | np.integer):
         raise ValueError(f"{key} must be an integer, got {type(value).__name__}")
     return int(value)
+
+
+def _shown(value: Any) -> str:
+    """A peer's value for an error message: arrays by dtype and shape, the rest as the wire describes them."""
+    if isinstance(value, np.ndarray):
+        return f"a {value.dtype} array of shape {list(value.shape)}"
+    return describe(value)
