@@ -220,14 +220,22 @@ def build_config(cls: type, args: argparse.Namespace, **overrides: Any) -> Any:
 
 def in_flag_terms(message: str, cls: type) -> str:
     """`message` (written for Python users, naming fields) with each field of `cls` named by its flag:
-    "max_batch must be at least 1" -> "--max-batch must be at least 1". Names inside quotes (values)
-    or already part of a flag are left alone; switches (bool fields) too: their flag may be --no-name."""
+    "max_batch must be at least 1" -> "--max-batch must be at least 1". A name with an underscore
+    is an identifier wherever it stands; a one-word name (data, size, seed are plain words too)
+    only as the subject that begins the message ("threads, ... must be"). Names inside quotes
+    (values) or already part of a flag are left alone, and switches (bool fields) too: their
+    flag may be --no-name."""
     flags = {spec.name: spec.flag for spec in _specs(cls, ()) if spec.kind is not bool}
-    if not flags:
+    compound = [name for name in flags if "_" in name]
+    if compound:
+        names = "|".join(re.escape(name) for name in sorted(compound, key=len, reverse=True))
+        pattern = re.compile(rf"(?<![-\w.'\"])({names})(?![\w'\"-])")
+        message = pattern.sub(lambda match: flags[match.group(1)], message)
+    subject = re.match(r"([\w-]+(?:, [\w-]+)*(?:,? and [\w-]+)?) must\b", message)
+    if subject is None:
         return message
-    names = "|".join(re.escape(name) for name in sorted(flags, key=len, reverse=True))
-    pattern = re.compile(rf"(?<![-\w.'\"])({names})(?![\w'\"-])")
-    return pattern.sub(lambda match: flags[match.group(1)], message)
+    words = re.sub(r"[\w-]+", lambda match: flags.get(match.group(0), match.group(0)), subject.group(1))
+    return words + message[subject.end(1) :]
 
 
 def _build(cls: type, args: argparse.Namespace, overrides: dict[str, Any]) -> Any:

@@ -259,7 +259,10 @@ def test_a_refused_value_is_named_by_its_flag_on_the_command_line(capsys):
     assert serve_cli.main(["--max-batch", "0"]) == 2
     assert "--max-batch, --queue and --preprocess-threads must be at least 1" in capsys.readouterr().err
     # written for Python users, the message names fields; values in quotes and flags are left alone
-    text = "device must be 'cpu' or 'cuda', got 'threads'; --threads and frame_threads too"
+    text = "threads and encoder_threads must be >= 0, got 'frame_threads'; --frame-threads, frame_threads"
     assert in_flag_terms(text, RuntimeOptions) == (
-        "--device must be 'cpu' or 'cuda', got 'threads'; --threads and --frame-threads too"
+        "--threads and --encoder-threads must be >= 0, got 'frame_threads'; --frame-threads, --frame-threads"
     )
+    # one-word names are plain words too: only as the message's subject are they flags
+    assert in_flag_terms("the device has no threads", RuntimeOptions) == "the device has no threads"
+    assert in_flag_terms("device must be 'cpu' or 'cuda'", RuntimeOptions) == "--device must be 'cpu' or 'cuda'"
