@@ -3,7 +3,8 @@ admitted, the result it ends with, and the messages that explain a late or faile
 
 from __future__ import annotations
 
-from concurrent.futures import Future
+import contextlib
+from concurrent.futures import Future, InvalidStateError
 from dataclasses import dataclass
 from enum import Enum
 
@@ -81,7 +82,8 @@ class Job:
         retry_after_ms: int | None = None,
         diagnostics: Diagnostics | None = None,
     ) -> None:
-        if not self.future.done():
+        # already answered is fine: checking done() before setting would race another thread
+        with contextlib.suppress(InvalidStateError):
             self.future.set_exception(ProtocolError(code, message, self.request_id, retry_after_ms, diagnostics))
 
 
