@@ -12,7 +12,7 @@ MODES = ("peer", "client", "router")
 
 
 def zenoh_config(
-    mode: str = "peer",
+    mode: str | None = "peer",
     listen: Sequence[str] = (),
     connect: Sequence[str] = (),
     multicast_scouting: bool = False,
@@ -22,12 +22,14 @@ def zenoh_config(
 
     Multicast scouting is off by default: a robot cell should connect where it is told to,
     not to whatever answers on the LAN. `config_file` (JSON5) is the starting point when given,
-    e.g. for TLS or access control (see deploy/zenoh/).
+    e.g. for TLS or access control (see deploy/zenoh/); mode None keeps the file's mode (peer
+    without a file).
     """
-    if mode not in MODES:
+    if mode is not None and mode not in MODES:
         raise ValueError(f"zenoh mode must be one of {MODES}, got {mode!r}")
     config = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
-    config.insert_json5("mode", json.dumps(mode))
+    if mode is not None or not config_file:
+        config.insert_json5("mode", json.dumps(mode or "peer"))
     if listen:
         config.insert_json5("listen/endpoints", json.dumps(list(listen)))
     if connect:

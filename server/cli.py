@@ -54,8 +54,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def config_from_args(args: argparse.Namespace) -> ServeConfig:
-    # connecting to a router without a listen endpoint is client mode: no default listener then
-    overrides = {"zenoh_listen": ()} if args.zenoh_connect and not args.zenoh_listen else {}
+    # connecting to a router without a listen endpoint is client mode, and a --zenoh-config file
+    # says where to listen itself: no default listener then
+    no_default = (args.zenoh_connect or args.zenoh_config) and not args.zenoh_listen
+    overrides = {"zenoh_listen": ()} if no_default else {}
     return build_config(ServeConfig, args, **overrides)
 
 

@@ -92,7 +92,8 @@ class ServeConfig:
         group=TRANSPORTS,
     )
     zenoh_listen: tuple[str, ...] = option(
-        "Zenoh endpoint to listen on, peer mode (repeatable; not listened on by default when --zenoh-connect is given)",
+        "Zenoh endpoint to listen on, peer mode (repeatable; not listened on by default when --zenoh-connect or "
+        "--zenoh-config is given)",
         (LOCAL_ZENOH_ENDPOINT,),
         metavar="ENDPOINT",
         repeatable=True,
@@ -106,7 +107,11 @@ class ServeConfig:
         group=TRANSPORTS,
     )
     zenoh_config: Path | None = option(
-        "JSON5 Zenoh config to start from (TLS, access control)", None, metavar="FILE", group=TRANSPORTS
+        "JSON5 Zenoh config to start from (TLS, access control); its mode and endpoints hold unless "
+        "--zenoh-listen or --zenoh-connect is given",
+        None,
+        metavar="FILE",
+        group=TRANSPORTS,
     )
     key_prefix: str | None = option(
         f"Zenoh key prefix (none: {default_prefix('<model-name>')})", None, metavar="PREFIX", group=TRANSPORTS
@@ -197,9 +202,12 @@ class ServeConfig:
         return self.key_prefix or default_prefix(self.model_name)
 
     @property
-    def zenoh_mode(self) -> str:
-        """Connecting to a router without listening is client mode; otherwise peer."""
-        return "client" if self.zenoh_connect and not self.zenoh_listen else "peer"
+    def zenoh_mode(self) -> str | None:
+        """Connecting to a router without listening is client mode, listening peer mode; with
+        neither, a --zenoh-config file's own mode (None)."""
+        if self.zenoh_connect and not self.zenoh_listen:
+            return "client"
+        return "peer" if self.zenoh_listen or self.zenoh_config is None else None
 
     @property
     def max_payload_bytes(self) -> int:

@@ -592,6 +592,22 @@ def test_zenoh_config_loads_in_zenoh(path):
     assert json.loads(config.get_json("scouting/multicast/enabled")) is False
 
 
+@pytest.mark.parametrize("name", ["peer", "client", "client-tls"])
+def test_rise_serve_with_only_a_zenoh_config_keeps_its_mode_and_endpoints(name):
+    """`rise-serve --zenoh-config FILE`, as the files' own comments say to run it: the file decides."""
+    path = DEPLOY / "zenoh" / f"{name}.json5"
+    config = serve_config(["rise-serve", "--ckpt", "/models/model.rise", "--zenoh-config", str(path)])
+    written = zenoh.Config.from_file(str(path))
+    made = zenoh_config(config.zenoh_mode, config.zenoh_listen, config.zenoh_connect, config_file=str(path))
+    for key in ("mode", "listen/endpoints", "connect/endpoints"):
+        assert json.loads(made.get_json(key)) == json.loads(written.get_json(key)), key
+    # a flag still wins over the file
+    moved = serve_config(
+        ["rise-serve", "--ckpt", "/m.rise", "--zenoh-config", str(path), "--zenoh-listen", "tcp/0.0.0.0:1"]
+    )
+    assert moved.zenoh_mode == "peer" and moved.zenoh_listen == ("tcp/0.0.0.0:1",)
+
+
 def ask_until_answered(session: zenoh.Session, key: str, timeout: float = 10) -> list[bytes]:
     """Ask until an answer comes: a queryable declared a moment ago may not have reached the router."""
     deadline = time.monotonic() + timeout

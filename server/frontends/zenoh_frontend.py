@@ -36,8 +36,8 @@ class ZenohFrontEnd:
         self._server = ZenohServer(service, self._session, c.prefix)
         log.info(
             "zenoh %s mode on %s, keys %s/{infer,metadata}, replica %s",
-            c.zenoh_mode,
-            ", ".join(c.zenoh_listen or c.zenoh_connect),
+            c.zenoh_mode or "the config file's",
+            ", ".join(c.zenoh_listen or c.zenoh_connect) or f"the endpoints of {c.zenoh_config}",
             c.prefix,
             self._server.replica_id,
         )
