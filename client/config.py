@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from ..protocol.calibration import Calibration
 from ..protocol.defaults import DEMO_PREFIX, LOCAL_ZENOH_ENDPOINT
@@ -26,6 +27,11 @@ class ClientConfig:
         "zenoh, fleet: the server or router endpoint (tcp/host:7447); http: the server URL", LOCAL_ZENOH_ENDPOINT
     )
     key_prefix: str = option("zenoh key prefix of the served model (zenoh, fleet)", DEMO_PREFIX)
+    zenoh_config: str | None = option(
+        "zenoh, fleet: a JSON5 Zenoh config file the session starts from, for TLS or user/password "
+        "(deploy/zenoh/client-tls.json5, client-auth.json5); `endpoint` replaces its connect endpoints",
+        None,
+    )
     fleet: FleetConfig = section("failover and discovery of the 'fleet' transport", FleetConfig)
     token: str | None = option("access token, if the server requires one", None)
     robot_id: str = option("identifies this robot in server logs and metrics", "robot")
@@ -62,6 +68,8 @@ class ClientConfig:
 
     def __post_init__(self) -> None:
         check_transport(self)
+        if self.zenoh_config is not None and not Path(self.zenoh_config).is_file():
+            raise ValueError(f"ClientConfig.zenoh_config {self.zenoh_config}: no such file")
         if not all(isinstance(p, tuple) and len(p) == 2 and isinstance(p[0], str) for p in self.ensemble_params):
             raise ValueError(
                 f"ensemble_params must be (name, value) pairs, e.g. (('k', 0.01),); got {self.ensemble_params!r}"

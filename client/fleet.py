@@ -55,6 +55,7 @@ class FleetZenohTransport:
         session: zenoh.Session | None = None,
         tracker: ReplicaTracker | None = None,
         config: FleetConfig | None = None,
+        config_file: str | None = None,
     ):
         if not robot_id:
             raise ValueError("robot_id is the routing key and must not be empty")
@@ -67,7 +68,9 @@ class FleetZenohTransport:
             session = tracker.session
         self._owns_session, self._owns_tracker = session is None, tracker is None
         try:
-            self._session = session if session is not None else zenoh.open(zenoh_config(mode, connect=connect))
+            if session is None:  # a config file (TLS, user/password) starts its settings; `connect` still wins
+                session = zenoh.open(zenoh_config(mode, connect=connect, config_file=config_file))
+            self._session = session
         except zenoh.ZError as exc:
             raise TransportError(f"cannot open a zenoh session to {list(connect)}: {zenoh_error_text(exc)}") from exc
         try:

@@ -85,7 +85,7 @@ def make_transport(config: ClientConfig) -> Transport:
 
 @register("zenoh", check=_zenoh_endpoint)
 def _zenoh(config: ClientConfig) -> Transport:
-    return ZenohTransport(config.key_prefix, (config.endpoint,), config.token)
+    return ZenohTransport(config.key_prefix, (config.endpoint,), config.token, config_file=_zenoh_file(config))
 
 
 @register("http", check=_http_url)
@@ -98,5 +98,14 @@ def _fleet(config: ClientConfig) -> Transport:
     from .fleet import FleetZenohTransport  # zenoh's liveliness machinery, only for fleets
 
     return FleetZenohTransport(
-        config.key_prefix, config.robot_id, connect=(config.endpoint,), token=config.token, config=config.fleet
+        config.key_prefix,
+        config.robot_id,
+        connect=(config.endpoint,),
+        token=config.token,
+        config=config.fleet,
+        config_file=_zenoh_file(config),
     )
+
+
+def _zenoh_file(config: ClientConfig) -> str | None:
+    return None if config.zenoh_config is None else str(config.zenoh_config)

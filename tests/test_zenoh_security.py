@@ -10,11 +10,16 @@ import json
 import shutil
 import subprocess
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 import zenoh
 from helpers import free_port
+
+from rise_serve.client.config import ClientConfig
+from rise_serve.client.transports import make_transport
+from rise_serve.protocol.transport import TransportError
 
 ZENOH_DIR = Path(__file__).resolve().parents[1] / "deploy" / "zenoh"
 KEY = "rise/secure/replica/one/infer"
@@ -160,6 +165,17 @@ def test_access_control_lets_replicas_serve_robots_query_and_nobody_else_in(tmp_
         assert ask(other_robot, "other/service") == []
         with pytest.raises(zenoh.ZError):
             sessions.append(login("robot", "wrong"))
+        # a RiseClient's transport starts from the shipped file (ClientConfig.zenoh_config), endpoint replaced
+        robot_file = tmp_path / "robot-auth.json5"
+        robot_file.write_text((ZENOH_DIR / "client-auth.json5").read_text().replace("change-me", "robot-secret"))
+        config = ClientConfig(endpoint=f"tcp/127.0.0.1:{port}", key_prefix="rise/secure/replica/one")
+        transport = make_transport(replace(config, zenoh_config=str(robot_file)))
+        try:
+            assert transport.infer(b"frame", 10) == b"real"
+        finally:
+            transport.close()
+        with pytest.raises(TransportError, match="cannot open a zenoh session"):
+            make_transport(config)  # without the file: no user, refused by the router
         for token in tokens:
             token.undeclare()
     finally:

@@ -33,6 +33,7 @@ class ZenohTransport:
         mode: str = "client",
         session: zenoh.Session | None = None,
         shared_memory: bool = True,
+        config_file: str | None = None,
     ):
         import zenoh
 
@@ -41,7 +42,8 @@ class ZenohTransport:
         self.prefix = prefix.rstrip("/")
         self._owns_session = session is None
         try:
-            self._session = session or zenoh.open(zenoh_config(mode, connect=connect))
+            # a config file (TLS, user/password) starts the session's settings; `connect` still wins
+            self._session = session or zenoh.open(zenoh_config(mode, connect=connect, config_file=config_file))
         except zenoh.ZError as exc:
             raise TransportError(f"cannot open a zenoh session to {list(connect)}: {zenoh_error_text(exc)}") from exc
         self._token = token.encode() if token else None
