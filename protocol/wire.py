@@ -400,15 +400,16 @@ def decode_reply(payload: bytes | memoryview) -> InferReply | ErrorReply:
             num_tokens=int(message.get("num_tokens", 0)),
         )
         scene = None if message.get("scene") is None else Scene.from_message(message["scene"])
-    except (KeyError, TypeError, FieldError) as exc:
+        received, sent = float(message.get("server_receive_time", 0)), float(message.get("server_send_time", 0))
+    except (KeyError, TypeError, ValueError, FieldError) as exc:
         raise ProtocolError(ErrorCode.BAD_REQUEST, f"malformed chunk reply ({exc})") from None
     if actions.ndim != 2 or actions.shape[1] != len(chunk.layout) or not np.isfinite(actions).all():
         raise ProtocolError(ErrorCode.BAD_REQUEST, f"chunk actions must be finite [T, {len(chunk.layout)}]")
     return InferReply(
         chunk=chunk,
         timings=timings,
-        server_receive_time=float(message.get("server_receive_time", 0)),
-        server_send_time=float(message.get("server_send_time", 0)),
+        server_receive_time=received,
+        server_send_time=sent,
         diagnostics=_diagnostics(message),
         scene=scene,
     )

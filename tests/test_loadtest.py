@@ -8,6 +8,7 @@ import sys
 import threading
 import time
 
+import msgpack
 import numpy as np
 import pytest
 from helpers import ServerProcess, free_port, metric
@@ -27,7 +28,9 @@ from rise_serve.protocol.wire import (
     ErrorCode,
     ErrorReply,
     InferReply,
+    ProtocolError,
     ServerTimings,
+    decode_reply,
     decode_request,
     encode_error,
     encode_reply,
@@ -125,6 +128,32 @@ def test_a_send_handed_over_before_its_time_waits_for_it_and_a_stop_meanwhile_ca
     run.stop()
     assert run.wait() == [] and sum(t.calls for t in transports) == 0, "nothing left before its time"
     assert run.snapshot().sent == 0 and run.snapshot().in_flight == 0, "and the cancelled sends are not counted"
+
+
+class BrokenTransport(BlockingTransport):
+    """A transport with a bug: every call raises something no send expects."""
+
+    def infer(self, payload: bytes, timeout: float, hints: object = None) -> bytes:
+        raise RuntimeError("a bug in a transport")
+
+
+def test_a_send_that_fails_on_a_bug_ends_the_run_and_is_raised(small_frame):
+    plan = RunPlan(robots=1, hz=20, duration_s=0.2, warmup_s=0.0, timeout_s=5)
+    run = LoadRun(plan, [PayloadTemplate(small_frame)], [BrokenTransport(threading.Event(), b"")])
+    run.start()
+    deadline = time.monotonic() + 30  # a sanity bound: before, running() stayed true for good
+    while run.running() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert not run.running(), "the run waited for outcomes that a failed send never counts"
+    with pytest.raises(RuntimeError, match="a bug in a transport"):
+        run.wait()
+
+
+def test_a_chunk_reply_with_a_malformed_timestamp_is_a_bad_reply():
+    message = msgpack.unpackb(chunk_reply())
+    message["server_receive_time"] = "n/a"
+    with pytest.raises(ProtocolError, match="malformed chunk reply"):
+        decode_reply(msgpack.packb(message, use_bin_type=True))
 
 
 class ScriptedTransport:
@@ -251,6 +280,10 @@ def test_pre_encoded_payload_decodes_like_a_fresh_request(small_frame, encodings
         ({"robots": (1, 0)}, "robot counts"),
         ({"duration": 0.5, "hz": 1}, "sends no request"),
         ({"key_prefix": "rise/*"}, "no wildcards"),
+        # nan passed every range check: no request was sent, and the SLO check passed on nothing
+        ({"duration": float("nan")}, "--duration must be a finite number"),
+        ({"warmup": float("nan")}, "--warmup must be a finite number"),
+        ({"timeout": float("nan")}, "--timeout must be a finite number"),
     ],
 )
 def test_config_says_what_is_wrong(tmp_path, change, message):

@@ -150,7 +150,10 @@ def _finish(
     print("\nserver stages, mean ms over ok replies (queue_wait includes decode):")
     print(stages_table(results))
     if args.report:
-        args.report.write_text(report.to_json())
+        try:
+            args.report.write_text(report.to_json())
+        except OSError as exc:  # after the whole sweep: the tables above stay on the screen
+            return _fail(f"cannot write the report {args.report}: {exc.strerror or exc}")
         print(f"\nreport: {args.report}")
     if args.plot:
         title = f"rise-load: {config.transport} -> {target.metadata.model_name}, {config.hz:g} Hz per robot"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -83,6 +84,11 @@ class LoadConfig:
             check_zenoh_endpoint(self.server, "--server (--transport zenoh)")
         if not self.robots or any(not 1 <= n <= MAX_ROBOTS for n in self.robots):
             raise ValueError(f"robot counts must be between 1 and {MAX_ROBOTS}, got {list(self.robots)}")
+        for name in ("hz", "duration", "warmup", "timeout"):  # nan passes every comparison below as false
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"--{name} must be a finite number, got {getattr(self, name)}")
+        if self.deadline_ms is not None and not math.isfinite(self.deadline_ms):
+            raise ValueError(f"--deadline-ms must be a finite number, got {self.deadline_ms}")
         if not 0 < self.hz <= 1000:
             raise ValueError(f"--hz must be in (0, 1000], got {self.hz}")
         if self.duration <= 0 or self.warmup < 0:

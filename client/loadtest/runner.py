@@ -65,6 +65,8 @@ def settle(transport: Transport, template: PayloadTemplate, timeout_s: float) ->
             last = "overloaded"
         except TransportError as exc:
             last = str(exc)
+        except ProtocolError as exc:  # an answer that is no reply of ours: not a rise-serve there?
+            raise TransportError(f"the server's answer to a probe is not a rise-serve reply ({exc.message})") from exc
         time.sleep(min(0.5, max(0.0, deadline - time.monotonic())))
     raise TransportError(f"the server did not work off its backlog within {timeout_s:g} s (last: {last})")
 
@@ -126,8 +128,10 @@ class LoadRun:
         self._stop.set()
 
     def running(self) -> bool:
-        """Still sending, or still waiting for replies."""
-        return self._dispatcher.is_alive() or self.snapshot().in_flight > 0
+        """Still sending, or still waiting for replies. Judged by the sends themselves, not by the
+        outcomes counted: a send that failed on a bug counts none, and must end the run (wait()
+        raises it) rather than keep it waiting for good."""
+        return self._dispatcher.is_alive() or not all(future.done() for future in list(self._futures))
 
     def wait(self) -> list[Sample]:
         """Block until every request has been answered or has timed out; the samples in intended order."""
