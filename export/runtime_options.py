@@ -29,7 +29,11 @@ class RuntimeOptions:
         "auto",
         choices=BACKENDS,
     )
-    threads: int = option("CPU threads for torch and ONNX Runtime; 0 = one per core", 0, metavar="N")
+    threads: int = option(
+        "CPU threads for torch and ONNX Runtime; 0 = one per core this process may use (its CPU affinity)",
+        0,
+        metavar="N",
+    )
     encoder_threads: int = option(
         "torch threads for the sparse encoder of the ONNX backend; 0 = --threads. Its many small operations "
         "gain little from more, and a thread pool stalls whenever another thread takes one of its cores",
@@ -86,7 +90,7 @@ class RuntimeOptions:
             raise ValueError(f"unknown preprocess {self.preprocess!r}; choose from {sorted(PREPROCESSORS)}")
 
     def resolved_threads(self) -> int:
-        return self.threads or os.cpu_count() or 1
+        return self.threads or usable_cores()
 
     def resolved_encoder_threads(self) -> int:
         return self.encoder_threads or self.resolved_threads()
@@ -117,3 +121,12 @@ class RuntimeOptions:
             )
         names = [_PROVIDERS[p] for p in wanted]
         return names if "CPUExecutionProvider" in names else [*names, "CPUExecutionProvider"]
+
+
+def usable_cores() -> int:
+    """The cores this process may run on: its CPU affinity (taskset, a container's cpuset), which
+    os.cpu_count() ignores; a pool sized to the machine would oversubscribe a pinned server."""
+    try:
+        return len(os.sched_getaffinity(0)) or 1
+    except AttributeError:  # no affinity on this platform (macOS)
+        return os.cpu_count() or 1

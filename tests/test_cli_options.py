@@ -266,3 +266,17 @@ def test_a_refused_value_is_named_by_its_flag_on_the_command_line(capsys):
     # one-word names are plain words too: only as the message's subject are they flags
     assert in_flag_terms("the device has no threads", RuntimeOptions) == "the device has no threads"
     assert in_flag_terms("device must be 'cpu' or 'cuda'", RuntimeOptions) == "--device must be 'cpu' or 'cuda'"
+
+
+def test_the_default_thread_count_follows_the_cpu_affinity():
+    """A server pinned to one core (taskset, a container's cpuset) sizes its pools to that core, not to the machine."""
+    script = (
+        "import os\n"
+        "from rise_serve.export.runtime_options import RuntimeOptions\n"
+        "os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})\n"
+        "options = RuntimeOptions()\n"
+        "print(options.resolved_threads(), options.resolved_frame_threads(), os.cpu_count())\n"
+    )
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60, check=True)
+    threads, frame_threads, machine = map(int, result.stdout.split())
+    assert threads == frame_threads == 1, (threads, frame_threads, machine)
