@@ -12,6 +12,7 @@ with, and what it was trained on. Without one the official defaults apply.
 from __future__ import annotations
 
 import json
+import os
 import pickle  # only for the exception type torch.load raises on refused content
 import re
 import struct
@@ -227,5 +228,18 @@ def load_policy(path: str | Path, **overrides: Any) -> RISE:
 
 
 def save_checkpoint(model: RISE, path: str | Path) -> None:
-    """Save in the official format: the bare state_dict, no prefix."""
-    torch.save(model.state_dict(), Path(path))
+    """Save in the official format: the bare state_dict, no prefix.
+
+    Written beside the target and renamed over it once on disk: training rewrites
+    policy_last.ckpt in place, and a kill mid-write must not leave the only weights truncated.
+    """
+    path = Path(path)
+    partial = path.with_name(f".{path.name}.{os.getpid()}.partial")
+    try:
+        with open(partial, "wb") as out:
+            torch.save(model.state_dict(), out)
+            out.flush()
+            os.fsync(out.fileno())
+        os.replace(partial, path)
+    finally:
+        partial.unlink(missing_ok=True)

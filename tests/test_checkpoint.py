@@ -48,6 +48,24 @@ def test_official_key_list_matches(shared):
         assert str(ours[key].dtype).replace("torch.", "") == dtype.replace("torch.", ""), key
 
 
+def test_a_save_that_dies_midway_leaves_the_earlier_checkpoint_whole(tmp_path, monkeypatch):
+    small = RISE(RiseConfig(obs_feature_dim=96, hidden_dim=96, dim_feedforward=64, num_encoder_layers=1,
+                            down_dims=(32, 64)))  # fmt: skip
+    path = tmp_path / "policy_last.ckpt"
+    save_checkpoint(small, path)
+    before = path.read_bytes()
+
+    def dies_midway(obj, out):
+        out.write(b"PK\x03\x04 half a zip")  # what a kill leaves: the start of the file
+        raise KeyboardInterrupt  # a second Ctrl-C during the save
+
+    monkeypatch.setattr(torch, "save", dies_midway)
+    with pytest.raises(KeyboardInterrupt):
+        save_checkpoint(small, path)
+    assert path.read_bytes() == before, "the earlier weights are untouched"
+    assert [p.name for p in tmp_path.iterdir()] == ["policy_last.ckpt"], "and nothing partial is left"
+
+
 def test_save_and_reload_roundtrip(golden_policy, tmp_path):
     path = tmp_path / "ours.ckpt"
     save_checkpoint(golden_policy, path)
