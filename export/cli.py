@@ -53,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         bundle = export_bundle(args.ckpt, args.out, settings, progress=not args.quiet)
-    except (CheckpointError, BundleError, ExportError, ValueError, FileNotFoundError) as exc:
+    except (CheckpointError, BundleError, ExportError, ValueError, OSError) as exc:  # OSError: files, disk
         return _fail(exc)
     parity = bundle.manifest["parity"]["max_abs_diff_normalized"]
     print(

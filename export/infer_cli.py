@@ -179,7 +179,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         config = build_config(InferConfig, args)
         source, noise = read_input(config)
-    except (FileNotFoundError, ValueError) as exc:
+    except (OSError, ValueError) as exc:  # OSError: a missing or unreadable file
         return _fail(exc)
     # torch, onnxruntime and open3d only once the arguments and the input are known to be good
     from ..model.checkpoint import CheckpointError
@@ -195,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
         DeviceError,
         ExportError,
         EmptyCloudError,
-        FileNotFoundError,
+        OSError,
         ValueError,
     )
 
@@ -213,12 +213,15 @@ def main(argv: list[str] | None = None) -> int:
     except user_errors as exc:
         return _fail(exc)
     chunk = out.chunks[0]
-    config.out.parent.mkdir(parents=True, exist_ok=True)
     import numpy as np
 
-    np.savez(
-        config.out, actions=chunk.actions, actions_normalized=chunk.actions_normalized, num_tokens=chunk.num_tokens
-    )
+    try:
+        config.out.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(
+            config.out, actions=chunk.actions, actions_normalized=chunk.actions_normalized, num_tokens=chunk.num_tokens
+        )
+    except OSError as exc:  # a folder that cannot be written, a full disk
+        return _fail(exc)
     times = out.times
     rows = [
         ("preprocess", preprocess_ms),

@@ -31,6 +31,7 @@ def check_destination(out: Path) -> None:
     if out.is_symlink():
         raise OutputInUse(f"{out} is a symbolic link: give the folder it points to, or a new name")
     if not out.exists():
+        _check_writable_parent(out)
         return
     if not out.is_dir():
         raise OutputInUse(f"{out} is a file, not a bundle folder: choose another --out (nothing was changed)")
@@ -50,6 +51,17 @@ def check_destination(out: Path) -> None:
             f"{out} is a bundle but also holds files that are not part of it ({shown}): move them out or "
             "choose another folder (nothing was changed)"
         )
+
+
+def _check_writable_parent(out: Path) -> None:
+    """Before the slow part: the bundle's folder (and the work folder beside it) can be made."""
+    ancestor = out.absolute().parent
+    while not ancestor.exists():
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise OutputInUse(f"{ancestor} is a file, so {out} cannot be made: choose another --out (nothing was changed)")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        raise OutputInUse(f"cannot write in {ancestor}: choose an --out where you may write (nothing was changed)")
 
 
 def _bundle_files(folder: Path) -> set[str] | None:

@@ -180,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
         config = build_config(ViewConfig, args)
         source, noise = read_input(config)
         calibration = read_calibration(config)
-    except (FileNotFoundError, ValueError, CalibrationError) as exc:
+    except (OSError, ValueError, CalibrationError) as exc:  # OSError: a missing or unreadable file
         return _fail(exc)
     try:
         scene = (
@@ -192,12 +192,15 @@ def main(argv: list[str] | None = None) -> int:
         return _fail(exc)
     from .view_render import render_png
 
-    config.out.parent.mkdir(parents=True, exist_ok=True)
-    config.out.write_bytes(render_png(scene, dpi=config.dpi))
-    if config.ply is not None:
-        from .ply import scene_points, write_ply
+    try:
+        config.out.parent.mkdir(parents=True, exist_ok=True)
+        config.out.write_bytes(render_png(scene, dpi=config.dpi))
+        if config.ply is not None:
+            from .ply import scene_points, write_ply
 
-        write_ply(config.ply, *scene_points(scene))
+            write_ply(config.ply, *scene_points(scene))
+    except OSError as exc:  # a folder that cannot be written, a full disk
+        return _fail(exc)
     d = scene.diagnostics
     if scene.origin:
         print("from the server: " + ", ".join(f"{label} {value}" for label, value in scene.origin))
@@ -224,7 +227,7 @@ def computed(config: ViewConfig, source, noise: np.ndarray | None, calibration: 
 
     try:
         return view_scene(config, build_pipeline(config), source, noise, calibration)
-    except (CheckpointError, BundleError, DeviceError, ExportError, EmptyCloudError, ValueError) as exc:
+    except (CheckpointError, BundleError, DeviceError, ExportError, EmptyCloudError, ValueError, OSError) as exc:
         raise ViewError(str(exc)) from None
 
 

@@ -376,6 +376,22 @@ def test_a_folder_that_is_not_a_bundle_is_refused_untouched(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["junk.ckpt", "mine"], "no work folder was made"
 
 
+def test_an_out_that_cannot_be_made_is_refused_before_the_export(tmp_path):
+    (tmp_path / "notes.txt").write_text("a file where a folder would have to be")
+    out = tmp_path / "notes.txt" / "model.rise"
+    result = subprocess.run(
+        [sys.executable, "-m", "rise_serve.export.cli", "--ckpt", str(junk_checkpoint(tmp_path)), "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert result.stderr.strip().splitlines()[-1] == (
+        f"rise-export: error: {tmp_path / 'notes.txt'} is a file, so {out} cannot be made: choose another --out "
+        "(nothing was changed)"
+    ), "said before the checkpoint is even read (a junk one here)"
+
+
 def test_a_bundle_with_someone_elses_files_is_refused(golden_bundle, tmp_path):
     target = copy_bundle(golden_bundle, tmp_path)
     (target / "calibration.yaml").write_text("matrix: []")

@@ -139,3 +139,26 @@ def test_missing_pyrealsense2_names_the_extra(tmp_path):
     )
     assert cli.returncode == 2 and INSTALL_HINT in cli.stderr
     assert not (tmp_path / "unused").exists(), "nothing is created before the camera is known to work"
+
+
+def recorded_folder(real, tmp_path):
+    with FrameRecorder(tmp_path / "run") as recorder:
+        recorder.add(small(real[0]))
+    return tmp_path / "run"
+
+
+def test_a_folder_with_a_null_intrinsic_says_which_file(real, tmp_path):
+    folder = recorded_folder(real, tmp_path)
+    meta = json.loads((folder / "intrinsics.json").read_text())
+    meta["fx"] = None
+    (folder / "intrinsics.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match=r"intrinsics\.json has a value that is not a number"):
+        RecordedFrames(folder)
+
+
+@pytest.mark.parametrize("image", ["color", "depth"])
+def test_a_frame_whose_png_is_empty_says_which_file(real, tmp_path, image):
+    folder = recorded_folder(real, tmp_path)
+    (folder / image / "000000.png").write_bytes(b"")  # e.g. a copy cut short
+    with pytest.raises(ValueError, match=rf"{image}/000000\.png is not a readable image"):
+        RecordedFrames(folder).frame(0)

@@ -34,13 +34,19 @@ class RecordedFrames:
             raise ValueError(
                 f"{meta_path} lacks {missing} (fx, fy, cx, cy in pixels; depth_scale in metres per depth unit)"
             )
-        self.intrinsics = Intrinsics(float(meta["fx"]), float(meta["fy"]), float(meta["cx"]), float(meta["cy"]))
-        self.depth_scale = float(meta["depth_scale"])
-        self.capture_times: dict[int, float] = {
-            int(Path(f.get("color", f"{i:06d}")).stem): float(f["capture_time"])
-            for i, f in enumerate(meta.get("frames", []))
-            if "capture_time" in f
-        }
+        try:
+            self.intrinsics = Intrinsics(*(float(meta[k]) for k in ("fx", "fy", "cx", "cy")))
+            self.depth_scale = float(meta["depth_scale"])
+            self.capture_times: dict[int, float] = {
+                int(Path(f.get("color", f"{i:06d}")).stem): float(f["capture_time"])
+                for i, f in enumerate(meta.get("frames", []))
+                if "capture_time" in f
+            }
+        except (TypeError, ValueError, AttributeError) as exc:  # null, text, a frame entry that is no map
+            raise ValueError(
+                f"{meta_path} has a value that is not a number ({exc}): fx, fy, cx, cy, depth_scale and each "
+                "frame's capture_time are numbers, each frame entry a map"
+            ) from None
         self.indices = sorted(int(p.stem) for p in (self.root / "color").glob("*.png"))
         if not self.indices:
             raise ValueError(f"no colour frames in {self.root / 'color'}")
@@ -64,13 +70,18 @@ class RecordedFrames:
         for path in (color_path, depth_path):
             if not path.is_file():
                 raise FileNotFoundError(f"{path} not found (frames available: {self.indices[0]}..{self.indices[-1]})")
-        with Image.open(color_path) as img:
-            color = np.asarray(img.convert("RGB"))
-        with Image.open(depth_path) as img:
-            try:
+        try:
+            with Image.open(color_path) as img:
+                color = np.asarray(img.convert("RGB"))
+        except OSError as exc:  # empty, cut short, not an image
+            raise ValueError(f"{color_path} is not a readable image ({type(exc).__name__}); record it again") from None
+        try:
+            with Image.open(depth_path) as img:
                 depth = as_uint16(np.asarray(img))
-            except ValueError as exc:
-                raise ValueError(f"{depth_path}: {exc}") from None
+        except OSError as exc:
+            raise ValueError(f"{depth_path} is not a readable image ({type(exc).__name__}); record it again") from None
+        except ValueError as exc:
+            raise ValueError(f"{depth_path}: {exc}") from None
         return RGBD(
             color=color,
             depth=depth,
