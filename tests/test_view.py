@@ -120,3 +120,10 @@ def test_a_workspace_beside_the_scene_is_drawn_with_a_workspace_warning(pipeline
     )
     assert scene.diagnostics.codes == ("few_points_in_workspace",)
     assert scene.diagnostics.points_in_workspace == 0 and scene.workspace_min == (0.5, -0.5, 0.0)
+    # its PLY has no trajectory to draw: written with what there is (it raised on the empty chunk)
+    from rise_serve.export.ply import scene_points, write_ply
+
+    xyz, rgb = scene_points(scene)
+    assert len(xyz) == len(rgb) == len(scene.cloud_xyz) == 0
+    write_ply(tmp_path / "empty.ply", xyz, rgb)
+    assert (tmp_path / "empty.ply").read_bytes().startswith(b"ply")
