@@ -22,6 +22,7 @@ import hashlib
 import logging
 import os
 import platform
+import secrets
 import tempfile
 import time
 from pathlib import Path
@@ -92,7 +93,8 @@ def session(path: Path, options: Any, providers: list[str], cache: Path, content
             ENV,
         )
         return ort.InferenceSession(str(path), options, providers=providers)
-    partial = optimised.with_suffix(f".{os.getpid()}.partial")  # replicas starting together write apart
+    # replicas starting together write apart, also in containers sharing the cache (each one pid 1)
+    partial = optimised.with_suffix(f".{os.getpid()}-{secrets.token_hex(6)}.partial")
     options.optimized_model_filepath = str(partial)
     # ONNX Runtime warns that the written graph may be specific to this CPU: the key holds the CPU
     options.log_severity_level = max(options.log_severity_level, 3)

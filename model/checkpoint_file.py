@@ -20,8 +20,12 @@ _STATE_DICT_KEYS = ("state_dict", "model", "policy", "model_state_dict", "ema")
 
 def describe_unreadable(path: Path, error: BaseException) -> str:
     """Why `path` did not load with torch.load(weights_only=True), as one sentence with what to do."""
-    head = path.read_bytes()[:512] if path.stat().st_size else b""
     size = path.stat().st_size
+    try:
+        with open(path, "rb") as file:  # the head only: a damaged checkpoint may be gigabytes
+            head = file.read(512)
+    except OSError as exc:  # unreadable (permissions, a folder): that is the answer then
+        return f"{path} cannot be read ({exc.strerror or exc}): check its permissions"
     pickled = _PICKLED_GLOBAL.search(str(error))
     # torch writes a zip or a binary pickle (protocol 2+, first byte 0x80); text read as protocol 0
     # can look like a global ('c' + a line), which would name a module the file never had
