@@ -162,3 +162,12 @@ def test_a_frame_whose_png_is_empty_says_which_file(real, tmp_path, image):
     (folder / image / "000000.png").write_bytes(b"")  # e.g. a copy cut short
     with pytest.raises(ValueError, match=rf"{image}/000000\.png is not a readable image"):
         RecordedFrames(folder).frame(0)
+
+
+def test_a_recorder_that_never_got_a_frame_leaves_a_folder_it_may_record_into_again(real, tmp_path):
+    FrameRecorder(tmp_path / "run").close()  # e.g. the camera did not start
+    with FrameRecorder(tmp_path / "run") as recorder:  # the retry with the same --out
+        recorder.add(small(real[0]))
+    assert len(RecordedFrames(tmp_path / "run")) == 1
+    with pytest.raises(FileExistsError, match="is not empty"):
+        FrameRecorder(tmp_path / "run")  # with a frame in it: never mixed

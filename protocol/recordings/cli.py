@@ -61,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         camera = RealSenseCamera(config.camera)
         recorder = FrameRecorder(config.out, info={"camera": "Intel RealSense", "serial": config.camera.serial})
-    except (ValueError, FileExistsError, RealSenseUnavailable) as exc:
+    except (ValueError, OSError, RealSenseUnavailable) as exc:  # OSError: exists, is a file, not writable
         print(f"rise-record: error: {exc}", file=sys.stderr)
         return 2
     interrupted = False

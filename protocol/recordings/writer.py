@@ -61,7 +61,7 @@ class FrameRecorder:
             raise ValueError(f"info may not set {sorted(clash)}: the recorder writes those itself")
         json.dumps(dict(info or {}))  # fail here, not on a writer thread, if info cannot be stored
         self.root = Path(root)
-        if self.root.exists() and any(self.root.iterdir()):
+        if self.root.exists() and not _unused(self.root):
             raise FileExistsError(f"{self.root} is not empty: record into a new folder (recordings are never mixed)")
         (self.root / "color").mkdir(parents=True, exist_ok=True)
         (self.root / "depth").mkdir(exist_ok=True)
@@ -207,3 +207,10 @@ class FrameRecorder:
                 f.flush()
                 os.fsync(f.fileno())
             os.replace(partial, path)
+
+
+def _unused(root: Path) -> bool:
+    """Empty, or holding only the empty color/ and depth/ of a recorder that never got a frame
+    (e.g. the camera did not start): recording there mixes nothing."""
+    children = list(root.iterdir())
+    return all(c.name in ("color", "depth") and c.is_dir() and not any(c.iterdir()) for c in children)
