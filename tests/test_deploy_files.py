@@ -14,7 +14,9 @@ import json
 import re
 import shlex
 import shutil
+import socket
 import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -148,6 +150,7 @@ K8S = {
                 spec=_closed(
                     ["containers", "securityContext"],
                     containers={"type": "array", "minItems": 1, "items": _CONTAINER},
+                    initContainers={"type": "array", "items": _CONTAINER},
                     securityContext=_closed(
                         ["runAsNonRoot", "runAsUser"],
                         runAsNonRoot={"const": True},
@@ -441,6 +444,26 @@ def test_kustomizations_list_every_file_and_both_variants_share_common():
             assert "../common" in listed
     # the placeholder token stays out of every kustomization, so applying one never resets a real token
     assert all(d["kind"] != "Secret" for folder in ("common", "cpu", "gpu") for d in k8s_docs(folder))
+
+
+@pytest.mark.parametrize("variant", ["cpu", "gpu"])
+def test_replicas_wait_for_the_router_before_they_start(variant):
+    """The init container waits for the router's port (client mode exits 2 without it); run for real here."""
+    docs = variant_docs(variant)
+    pod = one(docs, "Deployment", "rise-serve")["spec"]["template"]["spec"]
+    (init,), (container,) = pod["initContainers"], pod["containers"]
+    assert init["image"] == container["image"] and init["securityContext"] == container["securityContext"]
+    *program, host, port = init["command"]
+    config = serve_config([*entrypoint(DOCKERFILES["cuda" if variant == "gpu" else "cpu"]), *container["args"]])
+    assert config.zenoh_connect == (f"tcp/{host}:{port}",), "it waits for the router the server connects to"
+    with socket.socket() as router_port:
+        router_port.bind(("127.0.0.1", 0))
+        router_port.listen()
+        command = [sys.executable if program[0] == "python" else program[0], *program[1:]]
+        result = subprocess.run([*command, "127.0.0.1", str(router_port.getsockname()[1])], timeout=30)
+    assert result.returncode == 0
+    with pytest.raises(subprocess.TimeoutExpired):  # and keeps waiting while nothing listens
+        subprocess.run([*command, "127.0.0.1", str(free_port())], timeout=3, capture_output=True)
 
 
 @pytest.mark.parametrize("variant", ["cpu", "gpu"])

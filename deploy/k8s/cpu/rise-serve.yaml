@@ -36,6 +36,38 @@ spec:
         runAsUser: 10001
         runAsGroup: 10001
         fsGroup: 10001
+      # In client mode rise-serve stops (exit 2) when the router cannot be reached, and on a first
+      # apply the router may still be starting: wait for its port rather than crash-loop into a
+      # backoff of minutes. The same image, so nothing more to pull.
+      initContainers:
+        - name: wait-for-router
+          image: rise-serve:cpu
+          command:
+            - python
+            - -c
+            - |
+              import socket, sys, time
+              host, port = sys.argv[1], int(sys.argv[2])
+              while True:
+                  try:
+                      socket.create_connection((host, port), timeout=2).close()
+                      break
+                  except OSError:
+                      print(f"waiting for the router at {host}:{port}", flush=True)
+                      time.sleep(2)
+            - rise-router
+            - "7447"
+          resources:
+            requests:
+              cpu: 10m
+              memory: 32Mi
+            limits:
+              memory: 64Mi
+          securityContext:
+            allowPrivilegeEscalation: false
+            readOnlyRootFilesystem: true
+            capabilities:
+              drop: ["ALL"]
       containers:
         - name: rise-serve
           image: rise-serve:cpu
