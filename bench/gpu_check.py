@@ -167,7 +167,9 @@ def server_latency(bundle, pipeline: Pipeline, frame, requests: int, max_delay_m
     from rise_serve.server.metrics import ServerMetrics
     from rise_serve.server.service import InferenceService
 
-    config = EngineConfig(max_batch=8, max_delay_ms=max_delay_ms)
+    # latency of sequential requests, not admission: a slow device (the CPU rehearsal on a loaded
+    # machine) must not have them refused for the default 1 s budget (CI, 2026-12-24)
+    config = EngineConfig(max_batch=8, max_delay_ms=max_delay_ms, max_wait_ms=60_000.0)
     metrics = ServerMetrics.create(config.max_batch)
     engine = Engine(pipeline, config, metrics)
     service = InferenceService(metrics)  # as rise-serve assembles it (server/app.py), without front-ends
