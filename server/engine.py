@@ -398,9 +398,11 @@ class Engine:
             for job in batch:
                 job.fail(ErrorCode.INTERNAL, internal_message("inference", job))
             return
+        end = self.clock()
         with self._cond:  # before the replies go out: a robot's next request comes after its answer
             self._last_run_undisturbed = self._arrivals == arrivals
-        end = self.clock()
+            # and is judged with the worker free, not behind the rest of this batch's planned time
+            self._running, self._worker_free = 0, end
         # A faster exclusive run mixed into the shared estimate widens the deviation admission plans
         # with (overload goodput fell 1-10 % with --spin alone until these were kept apart)
         self.times.observe_batch(len(batch), end - start, exclusive=exclusive and self.pipeline.exclusive_differs)

@@ -275,6 +275,32 @@ def test_a_batch_that_ended_early_frees_the_worker_for_admission(pipeline, engin
     assert isinstance(waiting.result(10), EngineResult) and isinstance(behind.result(10), EngineResult)
 
 
+def test_a_request_sent_on_an_answer_is_judged_with_the_worker_free(pipeline, engines):
+    # a robot sends its next frame the moment its answer comes: the batch that answered it is over,
+    # though the worker has not yet left it; behind its planned end (1 s on) the 1.5 s budget fails
+    engines.append(engine := make_engine(pipeline, max_batch=2, max_wait_ms=1500, preprocess_threads=2))
+    engine.times = times(b1=1.0, b2=1.0)
+    judged: dict[str, object] = {}
+
+    def on_answer(_: Future) -> None:
+        pipeline.prepare_gate.close()
+        judged["other"] = engine.submit(envelope(2), time.monotonic())  # another robot's, still preparing
+        try:
+            judged["next"] = engine.submit(envelope(3), time.monotonic())
+        except ProtocolError as refused:
+            judged["next"] = refused
+
+    pipeline.run_gate.close()
+    first = engine.submit(envelope(1), time.monotonic())
+    first.add_done_callback(on_answer)  # before the answer: it runs on the engine's worker, as a reply does
+    running(pipeline)
+    pipeline.run_gate.open()
+    wait_until(lambda: "next" in judged, "the next request judged")
+    assert isinstance(judged["next"], Future), judged["next"]
+    pipeline.prepare_gate.open()
+    assert isinstance(judged["next"].result(10), EngineResult)
+
+
 class _FailsAfterTheRun(FakePipeline):
     """The model runs, then the batch's bookkeeping fails (a bug after the pipeline returned)."""
 
