@@ -64,7 +64,7 @@ class Engine:
         self._pending = 0  # admitted, not yet answered
         self._state = State.STARTING
         self._stopping = False
-        self._worker_free = 0.0  # when the running batch is planned to end
+        self._worker_free = 0.0  # when the running batch is planned to end (read only while _running)
         self._running = 0  # size of the batch running now (0: none)
         self._arrivals = 0  # requests that reached admission so far, admitted or refused
         self._last_run_undisturbed = True  # no request reached admission while the last batch ran
@@ -216,7 +216,7 @@ class Engine:
         if self._pending >= self.config.queue_size:
             # a place frees when the running batch ends, or, with none running, after the next one
             now = self.clock()
-            retry = self._free_at(now) - now if self._running else self.times.table(1)[1]
+            retry = self._free_at(now) - now if self._running else self.times.batch(1)
             self._refuse(
                 arrival,
                 "queue_full",
@@ -331,8 +331,7 @@ class Engine:
                         job.fail(ErrorCode.INTERNAL, internal_message("inference", job))
                 finally:
                     with self._cond:
-                        self._running = 0
-                        self._worker_free = self.clock()  # free now, not at the planned end: it may have run faster
+                        self._running = 0  # _worker_free counts only while a batch runs
 
     def _next_batch(self) -> tuple[list[Job] | None, list[Job]]:
         """The next batch to run (None: stop), and the requests found past their deadline."""
@@ -402,7 +401,7 @@ class Engine:
         with self._cond:  # before the replies go out: a robot's next request comes after its answer
             self._last_run_undisturbed = self._arrivals == arrivals
             # and is judged with the worker free, not behind the rest of this batch's planned time
-            self._running, self._worker_free = 0, end
+            self._running = 0
         # A faster exclusive run mixed into the shared estimate widens the deviation admission plans
         # with (overload goodput fell 1-10 % with --spin alone until these were kept apart)
         self.times.observe_batch(len(batch), end - start, exclusive=exclusive and self.pipeline.exclusive_differs)
