@@ -159,13 +159,13 @@ class InferenceService:
             return self._finish(result, envelope, received, received_wall, transport)
         except Exception:  # a server bug while replying: logged with its traceback, answered, never lost
             log.exception("request_id=%s robot=%s replying failed", envelope.request_id, envelope.robot_id)
-            return self.error(
-                ErrorCode.INTERNAL,
-                f"the server failed; its log has the details under request_id={envelope.request_id}",
-                envelope.request_id,
-                transport,
-                envelope.robot_id,
-            )
+            return self._internal(envelope, transport)
+
+    def _internal(self, envelope: RequestEnvelope, transport: str) -> Outcome:
+        """`internal` for a failure the server's log explains (its details are not for clients)."""
+        request_id = envelope.request_id
+        message = f"the server failed; its log has the details under request_id={request_id}"
+        return self.error(ErrorCode.INTERNAL, message, request_id, transport, envelope.robot_id)
 
     def refuse_early(
         self, deadline_ms: float | None, request_id: str | None, robot_id: str | None, transport: str
@@ -216,13 +216,7 @@ class InferenceService:
                     error.diagnostics,
                 )
             log.error("request_id=%s robot=%s unexpected failure: %r", request_id, robot_id, error)
-            return self.error(
-                ErrorCode.INTERNAL,
-                f"the server failed; its log has the details under request_id={request_id}",
-                request_id,
-                transport,
-                robot_id,
-            )
+            return self._internal(envelope, transport)
         outcome: EngineResult = result.result()
         assert self.metadata is not None  # an engine result implies an attached model
         encode_start = time.monotonic()
