@@ -44,11 +44,7 @@ _MAX_LOGGED_POSE_ERRORS = 16
 
 
 class ArmPoseError(Exception):
-    """The arm's pose could not be read, or what it reported is not a pose."""
-
-    def __init__(self, reason: str, cause: BaseException | None):
-        super().__init__(reason)
-        self.reason, self.cause = reason, cause
+    """The arm's pose could not be read (its __cause__: the driver's exception), or is not a pose."""
 
 
 def clock_mismatch(skew_s: float, tolerance_s: float) -> str:
@@ -142,21 +138,21 @@ class RiseClient:
         try:
             measured = self.arm.current_pose()
         except Exception as exc:  # the arm driver's fault, of any type: never move from a guess
-            raise ArmPoseError(f"reading the arm's pose failed ({type(exc).__name__}: {exc})", exc) from exc
+            raise ArmPoseError(f"reading the arm's pose failed ({type(exc).__name__}: {exc})") from exc
         if measured is None:
             return None
         try:
             position, rotation = measured
             return Pose(position, rotation, width=width)
         except (ValueError, TypeError) as exc:  # NaN, a wrong shape, not a rotation
-            raise ArmPoseError(f"the arm reported an invalid pose ({exc})", None) from exc
+            raise ArmPoseError(f"the arm reported an invalid pose ({exc})") from None  # no traceback to log
 
     def _report_pose_error(self, err: ArmPoseError) -> str:
         """The hold reason; logged once per distinct reason, with the driver's traceback if it raised."""
-        reason = f"{err.reason}; holding until the arm reports a valid (position [3], rotation [3, 3]) pose"
-        if err.reason not in self._pose_errors_logged and len(self._pose_errors_logged) < _MAX_LOGGED_POSE_ERRORS:
-            self._pose_errors_logged.add(err.reason)
-            log.error("robot %s: %s", self.config.robot_id, reason, exc_info=err.cause)
+        reason = f"{err}; holding until the arm reports a valid (position [3], rotation [3, 3]) pose"
+        if str(err) not in self._pose_errors_logged and len(self._pose_errors_logged) < _MAX_LOGGED_POSE_ERRORS:
+            self._pose_errors_logged.add(str(err))
+            log.error("robot %s: %s", self.config.robot_id, reason, exc_info=err.__cause__)
         return reason
 
     def _refuse_clock(self, skew: float) -> str:

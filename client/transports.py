@@ -85,7 +85,7 @@ def make_transport(config: ClientConfig) -> Transport:
 
 @register("zenoh", check=_zenoh_endpoint)
 def _zenoh(config: ClientConfig) -> Transport:
-    return ZenohTransport(config.key_prefix, (config.endpoint,), config.token, config_file=_zenoh_file(config))
+    return ZenohTransport(config.key_prefix, (config.endpoint,), config.token, config_file=config.zenoh_config)
 
 
 @register("http", check=_http_url)
@@ -103,9 +103,5 @@ def _fleet(config: ClientConfig) -> Transport:
         connect=(config.endpoint,),
         token=config.token,
         config=config.fleet,
-        config_file=_zenoh_file(config),
+        config_file=config.zenoh_config,
     )
-
-
-def _zenoh_file(config: ClientConfig) -> str | None:
-    return None if config.zenoh_config is None else str(config.zenoh_config)
