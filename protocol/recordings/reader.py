@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -70,18 +70,8 @@ class RecordedFrames:
         for path in (color_path, depth_path):
             if not path.is_file():
                 raise FileNotFoundError(f"{path} not found (frames available: {self.indices[0]}..{self.indices[-1]})")
-        try:
-            with Image.open(color_path) as img:
-                color = np.asarray(img.convert("RGB"))
-        except OSError as exc:  # empty, cut short, not an image
-            raise ValueError(f"{color_path} is not a readable image ({type(exc).__name__}); record it again") from None
-        try:
-            with Image.open(depth_path) as img:
-                depth = as_uint16(np.asarray(img))
-        except OSError as exc:
-            raise ValueError(f"{depth_path} is not a readable image ({type(exc).__name__}); record it again") from None
-        except ValueError as exc:
-            raise ValueError(f"{depth_path}: {exc}") from None
+        color = _read_png(color_path, lambda img: np.asarray(img.convert("RGB")))
+        depth = _read_png(depth_path, lambda img: as_uint16(np.asarray(img)))
         return RGBD(
             color=color,
             depth=depth,
@@ -89,3 +79,14 @@ class RecordedFrames:
             depth_scale=self.depth_scale,
             capture_time=self.capture_times.get(index, 0.0),
         )
+
+
+def _read_png(path: Path, to_array: Callable[[Image.Image], np.ndarray]) -> np.ndarray:
+    """`to_array` of the image at `path`; ValueError naming the file when it is no readable image of that kind."""
+    try:
+        with Image.open(path) as img:
+            return to_array(img)
+    except OSError as exc:  # empty, cut short, not an image
+        raise ValueError(f"{path} is not a readable image ({type(exc).__name__}); record it again") from None
+    except ValueError as exc:  # e.g. a depth image that is not 16-bit
+        raise ValueError(f"{path}: {exc}") from None
