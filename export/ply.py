@@ -35,15 +35,13 @@ def write_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray) -> None:
 
 def scene_points(scene: ViewScene) -> tuple[np.ndarray, np.ndarray]:
     """The encoder's input in true colours plus the trajectory as a dense magenta-to-yellow path."""
-    positions = scene.actions[:, :3]
-    cloud_xyz = scene.cloud_xyz.astype(np.float64)
-    if len(positions) < 2:  # no chunk (an empty crop): the cloud alone, no path to draw
-        return np.concatenate([cloud_xyz, positions.astype(np.float64)]), np.concatenate(
-            [scene.cloud_rgb, np.full((len(positions), 3), (230, 0, 230), np.uint8)]
-        )
-    t = np.linspace(0.0, len(positions) - 1, (len(positions) - 1) * TRAJECTORY_SAMPLES + 1)
-    path = np.stack([np.interp(t, np.arange(len(positions)), positions[:, k]) for k in range(3)], axis=1)
-    f = (t / max(t[-1], 1.0))[:, None]
+    positions = scene.actions[:, :3].astype(np.float64)
+    if len(positions) < 2:  # no chunk (an empty crop) or one action: nothing to interpolate
+        path, f = positions, np.zeros((len(positions), 1))
+    else:
+        t = np.linspace(0.0, len(positions) - 1, (len(positions) - 1) * TRAJECTORY_SAMPLES + 1)
+        path = np.stack([np.interp(t, np.arange(len(positions)), positions[:, k]) for k in range(3)], axis=1)
+        f = (t / t[-1])[:, None]
     colours = np.rint((1 - f) * np.array([230, 0, 230]) + f * np.array([255, 220, 0])).astype(np.uint8)
-    xyz = np.concatenate([cloud_xyz, path])
+    xyz = np.concatenate([scene.cloud_xyz.astype(np.float64), path])
     return xyz, np.concatenate([scene.cloud_rgb, colours])
