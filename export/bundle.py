@@ -26,7 +26,7 @@ BUNDLE_FORMAT = "rise-bundle"
 BUNDLE_FORMAT_VERSION = 1
 # What rise-export writes inside a format: bump it when the graphs change but their inputs and
 # outputs do not. The export cache keys on it, so cached bundles are exported again; a bundle
-# directory of an older revision still loads and gives the same actions, only more slowly.
+# directory of an older revision still loads (with a warning) and gives the same actions.
 #   1: transformer and diffusion traced from torch
 #   2: transformer and unrolled diffusion written directly (transformer_graph, sampler_graph)
 #   3: the written graphs declare the lowest ONNX IR version their opset needs (8 for opset 17);
