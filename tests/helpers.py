@@ -103,3 +103,11 @@ def reseal_manifest(root: Path) -> None:
         entry.update(sha256=sha256_file(root / name), bytes=(root / name).stat().st_size)
     manifest["model_id"] = model_id_for({name: entry["sha256"] for name, entry in manifest["files"].items()})
     (root / MANIFEST).write_text(json.dumps(manifest))
+
+
+def model_metadata(name: str = "fake", untrained: bool = True):
+    """Metadata of a 20 x 10 model with no settings: for tests that need one attached or encoded."""
+    from rise_serve.protocol.messages import ModelMetadata
+
+    layout = tuple(f"a{i}" for i in range(10))
+    return ModelMetadata("m" * 64, name, untrained, 20, 10, layout, "camera", {}, {}, {}, {})

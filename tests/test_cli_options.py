@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import subprocess
 import sys
 import types
@@ -268,6 +269,7 @@ def test_a_refused_value_is_named_by_its_flag_on_the_command_line(capsys):
     assert in_flag_terms("device must be 'cpu' or 'cuda'", RuntimeOptions) == "--device must be 'cpu' or 'cuda'"
 
 
+@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="with one core the affinity and the machine agree")
 def test_the_default_thread_count_follows_the_cpu_affinity():
     """A server pinned to one core (taskset, a container's cpuset) sizes its pools to that core, not to the machine."""
     script = (

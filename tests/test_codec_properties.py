@@ -8,6 +8,7 @@ import math
 import msgpack
 import numpy as np
 import pytest
+from helpers import model_metadata
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
@@ -196,13 +197,9 @@ def test_describe_names_numbers_without_reprs():
 
 
 def _metadata_body(**extra) -> bytes:
-    from rise_serve.protocol.messages import ModelMetadata
     from rise_serve.protocol.wire import encode_metadata
 
-    layout = tuple(f"a{i}" for i in range(10))
-    body = msgpack.unpackb(
-        encode_metadata(ModelMetadata("m" * 64, "demo", False, 20, 10, layout, "camera", {}, {}, {}, {}))
-    )
+    body = msgpack.unpackb(encode_metadata(model_metadata("demo", untrained=False)))
     return msgpack.packb({**body, **extra}, use_bin_type=True)
 
 

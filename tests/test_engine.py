@@ -17,6 +17,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 from engine_fakes import FakePipeline, envelope, make_engine
+from helpers import model_metadata
 from malformed import leaks_internals
 
 from rise_serve.protocol.frames import Intrinsics
@@ -491,16 +492,13 @@ class _BrokenRobotLog:
 
 
 def test_a_fault_while_replying_still_answers_internal(pipeline, engines, caplog):
-    from rise_serve.protocol.messages import ModelMetadata
     from rise_serve.protocol.wire import decode_reply, encode_request
     from rise_serve.server.metrics import ServerMetrics
     from rise_serve.server.service import InferenceService
 
     engines.append(engine := make_engine(pipeline))
     service = InferenceService(ServerMetrics.create(8), robots=_BrokenRobotLog())  # type: ignore[arg-type]
-    layout = tuple(f"a{i}" for i in range(10))
-    metadata = ModelMetadata("m" * 64, "fake", True, 20, 10, layout, "camera", {}, {}, {}, {})
-    service.attach(engine, metadata)
+    service.attach(engine, model_metadata())
     request = encode_request(envelope(1).decode())
     with caplog.at_level(logging.ERROR, logger="rise_serve.server.service"):
         outcome = service.infer(request, None, "http").result(10)  # before: never completed, a hung reply
