@@ -113,6 +113,7 @@ class LoadRun:
         self._lock = threading.Lock()
         self._samples: list[Sample] = []
         self._futures: list[Future] = []
+        self._finished = 0  # sends whose thread returned, whatever happened (a bug counts no outcome)
         self._sent = 0
         self._outcomes: Counter[str] = Counter()
         self._recent: deque[float] = deque(maxlen=RECENT)
@@ -131,7 +132,8 @@ class LoadRun:
         """Still sending, or still waiting for replies. Judged by the sends themselves, not by the
         outcomes counted: a send that failed on a bug counts none, and must end the run (wait()
         raises it) rather than keep it waiting for good."""
-        return self._dispatcher.is_alive() or not all(future.done() for future in list(self._futures))
+        with self._lock:
+            return self._dispatcher.is_alive() or self._finished < len(self._futures)
 
     def wait(self) -> list[Sample]:
         """Block until every request has been answered or has timed out; the samples in intended order."""
@@ -164,7 +166,13 @@ class LoadRun:
                 return
             with self._lock:
                 self._sent += 1
-                self._futures.append(self._pool.submit(self._send, due))
+                future = self._pool.submit(self._send, due)
+                self._futures.append(future)
+            future.add_done_callback(self._count_finished)  # outside the lock: it may run at once
+
+    def _count_finished(self, _: Future) -> None:
+        with self._lock:
+            self._finished += 1
 
     def _send(self, due: Due) -> None:
         robot = due.robot
