@@ -228,16 +228,18 @@ def load_policy(path: str | Path, **overrides: Any) -> RISE:
 
 
 def save_checkpoint(model: RISE, path: str | Path) -> None:
-    """Save in the official format: the bare state_dict, no prefix.
+    """Save in the official format: the bare state_dict, no prefix (atomically: training rewrites
+    policy_last.ckpt in place, and a kill mid-write must not leave the only weights truncated)."""
+    save_atomically(model.state_dict(), Path(path))
 
-    Written beside the target and renamed over it once on disk: training rewrites
-    policy_last.ckpt in place, and a kill mid-write must not leave the only weights truncated.
-    """
-    path = Path(path)
+
+def save_atomically(obj: Any, path: Path) -> None:
+    """torch.save written beside `path`, flushed to disk, then renamed over it: `path` is always
+    the old file or the whole new one."""
     partial = path.with_name(f".{path.name}.{os.getpid()}.partial")
     try:
         with open(partial, "wb") as out:
-            torch.save(model.state_dict(), out)
+            torch.save(obj, out)
             out.flush()
             os.fsync(out.fileno())
         os.replace(partial, path)

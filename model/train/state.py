@@ -15,7 +15,7 @@ from typing import Any
 
 import torch
 
-from ..checkpoint import CheckpointError
+from ..checkpoint import CheckpointError, save_atomically
 
 STATE_FILE = "train_state.pt"
 # Settings a resumed run may change without changing what is computed.
@@ -60,9 +60,7 @@ def save_state(
         "history": history,
         "config": comparable(config),
     }
-    tmp = folder / (STATE_FILE + ".tmp")
-    torch.save(state, tmp)
-    tmp.replace(folder / STATE_FILE)
+    save_atomically(state, folder / STATE_FILE)
 
 
 def load_state(folder: Path, config) -> dict[str, Any]:
