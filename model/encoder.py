@@ -132,31 +132,40 @@ class Sparse3DEncoder(nn.Module):
         out = self.cloud_encoder(cloud)
         coords, feats = out.coords, out.feats
         batch = coords[:, 0]
-        counts = torch.bincount(batch, minlength=batch_size)
-        if counts.numel() > batch_size:
+        if out.manager.coordinates(out.stride).batch_bound > batch_size:
             raise ValueError(f"sparse tensor has batch indices beyond batch_size={batch_size}")
+        # Counted by a scatter, not bincount, which on CUDA waits for the GPU to size its output.
+        counts = torch.zeros(batch_size, dtype=torch.int64, device=batch.device).index_add_(
+            0, batch, torch.ones_like(batch)
+        )
         # Output rows are grouped by sample (lexicographic coordinate order), so a row's rank
         # inside its sample's slice is its default slot.
         starts = torch.cumsum(counts, 0) - counts
         slot = torch.arange(len(batch), device=batch.device) - starts[batch]
-        for b in (counts > self.max_num_token).nonzero().flatten().tolist():
+        cells = counts.tolist()  # the one read-back (a wait on CUDA) for every sample's count
+        for b, n in enumerate(cells):
+            if n <= self.max_num_token:
+                continue
             if source_coords is None:
                 log.warning(
                     "sample %d has %d cells > %d tokens and no source coordinates: keeping the "
                     "lexicographically first cells, not the official ones",
                     b,
-                    int(counts[b]),
+                    n,
                     self.max_num_token,
                 )
                 continue
-            rows = slice(int(starts[b]), int(starts[b] + counts[b]))
+            start = sum(cells[:b])
+            rows = slice(start, start + n)
             slot[rows] = _official_slots(coords[rows, 1:], source_coords[b], self.max_num_token)
-        keep = (slot >= 0) & (slot < self.max_num_token)
+        # One list of kept rows: each boolean-mask index would find them again (a wait on CUDA each).
+        keep = ((slot >= 0) & (slot < self.max_num_token)).nonzero().squeeze(1)
         width = feats.shape[1]
         tokens = feats.new_zeros(batch_size, self.max_num_token, width)
         pos = feats.new_zeros(batch_size, self.max_num_token, width)
-        tokens[batch[keep], slot[keep]] = feats[keep]
-        pos[batch[keep], slot[keep]] = self.position_embedding(coords[keep, 1:])
+        at = (batch.index_select(0, keep), slot.index_select(0, keep))
+        tokens[at] = feats.index_select(0, keep)
+        pos[at] = self.position_embedding(coords.index_select(0, keep)[:, 1:])
         num_tokens = counts.clamp(max=self.max_num_token)
         padding_mask = torch.arange(self.max_num_token, device=batch.device).unsqueeze(0) >= num_tokens.unsqueeze(1)
         return Tokens(tokens=tokens, pos=pos, padding_mask=padding_mask, num_tokens=num_tokens, num_cells=counts)

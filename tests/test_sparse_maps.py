@@ -11,7 +11,15 @@ import torch
 
 from rise_serve.model.batching import collate
 from rise_serve.model.preprocess import Cloud
-from rise_serve.model.sparse import SparseConv3d, SparseTensor, kernel_offsets, quantize, sparse_kernel
+from rise_serve.model.sparse import (
+    SparseConv3d,
+    SparseTensor,
+    conv,
+    kernel_map,
+    kernel_offsets,
+    quantize,
+    sparse_kernel,
+)
 from rise_serve.model.sparse import coords as coords_module
 from rise_serve.model.sparse.coords import CoordinateManager
 from rise_serve.model.sparse.flops import conv_flops, conv_work
@@ -102,10 +110,25 @@ def torch_maps(monkeypatch):
     monkeypatch.setattr(sparse_kernel, "available", lambda: False)
 
 
-@pytest.mark.parametrize("path", ["compiled", "torch", "sorted keys"])
-@pytest.mark.parametrize(("kernel_size", "ratio"), [(3, 1), (3, 2), (2, 2), (1, 2), (1, 1), (3, 3)])
+@pytest.fixture
+def cuda_like_maps(torch_maps, monkeypatch):
+    """Build maps as on CUDA: in torch, and without reading tables back to drop their empty offsets."""
+    monkeypatch.setattr(kernel_map, "reads_back_free", lambda device: False)
+
+
+PATHS = {
+    "compiled": "compiled_maps",
+    "torch": "torch_maps",
+    "torch as on CUDA": "cuda_like_maps",
+    "sorted keys": "no_grid",
+}
+
+
+# (3, 4): the coarse set's padded box reaches past the fine set's grid, so lookups leave the grid for a search
+@pytest.mark.parametrize("path", list(PATHS))
+@pytest.mark.parametrize(("kernel_size", "ratio"), [(3, 1), (3, 2), (2, 2), (1, 2), (1, 1), (3, 3), (3, 4)])
 def test_kernel_maps_hold_exactly_the_present_pairs(path, kernel_size, ratio, request):
-    request.getfixturevalue({"compiled": "compiled_maps", "torch": "torch_maps", "sorted keys": "no_grid"}[path])
+    request.getfixturevalue(PATHS[path])
     coords = random_coords(2)
     manager = CoordinateManager(coords[quantize(coords).unique_rows])
     manager.strided(1, 2)
@@ -129,6 +152,19 @@ def test_kernel_maps_hold_exactly_the_present_pairs(path, kernel_size, ratio, re
         if v < table.num_in
     }
     assert from_table == expected
+
+
+def test_tables_drop_empty_offsets_on_the_cpu_and_keep_them_where_reading_back_waits(monkeypatch):
+    lattice = torch.tensor(list(itertools.product(range(0, 12, 3), repeat=3)))  # every third cell
+    coords = torch.cat((torch.zeros(len(lattice), 1, dtype=torch.int64), lattice), 1)
+    feats = torch.randn(len(coords), 8, dtype=torch.float64)
+    kernel = torch.randn(27, 8, 5, dtype=torch.float64)
+    pruned = SparseTensor.from_unique(coords, feats).manager.neighbour_table(1, 1, 3)
+    monkeypatch.setattr(kernel_map, "reads_back_free", lambda device: False)
+    kept = SparseTensor.from_unique(coords, feats).manager.neighbour_table(1, 1, 3)
+    assert pruned.offsets == (13,) and kept.offsets == tuple(range(27))  # only the centre has neighbours
+    for table in (pruned, kept):
+        torch.testing.assert_close(conv.dense_conv(feats, table, kernel), feats @ kernel[13], rtol=0, atol=0)
 
 
 def test_strategies_agree_in_value_and_gradient():
@@ -188,3 +224,18 @@ def test_conv_work_counts_the_present_pairs(golden_policy, golden_cloud):
     assert [w.name for w in work][:2] == ["conv1", "layer1.0.conv1"]
     assert len(work) == 14 and all(0 < w.fill <= 1 for w in work)
     assert sum(w.flops for w in work) < 0.45 * sum(w.dense_flops for w in work)  # maps are 26-49 % full
+
+
+def test_the_encoder_as_cuda_runs_it_gives_the_same_tokens(golden_policy, golden_cloud, monkeypatch):
+    reference = encode(golden_policy.sparse_encoder, golden_cloud, "dense")
+    monkeypatch.setattr(sparse_kernel, "available", lambda: False)  # torch maps, every table kept whole
+    monkeypatch.setattr(kernel_map, "reads_back_free", lambda device: False)
+    tokens = encode(golden_policy.sparse_encoder, golden_cloud, "dense")
+    assert torch.equal(tokens.pos, reference.pos) and torch.equal(tokens.padding_mask, reference.padding_mask)
+    torch.testing.assert_close(tokens.tokens, reference.tokens, atol=1e-6, rtol=0)
+
+
+def test_the_encoder_refuses_batch_indices_beyond_its_batch_size(golden_policy, golden_cloud):
+    cloud = collate([golden_cloud, golden_cloud])
+    with torch.inference_mode(), pytest.raises(ValueError, match="beyond batch_size=1"):
+        golden_policy.sparse_encoder(cloud, 1)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import functools
 import itertools
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -74,8 +75,7 @@ def grid_pays(cells: int, rows: int) -> bool:
 def check_coordinate_range(coords: torch.Tensor) -> None:
     if coords.numel() == 0:
         return
-    low, high = torch.aminmax(coords, dim=0)
-    (b_low, *lows), (b_high, *highs) = low.tolist(), high.tolist()  # one device sync
+    (b_low, *lows), (b_high, *highs) = torch.stack(torch.aminmax(coords, dim=0)).tolist()  # one device sync
     largest = max(max(abs(v) for v in lows), max(abs(v) for v in highs))
     if largest >= COORD_LIMIT:
         raise ValueError(f"voxel coordinates must lie within +-{COORD_LIMIT}; got {largest}")
@@ -106,11 +106,35 @@ def kernel_offsets(kernel_size: int) -> torch.Tensor:
     return torch.tensor(rows, dtype=torch.int64)
 
 
+@dataclass(frozen=True, eq=False)
+class Offsets:
+    """Voxel offsets [K, 3] on the coordinates' device and their per-axis range as Python ints, so that
+    a grid query checks its box without reading the offsets back (on CUDA a read-back waits for the GPU)."""
+
+    values: torch.Tensor  # [K, 3] int64
+    low: tuple[int, ...]
+    high: tuple[int, ...]
+
+    @classmethod
+    def of(cls, offsets: Offsets | torch.Tensor) -> Offsets:
+        """`offsets` as they are, or a tensor's offsets with their range read from it."""
+        if isinstance(offsets, Offsets):
+            return offsets
+        if not len(offsets):
+            return cls(offsets, (0, 0, 0), (0, 0, 0))
+        low, high = torch.stack(torch.aminmax(offsets, dim=0)).tolist()
+        return cls(offsets, tuple(low), tuple(high))
+
+    def __len__(self) -> int:
+        return int(self.values.shape[0])
+
+
 @functools.cache
-def _kernel_offsets_on(kernel_size: int, device: torch.device) -> torch.Tensor:
-    """kernel_offsets on `device`, made once: on CUDA each new one is a copy that waits for the GPU.
-    Shared, so read only."""
-    return kernel_offsets(kernel_size).to(device)
+def _kernel_offsets_on(kernel_size: int, stride: int, device: torch.device, first: int = 0) -> Offsets:
+    """Offsets `first`.. of the kernel, times `stride`, on `device`: made once, because on CUDA each new
+    one is a copy that waits for the GPU. Shared, so read only."""
+    host = Offsets.of(kernel_offsets(kernel_size)[first:] * stride)
+    return Offsets(host.values.to(device), host.low, host.high)
 
 
 class CoordinateSet:
@@ -126,12 +150,10 @@ class CoordinateSet:
         self._grid: torch.Tensor | None = None
         self._sorted: tuple[torch.Tensor, torch.Tensor] | None = None
         self._own_linear: torch.Tensor | None = None
-        self._terms: tuple[torch.Tensor | None, torch.Tensor] | None = None
         if len(coords):
             cells = floor_div(coords[:, 1:], stride)
-            bounds = torch.cat((cells.min(0).values, cells.max(0).values, coords[:1, 0].new_tensor([0])))
-            bounds[6] = coords[:, 0].max()
-            values = bounds.tolist()  # one device sync for all bounds
+            # one device sync for all bounds (a host-made tensor in the cat would be a second one on CUDA)
+            values = torch.cat((*torch.aminmax(cells, dim=0), coords[:, 0].amax().unsqueeze(0))).tolist()
             self._low = [v - _GRID_PAD for v in values[:3]]
             self._extent = [hi + _GRID_PAD - lo + 1 for lo, hi in zip(self._low, values[3:6], strict=True)]
             self._batches = values[6] + 1
@@ -176,42 +198,30 @@ class CoordinateSet:
         self = cls.__new__(cls)
         self.coords, self.stride = coords, stride
         self._low, self._extent, self._batches = low, extent, batches
-        self._grid, self._sorted, self._own_linear, self._terms = grid, None, None, None
+        self._grid, self._sorted, self._own_linear = grid, None, None
         return self
 
     def __len__(self) -> int:
         return int(self.coords.shape[0])
 
+    @property
+    def batch_bound(self) -> int:
+        """One more than the largest batch index (1 when empty), known without reading the rows back."""
+        return self._batches
+
     def _cells(self) -> int:
         return self._batches * self._extent[0] * self._extent[1] * self._extent[2]
 
     def _linear(self, coords: torch.Tensor) -> torch.Tensor:
-        """Grid index of each of `coords`' rows, in a few whole-array operations (on CUDA each is a
-        kernel launch, so one sum of products beats per-column arithmetic)."""
-        _, e1, e2 = self._extent
+        """Grid index of each of `coords`' rows: ((b * e0 + x) * e1 + y) * e2 + z, less the box's
+        corner, as three multiply-adds with the extents as scalars. On CUDA each operation is one
+        kernel launch, and a tensor of extents would be a copy to the device, which waits for it."""
+        e0, e1, e2 = self._extent
         x0, y0, z0 = self._low
-        shifts, weights = self._linear_terms()
-        if shifts is not None:
-            cells = torch.bitwise_right_shift(coords, shifts)  # x, y, z floor-divided by the stride
-        elif self.stride == 1:
-            cells = coords
-        else:
-            cells = torch.cat((coords[:, :1], floor_div(coords[:, 1:], self.stride)), dim=1)
-        return (cells * weights).sum(1) - ((x0 * e1 + y0) * e2 + z0)
-
-    def _linear_terms(self) -> tuple[torch.Tensor | None, torch.Tensor]:
-        """(per-column shifts for a power-of-two stride above 1, else None; per-column weights), made once
-        on the set's device (every set of a manager shares it)."""
-        if self._terms is None:
-            device = self.coords.device
-            e0, e1, e2 = self._extent
-            weights = torch.tensor([e0 * e1 * e2, e1 * e2, e2, 1], dtype=torch.int64, device=device)
-            shifts = None
-            if self.stride > 1 and self.stride & (self.stride - 1) == 0:
-                shift = self.stride.bit_length() - 1
-                shifts = torch.tensor([0, shift, shift, shift], dtype=torch.int64, device=device)
-            self._terms = (shifts, weights)
-        return self._terms
+        x, y, z = floor_div(coords[:, 1:], self.stride).unbind(1)
+        at = torch.add(x, coords[:, 0], alpha=e0)
+        at = torch.add(y, at, alpha=e1)
+        return torch.add(z, at, alpha=e2).sub_((x0 * e1 + y0) * e2 + z0)
 
     def linear(self) -> torch.Tensor:
         """Grid index of every row (cached)."""
@@ -219,7 +229,7 @@ class CoordinateSet:
             self._own_linear = self._linear(self.coords)
         return self._own_linear
 
-    def lookup(self, base: CoordinateSet, offsets: torch.Tensor, offset_major: bool = True) -> torch.Tensor:
+    def lookup(self, base: CoordinateSet, offsets: Offsets | torch.Tensor, offset_major: bool = True) -> torch.Tensor:
         """rows[k, i] = row of coordinate base.coords[i] + (0, offsets[k]), or len(self) if absent.
 
         base: a set at this stride or a multiple of it; offsets: [K, 3] voxel offsets,
@@ -227,6 +237,7 @@ class CoordinateSet:
         (for pair lists); offset_major=False gives [M, K], each output's neighbours together
         (for a dense gather). len(self) is the index of a padding row after the last row.
         """
+        offsets = Offsets.of(offsets)
         shape = (len(offsets), len(base)) if offset_major else (len(base), len(offsets))
         if len(self) == 0 or len(base) == 0:
             return torch.full(shape, len(self), dtype=torch.int64, device=base.coords.device)
@@ -235,28 +246,27 @@ class CoordinateSet:
             grid, at, delta = query
             cells = delta.unsqueeze(1) + at.unsqueeze(0) if offset_major else at.unsqueeze(1) + delta.unsqueeze(0)
             return grid.index_select(0, cells.reshape(-1)).reshape(shape)
-        rows = self._search(base, offsets)
+        rows = self._search(base, offsets.values)
         return rows if offset_major else rows.t().contiguous()
 
     def grid_query(
-        self, base: CoordinateSet, offsets: torch.Tensor
+        self, base: CoordinateSet, offsets: Offsets
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
         """(grid, at, delta): row of base.coords[i] + offsets[j] = grid[at[i] + delta[j]] (len(self)
         where absent); None where this set has no grid or the queries could leave it."""
         if self._grid is None or not self._fits(base, offsets):
             return None
         _, e1, e2 = self._extent
-        step = offsets // self.stride
+        step = offsets.values // self.stride
         delta = (step[:, 0] * e1 + step[:, 1]) * e2 + step[:, 2]
         return self._grid, base.linear() if base is self else self._linear(base.coords), delta
 
-    def _fits(self, base: CoordinateSet, offsets: torch.Tensor) -> bool:
+    def _fits(self, base: CoordinateSet, offsets: Offsets) -> bool:
         # The base set's padded box, in this set's cells, bounds every query without a pass over the rows.
         ratio = base.stride // self.stride
-        steps = (offsets // self.stride).tolist()
         for axis in range(3):
-            low = (base._low[axis] + _GRID_PAD) * ratio + min(s[axis] for s in steps)
-            high = (base._low[axis] + base._extent[axis] - 1 - _GRID_PAD) * ratio + max(s[axis] for s in steps)
+            low = (base._low[axis] + _GRID_PAD) * ratio + offsets.low[axis] // self.stride
+            high = (base._low[axis] + base._extent[axis] - 1 - _GRID_PAD) * ratio + offsets.high[axis] // self.stride
             if low < self._low[axis] or high >= self._low[axis] + self._extent[axis]:
                 return False
         return True
@@ -368,7 +378,7 @@ class CoordinateManager:
         cache_key = (in_stride, out_stride, kernel_size)
         if cache_key not in self._tables:
             source, target = self._source_target(in_stride, out_stride)
-            offsets = _kernel_offsets_on(kernel_size, source.coords.device) * in_stride
+            offsets = _kernel_offsets_on(kernel_size, in_stride, source.coords.device)
             query = _compiled_query(source, target, offsets)
             rows = (
                 source.lookup(target, offsets, offset_major=False)
@@ -388,15 +398,21 @@ class CoordinateManager:
         wider = self._maps.get((in_stride, out_stride, 3))
         if kernel_size == 1 and wider is not None:
             return wider.restricted_to(wider.kernel_volume // 2, volume)
-        offsets = _kernel_offsets_on(kernel_size, source.coords.device) * in_stride
+        device = source.coords.device
         if target is source and kernel_size % 2 and len(source):
             upper = list(range(volume // 2 + 1, volume))
-            query = _compiled_query(source, source, offsets[upper]) if upper else None
+            upper_offsets = _kernel_offsets_on(kernel_size, in_stride, device, volume // 2 + 1)
+            query = _compiled_query(source, source, upper_offsets) if upper else None
             if query is not None:
                 in_rows, out_rows, upper_counts = sparse_kernel.symmetric_pairs(*query)
                 return symmetric_map(in_rows, out_rows, upper, upper_counts, len(source), volume)
-            half = source.lookup(source, offsets[upper]) if upper else offsets.new_zeros((0, len(source)))
+            half = (
+                source.lookup(source, upper_offsets)
+                if upper
+                else torch.zeros((0, len(source)), dtype=torch.int64, device=device)
+            )
             return symmetric_pairs(half, upper, len(source), volume)
+        offsets = _kernel_offsets_on(kernel_size, in_stride, device)
         query = _compiled_query(source, target, offsets)
         if query is not None:
             in_rows, out_rows, counts = sparse_kernel.grid_pairs(*query, len(source))
@@ -410,7 +426,7 @@ def _compiled(coords: torch.Tensor) -> bool:
 
 
 def _compiled_query(
-    source: CoordinateSet, target: CoordinateSet, offsets: torch.Tensor
+    source: CoordinateSet, target: CoordinateSet, offsets: Offsets
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
     """The grid query the compiled kernel maps answer (CPU, built, both sets non-empty), else None."""
     if not len(source) or not len(target) or not _compiled(source.coords):

@@ -89,11 +89,19 @@ class NeighbourTable:
 _PRUNE_MAX_ENTRIES = 1 << 16
 
 
+def reads_back_free(device: torch.device) -> bool:
+    """Whether reading a value back to Python costs nothing beyond the read: on the CPU; on CUDA it waits
+    for every queued kernel (`bench/cuda_ops.py` counts such waits on the CPU by patching this)."""
+    return device.type == "cpu"
+
+
 def table_from_rows(rows: torch.Tensor, num_in: int) -> NeighbourTable:
     """Table from an output-major lookup rows[u, k] (`num_in` where absent), empty offsets dropped
-    from small tables (absent neighbours read the zero row, so keeping an empty offset is exact too)."""
+    from small tables on the CPU (absent neighbours read the zero row, so keeping an empty offset is
+    exact too). Off the CPU every offset is kept: finding the empty ones reads the table back, which
+    waits for the device, and a small table's multiply costs a GPU less than that wait."""
     offsets = tuple(range(rows.shape[1]))
-    if rows.numel() > _PRUNE_MAX_ENTRIES:
+    if rows.numel() > _PRUNE_MAX_ENTRIES or not reads_back_free(rows.device):
         return NeighbourTable(rows, offsets, num_in)
     nearest = rows.amin(0).tolist() if len(rows) else [num_in] * rows.shape[1]
     kept = tuple(k for k in offsets if nearest[k] < num_in)
