@@ -320,8 +320,11 @@ def test_a_resume_on_other_data_is_refused(sim_data, dataset, tmp_path):
     shutil.copytree(sim_data, fewer)
     shutil.rmtree(sorted(fewer.glob("train/scene_*"))[-1])
     other = DemoDataset(fewer, dataset.processing)
-    with pytest.raises(CheckpointError, match="other data"):
+    with pytest.raises(CheckpointError, match="other data") as refused:
         Trainer(_config(fewer, tmp_path / "run", resume=True), other)
+    # only what differs is named, with both values
+    scenes = len({d.folder for d in dataset.demos})
+    assert f"scenes: {scenes} -> {scenes - 1}" in str(refused.value) and "cameras" not in str(refused.value)
     moved = tmp_path / "moved"
     shutil.copytree(sim_data, moved)  # the same data elsewhere resumes
     assert (

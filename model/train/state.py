@@ -98,12 +98,18 @@ def load_state(folder: Path, config, data: dict[str, Any]) -> dict[str, Any]:
     except UNREADABLE as exc:  # a damaged file (a disk that filled, a copy cut short)
         raise CheckpointError(describe_unreadable(path, exc)) from None
     saved, now = state["config"], comparable(config)
-    changed = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
-    if changed:
+    if changed := _changed(saved, now):
         details = ", ".join(f"{k}: {saved.get(k)!r} -> {now.get(k)!r}" for k in changed)
         raise CheckpointError(f"{path} was written with other settings ({details}); resume with the same ones")
     if "data" in state and state["data"] != data:  # states before 2026-12-25 did not record it
+        was = state["data"]
+        details = ", ".join(f"{k}: {was.get(k)!r} -> {data.get(k)!r}" for k in _changed(was, data))
         raise CheckpointError(
-            f"{path} was trained on other data ({state['data']}, now {data}); resume with the same --data"
+            f"{path} was trained on other data ({details}); resume with the same --data, or train "
+            "on this data from the start in another --ckpt-dir"
         )
     return state
+
+
+def _changed(saved: dict[str, Any], now: dict[str, Any]) -> list[str]:
+    return sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
