@@ -42,4 +42,7 @@ def unpack_array(value: Any, name: str) -> np.ndarray:
     dt = np.dtype(dtype)
     if len(data) != math.prod(shape) * dt.itemsize:
         raise FieldError(f"{name}: {len(data)} bytes do not make {shape} {dt.name}")
-    return np.frombuffer(data, dtype=dt).reshape(shape)
+    try:
+        return np.frombuffer(data, dtype=dt).reshape(shape)
+    except ValueError:  # numpy sizes every dimension, zeros apart: [2**31 - 1, 0, 2**31 - 1] is too big
+        raise FieldError(f"{name}.shape {shape} is too large for an array") from None

@@ -132,6 +132,12 @@ def cases(frame: RGBD) -> dict[str, tuple[bytes, set[ErrorCode]]]:
         "fx = 1e-6": (with_intrinsics(frame, fx=1e-6), bad | {ErrorCode.EMPTY_WORKSPACE}),
         "cy = 1e11": (with_intrinsics(frame, cy=1e11), bad | {ErrorCode.EMPTY_WORKSPACE}),
         "cx = 1e8": (with_intrinsics(frame, cx=1e8), bad | {ErrorCode.EMPTY_WORKSPACE}),
+        # a focal length in metres: each axis fits an int32 index, the whole grid not the exact replay's keys
+        "fx = fy = 1e-3": (with_intrinsics(frame, fx=1e-3, fy=1e-3), bad),
+        "noise of 2^62 elements and no data": (
+            with_fields(frame, noise={"dtype": "<f4", "shape": [2**31 - 1, 0, 2**31 - 1], "data": b""}),
+            bad,
+        ),
         "noise of 3e38": (
             with_fields(
                 frame, noise={"dtype": "<f4", "shape": [20, 10], "data": np.full((20, 10), 3e38, np.float32).tobytes()}

@@ -499,7 +499,9 @@ def test_an_empty_workspace_is_the_clients_error(pipeline, engines):
     assert failure(engine.submit(envelope(1), time.monotonic())).code is ErrorCode.EMPTY_WORKSPACE
 
 
-@pytest.mark.parametrize("intrinsics", [{"fx": 1e-6}, {"cy": 1e11}, {"fy": 1e-9, "cx": 1e300}])
+@pytest.mark.parametrize(
+    "intrinsics", [{"fx": 1e-6}, {"cy": 1e11}, {"fy": 1e-9, "cx": 1e300}, {"fx": 1e-3, "fy": 1e-3}]
+)
 def test_absurd_intrinsics_are_refused_before_preprocessing(pipeline, engines, intrinsics):
     engines.append(engine := make_engine(pipeline))
     good = envelope(1)

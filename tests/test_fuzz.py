@@ -37,11 +37,13 @@ def tiny(frames_dir) -> RGBD:
 
 def mutations(frame: RGBD, rng: random.Random, count: int) -> list[bytes]:
     valid = encode(InferRequest("fuzz", "robot-fuzz", frame, seed=1, deadline_ms=60_000))
-    seeds = [valid, encode(InferRequest("fuzz", "robot-fuzz", frame, seed=1), "png", "png")]
-    seeds += [payload for payload, _ in cases(frame).values()]
+    valid_seeds = [valid, encode(InferRequest("fuzz", "robot-fuzz", frame, seed=1), "png", "png")]
+    malformed_seeds = [payload for payload, _ in cases(frame).values()]
     out = []
     for _ in range(count):
-        base = rng.choice(seeds)
+        # half from the valid requests, whatever the number of malformed cases: those grow, and would
+        # otherwise leave few mutations that get past the first check
+        base = rng.choice(valid_seeds if rng.random() < 0.5 else malformed_seeds)
         out.append(rng.choice((_flip, _cut, _field, _image_field, _splice))(base, rng))
     return out
 
