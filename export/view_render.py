@@ -70,7 +70,8 @@ def render_png(scene: ViewScene, dpi: int = 90) -> bytes:
             _draw_projection(figure.add_subplot(grid[row, column]), scene, view, transform, legend=row == column == 0)
     _draw_panel(figure, grid[:, 3], scene, rows)
     title = "rise-view: what the policy sees" + (f" - {scene.title}" if scene.title else "")
-    figure.suptitle(title, fontsize=14, fontweight="bold")
+    # parse_math off wherever a peer's text goes (ids, model ids, warnings): "$" would start mathtext
+    figure.suptitle(title, fontsize=14, fontweight="bold", parse_math=False)
     out = io.BytesIO()
     figure.savefig(out, format="png", dpi=dpi)
     return out.getvalue()
@@ -214,7 +215,9 @@ def _draw_panel(figure: Any, slot: Any, scene: ViewScene, rows: int) -> None:
     y = 0.99
     step = min(0.038 / rows, 0.95 / (len(lines) + 3))  # the same line height in one or two rows, unless crowded
     for text, weight, colour in lines:
-        text_ax.text(0.0, y, text, family="monospace", fontsize=9, weight=weight, color=colour, va="top")
+        text_ax.text(
+            0.0, y, text, family="monospace", fontsize=9, weight=weight, color=colour, va="top", parse_math=False
+        )
         y -= step
     legend = (
         f"gripper axes every {AXIS_EVERY} steps: x red, y green, z blue\n"

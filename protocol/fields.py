@@ -10,6 +10,8 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import msgpack
+
 MAX_ID_LENGTH = 128
 MAX_IMAGE_SIDE = 8192
 _SHOWN_CHARS = 40
@@ -35,6 +37,8 @@ def describe(value: Any) -> str:
         return f'the string "{shown}{more}"'
     if isinstance(value, bytes | bytearray | memoryview):
         return f"binary data ({len(value)} bytes)"
+    if isinstance(value, msgpack.ExtType):  # a namedtuple: not an array
+        return f"a msgpack extension value (type {value.code})"
     if isinstance(value, list | tuple):
         return f"an array of {len(value)}"
     if isinstance(value, dict):

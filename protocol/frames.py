@@ -121,6 +121,8 @@ class RGBD:
             raise ValueError(
                 f"depth {self.depth.shape} and color {self.color.shape[:2]} sizes differ: align depth to colour"
             )
+        if 0 in self.depth.shape:
+            raise ValueError(f"images must be at least 1x1 pixels, got {self.width}x{self.height}")
         if not (_finite_number(self.depth_scale) and self.depth_scale > 0):
             raise ValueError(
                 f"depth_scale must be a positive finite number of metres per unit, got {self.depth_scale!r}"

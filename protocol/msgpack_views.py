@@ -21,6 +21,11 @@ import msgpack
 BIG = 64 * 1024  # bin values at least this long are returned as views, smaller ones as bytes
 MAX_ITEMS = 10_000  # values walked per message; a request has a few dozen
 
+
+class TooManyValues(ValueError):
+    """A message of more than MAX_ITEMS msgpack values, however well formed."""
+
+
 _FIXED = {0xC0: 0, 0xC2: 0, 0xC3: 0, 0xCA: 4, 0xCB: 8, 0xCC: 1, 0xCD: 2, 0xCE: 4, 0xCF: 8,
           0xD0: 1, 0xD1: 2, 0xD2: 4, 0xD3: 8, 0xD4: 2, 0xD5: 3, 0xD6: 5, 0xD7: 9, 0xD8: 17}  # fmt: skip
 _SIZED = {
@@ -52,7 +57,7 @@ class _Walk:
         """(where the object's payload starts, its payload bytes, how many objects follow inside)."""
         self.items += 1
         if self.items > MAX_ITEMS:
-            raise ValueError(f"more than {MAX_ITEMS} msgpack values in one message")
+            raise TooManyValues(f"more than {MAX_ITEMS} msgpack values in one message")
         if at >= len(self.buffer):
             raise ValueError("truncated msgpack message")
         byte = self.buffer[at]

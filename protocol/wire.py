@@ -111,6 +111,12 @@ def _unpack_map(payload: bytes | memoryview, views: bool = False) -> dict[str, A
         # msgpack's own wording (offsets, internal names) does not help the sender
         if "map key" in str(exc):  # a complete message whose maps have other keys than strings
             raise ProtocolError(ErrorCode.BAD_REQUEST, "every msgpack map key must be a string") from None
+        if isinstance(exc, UnicodeDecodeError):
+            message = "every msgpack string must be UTF-8 (send other bytes as msgpack bin)"
+            raise ProtocolError(ErrorCode.BAD_REQUEST, message) from None
+        if isinstance(exc, msgpack_views.TooManyValues):
+            message = f"{exc}: a request has a few dozen (unknown fields count too)"
+            raise ProtocolError(ErrorCode.BAD_REQUEST, message) from None
         raise ProtocolError(ErrorCode.BAD_REQUEST, "the body is not one complete msgpack message") from None
     if not isinstance(message, dict):
         raise ProtocolError(ErrorCode.BAD_REQUEST, f"the body must be a msgpack map, got {describe(message)}")

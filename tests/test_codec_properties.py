@@ -229,3 +229,16 @@ def test_a_complete_message_with_a_number_as_map_key_is_named_as_such():
     with pytest.raises(ProtocolError) as cut:  # a message cut short is what the other wording is for
         parse_request(msgpack.packb({"v": 1, "type": "infer", "x": "seven"})[:-3])
     assert cut.value.message == "the body is not one complete msgpack message"
+
+
+def test_a_string_that_is_not_utf8_and_a_message_of_too_many_values_are_named_as_such():
+    not_utf8 = msgpack.packb({"v": 1, "type": "infer", "robot_id": "r"}).replace(b"\xa1r", b"\xa1\xff")
+    too_many = msgpack.packb({"v": 1, "type": "infer", "extra": list(range(20_000))})
+    for body, words in ((not_utf8, "UTF-8"), (too_many, "more than 10000 msgpack values")):
+        with pytest.raises(ProtocolError) as caught:
+            parse_request(body)
+        assert caught.value.code is ErrorCode.BAD_REQUEST and words in caught.value.message, caught.value.message
+
+
+def test_an_extension_value_is_not_described_as_an_array():
+    assert describe(msgpack.ExtType(5, b"ab")) == "a msgpack extension value (type 5)"

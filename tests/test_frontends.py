@@ -79,7 +79,7 @@ def scalar(data, dtype: str) -> bytes:
         (marked(shape=[3]), "does not make"),
         (marked(shape=[-2]), "non-negative"),
         (marked(data="text"), "does not make"),
-        (b"\xc1", "not openpi msgpack"),
+        (b"\xc1", "not one complete msgpack message"),
         (scalar(1000, "|i1"), "does not fit"),
         (scalar(-1, "<u2"), "does not fit"),
         (scalar([1, 2], "<f4"), "must be a number"),

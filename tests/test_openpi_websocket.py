@@ -8,6 +8,7 @@ independent path through the server; errors must reach openpi's caller as our st
 from __future__ import annotations
 
 import json
+import re
 import time
 
 import httpx
@@ -15,6 +16,7 @@ import msgpack
 import numpy as np
 import pytest
 from helpers import ServerProcess, free_port
+from malformed import leaks_internals
 
 from rise_serve.client.policy_client import PolicyClient
 from rise_serve.protocol.frames import RGBD
@@ -168,6 +170,15 @@ def test_malformed_observations_yield_our_structured_errors_and_the_connection_s
         "float32": ({"observation/depth": small.depth.astype(np.float32)}, "bad_request"),
         "observation/intrinsics": ({"observation/intrinsics": [1.0, 2.0]}, "bad_request"),
         "noise": ({"noise": np.zeros((3, 10), np.float32)}, "bad_request"),
+        "float32 array": ({"noise": np.zeros((20, 10), np.int64)}, "bad_request"),  # never cast silently
+        "1x1 pixels": (
+            {"observation/image": np.zeros((0, 0, 3), np.uint8), "observation/depth": np.zeros((0, 0), np.uint16)},
+            "bad_request",
+        ),  # the connection was closed with 1011
+        "pinhole camera matrix": (
+            {"observation/intrinsics": np.array([[600.0, 0, 320], [0, 600, 180], [0, 0, 5]])},
+            "bad_request",
+        ),  # taken as fx, fy, cx, cy
         "workspace": ({"observation/depth": np.full_like(small.depth, 2900)}, "empty_workspace"),
     }
     for needle, (change, code) in cases.items():
@@ -186,10 +197,23 @@ def test_frames_that_are_not_observations(server):
     headers = {"Authorization": f"Bearer {TOKEN}"}  # the other accepted form of the token
     with connect(f"ws://127.0.0.1:{server.ws_port}", additional_headers=headers, max_size=None) as ws:
         assert msgpack.unpackb(ws.recv())["type"] == "metadata"
-        for frame in ("a text frame", b"\xc1 not msgpack", msgpack.packb([1, 2, 3])):
+        huge = {b"__ndarray__": True, b"data": b"", b"dtype": "<f4", b"shape": [2**40, 0, 2**40]}
+        nan_integer = {b"__npgeneric__": True, b"data": float("nan"), b"dtype": "<i8"}
+        for frame in (
+            "a text frame",
+            b"\xc1 not msgpack",
+            b"\xc1\xc1",
+            msgpack.packb([1, 2, 3]),
+            msgpack.packb({"observation/image": 1})[:-1],  # cut short
+            msgpack.packb({"observation/image": huge}),
+            msgpack.packb({"seed": nan_integer}),
+        ):
             ws.send(frame)
             reply = ws.recv()
             assert isinstance(reply, str) and json.loads(reply)["code"] == "bad_request", reply
+            # our words, not the msgpack or numpy library's
+            message = json.loads(reply)["message"]
+            assert leaks_internals(message) == [] and not re.search(r"Unpack|incomplete input|too big|\(\)", message)
 
 
 def test_the_token_is_checked_at_the_handshake(server):

@@ -104,6 +104,12 @@ def test_millimetres_read_as_metres_are_drawn_with_a_depth_scale_warning(pipelin
     assert render_png(scene, dpi=DPI).startswith(b"\x89PNG")
 
 
+def test_a_title_with_dollar_signs_is_drawn_as_text(pipeline, frames_dir, tmp_path):
+    # ids come from robots: "$...$" is matplotlib's mathtext, where an unknown command raised
+    scene = replace(scene_for(pipeline, frames_dir, tmp_path=tmp_path), title=r"robot mt$\undefinedcmd$, request $^^^$")
+    assert render_png(scene, dpi=DPI).startswith(b"\x89PNG")
+
+
 def test_a_workspace_beside_the_scene_is_drawn_with_a_workspace_warning(pipeline, frames_dir, tmp_path):
     # the scene spans x = -0.35..0.35 m at its depth: a box at x 0.5..1.5 m keeps nothing
     scene = scene_for(

@@ -33,8 +33,9 @@ def unpackb(frame: bytes) -> Any:
         return msgpack.unpackb(frame, object_hook=_unmark, raw=False, strict_map_key=True)
     except ProtocolError:
         raise
-    except (msgpack.UnpackException, ValueError, TypeError) as exc:
-        raise ProtocolError(ErrorCode.BAD_REQUEST, f"frame is not openpi msgpack ({exc})") from None
+    except (msgpack.UnpackException, ValueError, TypeError):  # msgpack's wording does not help the sender
+        message = "frame is not one complete msgpack message (openpi_client.msgpack_numpy.packb)"
+        raise ProtocolError(ErrorCode.BAD_REQUEST, message) from None
 
 
 def _mark(value: Any) -> Any:
@@ -61,7 +62,7 @@ def _scalar(value: dict) -> np.generic:
         raise ProtocolError(ErrorCode.BAD_REQUEST, f"a numpy scalar's data must be a number, got {type(data).__name__}")
     try:
         return dtype.type(data)
-    except OverflowError:
+    except (OverflowError, ValueError):  # 2**70 or NaN as an integer
         raise ProtocolError(ErrorCode.BAD_REQUEST, f"scalar {describe(data)} does not fit dtype {dtype}") from None
 
 
@@ -86,4 +87,7 @@ def _array(value: dict) -> np.ndarray:
     if not isinstance(data, bytes) or len(data) != math.prod(shape) * dtype.itemsize:
         size = len(data) if isinstance(data, bytes) else type(data).__name__
         raise ProtocolError(ErrorCode.BAD_REQUEST, f"array data ({size} bytes) does not make {shape} {dtype}")
-    return np.frombuffer(data, dtype=dtype).reshape(shape)
+    try:
+        return np.frombuffer(data, dtype=dtype).reshape(shape)
+    except ValueError:  # numpy sizes every dimension, zeros apart: [2**40, 0, 2**40] is too big
+        raise ProtocolError(ErrorCode.BAD_REQUEST, f"array shape {shape} is too large for an array") from None

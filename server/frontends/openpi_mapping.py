@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from ...protocol.fields import describe
-from ...protocol.frames import RGBD, Intrinsics
+from ...protocol.frames import RGBD, Intrinsics, as_intrinsics
 from ...protocol.wire import PROTOCOL_VERSION, ErrorCode, ErrorReply, InferReply, InferRequest, ProtocolError
 
 IMAGE = "observation/image"
@@ -43,8 +43,9 @@ def to_request(observation: Any, request_id: str, default_robot_id: str) -> Infe
     if not isinstance(robot_id, str):
         raise _bad(f"robot_id must be a string, got {type(robot_id).__name__}", request_id)
     noise = observation.get("noise")
-    if noise is not None and not isinstance(noise, np.ndarray):
-        raise _bad(f"noise must be a float32 array [horizon, action_dim], got {type(noise).__name__}", request_id)
+    if noise is not None and not (isinstance(noise, np.ndarray) and noise.dtype == np.float32):
+        shown = _shown(noise) if isinstance(noise, np.ndarray) else type(noise).__name__
+        raise _bad(f"noise must be a float32 array [horizon, action_dim], got {shown}", request_id)
     try:
         intrinsics = _intrinsics(observation.get(INTRINSICS))
         depth_scale = _number(observation, DEPTH_SCALE, DEFAULT_DEPTH_SCALE)
@@ -105,14 +106,17 @@ def _array(observation: Mapping[str, Any], key: str, what: str, request_id: str)
 
 
 def _intrinsics(value: Any) -> Intrinsics:
-    try:
-        k = np.asarray(value, dtype=np.float64) if isinstance(value, list | tuple | np.ndarray) else None
-    except (TypeError, ValueError):
-        k = None
-    if k is not None and k.shape == (3, 3):
-        return Intrinsics(float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2]))
-    if k is not None and k.shape == (4,):
-        return Intrinsics(*(float(v) for v in k))
+    """As strict as every other front-end (`as_intrinsics`): a 3x3 matrix must be a pinhole camera's."""
+    if isinstance(value, list | tuple | np.ndarray):
+        try:
+            k = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            k = None
+        if k is not None and k.shape in ((3, 3), (4,)):
+            try:
+                return as_intrinsics(k)
+            except ValueError as exc:
+                raise ValueError(f"{INTRINSICS}: {exc}") from None
     raise ValueError(f"{INTRINSICS} must be [fx, fy, cx, cy] or the 3x3 camera matrix, got {_shown(value)}")
 
 
