@@ -38,7 +38,11 @@ class ClientConfig:
     calibration: Calibration = field(default_factory=Calibration, metadata={"help": "camera -> base transform"})
     ensemble: str = option(f"temporal ensembling mode, one of {available_modes()}", "rise-act")
     ensemble_params: tuple[tuple[str, float], ...] = option("mode parameters, e.g. (('k', 0.01),)", ())
-    control_rate_hz: float = option("how often step() is called; used for pacing checks and defaults", 10.0)
+    control_rate_hz: float = option(
+        "how often step() is called: the length of the tick the motion limits are per (SafetyConfig), "
+        "and the request lead",
+        10.0,
+    )
     action_dt_s: float = option("time between consecutive actions of a chunk (the training frame interval)", 0.1)
     action_offset_steps: int = option("chunk element i is due at capture_time + (i + offset) * dt", 0)
     request_horizon_s: float | None = option(

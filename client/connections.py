@@ -6,6 +6,7 @@ import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
+from ..protocol.transport import TransportError
 from .policy_client import PolicyClient
 
 
@@ -23,10 +24,13 @@ class SharedConnection:
         self._current: PolicyClient | None = None
         self._users: dict[int, int] = {}  # id(client) -> requests using it
         self._closed: set[int] = set()
+        self._shut = False  # close() was called: no new connection is opened
 
     @contextmanager
     def use(self) -> Iterator[PolicyClient]:
         with self._lock:
+            if self._shut:
+                raise TransportError("the client is closed")
             if self._current is None:
                 self._current = self._connect()
             client = self._current
@@ -53,6 +57,7 @@ class SharedConnection:
     def close(self) -> None:
         """Close the current connection now (requests still out on it fail: the client is shutting down)."""
         with self._lock:
+            self._shut = True
             client, self._current = self._current, None
             if client is not None:
                 self._closed.add(id(client))

@@ -26,11 +26,13 @@ from .config import ClientConfig
 from .connections import SharedConnection
 from .execution import ChunkBuffer, timed_chunk
 from .policy_client import PolicyClient
+from .reply_checks import unusable_chunk
 from .timing import PRIOR_CHUNK_STEPS, RequestPlanner, usable_span
 
 log = logging.getLogger(__name__)
 MAX_LOGGED_ERRORS = 64  # distinct client-side errors logged with a traceback, per client
 FAILURE_LOG_EVERY_S = 10.0  # a failure that repeats (a busy server's refusals) is logged once per this
+CLOSE_WAIT_S = 1.0  # how long close() waits for request threads to finish
 
 
 class FrameSink(Protocol):
@@ -105,6 +107,7 @@ class Requester:
         self._next_failure_log: dict[str, float] = {}  # per kind of failure: when it may be logged again
         self._unlogged_failures: dict[str, int] = {}  # per kind: failures since it was last logged
         self._warned: set[str] = set()  # warning codes already logged: each once per client (one robot)
+        self._model_id: str | None = None  # the model whose chunks are buffered
         self._closed = False
         self._threads = [
             threading.Thread(target=self._work_loop, name=f"rise-client-{config.robot_id}-{i}", daemon=True)
@@ -135,6 +138,19 @@ class Requester:
             self._in_flight[token] = _Request(capture_time, now, self._generation)
             self._jobs.append((token, frame))
             self._work.notify()
+
+    def too_old(self, capture_time: float, now: float) -> str | None:
+        """Why a frame this old is not worth sending (every action of its chunk would be due before
+        it is sent), or None."""
+        with self._lock:
+            span = self._span_s
+        age = now - capture_time
+        if age < span:
+            return None
+        return (
+            f"the frame is {age:.2f} s old, older than a chunk's {span:.2f} s of actions, so none of them could "
+            "be used: is the camera stream stalled, or its capture_time late?"
+        )
 
     def _covered_until(self, now: float) -> float:
         """Until when targets exist, counting the chunks still on their way (caller holds the lock)."""
@@ -170,10 +186,14 @@ class Requester:
         with self._lock:
             self._closed = True
             self._work.notify_all()
-        deadline = time.monotonic() + self.config.request_timeout_s + 1  # one wait for all, not one each
+        # The transport first: requests still out on it end (their failures are not reported). An HTTP
+        # request blocked in a read does not notice, so the wait is bounded: close() and Ctrl-C do not
+        # wait up to request_timeout_s for a reply; such a (daemon) thread ends by its timeout, and
+        # whatever it gets then is dropped.
+        self._connection.close()
+        deadline = time.monotonic() + min(CLOSE_WAIT_S, self.config.request_timeout_s)  # one wait for all
         for thread in self._threads:
             thread.join(max(0.0, deadline - time.monotonic()))
-        self._connection.close()
 
     # ------------------------------------------------------------ request thread side
     def _work_loop(self) -> None:
@@ -201,11 +221,14 @@ class Requester:
             with self._connection.use() as policy:
                 try:
                     result = policy.infer(frame, deadline_ms=c.deadline_ms)
-                except (TransportError, ProtocolError, OSError):
+                except (TransportError, OSError):
                     self._connection.retire(policy)
                     raise
-        except (TransportError, ProtocolError, OSError) as exc:
+        except (TransportError, OSError) as exc:
             self._failed(request, f"server unreachable: {exc}", unreachable=True, kind="unreachable")
+            return
+        except ProtocolError as exc:  # the server answered, but not a reply we can read: the link is fine
+            self._failed(request, f"unreadable reply from the server: {exc}", kind="bad_reply")
             return
         arrival = self.clock()
         self._log_new_warnings(result.reply.diagnostics)
@@ -219,6 +242,10 @@ class Requester:
                 retry_after_s=None if error.retry_after_ms is None else error.retry_after_ms / 1e3,
             )
             return
+        problem = unusable_chunk(result.reply.chunk, result.request_id)
+        if problem is not None:
+            self._failed(request, f"unusable reply from the server: {problem}", kind="bad_reply")
+            return
         chunk = timed_chunk(
             result.reply.chunk,
             frame.capture_time,
@@ -231,6 +258,18 @@ class Requester:
         with self._lock:
             if request.generation != self._generation:
                 return  # reset() happened while this request was out
+            model_id = result.reply.chunk.model_id
+            if self._model_id is not None and model_id != self._model_id:
+                # another model now answers (a restart with new weights, a fleet of mixed versions): its
+                # chunks are not blended with the last model's
+                self._buffer.clear()
+                log.warning(
+                    "robot %s: the server's model changed from %s to %s; chunks of the old one dropped",
+                    c.robot_id,
+                    self._model_id,
+                    model_id,
+                )
+            self._model_id = model_id
             timings = result.reply.timings
             self._planner.observe(arrival - request.sent_at, (timings.queue_wait + timings.compute_ms) / 1e3)
             self._span_s = chunk.usable_until - chunk.capture_time
@@ -303,7 +342,8 @@ class Requester:
             if retry_after_s is not None:
                 delay = min(self.config.backoff_max_s, max(0.0, retry_after_s))
             else:
-                delay = min(self.config.backoff_max_s, self.config.backoff_min_s * 2 ** (failures - 1))
+                # the exponent capped: 2.0 ** 1024 overflows, which after a long outage killed every thread
+                delay = min(self.config.backoff_max_s, self.config.backoff_min_s * 2.0 ** min(failures - 1, 64))
             now = self.clock()
             self._retry_at = now + delay
             if quiet:

@@ -13,6 +13,7 @@ and nothing is sent to the arm.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections.abc import Callable
 
@@ -76,6 +77,7 @@ class RiseClient:
         self._buffer = ChunkBuffer()
         self._requests = Requester(config, self._buffer, transport_factory, clock, recorder)
         self._last_move: Command | None = None
+        self._last_move_at = -math.inf  # self.clock() when the last move was sent
         self._ticks_since_move = 0
         self._start_pose = _as_pose(start_pose)
         self._clock_warned = False
@@ -88,27 +90,34 @@ class RiseClient:
         skew = capture_time - now
         if abs(skew) > self.config.clock_tolerance_s:
             return self._hold(now, self._refuse_clock(skew))
-        self._requests.refuse_frame(None)
-        self._requests.offer(rgbd, capture_time, now)
+        too_old = self._requests.too_old(capture_time, now)
+        self._requests.refuse_frame(too_old)  # not sent; actions in hand still run
+        if too_old is None:
+            self._requests.offer(rgbd, capture_time, now)
         status = self._requests.status
         if status.error is not None and (status.unreachable or status.client_side or self.config.hold_on_error):
             return self._hold(now, status.error)
         predictions = self._buffer.predictions(now)
         if not predictions:
             reason = "waiting for the first chunk" if self._last_move is None else "no fresh action for this tick"
-            return self._hold(now, reason)
+            return self._hold(now, status.frame_error or reason)
         try:
             reference = self._reference()
         except ArmPoseError as err:
             return self._hold(now, self._report_pose_error(err))
         if reference is None:
             return self._hold(now, POSE_UNKNOWN)
-        command = self._safety.apply(combine(self._weights, predictions, now), reference)
+        # The limits are per control tick: from the last move, a call sooner than a tick moves less,
+        # so a loop that calls step() at 30 Hz is no faster than one at control_rate_hz.
+        ticks = 1.0
+        if reference is self._last_move:
+            ticks = min(1.0, max(0.0, (now - self._last_move_at) * self.config.control_rate_hz))
+        command = self._safety.apply(combine(self._weights, predictions, now), reference, ticks)
         if not command.is_move:
             return self._hold(now, command.reason)
         if self.arm is not None:
             self.arm.send(command)  # first: if it raises, the next tick is not limited from a command never sent
-        self._last_move, self._ticks_since_move = command, 0
+        self._last_move, self._last_move_at, self._ticks_since_move = command, now, 0
         return command
 
     def _hold(self, now: float, reason: str) -> Command:

@@ -21,8 +21,12 @@ class SafetyConfig:
     workspace_min: Vec3 = option("base-frame box minimum, metres", (0.2, -0.4, 0.0))
     workspace_max: Vec3 = option("base-frame box maximum, metres", (0.8, 0.4, 0.4))
     margin: float = option("keep this far inside the box, metres (official SAFE_EPS)", 0.002)
-    max_step_m: float = option("largest translation per control tick, metres", 0.03)
-    max_step_rad: float = option("largest rotation per control tick, radians", 0.2)
+    max_step_m: float = option(
+        "largest translation per control tick (1 / control_rate_hz), metres; step() called more often "
+        "moves proportionally less per call, so the arm is no faster",
+        0.03,
+    )
+    max_step_rad: float = option("largest rotation per control tick, radians (per call likewise)", 0.2)
     gripper_threshold_m: float = option("command the gripper only when the width changes by more (official 2 cm)", 0.02)
     gripper_range: tuple[float, float] = option("physical gripper width range, metres", (0.0, 0.095))
     max_action_age_s: float | None = option(
@@ -53,12 +57,17 @@ class SafetyFilter:
         self._lo = tuple(v + config.margin for v in config.workspace_min)
         self._hi = tuple(v - config.margin for v in config.workspace_max)
 
-    def apply(self, action: TimedAction, previous: Command | Pose | None) -> Command:
+    def apply(self, action: TimedAction, previous: Command | Pose | None, ticks: float = 1.0) -> Command:
         """A move toward `action` that respects the limits, or a hold if the target is unusable.
 
         previous: where the arm is taken to be (the last move, or a measured pose); None applies
-        only the box. A Pose without a width makes the gripper width a new command.
+        only the box. A Pose without a width makes the gripper width a new command. ticks: the
+        control ticks since `previous` (at most 1): the step limits are per tick, so a call half a
+        tick after the last move may move half as far.
         """
+        if not 0.0 <= ticks <= 1.0:
+            raise ValueError(f"ticks must lie in [0, 1], got {ticks}")
+        max_step_m, max_step_rad = self.config.max_step_m * ticks, self.config.max_step_rad * ticks
         if isinstance(previous, Command) and not previous.is_move:
             raise ValueError("limits are measured from a move or a Pose, not from a hold")
         wanted, rotation = vec3(action.position), rows(action.rotation)
@@ -74,13 +83,13 @@ class SafetyFilter:
             here, facing = vec3(previous.position.tolist()), rows(previous.rotation.tolist())
             step = tuple(t - h for t, h in zip(target, here, strict=True))
             distance = norm(step)
-            if distance > self.config.max_step_m:
-                scale = self.config.max_step_m / distance
+            if distance > max_step_m:
+                scale = max_step_m / distance
                 target = tuple(h + d * scale for h, d in zip(here, step, strict=True))
                 clipped = True
             angle = rotation_angle(facing, rotation)
-            if angle > self.config.max_step_rad:
-                rotation = slerp(facing, rotation, self.config.max_step_rad / angle)
+            if angle > max_step_rad:
+                rotation = slerp(facing, rotation, max_step_rad / angle)
                 clipped = True
             if previous.width is not None and abs(width - previous.width) <= self.config.gripper_threshold_m:
                 width, gripper_changed = previous.width, False

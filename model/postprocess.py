@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..protocol.messages import ACTION_LAYOUT
 from .config import ProcessingConfig
 
-# Layout of one action row, camera frame: xyz metres, rot6d (first two matrix rows), gripper width metres.
-ACTION_LAYOUT = ("x", "y", "z", "r00", "r01", "r02", "r10", "r11", "r12", "width")
+__all__ = ["ACTION_LAYOUT", "normalize_actions", "unnormalize_actions"]
 
 
 def unnormalize_actions(normalized: np.ndarray, config: ProcessingConfig) -> np.ndarray:

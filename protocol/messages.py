@@ -51,6 +51,12 @@ class ServerTimings:
         return self.decode + self.preprocess + self.encoder + self.transformer + self.diffusion + self.encode
 
 
+# The columns of a RISE action row, camera frame: xyz metres, rot6d (the rotation matrix's first two
+# rows), gripper width metres (docs/protocol.md). Server and client read them from here.
+ACTION_LAYOUT = ("x", "y", "z", "r00", "r01", "r02", "r10", "r11", "r12", "width")
+ACTION_FRAME = "camera"
+
+
 @dataclass(frozen=True)
 class ActionChunk:
     """The policy's answer: actions [T, 10] float32 in the camera frame, layout named."""
@@ -59,7 +65,7 @@ class ActionChunk:
     model_id: str
     actions: np.ndarray
     layout: tuple[str, ...]
-    frame: str = "camera"
+    frame: str = ACTION_FRAME
     num_tokens: int = 0
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -20,6 +21,7 @@ from rise_serve.client.config import ClientConfig
 from rise_serve.client.rise_client import POSE_UNKNOWN, RiseClient
 from rise_serve.client.safety import SafetyConfig
 from rise_serve.protocol.frames import RGBD
+from rise_serve.protocol.messages import ACTION_LAYOUT
 from rise_serve.protocol.rotation import matrix_to_rot6d
 from rise_serve.protocol.transport import TransportError
 from rise_serve.protocol.wire import (
@@ -79,6 +81,8 @@ class FakeServer:
         self.clock, self.latency, self.target = clock, latency, np.asarray(target, float)
         self.compute_ms = compute_ms  # what the server says it spent (part of the latency)
         self.refuse = refuse  # request index -> retry_after_ms of an `overloaded` refusal, or None to answer
+        self.model_id = lambda i: "fake"  # request index -> the model that answers it
+        self.spoil = lambda i, chunk: chunk  # request index, a good chunk -> the chunk replied
         self.sent_at: list[float] = []
         self.concurrent = self.most_concurrent = 0
         self._lock = threading.Lock()
@@ -102,8 +106,8 @@ class FakeServer:
             actions = np.zeros((20, 10), np.float32)
             actions[:, :3] = self.target
             actions[:, 3:9] = matrix_to_rot6d(READY)
-            chunk = ActionChunk(request.request_id, "fake", actions, tuple(f"a{i}" for i in range(10)))
-            return encode_reply(InferReply(chunk, ServerTimings(diffusion=self.compute_ms)))
+            chunk = ActionChunk(request.request_id, self.model_id(index), actions, ACTION_LAYOUT)
+            return encode_reply(InferReply(self.spoil(index, chunk), ServerTimings(diffusion=self.compute_ms)))
         finally:
             with self._lock:
                 self.concurrent -= 1
@@ -138,13 +142,15 @@ class Sim:
         arm = SimulatedArm(position=target) if arm is SIMULATED else arm
         self.arm = arm
         self.client = RiseClient(config, arm=arm, transport_factory=lambda _: self.server, clock=self.clock)
-        self.frame, self.tick = frame, 0
+        self.frame, self.tick, self.last_call = frame, 0, 0.0
         self.commands: list[Command] = []
 
-    def run(self, ticks: int, frame: RGBD | None = None) -> list[Command]:
+    def run(self, ticks: int, frame: RGBD | None = None, tick_s: float = TICK) -> list[Command]:
+        """`ticks` calls of step(), `tick_s` apart on the fake clock (after the calls made before)."""
         out = []
         for _ in range(ticks):
-            now = self.tick * TICK
+            now = self.tick * TICK if tick_s == TICK else self.last_call + tick_s
+            self.last_call = now
             while self.clock.next_deadline() <= now:  # replies arrive between ticks, each at its own time
                 self.clock.advance_to(self.clock.next_deadline())
                 settle(self.client, self.clock)
@@ -305,6 +311,29 @@ def test_the_first_move_starts_from_the_arms_measured_pose(sims):
     assert steps.max() <= 0.03 + 1e-12
 
 
+def test_calling_step_faster_than_the_control_rate_does_not_move_the_arm_faster(sims):
+    start = TARGET + np.array([0.0, 0.5, 0.0])
+    sim = sims(lambda i: 0.05, arm=SimulatedArm(position=start))
+    sim.run(8)  # at the control rate (10 Hz): the first chunk is in, the arm on its way
+    moved = [c for c in sim.run(25, tick_s=0.02) if c.is_move]  # then step() at 50 Hz for half a second
+    assert len(moved) >= 20
+    span = np.linalg.norm(moved[-1].position - moved[0].position)
+    # 0.03 m per 0.1 s tick is 0.3 m/s: about 0.14 m over these 0.48 s, not 0.03 m per call (0.72 m)
+    assert 0.1 < span <= 0.3 * 0.02 * (len(moved) - 1) + 1e-9
+    steps = np.linalg.norm(np.diff([m.position for m in moved], axis=0), axis=1)
+    assert steps.max() <= 0.03 * 0.2 + 1e-9
+
+
+def test_a_long_outage_does_not_stop_the_request_threads(sims):
+    # failures in a row past 1 024: the backoff's 2 ** failures overflowed and every request thread died
+    outage = 1_100
+    sim = sims(lambda i: 10.0 if i < outage else 0.005, request_timeout_s=0.01, backoff_min_s=0.01, backoff_max_s=0.05)
+    while len(sim.server.sent_at) < outage - 50:
+        assert not any(c.is_move for c in sim.run(10))
+    assert sim.client.status.consecutive_failures >= 1_025
+    assert any(c.is_move for c in sim.run(60)), "the server is back: the arm moves again"
+
+
 def test_after_a_long_hold_motion_restarts_from_where_the_arm_is(sims):
     arm = SimulatedArm(position=TARGET)
     sim = sims(lambda i: 0.3, arm=arm)
@@ -425,3 +454,56 @@ def test_a_frame_far_in_the_past_is_refused_too(sims):
     sim.tick = 10_000
     old = RGBD(FRAME.color, FRAME.depth, FRAME.intrinsics, capture_time=1.0)
     assert "behind the client clock" in sim.run(1, frame=old)[0].reason
+
+
+def test_frames_older_than_a_chunk_are_not_sent_and_the_hold_says_why(sims):
+    sim = sims(lambda i: 0.05)
+    moving = after_first_move(sim.run(20))  # fresh frames: moving
+    assert moving
+    sent = len(sim.server.sent_at)
+    held = []
+    for _ in range(40):  # then the camera's frames arrive 2.55 s after capture (a chunk spans 1.9 s)
+        stale = RGBD(FRAME.color, FRAME.depth, FRAME.intrinsics, capture_time=(sim.tick * TICK) - 2.55)
+        held += sim.run(1, frame=stale)
+    assert len(sim.server.sent_at) == sent, "none of their actions could be used: nothing is sent"
+    assert not held[-1].is_move and "older than a chunk" in held[-1].reason
+    assert "2.55 s old" in sim.client.status.frame_error
+
+
+@pytest.mark.parametrize(
+    ("spoil", "says"),
+    [
+        (lambda c: replace(c, layout=(*c.layout[:9], "force")), "are not RISE's"),
+        (lambda c: replace(c, frame="base"), "'base' frame"),
+        (lambda c: replace(c, request_id="someone-else-1"), "answers request 'someone-else-1'"),
+        # not the link's fault: the connection is kept (a Zenoh session was rebuilt for each)
+        (lambda c: replace(c, actions=np.full_like(c.actions, np.nan)), "unreadable reply"),
+    ],
+    ids=["layout", "frame", "request id", "NaN actions"],
+)
+def test_a_reply_the_client_cannot_execute_holds_the_arm_and_says_why(sims, spoil, says):
+    sim = sims(lambda i: 0.05)
+    sim.server.spoil = lambda i, chunk: spoil(chunk)
+    commands = sim.run(20)
+    assert not any(c.is_move for c in commands)
+    assert says in commands[-1].reason and sim.client.status.unreachable is False
+
+
+def test_chunks_of_a_model_that_was_replaced_are_not_blended_with_the_new_ones(sims, caplog):
+    # the new model (from request 2 on) sends the arm 2 cm further along y than the old one
+    sim = sims(lambda i: 0.05, ensemble="rise-act")
+    sim.server.model_id = lambda i: "old" if i < 2 else "new"
+
+    def new_target(i: int, chunk: ActionChunk) -> ActionChunk:
+        if i < 2:
+            return chunk
+        actions = chunk.actions.copy()
+        actions[:, 1] += 0.02
+        return replace(chunk, actions=actions)
+
+    sim.server.spoil = new_target
+    with caplog.at_level(logging.WARNING):
+        ys = [c.position[1] for c in sim.run(40) if c.is_move]
+    assert "model changed from old to new" in caplog.text
+    # each command follows one model: a blend of the two would lie between them
+    assert set(np.round(ys, 9)) == {round(TARGET[1], 9), round(TARGET[1] + 0.02, 9)}, ys

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import socket
 import threading
 import time
 
@@ -339,3 +340,19 @@ def test_server_warnings_are_logged_once_and_kept_in_the_status(server, frames, 
     assert status.diagnostics.depth_median_m is not None and status.diagnostics.depth_median_m < 0.05
     logged = [r for r in caplog.records if "the server warns depth_scale" in r.getMessage()]
     assert len(logged) == 1 and "robot-http" in logged[0].getMessage()
+
+
+def test_close_does_not_wait_for_a_reply_still_out(frames):
+    # a listener that takes the request and never answers: its reply is request_timeout_s (60 s) away
+    with socket.create_server(("127.0.0.1", 0)) as listener:
+        endpoint = f"http://127.0.0.1:{listener.getsockname()[1]}"
+        client = RiseClient(ClientConfig(transport="http", endpoint=endpoint, request_timeout_s=60.0))
+        assert not client.step(captured(frames[0])).is_move
+        deadline = time.monotonic() + 30
+        while client.requests_in_flight == 0 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert client.requests_in_flight == 1
+        started = time.monotonic()
+        client.close()
+        took = time.monotonic() - started
+    assert took < 30, f"close() waited {took:.1f} s for the reply"  # it waited for request_timeout_s + 1
