@@ -102,6 +102,12 @@ class ClientConfig:
                 raise ValueError(f"ClientConfig.{name} must be an integer of at least 1, got {getattr(self, name)!r}")
         if self.backoff_max_s < self.backoff_min_s:
             raise ValueError("backoff_max_s must be at least backoff_min_s")
+        if self.transport == "fleet" and not self.fleet.attempt_timeout_s < self.request_timeout_s:
+            raise ValueError(
+                f"ClientConfig.fleet.attempt_timeout_s ({self.fleet.attempt_timeout_s:g} s) must be below "
+                f"request_timeout_s ({self.request_timeout_s:g} s): otherwise a replica that does not answer "
+                "uses the whole request and no other replica gets a turn"
+            )
         if self.color_encoding not in COLOR_ENCODINGS or self.depth_encoding not in DEPTH_ENCODINGS:
             raise ValueError(f"encodings: colour {COLOR_ENCODINGS}, depth {DEPTH_ENCODINGS}")
         if self.deadline_ms is not None and not (math.isfinite(self.deadline_ms) and self.deadline_ms > 0):

@@ -126,7 +126,11 @@ class FleetZenohTransport:
         with self._lock:
             route = self._routes.get(prefix)
             if route is None:
-                route = self._routes[prefix] = ZenohTransport(prefix, token=self._token, session=self._session)
+                # no prefix hint on silence: in a fleet it would be wrong advice, and the lookup can
+                # wait on the very replica that hangs
+                route = self._routes[prefix] = ZenohTransport(
+                    prefix, token=self._token, session=self._session, explain_silence=replica is None
+                )
             return route
 
     def _call(self, endpoint: str, payload: RequestBody | None, timeout: float) -> bytes:
@@ -156,6 +160,7 @@ class FleetZenohTransport:
                 full_reply = body
                 self._moved_on(replica, "overloaded")
                 continue
+            self.tracker.answered(replica)
             self._answered(replica)
             return body
         if full_reply is not None:  # every replica was full: the caller sees the structured error

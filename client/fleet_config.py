@@ -13,10 +13,14 @@ class FleetConfig:
         # A dead replica's queries end at once (its router finalises them); this bound is for one
         # that is connected but does not answer.
         "one replica's turn, s: above the slowest good answer under load, below the robot's own timeout "
-        "so a second replica still gets a turn",
-        3.0,
+        "(ClientConfig.request_timeout_s, 3 s by default) so a second replica still gets a turn",
+        1.5,
     )
-    quarantine_s: float = option("how long a replica that failed stays at the end of every ranking, s", 5.0)
+    quarantine_s: float = option(
+        "how long a replica that failed stays at the end of every ranking, s; doubled for each failure in a "
+        "row (up to 16x), so a replica that holds its token but never answers costs a turn ever more rarely",
+        5.0,
+    )
     discovery_timeout_s: float = option("how long the transport waits for the router's list of live replicas, s", 2.0)
     spill_on_overload: bool = option(
         "a draining or full replica answers 'overloaded': try the robot's next replica then", True

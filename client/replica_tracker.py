@@ -20,6 +20,8 @@ from .rendezvous import rank
 
 log = logging.getLogger(__name__)
 
+MAX_QUARANTINE_FACTOR = 16  # a replica failing in a row is quarantined at most 16 x quarantine_s
+
 
 class ReplicaTracker:
     """The live replica ids under one prefix, kept current by a liveliness subscriber.
@@ -42,6 +44,7 @@ class ReplicaTracker:
         self._live: set[str] = set()
         self._heard: set[str] | None = set()  # replicas the subscriber reported, until the start is done
         self._suspect_until: dict[str, float] = {}
+        self._strikes: dict[str, int] = {}  # failures in a row, per replica (an answer clears them)
         # The live set comes from the subscriber alone: its history (the tokens that exist when
         # it is declared) and then every change arrive in order, so it never keeps a replica
         # that has gone. The subscriber does not say when its history is complete; the get
@@ -79,6 +82,7 @@ class ReplicaTracker:
             if self._heard is not None:
                 self._heard.add(replica)
             self._suspect_until.pop(replica, None)
+            self._strikes.pop(replica, None)
             if up:
                 self._live.add(replica)
             else:
@@ -101,10 +105,20 @@ class ReplicaTracker:
         return rank(key, live - suspects) + rank(key, suspects)
 
     def suspect(self, replica: str) -> None:
-        """Put `replica` last in every ranking for quarantine_s (it failed a request)."""
+        """Put `replica` last in every ranking (it failed a request): for quarantine_s, doubled for each
+        failure in a row up to MAX_QUARANTINE_FACTOR times, so a replica that keeps its token but never
+        answers is tried ever more rarely instead of every quarantine_s."""
         with self._changed:
             if replica in self._live:
-                self._suspect_until[replica] = time.monotonic() + self.quarantine_s
+                strikes = self._strikes[replica] = self._strikes.get(replica, 0) + 1
+                factor = min(2 ** (min(strikes, 32) - 1), MAX_QUARANTINE_FACTOR)
+                self._suspect_until[replica] = time.monotonic() + self.quarantine_s * factor
+
+    def answered(self, replica: str) -> None:
+        """`replica` served a request: its failures in a row start again from none."""
+        with self._changed:
+            self._strikes.pop(replica, None)
+            self._suspect_until.pop(replica, None)
 
     def wait_for(self, condition: Callable[[frozenset[str]], bool], timeout: float) -> bool:
         """Block until `condition(live set)` holds; False if it still does not after `timeout`."""

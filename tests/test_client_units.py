@@ -464,3 +464,12 @@ def test_a_retired_connection_closes_after_its_last_request():
     assert first.closed == 1 and fresh.closed == 0
     shared.close()
     assert fresh.closed == 1 and len(made) == 2
+
+
+def test_a_fleet_attempt_as_long_as_the_request_is_refused():
+    from rise_serve.client.fleet_config import FleetConfig
+
+    with pytest.raises(ValueError, match="no other replica gets a turn"):
+        ClientConfig(transport="fleet", endpoint="tcp/router:7447", fleet=FleetConfig(attempt_timeout_s=3.0))
+    # the defaults leave a second replica a turn
+    assert ClientConfig(transport="fleet", endpoint="tcp/router:7447").fleet.attempt_timeout_s < 3.0

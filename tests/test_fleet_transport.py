@@ -188,6 +188,36 @@ def test_tracker_puts_a_suspect_last_until_its_quarantine_ends(stubs, client_ses
         tracker.close()
 
 
+def test_a_replica_failing_in_a_row_is_quarantined_longer_and_an_answer_clears_it(stubs, client_session):
+    a, b = stubs(), stubs()
+    announced(client_session, a, b)
+    tracker = ReplicaTracker(client_session, PREFIX, quarantine_s=0.4)
+    try:
+        robot = robot_preferring(a.zid, [a.zid, b.zid])
+        tracker.suspect(a.zid)
+        tracker.suspect(a.zid)  # a second failure in a row: 0.8 s, not 0.4 (a replica that holds
+        time.sleep(0.55)  # its token and never answers cost a turn every quarantine_s)
+        assert tracker.ranking(robot) == [b.zid, a.zid], "still quarantined after one quarantine_s"
+        tracker.answered(a.zid)  # it served a request (last in a ranking still gets one)
+        assert tracker.ranking(robot) == [a.zid, b.zid]
+        tracker.suspect(a.zid)  # its next failure starts again from one quarantine_s
+        time.sleep(0.55)
+        assert tracker.ranking(robot) == [a.zid, b.zid]
+    finally:
+        tracker.close()
+
+
+def test_a_query_nothing_answers_says_it_ended_early(client_session):
+    from rise_serve.protocol.transport import ZenohTransport
+
+    transport = ZenohTransport("rise/nobody-here", session=client_session, explain_silence=False)
+    with pytest.raises(TransportError) as caught:
+        transport.infer(b"frame", 20.0)
+    # no queryable matched, so the query ends at once: "within 20.0 s" would send one looking for a wait
+    assert "the query ended after" in str(caught.value) and "20.0 s" not in str(caught.value)
+    assert "rise-serve answers here under" not in str(caught.value)
+
+
 # ---------------------------------------------------------------- routing and failover
 
 

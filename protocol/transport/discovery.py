@@ -47,6 +47,7 @@ def wrong_prefix_hint(found: Discovery, asked: str) -> str:
     if found.refusals:
         return f"a rise-serve answered {DISCOVERY_KEY} but refused the token ({found.refusals[0]})"
     return (
-        f"no rise-serve answers {DISCOVERY_KEY} either: check that it runs and that its --zenoh-listen "
-        "address is reachable from here (it listens on 127.0.0.1 unless told otherwise)"
+        f"no rise-serve answers {DISCOVERY_KEY} either: check that it runs and that this client reaches it: "
+        "its --zenoh-listen address (127.0.0.1 unless told otherwise), or in a fleet the router its "
+        "--zenoh-connect names"
     )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from typing import TYPE_CHECKING
 
 from ..defaults import LOCAL_ZENOH_ENDPOINT
@@ -34,7 +35,10 @@ class ZenohTransport:
         session: zenoh.Session | None = None,
         shared_memory: bool = True,
         config_file: str | None = None,
+        explain_silence: bool = True,
     ):
+        """explain_silence: when nothing answers, look for the prefixes that do (a wrong prefix is the
+        usual cause) and say so in the error."""
         import zenoh
 
         from ..zenoh_config import zenoh_config, zenoh_error_text
@@ -48,6 +52,7 @@ class ZenohTransport:
             raise TransportError(f"cannot open a zenoh session to {list(connect)}: {zenoh_error_text(exc)}") from exc
         self._token = token.encode() if token else None
         self._no_answer_hint: str | None = None  # found once per run of unanswered queries
+        self._explain_silence = explain_silence
         # frames written once into shared memory (protocol/transport/zenoh_shm.py); False: as bytes
         self._shared_memory: SharedMemoryPool | None = process_pool() if shared_memory else None
 
@@ -71,6 +76,7 @@ class ZenohTransport:
 
         from ..zenoh_config import zenoh_error_text
 
+        started = time.monotonic()
         try:
             replies = self._session.get(key, payload=payload, attachment=self._token, timeout=timeout)
             for reply in replies:
@@ -83,7 +89,11 @@ class ZenohTransport:
                 return body
         except zenoh.ZError as exc:
             raise TransportError(f"zenoh query {key} failed: {zenoh_error_text(exc)}") from exc
-        raise TransportError(f"no rise-serve replica answered on {key} within {timeout:.1f} s; {self._who_answers()}")
+        waited = time.monotonic() - started
+        # a query that ends early had no queryable to wait for (none matched, or its replica went away)
+        when = f"within {timeout:.1f} s" if waited >= 0.9 * timeout else f"(the query ended after {waited:.2f} s)"
+        explained = f"; {self._who_answers()}" if self._explain_silence else ""
+        raise TransportError(f"no rise-serve replica answered on {key} {when}{explained}")
 
     def _who_answers(self) -> str:
         """Which prefixes do answer: asked once until a query is answered again (a wrong prefix is common)."""
