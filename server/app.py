@@ -10,7 +10,8 @@ once the model is warmed up.
 
 A stop signal drains: every front-end withdraws its readiness, new requests are answered
 `overloaded` while the listeners stay open, admitted ones finish, --drain-grace-s passes; then
-the front-ends close and the process exits. A second signal stops at once.
+the front-ends close and the process exits. A second signal stops at once: the running batch
+finishes, every other admitted request is answered 'overloaded' unrun.
 """
 
 from __future__ import annotations
@@ -186,6 +187,9 @@ class RiseServer:
     def stop(self) -> None:
         self.begin_drain()
         if self.engine is not None:
+            if self._hurry.is_set():
+                unrun = self.engine.abandon()
+                log.info("second stop signal: stopping now; %d admitted request(s) answered 'overloaded' unrun", unrun)
             self.engine.shutdown(0.0 if self._hurry.is_set() else DRAIN_TIMEOUT_S)
         frontends, self.frontends = self.frontends, []  # stopped once
         close_frontends(frontends)

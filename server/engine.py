@@ -134,6 +134,21 @@ class Engine:
             self._cond.notify_all()
         self._worker.join(max(0.0, timeout - (time.monotonic() - start)))
 
+    def abandon(self) -> int:
+        """Stop at once (a second stop signal): every admitted request not in the running batch is
+        answered `overloaded` (another replica can take it), preparations not begun are dropped, and
+        the worker stops after the batch it runs. Returns how many requests were answered so."""
+        self.stop_accepting()
+        with self._cond:
+            dropped, self._waiting = self._waiting, []
+            self._stopping = True
+            self._cond.notify_all()
+        self._prep.shutdown(wait=False, cancel_futures=True)
+        message = "the server stopped before this request ran; send it again, to another replica if there is one"
+        for job in dropped:
+            job.fail(ErrorCode.OVERLOADED, message, STARTING_RETRY_MS)
+        return len(dropped)
+
     @property
     def state(self) -> State:
         with self._cond:

@@ -30,16 +30,24 @@ class Planned:
 def take_batch(start: float, ready: Sequence[Planned], batch_s: Sequence[float], max_batch: int) -> list[int]:
     """Indices of `ready` (all ready by `start`, in arrival order) that run together at `start`.
 
-    The first always runs; each later one joins if the batch would still end before every
-    member's due time. `batch_s[b]` is the planned run time of a batch of b.
+    The first always runs; each later one joins if the batch would still end before the due time
+    of every member that can still be answered in time. A member late even alone (due before
+    start + batch_s[1], after a run slower than planned) holds nobody back: it cannot be helped,
+    and batches of one behind a late request would make every request after it late too.
+    `batch_s[b]` is the planned run time of a batch of b.
     """
     if not ready:
         return []
-    chosen, earliest = [0], ready[0].due
+    alone = start + batch_s[1]
+
+    def binding(p: Planned) -> float:
+        return p.due if p.due >= alone else math.inf
+
+    chosen, earliest = [0], binding(ready[0])
     for i in range(1, len(ready)):
         if len(chosen) == max_batch:
             break
-        due = min(earliest, ready[i].due)
+        due = min(earliest, binding(ready[i]))
         if start + batch_s[len(chosen) + 1] <= due:
             chosen.append(i)
             earliest = due

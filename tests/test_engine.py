@@ -539,3 +539,21 @@ def test_a_fault_while_replying_still_answers_internal(pipeline, engines, caplog
     assert outcome.error is ErrorCode.INTERNAL and reply.code is ErrorCode.INTERNAL
     assert "request_id=req-1" in reply.message and "robot table" not in reply.message
     assert any("replying failed" in r.getMessage() and r.exc_info for r in caplog.records)
+
+
+def test_abandoning_answers_what_has_not_run_and_lets_the_running_batch_finish(pipeline, engines):
+    # a second stop signal: the batch that runs finishes; every other admitted request is told at
+    # once to go elsewhere instead of being computed before the process may exit
+    engines.append(engine := make_engine(pipeline, max_batch=1))
+    pipeline.run_gate.close()
+    first = engine.submit(envelope(1), time.monotonic())
+    running(pipeline)
+    queued = [engine.submit(envelope(tag), time.monotonic()) for tag in (2, 3, 4)]
+    assert engine.abandon() == 3
+    for future in queued:
+        error = failure(future)
+        assert error.code is ErrorCode.OVERLOADED and error.retry_after_ms and "another replica" in error.message
+    pipeline.run_gate.open()
+    assert isinstance(first.result(10), EngineResult)
+    assert pipeline.batches == [[1]], "nothing after the running batch was computed"
+    assert refusal(lambda: engine.submit(envelope(5), time.monotonic())).code is ErrorCode.OVERLOADED

@@ -21,6 +21,17 @@ def test_a_batch_takes_what_every_members_due_time_allows():
     assert take_batch(0.0, [], LINEAR, 4) == []
 
 
+def test_requests_already_late_batch_together_instead_of_one_by_one():
+    # a run slower than planned made the first three late even alone (due before 0 + 1): they
+    # cannot be helped, and batches of one would make everyone after them late too
+    late = [Planned(0, 0.5)] * 3
+    assert take_batch(0.0, late, LINEAR, max_batch=4) == [0, 1, 2]
+    # a member still in time binds the batch as before: a batch of 3 ends at 3, after its 2.5
+    mixed = [Planned(0, 0.5), Planned(0, 2.5), Planned(0, 0.5), Planned(0, 10)]
+    assert take_batch(0.0, mixed, LINEAR, max_batch=4) == [0, 1]
+    assert take_batch(0.0, [Planned(0, 0.5), Planned(0, 10), Planned(0, 0.5)], LINEAR, 4) == [0, 1, 2]
+
+
 def test_finish_time_follows_the_batches_that_would_form():
     waiting = [Planned(0, 100)] * 3 + [Planned(0, 100)]
     # worker busy until 1; batches of at most 2: [0, 1] end at 3, [2, 3] at 5

@@ -375,6 +375,43 @@ def test_graceful_shutdown_finishes_in_flight_work_and_http_keeps_answering(
     assert "draining" in process.log() and "stopped" in process.log()
 
 
+def test_a_second_stop_signal_stops_without_computing_the_queue(golden_ckpt, golden_bundle, frames, tmp_path):
+    """The first SIGTERM drains (every admitted request is computed); a second stops at once: the
+    running batch finishes, every other admitted request is answered 'overloaded' unrun."""
+    process = ServerProcess(
+        golden_ckpt, tmp_path, "--max-batch", "1", "--max-delay-ms", "0", "--max-wait-ms", "600000", zenoh=False
+    ).start()
+    sent = 16  # at batch 1, well over a second of work on any CPU
+
+    def ask(i: int) -> ErrorReply | InferReply | TransportError:
+        transport = HttpTransport(process.url)
+        try:
+            return decode_reply(
+                transport.infer(encode_request(InferRequest(f"q-{i}", "robot-q", frames.frame(i), seed=i)), 120)
+            )
+        except TransportError as exc:  # the process may exit before a refusal is written out
+            return exc
+        finally:
+            transport.close()
+
+    with ThreadPoolExecutor(sent) as pool:
+        replies = [pool.submit(ask, i) for i in range(sent)]
+        deadline = time.monotonic() + 60
+        while metric(process, "rise_queue_depth") < sent:  # every request admitted, one computing
+            assert time.monotonic() < deadline, "the requests were never admitted"
+            time.sleep(0.01)
+        process.process.send_signal(signal.SIGTERM)
+        time.sleep(0.1)
+        process.process.send_signal(signal.SIGTERM)
+        code = process.process.wait(60)
+        answers = [r.result(60) for r in replies]
+    chunks = [a for a in answers if isinstance(a, InferReply)]
+    refused = [a for a in answers if isinstance(a, ErrorReply)]
+    assert code == 0 and "second stop signal" in process.log()
+    assert len(chunks) < sent and refused, f"{len(chunks)} computed: the queue was worked through"
+    assert all(r.code is ErrorCode.OVERLOADED and "another replica" in r.message for r in refused), refused
+
+
 def raw_infer(process: ServerProcess, transport: str, frame: RGBD) -> ErrorReply | InferReply:
     t = HttpTransport(process.url) if transport == "http" else ZenohTransport(PREFIX, (process.zenoh_endpoint,))
     try:
