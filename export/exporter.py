@@ -40,7 +40,7 @@ from .bundle import (
 )
 from .graphs import TransformerGraph, UnetStepGraph
 from .parity import PARITY_TOLERANCE, parity_report
-from .publish import check_destination, publish, work_folder
+from .publish import check_destination, finished, publish, work_folder
 from .sampler_graph import sampler_graph
 from .settings import ExportSettings
 from .transformer_graph import is_writable, transformer_graph
@@ -217,6 +217,7 @@ def export_bundle(
         finally:
             if work.exists():
                 shutil.rmtree(work)
+            finished(work)
     return load_bundle(out)
 
 

@@ -8,12 +8,14 @@ files it lists, nothing else); anything else is refused before the export starts
 
 from __future__ import annotations
 
+import atexit
 import ctypes
 import errno
 import json
 import os
 import shutil
 import tempfile
+import threading
 from pathlib import Path
 
 from .bundle import BUNDLE_FORMAT, MANIFEST
@@ -77,9 +79,65 @@ def _bundle_files(folder: Path) -> set[str] | None:
 
 
 def work_folder(out: Path) -> Path:
-    """A new hidden folder beside `out`, on the same file system, so the final move is a rename."""
+    """A new hidden folder beside `out`, on the same file system, so the final move is a rename.
+
+    Its name carries this process's id: a folder whose process is gone (killed, or a server
+    stopped while its first start exported in the background) is removed by the next export to
+    the same place, and this process removes its own unfinished ones when it exits.
+    """
     out.parent.mkdir(parents=True, exist_ok=True)
-    return Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    remove_abandoned(out)
+    work = Path(tempfile.mkdtemp(prefix=f"{_partial_prefix(out)}{os.getpid()}-", dir=out.parent))
+    with _unfinished_lock:
+        if not _unfinished:
+            atexit.register(_remove_unfinished)
+        _unfinished.add(work)
+    return work
+
+
+def finished(work: Path) -> None:
+    """The export that made `work` (work_folder) moved it into place or removed it."""
+    with _unfinished_lock:
+        _unfinished.discard(work)
+
+
+def remove_abandoned(out: Path) -> list[Path]:
+    """Remove the work folders beside `out` whose exporting process is gone; returns them."""
+    removed = []
+    for folder in out.parent.iterdir() if out.parent.is_dir() else ():
+        pid_part = folder.name.removeprefix(_partial_prefix(out)).split("-", 1)[0]
+        if folder.name.startswith(_partial_prefix(out)) and pid_part.isdigit() and not _alive(int(pid_part)):
+            shutil.rmtree(folder, ignore_errors=True)
+            removed.append(folder)
+    return removed
+
+
+def _partial_prefix(out: Path) -> str:
+    return f".{out.name}.partial-"
+
+
+def _alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+_unfinished: set[Path] = set()  # work folders of exports still under way in this process
+_unfinished_lock = threading.Lock()
+
+
+def _remove_unfinished() -> None:
+    """At exit: an export that did not finish (its thread dies with the process) leaves nothing."""
+    with _unfinished_lock:
+        left = list(_unfinished)
+    for work in left:
+        shutil.rmtree(work, ignore_errors=True)
 
 
 def publish(work: Path, out: Path) -> None:

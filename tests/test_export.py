@@ -483,3 +483,32 @@ def test_an_export_that_fails_ends_its_progress_bar_as_failed(tmp_path, monkeypa
     assert "failed" in last and "done" not in last  # not left open, and not called done
     assert terminal.getvalue().endswith("\n"), "the error printed next starts on a line of its own"
     assert not (tmp_path / "bundle").exists()
+
+
+def test_work_folders_of_exports_whose_process_is_gone_are_removed(tmp_path):
+    out = tmp_path / "model.rise"
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    abandoned = tmp_path / f".model.rise.partial-{int(dead.stdout)}-abc123"  # a process that has exited
+    running = tmp_path / f".model.rise.partial-{os.getppid()}-def456"  # a live process: still exporting
+    unnamed = tmp_path / ".model.rise.partial-xyz789"  # an older rise-serve's: whose, unknown
+    other = tmp_path / f".other.rise.partial-{int(dead.stdout)}-abc123"  # another destination's
+    for folder in (abandoned, running, unnamed, other):
+        folder.mkdir()
+        (folder / "encoder.pt").write_bytes(b"half")
+    work = publish_module.work_folder(out)
+    assert not abandoned.exists() and running.exists() and unnamed.exists() and other.exists()
+    assert work.name.startswith(f".model.rise.partial-{os.getpid()}-")
+
+
+def test_an_export_cut_short_with_its_process_leaves_no_work_folder(tmp_path):
+    # a server stopped during its first start's export: the export's thread dies with the process
+    script = (
+        "import sys, threading, time\n"
+        "from pathlib import Path\n"
+        "from rise_serve.export import publish\n"
+        "work = publish.work_folder(Path(sys.argv[1]) / 'model.rise')\n"
+        "(work / 'encoder.pt').write_bytes(b'half')\n"
+        "threading.Thread(target=time.sleep, args=(60,), daemon=True).start()\n"
+    )
+    subprocess.run([sys.executable, "-c", script, str(tmp_path)], check=True, timeout=60)
+    assert list(tmp_path.iterdir()) == []
