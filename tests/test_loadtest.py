@@ -19,11 +19,12 @@ from rise_serve.client.loadtest.config import LoadConfig
 from rise_serve.client.loadtest.payloads import PayloadTemplate
 from rise_serve.client.loadtest.report import STAGES, check_slo, summarise
 from rise_serve.client.loadtest.runner import LoadRun, RunPlan, settle
-from rise_serve.client.loadtest.samples import OK, TIMEOUT, Sample
+from rise_serve.client.loadtest.samples import OK, TIMEOUT, TRANSPORT, Sample, stopped_answering
 from rise_serve.client.loadtest.schedule import make_schedules, merged
 from rise_serve.client.loadtest.stats import Distribution, percentile
 from rise_serve.protocol.frames import RGBD
 from rise_serve.protocol.recordings.reader import RecordedFrames
+from rise_serve.protocol.transport import TransportError
 from rise_serve.protocol.wire import (
     ActionChunk,
     ErrorCode,
@@ -175,6 +176,40 @@ def test_settle_waits_until_the_server_takes_work_again(small_frame):
     overloaded = encode_error(ErrorReply(ErrorCode.OVERLOADED, "queue full"))
     transport = ScriptedTransport([overloaded, overloaded, chunk_reply()])
     assert settle(transport, PayloadTemplate(small_frame), timeout_s=60) == 3 == transport.calls
+
+
+class RefusingTransport:
+    """A server that has gone: every request fails to connect at once."""
+
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def infer(self, payload: bytes, timeout: float, hints: object = None) -> bytes:
+        self.calls += 1
+        raise TransportError("connection refused")
+
+    def close(self) -> None:
+        pass
+
+
+def test_settle_gives_up_at_once_on_a_server_that_is_not_there(small_frame):
+    transport = RefusingTransport()
+    started = time.monotonic()
+    with pytest.raises(TransportError, match=r"not answering \(connection refused\)"):
+        settle(transport, PayloadTemplate(small_frame), timeout_s=300)
+    assert transport.calls == 3 and time.monotonic() - started < 60  # not the 300 s a backlog may take
+
+
+def _samples(outcomes: list[str], every_s: float = 0.1) -> list[Sample]:
+    return [Sample(robot=0, seq=i, intended=i * every_s, sent=i * every_s, done=i * every_s, outcome=o)
+            for i, o in enumerate(outcomes)]  # fmt: skip
+
+
+def test_a_run_whose_last_second_failed_to_connect_says_when_the_server_stopped():
+    assert stopped_answering(_samples([OK] * 20 + [TRANSPORT] * 15)) == pytest.approx(2.0)
+    assert stopped_answering(_samples([OK] * 20 + [TRANSPORT] * 5)) is None, "half a second: a blip"
+    assert stopped_answering(_samples([TRANSPORT] * 15 + [OK])) is None, "it answered again"
+    assert stopped_answering(_samples([OK] * 5 + ["overloaded"] * 20)) is None, "refusals are answers"
 
 
 def test_latency_counts_a_late_send():

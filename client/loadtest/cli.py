@@ -15,7 +15,7 @@ from .payloads import load_templates
 from .plot import PlotUnavailable, plot_runs, require_matplotlib
 from .progress import header_line, run_line
 from .report import RunResult, build_report, check_slo
-from .samples import Sample
+from .samples import Sample, stopped_answering
 from .sweep import SETTLE_TIMEOUT_S, run_one
 from .table import results_table, stages_table
 
@@ -50,8 +50,8 @@ are not counted in the results (the report lists them as settle_requests).
 
 EPILOG = """\
 exit status: 0 done (and every --slo-* met), 1 an SLO was violated, 2 usage or connection error
-(also when the server stops answering mid-sweep), 130 interrupted; an ended sweep still reports
-the robot counts that finished.
+(also when the server stops answering mid-run: the last second of requests or more all failed to
+connect), 130 interrupted; an ended sweep still reports the robot counts that finished.
 
 examples:
   rise-load --frames recordings/run1 --transport zenoh --robots 4 --hz 10 --duration 30
@@ -124,6 +124,12 @@ def main(argv: list[str] | None = None) -> int:
         for robots in config.robots:
             runs.append(run_one(config, robots, templates, probe, target, status))
             status.done(run_line(runs[-1][0]))
+            if (since := stopped_answering(runs[-1][1])) is not None:
+                stopped = _fail(
+                    f"the server stopped answering {since:.1f} s into the run of {robots} robot(s): every request "
+                    "since failed to connect; the report holds what was measured"
+                )
+                break
     except KeyboardInterrupt:
         stopped = 130
     except TransportError as exc:

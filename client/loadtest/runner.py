@@ -47,6 +47,9 @@ class RunPlan:
         return self.warmup_s + self.duration_s
 
 
+SETTLE_FAILURES = 3  # transport failures in a row that end the wait for an idle server
+
+
 def settle(transport: Transport, template: PayloadTemplate, timeout_s: float) -> int:
     """Wait until the server is idle: done with any work an earlier run abandoned (timed out).
 
@@ -55,16 +58,18 @@ def settle(transport: Transport, template: PayloadTemplate, timeout_s: float) ->
     'overloaded', it is retried. Returns how many requests this took (the server counts them).
     """
     deadline = time.monotonic() + timeout_s
-    sent, last = 0, "no answer"
+    sent, last, failed = 0, "no answer", 0
     while (remaining := deadline - time.monotonic()) > 0:
         sent += 1
         try:
             reply = decode_reply(transport.infer(template.payload(f"settle-{sent}", "load-settle"), remaining))
             if not (isinstance(reply, ErrorReply) and reply.code is ErrorCode.OVERLOADED):
                 return sent
-            last = "overloaded"
+            last, failed = "overloaded", 0
         except TransportError as exc:
-            last = str(exc)
+            last, failed = str(exc), failed + 1
+            if failed >= SETTLE_FAILURES:  # refused or lost at once, again and again: nobody is there
+                raise TransportError(f"the server is not answering ({last})") from exc
         except ProtocolError as exc:  # an answer that is no reply of ours: not a rise-serve there?
             raise TransportError(f"the server's answer to a probe is not a rise-serve reply ({exc.message})") from exc
         time.sleep(min(0.5, max(0.0, deadline - time.monotonic())))

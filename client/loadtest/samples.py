@@ -13,6 +13,22 @@ TRANSPORT = "transport"  # connection refused or lost, zenoh routing failure
 BAD_REPLY = "bad_reply"  # an answer that is not a valid protocol reply
 
 
+STOPPED_AFTER_S = 1.0  # a run whose last this-many seconds of sends all failed to connect: the server stopped
+
+
+def stopped_answering(samples: list[Sample], span_s: float = STOPPED_AFTER_S) -> float | None:
+    """When the server stopped answering: the send time that begins the unbroken run of transport
+    failures (refused or lost connections, no route) ending the run, if it lasts span_s or more;
+    None if the server answered (anything, a refusal too) until near the end."""
+    ordered = sorted(samples, key=lambda s: s.sent)
+    since = None
+    for sample in reversed(ordered):
+        if sample.outcome != TRANSPORT:
+            break
+        since = sample.sent
+    return since if since is not None and ordered[-1].sent - since >= span_s else None
+
+
 @dataclass(frozen=True)
 class Sample:
     """Times are seconds after the run's start on this machine's monotonic clock."""
