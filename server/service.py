@@ -135,16 +135,18 @@ class InferenceService:
             done.set_result(self.error(ErrorCode.UNAUTHORIZED, self.unauthorized_reason(token), None, transport))
             return done
         request_id: str | None = None
+        robot_id: str | None = None
         try:
             envelope = parse_request(payload)
-            request_id = envelope.request_id
+            request_id, robot_id = envelope.request_id, envelope.robot_id
             self._check_size(envelope)
             if self.engine is None:
-                done.set_result(self._starting(request_id, transport))
+                done.set_result(self._starting(request_id, transport, robot_id))
                 return done
             pending = self.engine.submit(envelope, received)
         except ProtocolError as err:
-            reply = self.error(err.code, err.message, err.request_id or request_id, transport, None, err.retry_after_ms)
+            request_id = err.request_id or request_id
+            reply = self.error(err.code, err.message, request_id, transport, robot_id, err.retry_after_ms)
             done.set_result(reply)
             return done
         pending.add_done_callback(
@@ -173,7 +175,7 @@ class InferenceService:
         """The `overloaded` reply for a request known only by its hints (HTTP headers, before the
         body), when admission would refuse it now; None: read the body and admit it as usual."""
         if self.engine is None:
-            return self._starting(request_id, transport)
+            return self._starting(request_id, transport, robot_id)
         refused = self.engine.refusal(deadline_ms, time.monotonic(), request_id)
         if refused is None:
             return None
@@ -189,13 +191,14 @@ class InferenceService:
                 envelope.request_id,
             )
 
-    def _starting(self, request_id: str | None, transport: str) -> Outcome:
+    def _starting(self, request_id: str | None, transport: str, robot_id: str | None = None) -> Outcome:
         self.metrics.refusals.labels("starting").inc()
         return self.error(
             ErrorCode.OVERLOADED,
             "the server is starting: the model is loading; retry shortly",
             request_id,
             transport,
+            robot_id,
             retry_after_ms=STARTING_RETRY_MS,
         )
 

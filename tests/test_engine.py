@@ -557,3 +557,18 @@ def test_abandoning_answers_what_has_not_run_and_lets_the_running_batch_finish(p
     assert isinstance(first.result(10), EngineResult)
     assert pipeline.batches == [[1]], "nothing after the running batch was computed"
     assert refusal(lambda: engine.submit(envelope(5), time.monotonic())).code is ErrorCode.OVERLOADED
+
+
+def test_a_refusal_after_parsing_is_logged_with_its_robot(pipeline, engines, caplog):
+    from rise_serve.protocol.wire import encode_request
+    from rise_serve.server.metrics import ServerMetrics
+    from rise_serve.server.service import InferenceService
+
+    engines.append(engine := make_engine(pipeline))
+    service = InferenceService(ServerMetrics.create(8))
+    service.attach(engine, model_metadata())
+    wrong_noise = replace(envelope(1).decode(), noise=np.zeros((3, 10), np.float32))
+    with caplog.at_level(logging.INFO, logger="rise_serve.server.service"):
+        outcome = service.infer(encode_request(wrong_noise), None, "zenoh").result(10)
+    assert outcome.error is ErrorCode.BAD_REQUEST
+    assert any("request_id=req-1 robot=robot bad_request" in r.getMessage() for r in caplog.records), caplog.text
