@@ -187,10 +187,20 @@ class RiseServer:
     def stop(self) -> None:
         self.begin_drain()
         if self.engine is not None:
+            # one drain budget in all (TimeoutStopSec and the pods' grace period are 45 s): what
+            # wait_drained used of it is not granted again here
+            left = max(0.0, self._drain_began + DRAIN_TIMEOUT_S - time.monotonic())
             if self._hurry.is_set():
                 unrun = self.engine.abandon()
                 log.info("second stop signal: stopping now; %d admitted request(s) answered 'overloaded' unrun", unrun)
-            self.engine.shutdown(0.0 if self._hurry.is_set() else DRAIN_TIMEOUT_S)
+            elif left == 0.0 and self.engine.pending:
+                unrun = self.engine.abandon()  # they would be lost unanswered when the process exits
+                log.warning(
+                    "the drain took over %d s: %d admitted request(s) answered 'overloaded' unrun",
+                    DRAIN_TIMEOUT_S,
+                    unrun,
+                )
+            self.engine.shutdown(0.0 if self._hurry.is_set() else left)
         frontends, self.frontends = self.frontends, []  # stopped once
         close_frontends(frontends)
         log.info("stopped")

@@ -397,7 +397,7 @@ def test_a_second_stop_signal_stops_without_computing_the_queue(golden_ckpt, gol
     with ThreadPoolExecutor(sent) as pool:
         replies = [pool.submit(ask, i) for i in range(sent)]
         deadline = time.monotonic() + 60
-        while metric(process, "rise_queue_depth") < sent:  # every request admitted, one computing
+        while metric(process, "rise_queue_depth") < sent // 2:  # a queue behind the one computing
             assert time.monotonic() < deadline, "the requests were never admitted"
             time.sleep(0.01)
         process.process.send_signal(signal.SIGTERM)
@@ -409,7 +409,9 @@ def test_a_second_stop_signal_stops_without_computing_the_queue(golden_ckpt, gol
     refused = [a for a in answers if isinstance(a, ErrorReply)]
     assert code == 0 and "second stop signal" in process.log()
     assert len(chunks) < sent and refused, f"{len(chunks)} computed: the queue was worked through"
-    assert all(r.code is ErrorCode.OVERLOADED and "another replica" in r.message for r in refused), refused
+    # admitted and abandoned ("another replica"), or arriving after the first signal ("shutting down")
+    assert all(r.code is ErrorCode.OVERLOADED and r.retry_after_ms for r in refused), refused
+    assert any("another replica" in r.message for r in refused), refused
 
 
 def raw_infer(process: ServerProcess, transport: str, frame: RGBD) -> ErrorReply | InferReply:
