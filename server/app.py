@@ -173,7 +173,7 @@ class RiseServer:
         if self.engine is not None:
             self.engine.stop_accepting()
             log.info("draining: finishing %d admitted request(s)", self.engine.pending)
-        else:
+        elif self.load_error is None:  # a failed load is said once, by the error that ends the process
             log.info("draining: no model loaded yet")
 
     def wait_drained(self, timeout: float = DRAIN_TIMEOUT_S) -> None:
