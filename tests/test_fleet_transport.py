@@ -173,12 +173,16 @@ def test_tracker_follows_liveliness_tokens(stubs, client_session):
         tracker.close()
 
 
-def test_tracker_puts_a_suspect_last_until_its_quarantine_ends(stubs, client_session):
+def two_replicas_tracked(stubs, session, quarantine_s: float):
+    """Two announced stand-ins, a tracker over them, and a robot that prefers the first."""
     a, b = stubs(), stubs()
-    announced(client_session, a, b)
-    tracker = ReplicaTracker(client_session, PREFIX, quarantine_s=0.5)
+    announced(session, a, b)
+    return a, b, ReplicaTracker(session, PREFIX, quarantine_s=quarantine_s), robot_preferring(a.zid, [a.zid, b.zid])
+
+
+def test_tracker_puts_a_suspect_last_until_its_quarantine_ends(stubs, client_session):
+    a, b, tracker, robot = two_replicas_tracked(stubs, client_session, quarantine_s=0.5)
     try:
-        robot = robot_preferring(a.zid, [a.zid, b.zid])
         assert tracker.ranking(robot) == [a.zid, b.zid]
         tracker.suspect(a.zid)
         assert tracker.ranking(robot) == [b.zid, a.zid], "a suspect is tried last, not dropped"
@@ -189,11 +193,8 @@ def test_tracker_puts_a_suspect_last_until_its_quarantine_ends(stubs, client_ses
 
 
 def test_a_replica_failing_in_a_row_is_quarantined_longer_and_an_answer_clears_it(stubs, client_session):
-    a, b = stubs(), stubs()
-    announced(client_session, a, b)
-    tracker = ReplicaTracker(client_session, PREFIX, quarantine_s=0.4)
+    a, b, tracker, robot = two_replicas_tracked(stubs, client_session, quarantine_s=0.4)
     try:
-        robot = robot_preferring(a.zid, [a.zid, b.zid])
         tracker.suspect(a.zid)
         tracker.suspect(a.zid)  # a second failure in a row: 0.8 s, not 0.4 (a replica that holds
         time.sleep(0.55)  # its token and never answers cost a turn every quarantine_s)
