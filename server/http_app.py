@@ -187,9 +187,12 @@ def create_app(
     )
     async def infer(request: Request) -> Response:
         token = _bearer(request)
+        # the ids the hint headers claim: what the log and a refusal before the body can name
+        claimed = (short_str(request.headers.get(REQUEST_ID_HEADER)), short_str(request.headers.get(ROBOT_ID_HEADER)))
         if not service.authorized(token):  # before reading a body nobody may send
             reason = service.unauthorized_reason(token)
-            return _response(service.error(ErrorCode.UNAUTHORIZED, reason, None, "http"), close=True)
+            unauthorized = service.error(ErrorCode.UNAUTHORIZED, reason, claimed[0], "http", claimed[1])
+            return _response(unauthorized, close=True)
         declared = declared_length(request)
         if declared is not None and declared > service.max_payload_bytes:  # a retry would not help it
             return _response(service.too_large("http", declared), close=True)
@@ -205,11 +208,12 @@ def create_app(
                 f"the request body stopped arriving: {stalled.received} of {request.headers.get('content-length')} "
                 f"declared bytes, then nothing for {body_pause_s:g} s; send the whole body"
             )
-            return _response(service.error(ErrorCode.BAD_REQUEST, message, None, "http"), status=408, close=True)
+            stalled_reply = service.error(ErrorCode.BAD_REQUEST, message, claimed[0], "http", claimed[1])
+            return _response(stalled_reply, status=408, close=True)
         except ClientDisconnect:
             return Response(status_code=400)  # nobody is listening any more
         loop = asyncio.get_running_loop()
-        pending = await loop.run_in_executor(intake, service.infer, body, token, "http")
+        pending = await loop.run_in_executor(intake, service.infer, body, token, "http", claimed)
         return _response(await asyncio.wrap_future(pending))
 
     @app.get(

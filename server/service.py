@@ -124,18 +124,27 @@ class InferenceService:
         return self.error(error.code, error.message, error.request_id, transport, robot_id, retry)
 
     # ------------------------------------------------------------ infer
-    def infer(self, payload: bytes | memoryview, token: str | bytes | None, transport: str) -> Future:
-        """Future[Outcome]; always completes, with a chunk or a structured error."""
+    def infer(
+        self,
+        payload: bytes | memoryview,
+        token: str | bytes | None,
+        transport: str,
+        claimed: tuple[str | None, str | None] = (None, None),
+    ) -> Future:
+        """Future[Outcome]; always completes, with a chunk or a structured error.
+
+        claimed: the (request_id, robot_id) the transport was told before the body (HTTP's hint
+        headers), for the log and the reply of a request refused before its body is parsed."""
         received, received_wall = time.monotonic(), time.time()
         done: Future = Future()
+        request_id, robot_id = claimed
         if len(payload) > self.max_payload_bytes:
             done.set_result(self.too_large(transport, len(payload)))
             return done
         if not self.authorized(token):
-            done.set_result(self.error(ErrorCode.UNAUTHORIZED, self.unauthorized_reason(token), None, transport))
+            unauthorized = self.unauthorized_reason(token)
+            done.set_result(self.error(ErrorCode.UNAUTHORIZED, unauthorized, request_id, transport, robot_id))
             return done
-        request_id: str | None = None
-        robot_id: str | None = None
         try:
             envelope = parse_request(payload)
             request_id, robot_id = envelope.request_id, envelope.robot_id

@@ -199,3 +199,16 @@ def test_policy_client_hints_repeat_the_payload(frames_dir, deadline_ms):
     request = decode_request(payload)
     assert hints == RequestHints(request.request_id, "robot-r", deadline_ms)
     assert (request.robot_id, request.deadline_ms) == ("robot-r", deadline_ms)
+
+
+def test_a_request_refused_before_its_body_is_parsed_is_logged_with_its_hinted_ids(golden_server):
+    import httpx
+
+    from rise_serve.protocol.wire import REQUEST_ID_HEADER, ROBOT_ID_HEADER
+
+    headers = {"authorization": "Bearer wrong", REQUEST_ID_HEADER: "hinted-7", ROBOT_ID_HEADER: "arm-hinted"}
+    response = httpx.post(f"{golden_server.url}/v1/infer", content=b"\x93not msgpack", headers=headers, timeout=30)
+    assert response.status_code == 401
+    reply = decode_reply(response.content)
+    assert reply.request_id == "hinted-7"  # the id the client will look for in the server's log
+    assert "request_id=hinted-7 robot=arm-hinted unauthorized" in golden_server.log()
