@@ -2,8 +2,9 @@
 
 No JavaScript, no external assets: the page refreshes itself with a meta tag. It sits behind
 --token like the API; a browser cannot send an Authorization header from the address bar, so
-`/debug?token=T` sets an HttpOnly, SameSite=Strict cookie scoped to /debug and redirects to
-the bare address (the token leaves the address bar and the history). Views
+`/debug?token=T` sets an HttpOnly, SameSite=Strict cookie scoped to /debug (an HMAC of the
+token, not the token) and redirects to the bare address (the token leaves the address bar and
+the history). Views
 (`/debug/robots/<id>/view.png`) are drawn on demand from the robot's last frame, which the
 server keeps only with --debug-views.
 """
@@ -36,17 +37,13 @@ STAGES = ("queue_wait", "decode", "preprocess", "encoder", "transformer", "diffu
 def debug_router(service: InferenceService, robots: RobotLog) -> APIRouter:
     router = APIRouter(include_in_schema=False)
 
-    def token_of(request: Request) -> str | None:
-        # a page opened in a browser has no bearer header: the link's token, then the cookie it set
-        return header_token(request.headers.get("authorization")) or (
-            request.query_params.get("token") or request.cookies.get(COOKIE)
-        )
-
     def refused(request: Request) -> Response | None:
-        token = token_of(request)
-        if service.authorized(token):
+        # a page opened in a browser has no bearer header: the link's token, then the cookie it set
+        token = header_token(request.headers.get("authorization")) or request.query_params.get("token")
+        cookie = request.cookies.get(COOKIE)
+        if service.authorized(token) or (token is None and cookie is not None and service.debug_pass_matches(cookie)):
             return None
-        reason = "missing" if token is None else "wrong"
+        reason = "missing" if token is None and cookie is None else "wrong"
         return HTMLResponse(
             f"<!doctype html><title>rise-serve: {reason} token</title><p>{reason} access token: open "
             "<code>/debug?token=&lt;the server's --token&gt;</code> once; a cookie keeps it for this page.</p>",
@@ -59,7 +56,8 @@ def debug_router(service: InferenceService, robots: RobotLog) -> APIRouter:
             return denied
         if "token" in request.query_params:  # move the token from the address into a cookie
             response: Response = RedirectResponse("/debug", status_code=303)
-            response.set_cookie(COOKIE, request.query_params["token"], httponly=True, samesite="strict", path="/debug")
+            # not the token itself: a cookie that leaks opens this page, not the API
+            response.set_cookie(COOKIE, service.debug_pass() or "", httponly=True, samesite="strict", path="/debug")
             return response
         return HTMLResponse(render_page(service, robots.recent(WINDOW_S), robots.keep_views))
 

@@ -10,6 +10,7 @@ Until the model is loaded (`attach`), every request is answered `overloaded` ("s
 
 from __future__ import annotations
 
+import hashlib
 import hmac
 import logging
 import time
@@ -90,6 +91,17 @@ class InferenceService:
             return False
         given = token.encode() if isinstance(token, str) else token
         return hmac.compare_digest(given, self._token)  # constant time
+
+    def debug_pass(self) -> str | None:
+        """What the /debug cookie holds instead of the token: an HMAC of it, so a cookie that leaks
+        (a browser profile, a proxy's log) opens the debug page but not the API; None without a token."""
+        if self._token is None:
+            return None
+        return hmac.new(self._token, b"rise-serve /debug cookie", hashlib.sha256).hexdigest()
+
+    def debug_pass_matches(self, value: str) -> bool:
+        expected = self.debug_pass()
+        return expected is None or hmac.compare_digest(value.encode(), expected.encode())
 
     @staticmethod
     def unauthorized_reason(token: str | bytes | None) -> str:

@@ -534,6 +534,13 @@ def test_the_debug_page_in_a_real_browser_while_two_robots_send_frames(server, f
             robot.close()
     assert httpx.get(f"{server.url}/debug", timeout=10).status_code == 401
     assert httpx.get(f"{server.url}/debug?token=wrong", timeout=10).status_code == 401
+    # the cookie the page sets opens the page, but is not the token: a leaked cookie opens no API
+    cookie = httpx.get(f"{server.url}/debug?token={TOKEN}", timeout=10).cookies["rise_debug_token"]
+    assert cookie != TOKEN and TOKEN not in cookie
+    assert httpx.get(f"{server.url}/debug", cookies={"rise_debug_token": cookie}, timeout=10).status_code == 200
+    assert httpx.get(f"{server.url}/debug", cookies={"rise_debug_token": "forged"}, timeout=10).status_code == 401
+    api = httpx.get(f"{server.url}/v1/metadata", headers={"Authorization": f"Bearer {cookie}"}, timeout=10)
+    assert api.status_code == 401
     page = httpx.get(f"{server.url}/debug", headers={"Authorization": f"Bearer {TOKEN}"}, timeout=10)
     assert page.status_code == 200 and "arm-left" in page.text and "<script" not in page.text
     assert "http://" not in page.text.replace(server.url, "") and "https://" not in page.text  # nothing external
