@@ -72,7 +72,7 @@ services:
       - "--frames"
       - "/data/frames"
       - "--transport"
-      - "zenoh"
+      - "fleet"  # each robot on its own replica; "zenoh" through the router would load one replica
       - "--server"
       - "tcp/router:7447"
       - "--robots"

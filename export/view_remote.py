@@ -71,7 +71,7 @@ def _ask(
         noise=noise,
         want=(SCENE,),
     )
-    transport = target.make_transport()
+    transport = target.make_transport("rise-view")
     started = time.monotonic()
     try:
         body = transport.infer(encode_request(request), config.timeout)

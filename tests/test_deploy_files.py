@@ -405,7 +405,8 @@ def test_compose_file_runs_a_router_two_replicas_and_a_load_job():
     load = services["load"]
     assert load["entrypoint"] == ["rise-load"]
     flags = dict(zip(load["command"][::2], load["command"][1::2], strict=True))
-    assert flags["--transport"] == "zenoh" and flags["--server"] == "tcp/router:7447"
+    # through the router, "zenoh" would load one replica (the shared key): robots spread as a fleet's do
+    assert flags["--transport"] == "fleet" and flags["--server"] == "tcp/router:7447"
     assert int(flags["--robots"]) > 1 and float(flags["--hz"]) > 0 and float(flags["--duration"]) > 0
     assert {name for name, dep in load["depends_on"].items() if dep["condition"] == "service_healthy"} == {
         "serve-a",
@@ -417,7 +418,7 @@ def test_compose_load_job_parses_with_rise_load():
     loadtest = pytest.importorskip("rise_serve.client.loadtest.cli", reason="rise-load is not in this checkout yet")
     load = yaml.safe_load((DEPLOY / "compose.yaml").read_text())["services"]["load"]
     args = loadtest.build_parser().parse_args(load["command"])
-    assert args.transport == "zenoh" and str(args.frames) == "/data/frames"
+    assert args.transport == "fleet" and str(args.frames) == "/data/frames"
 
 
 # ---------------------------------------------------------------- Kubernetes

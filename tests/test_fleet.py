@@ -285,3 +285,22 @@ def test_crashed_replica_is_replaced_and_a_new_one_takes_only_its_share(fleet, f
         home = rank(robot.robot_id, [kept, new])[0]
         assert robot.failures == [], (robot.robot_id, robot.failures)
         assert robot.replicas_since(robot.answered_by(home, appeared)) == {home}, robot.answers
+
+
+def test_rise_load_through_a_router_loads_every_replica(fleet, frames_dir, watcher, tmp_path):
+    from rise_serve.client.loadtest.cli import main as rise_load
+    from rise_serve.client.loadtest.runner import robot_name
+
+    replicas = fleet.start_replicas(2)
+    assert watcher.wait_for(lambda live: len(live) == 2, 30)
+    report = tmp_path / "load.json"
+    robots = 6
+    args = ["--frames", str(frames_dir), "--max-frames", "1", "--transport", "fleet", "--server",
+            fleet.router.endpoint, "--robots", str(robots), "--hz", "1", "--duration", "3", "--warmup", "0",
+            "--timeout", "60", "--quiet", "--report", str(report)]  # fmt: skip
+    assert rise_load(args) == 0
+    served = [metric(replica, "rise_requests_total", transport="zenoh", outcome="ok") for replica in replicas]
+    # each robot on its rendezvous replica, as FleetZenohTransport routes it: both replicas work
+    ranked = [rank(robot_name(i), sorted(watcher.live()))[0] for i in range(robots)]
+    assert len(set(ranked)) == 2, "these robot ids spread over both replicas"
+    assert all(n > 0 for n in served), served

@@ -13,8 +13,8 @@ from ...protocol.images import COLOR_ENCODINGS, DEPTH_ENCODINGS
 from ...protocol.keys import DISCOVERY_KEY
 from ...protocol.options import option
 
-TRANSPORTS = ("zenoh", "http")
-DEFAULT_SERVER = {"http": LOCAL_HTTP_URL, "zenoh": LOCAL_ZENOH_ENDPOINT}
+TRANSPORTS = ("zenoh", "http", "fleet")
+DEFAULT_SERVER = {"http": LOCAL_HTTP_URL, "zenoh": LOCAL_ZENOH_ENDPOINT, "fleet": LOCAL_ZENOH_ENDPOINT}
 MAX_ROBOTS = 256
 LOAD = "load"
 SLO = "service-level objectives (exit status 1 when violated, for deployment gates)"
@@ -25,9 +25,14 @@ class LoadConfig:
     frames: Path = option(
         "recorded-frame folder whose frames every robot cycles through (rise-record makes one)", metavar="DIR"
     )
-    transport: str = option("how robots reach the server", choices=TRANSPORTS)
+    transport: str = option(
+        "how robots reach the server; fleet: every live replica behind a router, each robot on its own "
+        "replica as FleetZenohTransport routes it (zenoh through a router loads one replica only)",
+        choices=TRANSPORTS,
+    )
     server: str = option(  # None: the transport's default, filled in by __post_init__
-        f"http: a URL (none: {DEFAULT_SERVER['http']}); zenoh: an endpoint (none: {DEFAULT_SERVER['zenoh']})",
+        f"http: a URL (none: {DEFAULT_SERVER['http']}); zenoh: an endpoint (none: {DEFAULT_SERVER['zenoh']}); "
+        "fleet: the router's endpoint",
         None,
         metavar="ADDRESS",
     )
@@ -80,8 +85,8 @@ class LoadConfig:
             object.__setattr__(self, "server", DEFAULT_SERVER[self.transport])
         if self.transport == "http" and not self.server.startswith(("http://", "https://")):
             raise ValueError(f"for --transport http, --server is a URL like {LOCAL_HTTP_URL}, got {self.server!r}")
-        if self.transport == "zenoh":
-            check_zenoh_endpoint(self.server, "--server (--transport zenoh)")
+        if self.transport in ("zenoh", "fleet"):
+            check_zenoh_endpoint(self.server, f"--server (--transport {self.transport})")
         if not self.robots or any(not 1 <= n <= MAX_ROBOTS for n in self.robots):
             raise ValueError(f"robot counts must be between 1 and {MAX_ROBOTS}, got {list(self.robots)}")
         for name in ("hz", "duration", "warmup", "timeout"):  # nan passes every comparison below as false

@@ -47,6 +47,11 @@ class RunPlan:
         return self.warmup_s + self.duration_s
 
 
+def robot_name(robot: int) -> str:
+    """The robot id of simulated robot `robot` (in its requests, and the key a fleet routes by)."""
+    return f"load-robot-{robot:03d}"
+
+
 SETTLE_FAILURES = 3  # transport failures in a row that end the wait for an idle server
 
 
@@ -182,7 +187,7 @@ class LoadRun:
     def _send(self, due: Due) -> None:
         robot = due.robot
         template = self.templates[(self._offsets[robot] + due.seq) % len(self.templates)]
-        request_id, robot_id = f"{self.run_id}-r{robot}-{due.seq}", f"load-robot-{robot:03d}"
+        request_id, robot_id = f"{self.run_id}-r{robot}-{due.seq}", robot_name(robot)
         payload = template.payload(request_id, robot_id)
         hints = RequestHints(request_id, robot_id, template.deadline_ms)
         while (early := self._start + due.time - self.clock()) > 0 and not self._stop.wait(early):

@@ -11,7 +11,7 @@ from .connect import Target
 from .payloads import PayloadTemplate
 from .progress import describe
 from .report import RunResult, robots_label, summarise
-from .runner import LoadRun, RunPlan, settle
+from .runner import LoadRun, RunPlan, robot_name, settle
 from .samples import Sample
 
 SETTLE_TIMEOUT_S = 300.0  # a full server queue on a slow CPU takes minutes to work off
@@ -26,7 +26,7 @@ def run_one(
     status: StatusLine,
 ) -> tuple[RunResult, list[Sample]]:
     plan = RunPlan(robots, config.hz, config.duration, config.warmup, config.timeout, config.seed)
-    transports = [target.make_transport() for _ in range(robots)]
+    transports = [target.make_transport(robot_name(robot)) for robot in range(robots)]
     settled = 0
     run = LoadRun(plan, templates, transports)
     try:

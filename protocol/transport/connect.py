@@ -39,7 +39,7 @@ class Target:
     metadata: ModelMetadata
     address: str
     prefix: str | None  # Zenoh only
-    make_transport: Callable[[], Transport]
+    make_transport: Callable[[str], Transport]  # the robot's id: a fleet routes by it, one server ignores it
     close: Callable[[], None]
 
     def describe(self) -> dict[str, Any]:
@@ -71,10 +71,10 @@ def connect(config: Server) -> Target:
 
 
 def _connect_http(config: Server) -> Target:
-    def make() -> Transport:
+    def make(robot_id: str) -> Transport:
         return HttpTransport(config.server, config.token)
 
-    probe = make()
+    probe = make("probe")
     try:
         metadata = _metadata(probe, config, f"rise-serve at {config.server}")
     finally:
@@ -98,10 +98,10 @@ def _connect_zenoh(config: Server) -> Target:
     try:
         prefix = config.key_prefix or _discover_prefix(session, config)
 
-        def make() -> Transport:
+        def make(robot_id: str) -> Transport:
             return ZenohTransport(prefix, session=session, token=config.token)
 
-        metadata = _metadata(make(), config, f"rise-serve on {metadata_key(prefix)} via {config.server}")
+        metadata = _metadata(make("probe"), config, f"rise-serve on {metadata_key(prefix)} via {config.server}")
     except BaseException:
         session.close()
         raise
