@@ -152,8 +152,10 @@ def create_app(
     title: str = "rise-serve",
     body_pause_s: float = 5.0,
     routers: Sequence[APIRouter] = (),
+    unreachable: Callable[[], str | None] = lambda: None,
 ) -> FastAPI:
-    """`state()` is the server's lifecycle state: starting, ready or draining."""
+    """`state()` is the server's lifecycle state: starting, ready or draining; `unreachable()` why
+    robots cannot reach a ready server now (another front-end's link), or None."""
     protected = service.protected
     app = FastAPI(
         title=title,
@@ -232,7 +234,10 @@ def create_app(
     @app.get("/readyz", summary="Readiness: the model is loaded, warmed up and accepting requests")
     async def readyz(request: Request) -> JSONResponse:
         now = state()
-        body: dict[str, object] = {"ready": now == "ready", "state": now}
+        reason = unreachable() if now == "ready" else None
+        if reason is not None:
+            now = "unreachable"
+        body: dict[str, object] = {"ready": now == "ready", "state": now, **({"reason": reason} if reason else {})}
         if service.metadata is not None and service.authorized(_bearer(request)):
             body["model_id"] = service.metadata.model_id
         return JSONResponse(body, status_code=200 if now == "ready" else 503)

@@ -304,3 +304,22 @@ def test_rise_load_through_a_router_loads_every_replica(fleet, frames_dir, watch
     ranked = [rank(robot_name(i), sorted(watcher.live()))[0] for i in range(robots)]
     assert len(set(ranked)) == 2, "these robot ids spread over both replicas"
     assert all(n > 0 for n in served), served
+
+
+def test_a_replica_cut_off_from_its_router_is_not_ready_until_it_reconnects(golden_ckpt, golden_bundle, tmp_path):
+    import httpx
+
+    router = RouterProcess(tmp_path).start()
+    replica = replica_behind(router, golden_ckpt, tmp_path, PREFIX, *REPLICA_FLAGS)
+    try:
+        replica.start()
+        assert httpx.get(f"{replica.url}/readyz", timeout=10).status_code == 200
+        router.stop()  # robots reach a client-mode replica only through the router
+        wait_until(lambda: httpx.get(f"{replica.url}/readyz", timeout=10).status_code == 503, 30, "503")
+        body = httpx.get(f"{replica.url}/readyz", timeout=10).json()
+        assert body["state"] == "unreachable" and router.endpoint in body["reason"], body
+        router.start()  # the same port: zenoh reconnects by itself
+        wait_until(lambda: httpx.get(f"{replica.url}/readyz", timeout=10).status_code == 200, 60, "ready again")
+    finally:
+        replica.stop()
+        router.stop()

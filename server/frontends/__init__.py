@@ -1,6 +1,6 @@
 """The server's front-ends by name: each turns one way of reaching it into calls on the service.
 
-A new front-end is one file here (a class with name, listen, start, set_ready and stop, see
+A new front-end is one file here (a class with name, listen, start, set_ready, unready_reason and stop, see
 base.py, and a factory that builds it from ServeConfig, or returns None when the config leaves
 it off), one entry in FRONTENDS and its option in ServeConfig. docs/architecture.md walks
 through it.
@@ -12,7 +12,7 @@ from collections.abc import Callable
 
 from ..config import ServeConfig
 from .base import FrontEnd
-from .http_frontend import http_frontend
+from .http_frontend import HttpFrontEnd, http_frontend
 from .websocket_frontend import websocket_frontend
 from .zenoh_frontend import zenoh_frontend
 
@@ -40,6 +40,9 @@ def open_frontends(config: ServeConfig) -> list[FrontEnd]:
     except BaseException:
         close_frontends(opened)
         raise
+    for frontend in opened:
+        if isinstance(frontend, HttpFrontEnd):
+            frontend.watch(opened)
     return opened
 
 

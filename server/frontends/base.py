@@ -10,6 +10,8 @@ rise-serve drives each one the same way:
                        answers them 'overloaded' ("starting"), never silence
     set_ready(True)    the model is warm: announce it (readiness, liveliness, accepting)
     set_ready(False)   draining: withdraw the announcement; admitted work still finishes
+    unready_reason()   why robots cannot reach the server this way now (a Zenoh client cut off
+                       from its router), or None; /readyz reports it
     stop()             after the engine has answered its admitted work (or after listen() alone,
                        when loading failed): close and release the address
 """
@@ -31,5 +33,7 @@ class FrontEnd(Protocol):
     def start(self, service: InferenceService) -> None: ...
 
     def set_ready(self, ready: bool) -> None: ...
+
+    def unready_reason(self) -> str | None: ...
 
     def stop(self) -> None: ...

@@ -16,9 +16,12 @@ from ..config import ServeConfig
 from ..listeners import bind_tcp
 
 if TYPE_CHECKING:
+    from collections.abc import Sequence
+
     import uvicorn
 
     from ..service import InferenceService
+    from .base import FrontEnd
 
 log = logging.getLogger("rise_serve.server")
 
@@ -32,6 +35,7 @@ class HttpFrontEnd:
     def __init__(self, address: str, title: str, body_pause_s: float):
         self.address, self.title, self.body_pause_s = address, title, body_pause_s
         self._state = "starting"  # then ready; draining once readiness is withdrawn
+        self._watched: list[FrontEnd] = []  # the other front-ends, whose links /readyz reports
         self._sock: socket.socket | None = None
         self._server: uvicorn.Server | None = None
         self._thread: threading.Thread | None = None
@@ -49,7 +53,12 @@ class HttpFrontEnd:
         assert self._sock is not None, "listen() first"
         routers = [debug_router(service, service.robots)] if service.robots is not None else []
         app = create_app(
-            service, lambda: self._state, title=self.title, body_pause_s=self.body_pause_s, routers=routers
+            service,
+            lambda: self._state,
+            title=self.title,
+            body_pause_s=self.body_pause_s,
+            routers=routers,
+            unreachable=self._unreachable,
         )
         self._server = uvicorn.Server(
             uvicorn.Config(
@@ -70,6 +79,16 @@ class HttpFrontEnd:
 
     def set_ready(self, ready: bool) -> None:
         self._state = "ready" if ready else "draining"  # readiness is only withdrawn to drain
+
+    def unready_reason(self) -> str | None:
+        return None  # answering /readyz is being reachable
+
+    def watch(self, frontends: Sequence[FrontEnd]) -> None:
+        """/readyz says 503 while one of these cannot be reached (FrontEnd.unready_reason)."""
+        self._watched = [f for f in frontends if f is not self]
+
+    def _unreachable(self) -> str | None:
+        return next((r for f in self._watched if (r := f.unready_reason()) is not None), None)
 
     def stop(self) -> None:
         if self._server is not None:

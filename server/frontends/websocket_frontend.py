@@ -94,6 +94,9 @@ class WebSocketFrontEnd:
             self._run(self._server.start_serving())
             self._listening = True
 
+    def unready_reason(self) -> str | None:
+        return None  # a listener: reachable while it runs
+
     def stop(self) -> None:
         if self._server is not None:
             self._run(self._close(self._server))

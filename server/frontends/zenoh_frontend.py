@@ -46,6 +46,14 @@ class ZenohFrontEnd:
         if self._server is not None:
             self._server.set_ready(ready)  # the replica's liveliness token
 
+    def unready_reason(self) -> str | None:
+        """In client mode every robot comes through the router: without a link to one, none can."""
+        if self.config.zenoh_mode != "client" or self._session is None:
+            return None
+        if self._session.info.routers_zid():
+            return None
+        return f"cut off from the Zenoh router ({', '.join(self.config.zenoh_connect)}): robots cannot reach it"
+
     def stop(self) -> None:
         if self._server is not None:
             self._server.close()
