@@ -120,10 +120,15 @@ class Requester:
     def offer(self, frame: RGBD, capture_time: float, now: float) -> None:
         """Send `frame`, taken at `capture_time`, if the actions in hand (and on the way) run out within the lead.
 
-        The frame is stamped with capture_time only when it is sent: most ticks send nothing.
+        The frame is stamped with capture_time only when it is sent: most ticks send nothing. A frame
+        older than a chunk's span is never sent (every action of its chunk would be due before it is):
+        `status.frame_error` says why, and is cleared by the next frame that is fine.
         """
-        with self._lock:
-            if self._closed or now < self._retry_at:
+        with self._lock:  # one lock per control tick: this runs on the control thread
+            stale = self._too_old(now - capture_time)
+            if self._status.frame_error != stale:
+                self._status = replace(self._status, frame_error=stale)
+            if stale is not None or self._closed or now < self._retry_at:
                 return
             failing = self._status.error is not None
             # after a failure, one probe at a time; otherwise as many as the round trip needs
@@ -139,17 +144,13 @@ class Requester:
             self._jobs.append((token, frame))
             self._work.notify()
 
-    def too_old(self, capture_time: float, now: float) -> str | None:
-        """Why a frame this old is not worth sending (every action of its chunk would be due before
-        it is sent), or None."""
-        with self._lock:
-            span = self._span_s
-        age = now - capture_time
-        if age < span:
+    def _too_old(self, age: float) -> str | None:
+        """Why a frame `age` seconds old is not worth sending, or None (caller holds the lock)."""
+        if age < self._span_s:
             return None
         return (
-            f"the frame is {age:.2f} s old, older than a chunk's {span:.2f} s of actions, so none of them could "
-            "be used: is the camera stream stalled, or its capture_time late?"
+            f"the frame is {age:.2f} s old, older than a chunk's {self._span_s:.2f} s of actions, so none of them "
+            "could be used: is the camera stream stalled, or its capture_time late?"
         )
 
     def _covered_until(self, now: float) -> float:

@@ -90,10 +90,7 @@ class RiseClient:
         skew = capture_time - now
         if abs(skew) > self.config.clock_tolerance_s:
             return self._hold(now, self._refuse_clock(skew))
-        too_old = self._requests.too_old(capture_time, now)
-        self._requests.refuse_frame(too_old)  # not sent; actions in hand still run
-        if too_old is None:
-            self._requests.offer(rgbd, capture_time, now)
+        self._requests.offer(rgbd, capture_time, now)  # a frame too old is not sent; actions in hand still run
         status = self._requests.status
         if status.error is not None and (status.unreachable or status.client_side or self.config.hold_on_error):
             return self._hold(now, status.error)
