@@ -13,10 +13,12 @@ import numpy as np
 from ..protocol.frames import RGBD
 from ..protocol.transport import RequestHints, StreamingTransport, Transport
 from ..protocol.wire import (
+    ErrorCode,
     ErrorReply,
     InferReply,
     InferRequest,
     ModelMetadata,
+    ProtocolError,
     decode_metadata,
     decode_reply,
     encode_request_body,
@@ -72,6 +74,13 @@ class PolicyClient:
         else:
             answer = self.transport.infer(body.join(), self.timeout, hints)
         reply = decode_reply(answer)
+        if isinstance(reply, InferReply) and reply.chunk.request_id != request.request_id:
+            # a chunk for another request (a proxy or server that mixed replies up) answers nothing here
+            raise ProtocolError(
+                ErrorCode.BAD_REQUEST,
+                f"the reply answers request {reply.chunk.request_id!r}, not {request.request_id!r}",
+                request.request_id,
+            )
         return Result(reply=reply, round_trip_ms=(time.perf_counter() - start) * 1e3, request_id=request.request_id)
 
     def metadata(self) -> ModelMetadata:

@@ -243,7 +243,7 @@ class Requester:
                 retry_after_s=None if error.retry_after_ms is None else error.retry_after_ms / 1e3,
             )
             return
-        problem = unusable_chunk(result.reply.chunk, result.request_id)
+        problem = unusable_chunk(result.reply.chunk)
         if problem is not None:
             self._failed(request, f"unusable reply from the server: {problem}", kind="bad_reply")
             return
