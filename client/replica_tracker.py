@@ -20,7 +20,7 @@ from .rendezvous import rank
 
 log = logging.getLogger(__name__)
 
-MAX_QUARANTINE_FACTOR = 16  # a replica failing in a row is quarantined at most 16 x quarantine_s
+MAX_QUARANTINE_DOUBLINGS = 4  # a replica failing in a row is quarantined at most 2**4 = 16 x quarantine_s
 
 
 class ReplicaTracker:
@@ -106,13 +106,13 @@ class ReplicaTracker:
 
     def suspect(self, replica: str) -> None:
         """Put `replica` last in every ranking (it failed a request): for quarantine_s, doubled for each
-        failure in a row up to MAX_QUARANTINE_FACTOR times, so a replica that keeps its token but never
-        answers is tried ever more rarely instead of every quarantine_s."""
+        failure in a row (at most MAX_QUARANTINE_DOUBLINGS times), so a replica that keeps its token but
+        never answers is tried ever more rarely instead of every quarantine_s."""
         with self._changed:
             if replica in self._live:
                 strikes = self._strikes[replica] = self._strikes.get(replica, 0) + 1
-                factor = min(2 ** (min(strikes, 32) - 1), MAX_QUARANTINE_FACTOR)
-                self._suspect_until[replica] = time.monotonic() + self.quarantine_s * factor
+                doublings = min(strikes - 1, MAX_QUARANTINE_DOUBLINGS)
+                self._suspect_until[replica] = time.monotonic() + self.quarantine_s * 2**doublings
 
     def answered(self, replica: str) -> None:
         """`replica` served a request: its failures in a row start again from none."""

@@ -22,7 +22,7 @@ from tqdm import tqdm
 
 from ..model.checkpoint import CheckpointError, build_policy, checkpoint_processing, read_sidecar, read_state_dict
 from ..model.config import ProcessingConfig
-from ..model.postprocess import ACTION_LAYOUT
+from ..protocol.messages import ACTION_LAYOUT
 from .bundle import (
     BUNDLE_FORMAT,
     BUNDLE_FORMAT_VERSION,

@@ -101,15 +101,13 @@ def finished(work: Path) -> None:
         _unfinished.discard(work)
 
 
-def remove_abandoned(out: Path) -> list[Path]:
-    """Remove the work folders beside `out` whose exporting process is gone; returns them."""
-    removed = []
-    for folder in out.parent.iterdir() if out.parent.is_dir() else ():
-        pid_part = folder.name.removeprefix(_partial_prefix(out)).split("-", 1)[0]
-        if folder.name.startswith(_partial_prefix(out)) and pid_part.isdigit() and not _alive(int(pid_part)):
+def remove_abandoned(out: Path) -> None:
+    """Remove the work folders beside `out` (made by work_folder) whose exporting process is gone."""
+    prefix = _partial_prefix(out)
+    for folder in out.parent.iterdir():  # work_folder made the parent
+        pid = folder.name.removeprefix(prefix).split("-", 1)[0]
+        if folder.name.startswith(prefix) and pid.isdigit() and not _alive(int(pid)):
             shutil.rmtree(folder, ignore_errors=True)
-            removed.append(folder)
-    return removed
 
 
 def _partial_prefix(out: Path) -> str:
@@ -117,8 +115,6 @@ def _partial_prefix(out: Path) -> str:
 
 
 def _alive(pid: int) -> bool:
-    if pid == os.getpid():
-        return True
     try:
         os.kill(pid, 0)
     except ProcessLookupError:

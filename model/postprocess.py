@@ -7,8 +7,6 @@ import numpy as np
 from ..protocol.messages import ACTION_LAYOUT
 from .config import ProcessingConfig
 
-__all__ = ["ACTION_LAYOUT", "normalize_actions", "unnormalize_actions"]
-
 
 def unnormalize_actions(normalized: np.ndarray, config: ProcessingConfig) -> np.ndarray:
     """[..., 10] in [-1, 1] -> [..., 10] float32, camera frame.

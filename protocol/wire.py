@@ -108,16 +108,7 @@ def _unpack_map(payload: bytes | memoryview, views: bool = False) -> dict[str, A
     try:
         message = msgpack_views.unpack(payload) if views else msgpack.unpackb(payload, raw=False, strict_map_key=True)
     except (msgpack.UnpackException, ValueError, TypeError) as exc:
-        # msgpack's own wording (offsets, internal names) does not help the sender
-        if "map key" in str(exc):  # a complete message whose maps have other keys than strings
-            raise ProtocolError(ErrorCode.BAD_REQUEST, "every msgpack map key must be a string") from None
-        if isinstance(exc, UnicodeDecodeError):
-            message = "every msgpack string must be UTF-8 (send other bytes as msgpack bin)"
-            raise ProtocolError(ErrorCode.BAD_REQUEST, message) from None
-        if isinstance(exc, msgpack_views.TooManyValues):
-            message = f"{exc}: a request has a few dozen (unknown fields count too)"
-            raise ProtocolError(ErrorCode.BAD_REQUEST, message) from None
-        raise ProtocolError(ErrorCode.BAD_REQUEST, "the body is not one complete msgpack message") from None
+        raise ProtocolError(ErrorCode.BAD_REQUEST, _unpack_failure(exc)) from None
     if not isinstance(message, dict):
         raise ProtocolError(ErrorCode.BAD_REQUEST, f"the body must be a msgpack map, got {describe(message)}")
     version = message.get("v")
@@ -128,6 +119,18 @@ def _unpack_map(payload: bytes | memoryview, views: bool = False) -> dict[str, A
             short_str(message.get("request_id")),
         )
     return message
+
+
+def _unpack_failure(exc: Exception) -> str:
+    """What to tell the sender of a body msgpack refused: msgpack's own wording (offsets, internal
+    names) does not help them."""
+    if "map key" in str(exc):  # a complete message whose maps have other keys than strings
+        return "every msgpack map key must be a string"
+    if isinstance(exc, UnicodeDecodeError):
+        return "every msgpack string must be UTF-8 (send other bytes as msgpack bin)"
+    if isinstance(exc, msgpack_views.TooManyValues):
+        return f"{exc}: a request has a few dozen (unknown fields count too)"
+    return "the body is not one complete msgpack message"
 
 
 @dataclass(frozen=True)

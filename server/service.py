@@ -18,9 +18,9 @@ from concurrent.futures import Future
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
-from ..model.postprocess import ACTION_LAYOUT
 from ..protocol.diagnostics import Diagnostics
 from ..protocol.errors import internal_message
+from ..protocol.messages import ACTION_LAYOUT
 from ..protocol.wire import (
     ActionChunk,
     ErrorCode,
@@ -53,6 +53,9 @@ class Outcome:
     retry_after_ms: int | None = None
 
 
+_DEBUG_LABEL = b"rise-serve /debug cookie"
+
+
 class InferenceService:
     def __init__(
         self,
@@ -67,6 +70,11 @@ class InferenceService:
         self.metadata: ModelMetadata | None = None
         self.robots = robots  # what /debug shows
         self._token = token.encode() if token else None
+        self._debug_pass = (
+            None
+            if self._token is None
+            else hmac.new(self._token, b"rise-serve /debug cookie", hashlib.sha256).hexdigest()
+        )
         self.max_payload_bytes = max_payload_bytes
         self.max_frame_pixels = max_frame_pixels
         self._metadata_body = b""
@@ -95,13 +103,10 @@ class InferenceService:
     def debug_pass(self) -> str | None:
         """What the /debug cookie holds instead of the token: an HMAC of it, so a cookie that leaks
         (a browser profile, a proxy's log) opens the debug page but not the API; None without a token."""
-        if self._token is None:
-            return None
-        return hmac.new(self._token, b"rise-serve /debug cookie", hashlib.sha256).hexdigest()
+        return self._debug_pass
 
     def debug_pass_matches(self, value: str) -> bool:
-        expected = self.debug_pass()
-        return expected is None or hmac.compare_digest(value.encode(), expected.encode())
+        return self._debug_pass is None or hmac.compare_digest(value.encode(), self._debug_pass.encode())
 
     @staticmethod
     def unauthorized_reason(token: str | bytes | None) -> str:

@@ -75,12 +75,17 @@ def grid_pays(cells: int, rows: int) -> bool:
 def check_coordinate_range(coords: torch.Tensor) -> None:
     if coords.numel() == 0:
         return
-    (b_low, *lows), (b_high, *highs) = torch.stack(torch.aminmax(coords, dim=0)).tolist()  # one device sync
+    (b_low, *lows), (b_high, *highs) = _column_bounds(coords)
     largest = max(max(abs(v) for v in lows), max(abs(v) for v in highs))
     if largest >= COORD_LIMIT:
         raise ValueError(f"voxel coordinates must lie within +-{COORD_LIMIT}; got {largest}")
     if b_low < 0 or b_high >= MAX_BATCH:
         raise ValueError(f"batch indices must lie in [0, {MAX_BATCH})")
+
+
+def _column_bounds(rows: torch.Tensor) -> list[list[int]]:
+    """[per-column minima, per-column maxima] of a non-empty [N, C] tensor, in one device sync."""
+    return torch.stack(torch.aminmax(rows, dim=0)).tolist()
 
 
 def floor_div(values: torch.Tensor, divisor: int) -> torch.Tensor:
@@ -122,7 +127,7 @@ class Offsets:
             return offsets
         if not len(offsets):
             return cls(offsets, (0, 0, 0), (0, 0, 0))
-        low, high = torch.stack(torch.aminmax(offsets, dim=0)).tolist()
+        low, high = _column_bounds(offsets)
         return cls(offsets, tuple(low), tuple(high))
 
     def __len__(self) -> int:
@@ -406,12 +411,7 @@ class CoordinateManager:
             if query is not None:
                 in_rows, out_rows, upper_counts = sparse_kernel.symmetric_pairs(*query)
                 return symmetric_map(in_rows, out_rows, upper, upper_counts, len(source), volume)
-            half = (
-                source.lookup(source, upper_offsets)
-                if upper
-                else torch.zeros((0, len(source)), dtype=torch.int64, device=device)
-            )
-            return symmetric_pairs(half, upper, len(source), volume)
+            return symmetric_pairs(source.lookup(source, upper_offsets), upper, len(source), volume)
         offsets = _kernel_offsets_on(kernel_size, in_stride, device)
         query = _compiled_query(source, target, offsets)
         if query is not None:
